@@ -1,0 +1,1 @@
+"""Mitsuba integrator plugins of sdfcsg (installed as ``sdfcsg.integrators``)."""

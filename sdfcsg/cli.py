@@ -1,0 +1,103 @@
+"""Command line interface: ``sdfcsg info | render | fit | mesh | compare``.
+
+Each subcommand's work lives in the module of its concern; this file only parses arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _resolution(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--res: expected WIDTHxHEIGHT, e.g. 512x384, got {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise argparse.ArgumentTypeError(f"--res: width and height must be positive, got {text!r}")
+    return w, h
+
+
+def cmd_info(args) -> int:
+    import drjit as dr
+    import manifold3d
+    import mitsuba as mi
+    import numpy as np
+
+    import sdfcsg
+
+    mi.set_variant("llvm_ad_rgb")
+    print(f"sdfcsg     {sdfcsg.__version__}")
+    print(f"drjit      {dr.__version__}")
+    print(f"mitsuba    {mi.__version__}  (variant {mi.variant()})")
+    print(f"manifold3d {getattr(manifold3d, '__version__', 'unknown')}")
+    print(f"numpy      {np.__version__}")
+    print(f"libLLVM    {sdfcsg.LLVM_PATH}")
+    print(f"node types {', '.join(sorted(sdfcsg.REGISTRY))}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sdfcsg", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    sub.add_parser("info", help="print versions, variant and the libLLVM in use").set_defaults(func=cmd_info)
+
+    r = sub.add_parser("render", help="render a scene file to an image")
+    r.add_argument("scene")
+    r.add_argument("-o", "--output", default="out.png")
+    r.add_argument("--res", type=_resolution, default=None, help="WIDTHxHEIGHT")
+    r.add_argument("--spp", type=int, default=None)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--aov", default=None, help="depth | normal | mask | albedo | ao")
+    r.set_defaults(func=lambda a: _lazy("render", "cli_render", a))
+
+    f = sub.add_parser("fit", help="fit scene parameters to target images")
+    f.add_argument("scene")
+    f.add_argument("--target", action="append", required=True,
+                   help="target image; repeat for several views (camera from --camera or the scene)")
+    f.add_argument("--camera", action="append", default=None, help="JSON camera per target")
+    f.add_argument("--param", action="append", required=True, help="dotted parameter key")
+    f.add_argument("--iterations", type=int, default=200)
+    f.add_argument("--lr", type=float, default=0.02)
+    f.add_argument("--loss", default="l2")
+    f.add_argument("--spp", type=int, default=4)
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--report", default=None, help="folder for the fit report")
+    f.add_argument("-o", "--output", required=True, help="fitted scene file")
+    f.set_defaults(func=lambda a: _lazy("fit", "cli_fit", a))
+
+    m = sub.add_parser("mesh", help="export the SDF body as a mesh")
+    m.add_argument("scene")
+    m.add_argument("-o", "--output", required=True)
+    m.add_argument("--edge", type=float, default=0.02)
+    m.set_defaults(func=lambda a: _lazy("mesh", "cli_mesh", a))
+
+    c = sub.add_parser("compare", help="SDF versus exact mesh-boolean agreement report")
+    c.add_argument("scene")
+    c.add_argument("--points", type=int, default=100_000)
+    c.add_argument("--sheet", default=None, help="write an image sheet (SDF | mesh | difference)")
+    c.add_argument("--seed", type=int, default=0)
+    c.set_defaults(func=lambda a: _lazy("compare", "cli_compare", a))
+    return p
+
+
+def _lazy(module: str, func: str, args) -> int:
+    import importlib
+
+    mod = importlib.import_module(f"sdfcsg.{module}")
+    return getattr(mod, func)(args)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, TypeError, KeyError, FileNotFoundError) as e:
+        print(f"sdfcsg {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

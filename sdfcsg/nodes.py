@@ -1,0 +1,393 @@
+"""The CSG node base class, parameter handling and the name -> class registry.
+
+Every node holds its differentiable parameters as opaque Dr.Jit variables (float32, size 1) in
+``self._params``; evaluation casts them to the precision of the query points, so the same tree
+evaluates in float32 (rendering) or float64 (finite-difference checks).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, ClassVar, Iterator
+
+import drjit as dr
+import numpy as np
+from drjit.llvm.ad import Array3f, Array3f64, Float, Float64
+
+DEFAULT_ALBEDO = (0.8, 0.8, 0.8)
+DEFAULT_SEGMENTS = 128
+
+#: name -> Node subclass; serves the scene file and the CLI.
+REGISTRY: dict[str, type["Node"]] = {}
+
+
+def register(cls):
+    """Class decorator adding a node type to :data:`REGISTRY` under ``cls.type_name``."""
+    if cls.type_name in REGISTRY:
+        raise ValueError(f"node type {cls.type_name!r} registered twice")
+    REGISTRY[cls.type_name] = cls
+    return cls
+
+
+class NoExactMeshError(TypeError):
+    """Raised by ``to_manifold()`` for nodes without an exact mesh-boolean counterpart."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Parameter validation and conversion
+# ---------------------------------------------------------------------------------------------
+
+def _as_float(value, name: str) -> float:
+    if isinstance(value, (Float, Float64)):
+        value = dr.detach(value)
+        if dr.width(value) != 1:
+            raise ValueError(f"{name}: expected a scalar, got an array of width {dr.width(value)}")
+        value = value[0]
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name}: expected a number, got {type(value).__name__}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"{name}: expected a finite number, got {v}")
+    return v
+
+
+def _as_vec3(value, name: str) -> np.ndarray:
+    if isinstance(value, (Array3f, Array3f64)):
+        value = np.array(dr.detach(value), dtype=np.float64).reshape(3)
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
+        raise TypeError(f"{name}: expected 3 numbers, got {type(value).__name__}")
+    if len(value) != 3:
+        raise ValueError(f"{name}: expected 3 numbers, got {len(value)}")
+    return np.array([_as_float(v, f"{name}[{i}]") for i, v in enumerate(value)])
+
+
+def check_scalar(value, name: str, *, positive=False, nonnegative=False) -> float:
+    """Validate a scalar parameter; errors name ``name``."""
+    v = _as_float(value, name)
+    if positive and not v > 0:
+        raise ValueError(f"{name}: must be > 0, got {v}")
+    if nonnegative and not v >= 0:
+        raise ValueError(f"{name}: must be >= 0, got {v}")
+    return v
+
+
+def check_vec3(value, name: str, *, positive=False, unit_interval=False, nonzero=False,
+               scalar_ok=False) -> np.ndarray:
+    """Validate a 3-vector parameter (``scalar_ok`` broadcasts a number); errors name ``name``."""
+    if scalar_ok and isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool):
+        value = [value] * 3
+    v = _as_vec3(value, name)
+    if positive and not np.all(v > 0):
+        raise ValueError(f"{name}: all components must be > 0, got {v.tolist()}")
+    if unit_interval and not np.all((v >= 0) & (v <= 1)):
+        raise ValueError(f"{name}: components must lie in [0, 1], got {v.tolist()}")
+    if nonzero and not np.linalg.norm(v) > 0:
+        raise ValueError(f"{name}: must be a non-zero vector")
+    return v
+
+
+def scalar_param(v: float) -> Float:
+    """An opaque (never baked into kernels) float32 Dr.Jit scalar."""
+    return dr.opaque(Float, float(v))
+
+
+def vec3_param(v) -> Array3f:
+    a = Array3f(*[float(x) for x in v])
+    dr.make_opaque(a)
+    return a
+
+
+def to_numpy(x) -> np.ndarray | float:
+    """Detached numpy copy of a parameter (float for scalars, shape (3,) for vectors)."""
+    x = dr.detach(x)
+    if isinstance(x, (Float, Float64)):
+        return float(x[0])
+    return np.array(x, dtype=np.float64).reshape(3)
+
+
+# ---------------------------------------------------------------------------------------------
+# Small SDF helpers, generic over float32/float64 Dr.Jit types
+# ---------------------------------------------------------------------------------------------
+
+def safe_norm(v):
+    """|v| with finite gradients at v = 0 (``dr.norm`` gives NaN there)."""
+    return dr.sqrt(dr.maximum(dr.squared_norm(v), 1e-30))
+
+
+def safe_len2(x, y):
+    return dr.sqrt(dr.maximum(x * x + y * y, 1e-30))
+
+
+def max3(v):
+    return dr.maximum(dr.maximum(v.x, v.y), v.z)
+
+
+def points_like(p):
+    """(Float type, Array3 type) matching the precision of ``p``."""
+    if dr.type_v(p) == dr.VarType.Float64:
+        return Float64, Array3f64
+    return Float, Array3f
+
+
+# ---------------------------------------------------------------------------------------------
+# Node base class
+# ---------------------------------------------------------------------------------------------
+
+class Node:
+    """Base class of all CSG nodes (primitives, booleans, transforms, modifiers).
+
+    Subclasses set ``type_name`` and implement ``_eval``, ``bounds``, ``_to_manifold`` and
+    ``_fields`` (the JSON fields besides ``type``, ``name`` and children).
+    """
+
+    type_name: ClassVar[str] = "node"
+    #: True when ``sdf`` is the exact Euclidean distance (where the children are exact).
+    exact: ClassVar[bool] = True
+    #: Parameter constraints re-checked by :meth:`set_params`: name -> checker kwargs.
+    constraints: ClassVar[dict[str, dict]] = {}
+
+    def __init__(self, *, name: str | None = None, children: tuple["Node", ...] = ()):
+        if name is not None and (not isinstance(name, str) or not name or "." in name):
+            raise ValueError(f"name: expected a non-empty string without '.', got {name!r}")
+        for i, c in enumerate(children):
+            if not isinstance(c, Node):
+                raise TypeError(f"children[{i}]: expected an sdfcsg node, got {type(c).__name__}")
+        self.name = name
+        self.children = tuple(children)
+        self._params: dict[str, Any] = {}
+
+    # -- evaluation ---------------------------------------------------------------------------
+    def sdf(self, points):
+        """Signed distance (negative inside).
+
+        ``points``: numpy array (N, 3) -> numpy (N,) in the same precision (float32 stays
+        float32, anything else is evaluated in float64); a Dr.Jit Array3f/Array3f64 -> Float/Float64.
+        """
+        if isinstance(points, np.ndarray) or isinstance(points, (list, tuple)):
+            arr = np.asarray(points)
+            if arr.ndim != 2 or arr.shape[1] != 3:
+                raise ValueError(f"points: expected an array of shape (N, 3), got {arr.shape}")
+            if arr.dtype == np.float32:
+                p = Array3f(arr.T.copy())
+            else:
+                p = Array3f64(np.ascontiguousarray(arr.T, dtype=np.float64))
+            d = self._eval(p)
+            return np.array(d)
+        if not dr.is_array_v(points) or dr.size_v(points) != 3:
+            raise TypeError(f"points: expected numpy (N, 3) or a Dr.Jit 3-vector, got {type(points).__name__}")
+        _, A = points_like(points)
+        return self._eval(A(points))
+
+    def _eval(self, p):
+        raise NotImplementedError
+
+    def sdf_albedo(self, p):
+        """(distance, albedo) for Dr.Jit points: a boolean shows the albedo of the surface it picks."""
+        _, A = points_like(p)
+        return self._eval_albedo(A(p))
+
+    def _eval_albedo(self, p):
+        raise NotImplementedError
+
+    def _f(self, key: str, p):
+        """Scalar parameter ``key`` cast to the precision of ``p``."""
+        v = self._params[key]
+        F, _ = points_like(p)
+        return v if F is Float else F(v)
+
+    def _v(self, key: str, p):
+        v = self._params[key]
+        _, A = points_like(p)
+        return v if A is Array3f else A(v)
+
+    # -- geometry -----------------------------------------------------------------------------
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Conservative axis-aligned bounding box (lo, hi); may be infinite or empty (lo > hi)."""
+        raise NotImplementedError
+
+    def to_manifold(self, segments: int = DEFAULT_SEGMENTS):
+        """The same solid as a ``manifold3d.Manifold`` built with exact mesh booleans.
+
+        ``segments``: circular segments for curved primitives (tessellation error ~ r(1-cos(pi/segments))).
+        """
+        if isinstance(segments, bool) or not isinstance(segments, (int, np.integer)) or segments < 3:
+            raise ValueError(f"segments: expected an integer >= 3, got {segments!r}")
+        return self._to_manifold(int(segments))
+
+    def _to_manifold(self, segments: int):
+        raise NoExactMeshError(f"node {self.label()!r} ({self.type_name}) has no exact mesh-boolean "
+                               f"counterpart; use body.to_mesh() for an SDF mesh instead")
+
+    # -- parameters ---------------------------------------------------------------------------
+    def label(self) -> str:
+        return self.name or self.type_name
+
+    def walk(self) -> Iterator["Node"]:
+        """Unique nodes of the tree, depth first, parents before children."""
+        seen: set[int] = set()
+        stack = [self]
+        while stack:
+            n = stack.pop()
+            if id(n) in seen:
+                continue
+            seen.add(id(n))
+            yield n
+            stack.extend(reversed(n.children))
+
+    def node_keys(self) -> dict[str, "Node"]:
+        """Key prefix -> node: the node's name, or ``<type><index>`` for unnamed nodes."""
+        out: dict[str, Node] = {}
+        counters: dict[str, int] = {}
+        named = {n.name for n in self.walk() if n.name}
+        for n in self.walk():
+            if n.name:
+                if n.name in out:
+                    raise ValueError(f"name: {n.name!r} is used by two different nodes")
+                out[n.name] = n
+                continue
+            while True:
+                i = counters.get(n.type_name, 0)
+                counters[n.type_name] = i + 1
+                key = f"{n.type_name}{i}"
+                if key not in named:
+                    break
+            out[key] = n
+        return out
+
+    def params(self) -> dict[str, Any]:
+        """Differentiable parameters by dotted key (``"ball.radius"``): the live Dr.Jit variables."""
+        return {f"{k}.{pk}": pv for k, n in self.node_keys().items() for pk, pv in n._params.items()}
+
+    def set_params(self, values: dict[str, Any]) -> None:
+        """Replace parameters by dotted key; values are numbers/vectors or Dr.Jit variables.
+
+        Constraints (positive radii, ...) are checked; nothing is changed if any value is bad.
+        """
+        nodes = self.node_keys()
+        staged = []
+        for key, value in values.items():
+            prefix, _, pname = key.rpartition(".")
+            node = nodes.get(prefix)
+            if node is None or pname not in node._params:
+                raise KeyError(f"{key!r}: no such parameter (have {sorted(self.params())})")
+            staged.append((node, pname, node._coerce_param(pname, value, key)))
+        for node, pname, v in staged:
+            node._params[pname] = v
+
+    def _coerce_param(self, pname: str, value, key: str):
+        old = self._params[pname]
+        rules = self.constraints.get(pname, {})
+        if dr.is_array_v(value) and dr.width(value) == 1 and dr.grad_enabled(value):
+            # An attached variable (e.g. from an optimizer): keep it, so gradients flow.
+            val = to_numpy(value)
+            (check_scalar if isinstance(old, Float) else check_vec3)(val, key, **rules)
+            return Float(value) if isinstance(old, Float) else Array3f(value)
+        if isinstance(old, Float):
+            return scalar_param(check_scalar(value, key, **rules))
+        return vec3_param(check_vec3(value, key, **rules))
+
+    # -- serialization ------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """JSON-ready description: ``{"type": ..., "name": ..., <fields>, children}``."""
+        d: dict[str, Any] = {"type": self.type_name}
+        if self.name:
+            d["name"] = self.name
+        d.update(self._fields())
+        return d
+
+    def _fields(self) -> dict:
+        raise NotImplementedError
+
+    def __repr__(self):
+        return f"{type(self).__name__}({self.to_dict()})"
+
+    # -- operators ----------------------------------------------------------------------------
+    def __or__(self, other):
+        from .ops import Union
+        return Union(self, other)
+
+    def __and__(self, other):
+        from .ops import Intersection
+        return Intersection(self, other)
+
+    def __sub__(self, other):
+        from .ops import Difference
+        return Difference(self, other)
+
+    def translate(self, offset, name=None):
+        """Move by ``offset``."""
+        from .transforms import Translate
+        return Translate(self, offset, name=name)
+
+    def rotate(self, angle, axis=(0, 0, 1), name=None):
+        """Rotate by ``angle`` degrees about ``axis`` through the world origin (as manifold3d)."""
+        from .transforms import Rotate
+        return Rotate(self, angle, axis=axis, name=name)
+
+    def scale(self, factor, name=None):
+        """Uniform scale about the world origin (the distance stays exact)."""
+        from .transforms import Scale
+        return Scale(self, factor, name=name)
+
+    def mirror(self, axis, name=None):
+        """Reflect across the plane through the origin with normal ``axis``."""
+        from .transforms import Mirror
+        return Mirror(self, axis, name=name)
+
+    def round(self, radius, name=None):
+        """Offset the surface outward by ``radius`` (rounds convex edges)."""
+        from .ops import Round
+        return Round(self, radius, name=name)
+
+    def shell(self, thickness, name=None):
+        """Hollow shell of total wall ``thickness`` centred on the surface (onion)."""
+        from .ops import Shell
+        return Shell(self, thickness, name=name)
+
+
+def empty_bounds() -> tuple[np.ndarray, np.ndarray]:
+    return np.full(3, np.inf), np.full(3, -np.inf)
+
+
+def infinite_bounds() -> tuple[np.ndarray, np.ndarray]:
+    return np.full(3, -np.inf), np.full(3, np.inf)
+
+
+def rotation_matrix(axis, angle_degrees: float) -> np.ndarray:
+    """3x3 rotation by ``angle_degrees`` about unit ``axis`` (right-handed)."""
+    k = np.asarray(axis, dtype=np.float64)
+    k = k / np.linalg.norm(k)
+    a = math.radians(angle_degrees)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * (K @ K)
+
+
+def transform_bounds(lo, hi, M: np.ndarray, t=np.zeros(3)):
+    """AABB of the box (lo, hi) under x -> M x + t (infinite stays infinite)."""
+    if np.any(lo > hi):
+        return lo.copy(), hi.copy()
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        return infinite_bounds()
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    c = corners @ M.T + t
+    return c.min(axis=0), c.max(axis=0)
+
+
+def _mesh_methods():
+    """``to_mesh``/``export`` live in :mod:`sdfcsg.mesh`; attached here so every node has them."""
+
+    def to_mesh(self, edge_length: float = 0.02, **kw):
+        """Triangle mesh (``trimesh.Trimesh``) of the SDF's zero level set, sampled at ``edge_length``."""
+        from .mesh import to_mesh as _to_mesh
+        return _to_mesh(self, edge_length=edge_length, **kw)
+
+    def export(self, path, edge_length: float = 0.02, **kw):
+        """Write the SDF mesh to ``path``; the format follows the suffix (stl, obj, ply, glb, 3mf)."""
+        from .mesh import export as _export
+        return _export(self, path, edge_length=edge_length, **kw)
+
+    Node.to_mesh = to_mesh
+    Node.export = export
+
+
+_mesh_methods()

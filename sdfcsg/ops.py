@@ -1,0 +1,235 @@
+"""Boolean operators (hard and smooth) and surface modifiers (round, shell).
+
+Hard booleans are exact on the outside of unions and a bound elsewhere (the usual min/max CSG).
+Smooth variants use the quadratic polynomial smin of radius ``k``: they deviate from the hard
+result by at most ``k/4`` and stay 1-Lipschitz.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import numpy as np
+
+from .nodes import Node, check_scalar, register, scalar_param, to_numpy
+
+
+def smin(a, b, k):
+    """Quadratic smooth minimum and the blend weight of ``a`` (1 where a wins)."""
+    h = dr.clip(0.5 + 0.5 * (b - a) / k, 0.0, 1.0)
+    return dr.lerp(b, a, h) - k * h * (1.0 - h), h
+
+
+def _mix(ca, cb, h):
+    return cb + (ca - cb) * h
+
+
+class Boolean(Node):
+    """n-ary boolean; ``k > 0`` makes it smooth (``k`` is then a differentiable parameter)."""
+
+    constraints = {"k": {"positive": True}}
+
+    def __init__(self, *children: Node, k=0.0, name=None):
+        if len(children) < self.min_children:
+            raise ValueError(f"{self.type_name}: needs at least {self.min_children} shapes, got {len(children)}")
+        super().__init__(name=name, children=children)
+        k = check_scalar(k, "k", nonnegative=True)
+        self.smooth = k > 0
+        if self.smooth:
+            self._params["k"] = scalar_param(k)
+
+    min_children = 2
+
+    def k(self) -> float:
+        return to_numpy(self._params["k"]) if self.smooth else 0.0
+
+    # The hard and smooth combination of two child results (distance, albedo or None).
+    def _combine(self, a, b, ca, cb, k):
+        raise NotImplementedError
+
+    def _fold(self, p, with_albedo: bool):
+        k = self._f("k", p) if self.smooth else None
+        d, c = self._child_eval(self.children[0], p, with_albedo)
+        for child in self.children[1:]:
+            d2, c2 = self._child_eval(child, p, with_albedo)
+            d, c = self._combine(d, d2, c, c2, k)
+        return d, c
+
+    def _child_eval(self, child, p, with_albedo):
+        return child._eval_albedo(p) if with_albedo else (child._eval(p), None)
+
+    def _eval(self, p):
+        return self._fold(p, False)[0]
+
+    def _eval_albedo(self, p):
+        return self._fold(p, True)
+
+    def _fields(self):
+        out = {"k": self.k()} if self.smooth else {}
+        out["children"] = [c.to_dict() for c in self.children]
+        return out
+
+    @classmethod
+    def build(cls, children, fields):
+        return cls(*children, **fields)
+
+    def _check_hard(self):
+        if self.smooth:
+            super()._to_manifold(0)
+
+
+def _pick(mask, ca, cb):
+    return None if ca is None else dr.select(mask, ca, cb)
+
+
+@register
+class Union(Boolean):
+    type_name = "union"
+
+    def _combine(self, a, b, ca, cb, k):
+        if k is None:
+            return dr.minimum(a, b), _pick(a <= b, ca, cb)
+        d, h = smin(a, b, k)
+        return d, None if ca is None else _mix(ca, cb, h)
+
+    def bounds(self):
+        boxes = [c.bounds() for c in self.children]
+        lo = np.min([b[0] for b in boxes], axis=0)
+        hi = np.max([b[1] for b in boxes], axis=0)
+        grow = self.k() / 4.0
+        return lo - grow, hi + grow
+
+    def _to_manifold(self, segments):
+        self._check_hard()
+        import manifold3d as m3
+        return m3.Manifold.batch_boolean([c._to_manifold(segments) for c in self.children], m3.OpType.Add)
+
+
+@register
+class Intersection(Boolean):
+    type_name = "intersection"
+
+    def _combine(self, a, b, ca, cb, k):
+        if k is None:
+            return dr.maximum(a, b), _pick(a >= b, ca, cb)
+        d, h = smin(-a, -b, k)
+        return -d, None if ca is None else _mix(ca, cb, h)
+
+    def bounds(self):
+        boxes = [c.bounds() for c in self.children]
+        return np.max([b[0] for b in boxes], axis=0), np.min([b[1] for b in boxes], axis=0)
+
+    def _to_manifold(self, segments):
+        self._check_hard()
+        import manifold3d as m3
+        return m3.Manifold.batch_boolean([c._to_manifold(segments) for c in self.children], m3.OpType.Intersect)
+
+
+@register
+class Difference(Boolean):
+    """``a`` minus ``b`` (exactly two children); the cut surface shows ``b``'s albedo."""
+    type_name = "difference"
+
+    def __init__(self, a: Node, b: Node, k=0.0, name=None):
+        super().__init__(a, b, k=k, name=name)
+
+    def _combine(self, a, b, ca, cb, k):
+        if k is None:
+            return dr.maximum(a, -b), _pick(a >= -b, ca, cb)
+        d, h = smin(-a, b, k)
+        return -d, None if ca is None else _mix(ca, cb, h)
+
+    def bounds(self):
+        return self.children[0].bounds()
+
+    def _to_manifold(self, segments):
+        self._check_hard()
+        a, b = self.children
+        return a._to_manifold(segments) - b._to_manifold(segments)
+
+    @classmethod
+    def build(cls, children, fields):
+        if len(children) != 2:
+            raise ValueError(f"children: difference takes exactly 2 shapes, got {len(children)}")
+        return cls(*children, **fields)
+
+
+class Modifier(Node):
+    """A node with one child and one scalar parameter ``pname``."""
+
+    pname = ""
+
+    def __init__(self, child: Node, value, name=None):
+        super().__init__(name=name, children=(child,))
+        self._params[self.pname] = scalar_param(check_scalar(value, self.pname, **self.constraints[self.pname]))
+
+    @property
+    def child(self) -> Node:
+        return self.children[0]
+
+    def _fields(self):
+        return {self.pname: to_numpy(self._params[self.pname]), "child": self.child.to_dict()}
+
+    @classmethod
+    def build(cls, children, fields):
+        return cls(children[0], **fields)
+
+    def _eval_albedo(self, p):
+        d, c = self.child._eval_albedo(p)
+        return self._apply(d, p), c
+
+    def _eval(self, p):
+        return self._apply(self.child._eval(p), p)
+
+    def bounds(self):
+        lo, hi = self.child.bounds()
+        g = self._growth()
+        return lo - g, hi + g
+
+
+@register
+class Round(Modifier):
+    """Offset outward by ``radius``: ``f - r``."""
+    type_name = "round"
+    pname = "radius"
+    constraints = {"radius": {"nonnegative": True}}
+
+    def __init__(self, child, radius, name=None):
+        super().__init__(child, radius, name=name)
+
+    def _apply(self, d, p):
+        return d - self._f("radius", p)
+
+    def _growth(self):
+        return to_numpy(self._params["radius"])
+
+
+@register
+class Shell(Modifier):
+    """Onion: a wall of total ``thickness`` centred on the child's surface, ``|f| - t/2``."""
+    type_name = "shell"
+    pname = "thickness"
+    constraints = {"thickness": {"positive": True}}
+
+    def __init__(self, child, thickness, name=None):
+        super().__init__(child, thickness, name=name)
+
+    def _apply(self, d, p):
+        return dr.abs(d) - 0.5 * self._f("thickness", p)
+
+    def _growth(self):
+        return 0.5 * to_numpy(self._params["thickness"])
+
+
+def union(*shapes: Node, k=0.0, name=None) -> Union:
+    """Union of ``shapes``; ``k > 0``: smooth blend radius."""
+    return Union(*shapes, k=k, name=name)
+
+
+def intersection(*shapes: Node, k=0.0, name=None) -> Intersection:
+    """Intersection of ``shapes``; ``k > 0``: smooth blend radius."""
+    return Intersection(*shapes, k=k, name=name)
+
+
+def difference(a: Node, b: Node, k=0.0, name=None) -> Difference:
+    """``a`` minus ``b``; ``k > 0``: smooth blend radius."""
+    return Difference(a, b, k=k, name=name)

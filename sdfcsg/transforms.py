@@ -1,0 +1,151 @@
+"""Rigid transforms and uniform scale, acting on the query point (distances stay exact)."""
+
+from __future__ import annotations
+
+import drjit as dr
+import numpy as np
+
+from .nodes import (Node, check_scalar, check_vec3, register, rotation_matrix, scalar_param,
+                    to_numpy, transform_bounds, vec3_param)
+
+
+class Transform(Node):
+    """One child seen through a point map."""
+
+    def __init__(self, child: Node, name=None):
+        super().__init__(name=name, children=(child,))
+
+    @property
+    def child(self) -> Node:
+        return self.children[0]
+
+    def _eval(self, p):
+        return self._post(self.child._eval(self._inverse(p)), p)
+
+    def _eval_albedo(self, p):
+        d, c = self.child._eval_albedo(self._inverse(p))
+        return self._post(d, p), c
+
+    def _post(self, d, p):
+        return d
+
+    def _fields(self):
+        return {**self._own_fields(), "child": self.child.to_dict()}
+
+    @classmethod
+    def build(cls, children, fields):
+        return cls(children[0], **fields)
+
+
+@register
+class Translate(Transform):
+    type_name = "translate"
+
+    def __init__(self, child, offset, name=None):
+        super().__init__(child, name=name)
+        self._params["offset"] = vec3_param(check_vec3(offset, "offset"))
+
+    def _inverse(self, p):
+        return p - self._v("offset", p)
+
+    def bounds(self):
+        lo, hi = self.child.bounds()
+        t = to_numpy(self._params["offset"])
+        return lo + t, hi + t
+
+    def _to_manifold(self, segments):
+        return self.child._to_manifold(segments).translate(tuple(to_numpy(self._params["offset"])))
+
+    def _own_fields(self):
+        return {"offset": to_numpy(self._params["offset"]).tolist()}
+
+
+@register
+class Rotate(Transform):
+    """Rotation by ``angle`` degrees about the unit ``axis`` through the origin (axis is fixed)."""
+    type_name = "rotate"
+
+    def __init__(self, child, angle, axis=(0, 0, 1), name=None):
+        super().__init__(child, name=name)
+        self._params["angle"] = scalar_param(check_scalar(angle, "angle"))
+        a = check_vec3(axis, "axis", nonzero=True)
+        self.axis = a / np.linalg.norm(a)
+
+    def matrix(self) -> np.ndarray:
+        return rotation_matrix(self.axis, to_numpy(self._params["angle"]))
+
+    def _inverse(self, p):
+        # Rodrigues with -angle: the child is evaluated at R^-1 p.
+        F, A = type(p.x), type(p)
+        theta = self._f("angle", p) * (np.pi / 180.0)
+        c, s = dr.cos(theta), -dr.sin(theta)
+        k = A(*[float(x) for x in self.axis])
+        return p * c + dr.cross(k, p) * s + k * (dr.dot(k, p) * (1.0 - c))
+
+    def bounds(self):
+        lo, hi = self.child.bounds()
+        return transform_bounds(lo, hi, self.matrix())
+
+    def _to_manifold(self, segments):
+        M = np.hstack([self.matrix(), np.zeros((3, 1))])
+        return self.child._to_manifold(segments).transform(M)
+
+    def _own_fields(self):
+        return {"angle": to_numpy(self._params["angle"]), "axis": self.axis.tolist()}
+
+
+@register
+class Scale(Transform):
+    """Uniform scale by ``factor`` > 0 about the origin: ``s * f(p / s)``."""
+    type_name = "scale"
+    constraints = {"factor": {"positive": True}}
+
+    def __init__(self, child, factor, name=None):
+        super().__init__(child, name=name)
+        self._params["factor"] = scalar_param(check_scalar(factor, "factor", positive=True))
+
+    def _inverse(self, p):
+        return p / self._f("factor", p)
+
+    def _post(self, d, p):
+        return d * self._f("factor", p)
+
+    def bounds(self):
+        lo, hi = self.child.bounds()
+        s = to_numpy(self._params["factor"])
+        return lo * s, hi * s
+
+    def _to_manifold(self, segments):
+        return self.child._to_manifold(segments).scale(to_numpy(self._params["factor"]))
+
+    def _own_fields(self):
+        return {"factor": to_numpy(self._params["factor"])}
+
+
+@register
+class Mirror(Transform):
+    """Reflection across the plane through the origin with normal ``axis`` (fixed)."""
+    type_name = "mirror"
+
+    def __init__(self, child, axis, name=None):
+        super().__init__(child, name=name)
+        a = check_vec3(axis, "axis", nonzero=True)
+        self.axis = a / np.linalg.norm(a)
+
+    def matrix(self) -> np.ndarray:
+        n = self.axis
+        return np.eye(3) - 2.0 * np.outer(n, n)
+
+    def _inverse(self, p):
+        n = type(p)(*[float(x) for x in self.axis])
+        return p - n * (2.0 * dr.dot(p, n))
+
+    def bounds(self):
+        lo, hi = self.child.bounds()
+        return transform_bounds(lo, hi, self.matrix())
+
+    def _to_manifold(self, segments):
+        return self.child._to_manifold(segments).mirror(tuple(self.axis))
+
+    def _own_fields(self):
+        return {"axis": self.axis.tolist()}
