@@ -74,9 +74,11 @@ def loaded_llvm() -> str | None:
     return m.group(1) if m else None
 
 
-def ensure_llvm() -> str | None:
+def ensure_llvm(drjit_loaded: bool | None = None) -> str | None:
     """Make sure drjit will use (or already uses) libLLVM >= 17; return its path."""
-    if "drjit" in sys.modules:
+    if drjit_loaded is None:
+        drjit_loaded = "drjit" in sys.modules
+    if drjit_loaded:
         path = loaded_llvm()
         v = llvm_version(path) if path else None
         if path is not None and v is not None and v < MIN_VERSION:

@@ -205,6 +205,15 @@ class Node:
         """Conservative axis-aligned bounding box (lo, hi); may be infinite or empty (lo > hi)."""
         raise NotImplementedError
 
+    def _sublevel_bounds(self, level: float) -> tuple[np.ndarray, np.ndarray]:
+        """A box holding ``{p : f(p) < level}`` (``level >= 0``), for parents that offset ``f``.
+
+        This default grows ``bounds()`` by ``level``, valid where ``f`` is at least the distance to
+        the solid outside it (exact SDFs); distance bounds and composite nodes override it.
+        """
+        lo, hi = self.bounds()
+        return lo - level, hi + level
+
     def to_manifold(self, segments: int = DEFAULT_SEGMENTS):
         """The same solid as a ``manifold3d.Manifold`` built with exact mesh booleans.
 
@@ -271,8 +280,21 @@ class Node:
             if node is None or pname not in node._params:
                 raise KeyError(f"{key!r}: no such parameter (have {sorted(self.params())})")
             staged.append((node, pname, node._coerce_param(pname, value, key)))
+        old = [(node, pname, node._params[pname]) for node, pname, _ in staged]
         for node, pname, v in staged:
             node._params[pname] = v
+        # Cross-parameter rules (torus minor < major, ...) need the new values together.
+        prefix = {id(n): k for k, n in nodes.items()}
+        for node in {id(n): n for n, _, _ in staged}.values():
+            try:
+                node._check()
+            except ValueError as e:
+                for n, pname, v in old:
+                    n._params[pname] = v
+                raise ValueError(f"{prefix[id(node)]}.{e}") from None
+
+    def _check(self):
+        """Cross-parameter checks, run on construction and by ``set_params`` (raise ValueError)."""
 
     def _coerce_param(self, pname: str, value, key: str):
         old = self._params[pname]
@@ -362,8 +384,9 @@ def rotation_matrix(axis, angle_degrees: float) -> np.ndarray:
     return np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * (K @ K)
 
 
-def transform_bounds(lo, hi, M: np.ndarray, t=np.zeros(3)):
+def transform_bounds(lo, hi, M: np.ndarray, t=None):
     """AABB of the box (lo, hi) under x -> M x + t (infinite stays infinite)."""
+    t = np.zeros(3) if t is None else np.asarray(t, dtype=np.float64)
     if np.any(lo > hi):
         return lo.copy(), hi.copy()
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):

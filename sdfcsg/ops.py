@@ -1,8 +1,9 @@
 """Boolean operators (hard and smooth) and surface modifiers (round, shell).
 
 Hard booleans are exact on the outside of unions and a bound elsewhere (the usual min/max CSG).
-Smooth variants use the quadratic polynomial smin of radius ``k``: they deviate from the hard
-result by at most ``k/4`` and stay 1-Lipschitz.
+Smooth variants use the quadratic polynomial smin of radius ``k``, folded pairwise over the
+children: each fold deviates from the hard result by at most ``k/4`` (so an n-ary smooth union by
+at most ``(n-1) k/4``), and the result stays 1-Lipschitz.
 """
 
 from __future__ import annotations
@@ -92,11 +93,14 @@ class Union(Boolean):
         return d, None if ca is None else _mix(ca, cb, h)
 
     def bounds(self):
-        boxes = [c.bounds() for c in self.children]
-        lo = np.min([b[0] for b in boxes], axis=0)
-        hi = np.max([b[1] for b in boxes], axis=0)
-        grow = self.k() / 4.0
-        return lo - grow, hi + grow
+        return self._sublevel_bounds(0.0)
+
+    def _sublevel_bounds(self, level):
+        # Each pairwise smin fold is >= min - k/4, so {f < level} lies in the children's
+        # {f < level + (n-1) k/4}.
+        grow = (len(self.children) - 1) * self.k() / 4.0
+        boxes = [c._sublevel_bounds(level + grow) for c in self.children]
+        return np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)
 
     def _to_manifold(self, segments):
         self._check_hard()
@@ -115,7 +119,11 @@ class Intersection(Boolean):
         return -d, None if ca is None else _mix(ca, cb, h)
 
     def bounds(self):
-        boxes = [c.bounds() for c in self.children]
+        return self._sublevel_bounds(0.0)
+
+    def _sublevel_bounds(self, level):
+        # The smooth intersection is >= the hard one (max), so no growth is needed.
+        boxes = [c._sublevel_bounds(level) for c in self.children]
         return np.max([b[0] for b in boxes], axis=0), np.min([b[1] for b in boxes], axis=0)
 
     def _to_manifold(self, segments):
@@ -139,7 +147,10 @@ class Difference(Boolean):
         return -d, None if ca is None else _mix(ca, cb, h)
 
     def bounds(self):
-        return self.children[0].bounds()
+        return self._sublevel_bounds(0.0)
+
+    def _sublevel_bounds(self, level):
+        return self.children[0]._sublevel_bounds(level)
 
     def _to_manifold(self, segments):
         self._check_hard()
@@ -181,9 +192,12 @@ class Modifier(Node):
         return self._apply(self.child._eval(p), p)
 
     def bounds(self):
-        lo, hi = self.child.bounds()
-        g = self._growth()
-        return lo - g, hi + g
+        return self._sublevel_bounds(0.0)
+
+    def _sublevel_bounds(self, level):
+        # Both modifiers satisfy f_mod >= f_child - growth; a distance bound (ellipsoid) below
+        # may reach further out than ``growth`` past its box, so ask the child.
+        return self.child._sublevel_bounds(level + self._growth())
 
 
 @register

@@ -12,8 +12,21 @@ import drjit as dr
 import manifold3d as m3
 import numpy as np
 
-from .nodes import (DEFAULT_ALBEDO, Node, check_scalar, check_vec3, max3, register, rotation_matrix,
-                    safe_len2, safe_norm, scalar_param, to_numpy, vec3_param, infinite_bounds)
+from .nodes import (
+    DEFAULT_ALBEDO,
+    Node,
+    check_scalar,
+    check_vec3,
+    infinite_bounds,
+    max3,
+    register,
+    rotation_matrix,
+    safe_len2,
+    safe_norm,
+    scalar_param,
+    to_numpy,
+    vec3_param,
+)
 
 #: Half edge of the big cube standing in for a half-space in ``to_manifold()``.
 HALFSPACE_EXTENT = 50.0
@@ -43,9 +56,6 @@ class Primitive(Node):
     def __init_subclass__(cls, **kw):
         super().__init_subclass__(**kw)
         cls.constraints = {"albedo": {"unit_interval": True}, **{k: r for k, (_, r, _) in cls.spec.items()}}
-
-    def _check(self):
-        """Cross-parameter checks (raise ValueError naming the parameter)."""
 
     def value(self, key):
         return to_numpy(self._params[key])
@@ -267,6 +277,13 @@ class Ellipsoid(Primitive):
     def _local_bounds(self):
         r = self.value("radii")
         return -r, r
+
+    def _sublevel_bounds(self, level):
+        # f < level  <=>  |q/r| < 1 + level/rmin: the ellipsoid scaled by that factor.
+        r = self.value("radii")
+        h = r * (1.0 + level / r.min())
+        c = self.value("center")
+        return c - h, c + h
 
     def _local_manifold(self, segments):
         return m3.Manifold.sphere(1.0, segments).scale(tuple(self.value("radii")))

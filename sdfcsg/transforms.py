@@ -5,8 +5,24 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from .nodes import (Node, check_scalar, check_vec3, register, rotation_matrix, scalar_param,
-                    to_numpy, transform_bounds, vec3_param)
+from .nodes import (
+    Node,
+    check_scalar,
+    check_vec3,
+    register,
+    rotation_matrix,
+    scalar_param,
+    to_numpy,
+    transform_bounds,
+    vec3_param,
+)
+
+
+def _unit(a: np.ndarray) -> np.ndarray:
+    """``a / |a|``, leaving an already unit vector bit for bit as it is: normalizing twice can move
+    the last bit, and a saved scene must reload exactly."""
+    n = np.linalg.norm(a)
+    return a if abs(n - 1.0) <= 1e-15 else a / n
 
 
 class Transform(Node):
@@ -49,7 +65,10 @@ class Translate(Transform):
         return p - self._v("offset", p)
 
     def bounds(self):
-        lo, hi = self.child.bounds()
+        return self._sublevel_bounds(0.0)
+
+    def _sublevel_bounds(self, level):
+        lo, hi = self.child._sublevel_bounds(level)
         t = to_numpy(self._params["offset"])
         return lo + t, hi + t
 
@@ -69,21 +88,24 @@ class Rotate(Transform):
         super().__init__(child, name=name)
         self._params["angle"] = scalar_param(check_scalar(angle, "angle"))
         a = check_vec3(axis, "axis", nonzero=True)
-        self.axis = a / np.linalg.norm(a)
+        self.axis = _unit(a)
 
     def matrix(self) -> np.ndarray:
         return rotation_matrix(self.axis, to_numpy(self._params["angle"]))
 
     def _inverse(self, p):
         # Rodrigues with -angle: the child is evaluated at R^-1 p.
-        F, A = type(p.x), type(p)
+        A = type(p)
         theta = self._f("angle", p) * (np.pi / 180.0)
         c, s = dr.cos(theta), -dr.sin(theta)
         k = A(*[float(x) for x in self.axis])
         return p * c + dr.cross(k, p) * s + k * (dr.dot(k, p) * (1.0 - c))
 
     def bounds(self):
-        lo, hi = self.child.bounds()
+        return self._sublevel_bounds(0.0)
+
+    def _sublevel_bounds(self, level):
+        lo, hi = self.child._sublevel_bounds(level)
         return transform_bounds(lo, hi, self.matrix())
 
     def _to_manifold(self, segments):
@@ -111,8 +133,12 @@ class Scale(Transform):
         return d * self._f("factor", p)
 
     def bounds(self):
-        lo, hi = self.child.bounds()
+        return self._sublevel_bounds(0.0)
+
+    def _sublevel_bounds(self, level):
+        # s f(p/s) < level  <=>  p/s in {f < level/s}.
         s = to_numpy(self._params["factor"])
+        lo, hi = self.child._sublevel_bounds(level / s)
         return lo * s, hi * s
 
     def _to_manifold(self, segments):
@@ -130,7 +156,7 @@ class Mirror(Transform):
     def __init__(self, child, axis, name=None):
         super().__init__(child, name=name)
         a = check_vec3(axis, "axis", nonzero=True)
-        self.axis = a / np.linalg.norm(a)
+        self.axis = _unit(a)
 
     def matrix(self) -> np.ndarray:
         n = self.axis
@@ -141,7 +167,10 @@ class Mirror(Transform):
         return p - n * (2.0 * dr.dot(p, n))
 
     def bounds(self):
-        lo, hi = self.child.bounds()
+        return self._sublevel_bounds(0.0)
+
+    def _sublevel_bounds(self, level):
+        lo, hi = self.child._sublevel_bounds(level)
         return transform_bounds(lo, hi, self.matrix())
 
     def _to_manifold(self, segments):

@@ -1,0 +1,134 @@
+"""Primitive SDFs equal the true distance, checked against fine meshes (``to_manifold(256)``)."""
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+from csg_random import inside_by_ray_parity, mesh_arrays
+
+import sdfcsg as sc
+
+SEGMENTS = 256
+#: Deepest point of a tessellated curved surface below the true one, in chord sags
+#: r(1 - cos(pi/n)): 1 for the facets of a cylinder/cone side, measured 2.69 for sphere triangles.
+SAG_FACTOR = 3.0
+N_POINTS = 1500
+
+PRIMS = {
+    "sphere": lambda: sc.sphere(0.8, center=(0.1, -0.2, 0.3)),
+    "box": lambda: sc.box((1.2, 0.6, 0.9), center=(-0.1, 0.2, 0.0)),
+    "rounded_box": lambda: sc.rounded_box((1.2, 0.8, 0.6), radius=0.2, center=(0.0, 0.1, -0.1)),
+    "cylinder": lambda: sc.cylinder(0.5, 1.4, center=(0.2, 0.0, 0.1)),
+    "capsule": lambda: sc.capsule((-0.4, 0.1, -0.3), (0.5, -0.2, 0.4), radius=0.3, center=(0.0, 0.0, 0.1)),
+    "torus": lambda: sc.torus(0.8, 0.25, center=(0.0, 0.1, 0.0)),
+    "cone": lambda: sc.cone(0.6, 1.2, center=(0.0, 0.0, 0.2)),
+    "frustum": lambda: sc.cone(0.7, 1.0, top_radius=0.3, center=(0.1, 0.0, 0.0)),
+    "inverted_frustum": lambda: sc.cone(0.2, 0.8, top_radius=0.6),
+}
+
+#: Largest radius of curvature's circle (sets the tessellation error).
+CURVE_RADIUS = {"sphere": 0.8, "box": 0.0, "rounded_box": 0.2, "cylinder": 0.5, "capsule": 0.3,
+                "torus": 1.05, "cone": 0.6, "frustum": 0.7, "inverted_frustum": 0.6}
+
+
+def sample_around(node, rng, n=N_POINTS, pad=0.4):
+    """Half the points in the bounds box, half in a box ``pad`` larger."""
+    lo, hi = node.bounds()
+    return np.concatenate([rng.uniform(lo, hi, size=(n // 2, 3)),
+                           rng.uniform(lo - pad, hi + pad, size=(n - n // 2, 3))])
+
+
+def mesh_distance(node, pts):
+    """(unsigned distance to the fine mesh, inside flag by ray parity) of points."""
+    verts, faces = mesh_arrays(node.to_manifold(SEGMENTS))
+    mesh = trimesh.Trimesh(verts, faces, process=False)
+    _, dist, _ = trimesh.proximity.closest_point(mesh, pts)
+    inside = inside_by_ray_parity(verts, faces, pts[:, :2], pts[:, 2:3]).reshape(-1)
+    return dist, inside
+
+
+def tolerance(kind):
+    return SAG_FACTOR * CURVE_RADIUS[kind] * (1 - math.cos(math.pi / SEGMENTS)) + 2e-5
+
+
+@pytest.mark.parametrize("kind", sorted(PRIMS))
+def test_exact_distance(kind, rng):
+    node = PRIMS[kind]()
+    assert node.exact
+    pts = sample_around(node, rng)
+    f = node.sdf(pts)
+    dist, inside = mesh_distance(node, pts)
+    tol = tolerance(kind)
+    assert 0.1 < inside.mean() < 0.9, "sample points should be both inside and outside"
+    err = np.abs(np.abs(f) - dist)
+    assert err.max() <= tol, f"{kind}: |f| off the mesh distance by {err.max():.2e} > {tol:.2e}"
+    far = dist > tol
+    assert np.all((f[far] < 0) == inside[far]), f"{kind}: wrong sign"
+
+
+def test_float32_matches_float64(rng):
+    for kind, make in PRIMS.items():
+        node = make()
+        pts = sample_around(node, rng, n=500)
+        np.testing.assert_allclose(node.sdf(pts.astype(np.float32)), node.sdf(pts), atol=2e-6, err_msg=kind)
+
+
+@pytest.mark.parametrize("radii", [(1.0, 0.5, 0.25), (0.6, 0.6, 0.9), (0.3, 0.8, 0.5)])
+def test_ellipsoid_is_a_bound(radii, rng):
+    node = sc.ellipsoid(radii, center=(0.1, 0.0, -0.1))
+    assert not node.exact
+    pts = sample_around(node, rng)
+    f = node.sdf(pts)
+    dist, inside = mesh_distance(node, pts)
+    tol = SAG_FACTOR * max(radii) * (1 - math.cos(math.pi / SEGMENTS)) + 2e-5
+    assert np.all(np.abs(f) <= dist + tol)
+    far = dist > tol
+    assert np.all((f[far] < 0) == inside[far])
+    # Not a trivial bound: on average it is a fair share of the distance.
+    assert np.mean(np.abs(f[far]) / dist[far]) > 0.5 * min(radii) / max(radii)
+
+
+@pytest.mark.parametrize("normal,offset", [((0, 0, 1), 0.0), ((1, -2, 0.5), 0.3), ((0, -1, 0), -0.2)])
+def test_plane_analytic(normal, offset, rng):
+    c = np.array([0.2, -0.1, 0.4])
+    node = sc.plane(normal, offset, center=tuple(c))
+    pts = rng.uniform(-3, 3, size=(2000, 3))
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
+    # Parameters are stored in float32: 1e-6 covers their rounding.
+    np.testing.assert_allclose(node.sdf(pts), (pts - c) @ n - offset, atol=1e-6)
+    # The mesh stand-in (a big cube) agrees in sign near the origin.
+    verts, faces = mesh_arrays(node.to_manifold())
+    inside = inside_by_ray_parity(verts, faces, pts[:, :2], pts[:, 2:3]).reshape(-1)
+    f = node.sdf(pts)
+    far = np.abs(f) > 1e-5
+    assert np.all((f[far] < 0) == inside[far])
+
+
+def test_sphere_distance_analytic(rng):
+    node = sc.sphere(1.3, center=(0.5, 0.0, -0.5))
+    pts = rng.normal(size=(1000, 3)) * 2
+    np.testing.assert_allclose(node.sdf(pts), np.linalg.norm(pts - [0.5, 0, -0.5], axis=1) - 1.3, atol=1e-6)
+
+
+@pytest.mark.parametrize("make,param", [
+    (lambda: sc.sphere(-1.0), "radius"),
+    (lambda: sc.box((1, 0, 1)), "size"),
+    (lambda: sc.rounded_box(1.0, radius=0.6), "radius"),
+    (lambda: sc.cylinder(0.5, float("nan")), "height"),
+    (lambda: sc.torus(0.5, 0.7), "minor_radius"),
+    (lambda: sc.cone(0.5, 1.0, top_radius=-0.1), "top_radius"),
+    (lambda: sc.ellipsoid((1, 1)), "radii"),
+    (lambda: sc.plane((0, 0, 0)), "normal"),
+    (lambda: sc.sphere(1.0, center=(0, 0)), "center"),
+    (lambda: sc.sphere(1.0, albedo=(2, 0, 0)), "albedo"),
+    (lambda: sc.sphere("1"), "radius"),
+])
+def test_bad_parameters_are_named(make, param):
+    with pytest.raises((ValueError, TypeError), match=param):
+        make()
+
+
+def test_unknown_parameter():
+    with pytest.raises(TypeError, match="radius2"):
+        sc.Sphere(radius2=1.0)

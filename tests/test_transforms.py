@@ -1,0 +1,115 @@
+"""Transforms act on the query point as documented and agree with manifold3d's transforms."""
+
+import numpy as np
+import pytest
+from csg_random import inside_by_ray_parity, mesh_arrays
+from scipy.spatial.transform import Rotation
+
+import sdfcsg as sc
+
+
+def chiral():
+    """A shape without mirror or rotation symmetries, off the origin."""
+    return (sc.box((1.0, 0.6, 0.4), center=(0.3, 0.1, 0.0))
+            | sc.sphere(0.35, center=(0.8, 0.4, 0.2))
+            | sc.cylinder(0.15, 0.9, center=(-0.1, 0.3, 0.3)))
+
+
+def pts(rng, n=3000, r=2.0):
+    return rng.uniform(-r, r, size=(n, 3))
+
+
+def test_translate(rng):
+    c, t = chiral(), np.array([0.3, -0.7, 1.1])
+    p = pts(rng)
+    np.testing.assert_allclose(c.translate(tuple(t)).sdf(p), c.sdf(p - t.astype(np.float32)), atol=1e-6)
+
+
+@pytest.mark.parametrize("angle,axis", [(90.0, (0, 0, 1)), (-33.0, (1, 2, -0.5)), (180.0, (1, 0, 0)),
+                                        (410.0, (0, 1, 1))])
+def test_rotate_matches_scipy(angle, axis, rng):
+    c = chiral()
+    R = Rotation.from_rotvec(np.radians(angle) * np.asarray(axis, float) / np.linalg.norm(axis)).as_matrix()
+    p = pts(rng)
+    # f_rot(p) = f(R^-1 p); row vectors: p @ R == (R^T p^T)^T.
+    np.testing.assert_allclose(c.rotate(angle, axis=axis).sdf(p), c.sdf(p @ R), atol=2e-6)
+
+
+def test_rotations_compose(rng):
+    c = chiral()
+    p = pts(rng)
+    np.testing.assert_allclose(c.rotate(20, axis=(1, 1, 0)).rotate(25, axis=(1, 1, 0)).sdf(p),
+                               c.rotate(45, axis=(1, 1, 0)).sdf(p), atol=2e-6)
+
+
+@pytest.mark.parametrize("s", [0.5, 1.0, 2.3])
+def test_scale_is_exact(s, rng):
+    p = pts(rng)
+    np.testing.assert_allclose(sc.sphere(0.7, center=(0.2, 0, 0)).scale(s).sdf(p),
+                               sc.sphere(0.7 * s, center=(0.2 * s, 0, 0)).sdf(p), atol=2e-6)
+    c = chiral()
+    np.testing.assert_allclose(c.scale(s).sdf(p), s * c.sdf(p / np.float32(s)), atol=2e-6)
+
+
+@pytest.mark.parametrize("axis", [(1, 0, 0), (0, 1, 0), (1, -1, 2)])
+def test_mirror(axis, rng):
+    c = chiral()
+    n = np.asarray(axis, float) / np.linalg.norm(axis)
+    p = pts(rng)
+    np.testing.assert_allclose(c.mirror(axis).sdf(p), c.sdf(p - 2 * np.outer(p @ n, n)), atol=2e-6)
+    # An involution.
+    np.testing.assert_allclose(c.mirror(axis).mirror(axis).sdf(p), c.sdf(p), atol=2e-6)
+
+
+TRANSFORMED = {
+    "translate": lambda c: c.translate((0.4, -0.3, 0.2)),
+    "rotate": lambda c: c.rotate(63.0, axis=(0.3, -1, 0.5)),
+    "scale": lambda c: c.scale(1.6),
+    "mirror": lambda c: c.mirror((1, 1, 0)),
+    "chain": lambda c: c.rotate(-40, axis=(1, 0, 0)).mirror((0, 0, 1)).scale(0.8).translate((0.1, 0.2, 0.3)),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(TRANSFORMED))
+def test_same_solid_as_manifold(kind, rng):
+    """Sign from the SDF == containment in the transformed mesh; bounds hold the mesh."""
+    node = TRANSFORMED[kind](chiral())
+    man = node.to_manifold(96)
+    verts, faces = mesh_arrays(man)
+    lo, hi = node.bounds()
+    bb = man.bounding_box()
+    assert np.all(np.asarray(bb[:3]) >= lo - 1e-6) and np.all(np.asarray(bb[3:]) <= hi + 1e-6)
+    xy = rng.uniform(lo[:2] - 0.2, hi[:2] + 0.2, size=(200, 2))
+    z = rng.uniform(lo[2] - 0.2, hi[2] + 0.2, size=(200, 50))
+    p = np.column_stack([np.repeat(xy, 50, axis=0), z.reshape(-1)])
+    f = node.sdf(p)
+    inside = inside_by_ray_parity(verts, faces, xy, z).reshape(-1)
+    far = np.abs(f) > 0.01
+    assert 0.02 < inside[far].mean() < 0.95
+    assert np.all((f[far] < 0) == inside[far])
+    assert man.volume() == pytest.approx(chiral().to_manifold(96).volume() * (1.6 ** 3 if kind == "scale" else
+                                                                            0.8 ** 3 if kind == "chain" else 1),
+                                         rel=1e-6)
+
+
+def test_fields_and_params():
+    r = sc.sphere(1.0).rotate(30, axis=(0, 0, 2), name="spin")
+    assert r.to_dict()["axis"] == [0.0, 0.0, 1.0] and r.to_dict()["angle"] == 30.0
+    assert set(r.params()) >= {"spin.angle"} and not any(k.endswith(".axis") for k in r.params())
+    m = sc.sphere(1.0).mirror((0, 3, 0))
+    assert m.to_dict()["axis"] == [0.0, 1.0, 0.0] and not any(k.startswith("mirror0") for k in m.params())
+    s = sc.sphere(1.0).scale(2)
+    assert s.to_dict()["factor"] == 2.0 and "scale0.factor" in s.params()
+
+
+@pytest.mark.parametrize("make,match", [
+    (lambda: sc.sphere(1.0).scale(0.0), "factor"),
+    (lambda: sc.sphere(1.0).scale(-1.0), "factor"),
+    (lambda: sc.sphere(1.0).rotate(float("nan")), "angle"),
+    (lambda: sc.sphere(1.0).rotate(10, axis=(0, 0, 0)), "axis"),
+    (lambda: sc.sphere(1.0).mirror((0, 0, 0)), "axis"),
+    (lambda: sc.sphere(1.0).translate((1, 2)), "offset"),
+])
+def test_bad_transform_parameters(make, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        make()
