@@ -5,17 +5,43 @@
 >>> body.sdf([[0, 0, 0]])   # inside the hole
 """
 
+# isort: off
+# The libLLVM check must run before anything imports drjit.
 from ._llvm import LLVMError, ensure_llvm as _ensure_llvm
 
 LLVM_PATH = _ensure_llvm()
+# isort: on
 
 from .camera import Camera  # noqa: E402
+from .compare import compare  # noqa: E402
 from .nodes import DEFAULT_ALBEDO, DEFAULT_SEGMENTS, REGISTRY, Node, NoExactMeshError  # noqa: E402
-from .ops import (Difference, Intersection, Round, Shell, Union, difference, intersection,  # noqa: E402
-                  union)
-from .primitives import (Box, Capsule, Cone, Cylinder, Ellipsoid, Plane, RoundedBox, Sphere, Torus,  # noqa: E402
-                         box, capsule, cone, cylinder, ellipsoid, halfspace, plane, rounded_box,
-                         sphere, torus)
+from .ops import Difference, Intersection, Round, Shell, Union, difference, intersection, union  # noqa: E402
+from .primitives import (  # noqa: E402
+                  Box,
+                  Capsule,
+                  Cone,
+                  Cylinder,
+                  Ellipsoid,
+                  Plane,
+                  RoundedBox,
+                  Sphere,
+                  Torus,
+                  box,
+                  capsule,
+                  cone,
+                  cylinder,
+                  ellipsoid,
+                  halfspace,
+                  plane,
+                  rounded_box,
+                  sphere,
+                  torus,
+)
+
+# ``sc.render`` and ``sc.compare`` are the functions; their modules stay reachable with
+# ``from sdfcsg.render import ...`` (``sys.modules["sdfcsg.render"]``).
+from .render import csg_shape, load_image, load_mitsuba_scene, param_key, render, save_image, scene_dict  # noqa: E402
+from .scene import Scene, SceneError, load_scene, save_scene, scene_from_dict, scene_to_dict  # noqa: E402
 from .transforms import Mirror, Rotate, Scale, Translate  # noqa: E402
 
 __version__ = "0.1.0"
@@ -26,4 +52,7 @@ __all__ = [
     "intersection", "union", "Box", "Capsule", "Cone", "Cylinder", "Ellipsoid", "Plane", "RoundedBox",
     "Sphere", "Torus", "box", "capsule", "cone", "cylinder", "ellipsoid", "halfspace", "plane",
     "rounded_box", "sphere", "torus", "Mirror", "Rotate", "Scale", "Translate",
+    "Scene", "SceneError", "load_scene", "save_scene", "scene_from_dict", "scene_to_dict",
+    "csg_shape", "load_image", "load_mitsuba_scene", "param_key", "render", "save_image", "scene_dict",
+    "compare",
 ]

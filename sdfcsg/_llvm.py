@@ -16,7 +16,8 @@ import sys
 
 MIN_VERSION = 17
 PREFERRED = 19
-FIX = "install a newer libLLVM, e.g. `apt-get install -y libllvm19` (Debian 12), or set DRJIT_LIBLLVM_PATH to a libLLVM.so of version >= 17"
+FIX = ("install a newer libLLVM, e.g. `apt-get install -y libllvm19` (Debian 12), "
+       "or set DRJIT_LIBLLVM_PATH to a libLLVM.so of version >= 17")
 
 _SEARCH_DIRS = [
     "/usr/lib/x86_64-linux-gnu", "/usr/lib/aarch64-linux-gnu", "/lib/x86_64-linux-gnu",

@@ -3,8 +3,10 @@ import os
 import numpy as np
 import pytest
 
+# isort: off
 import sdfcsg  # noqa: F401  (picks libLLVM before drjit/mitsuba load)
 import mitsuba as mi
+# isort: on
 
 mi.set_variant("llvm_ad_rgb")
 

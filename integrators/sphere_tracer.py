@@ -1,0 +1,374 @@
+"""The ``sdfcsg`` integrator: sphere-traced CSG bodies mixed with native Mitsuba shapes.
+
+.. pluginparameters::
+
+ * - max_steps
+   - |int|
+   - Sphere-tracing steps per primary ray (default: 256).
+ * - eps
+   - |float|
+   - Relative hit tolerance: a ray stops when ``f < eps * t`` (default: 1e-4).
+ * - min_step
+   - |float|
+   - Smallest march step, so grazing rays make progress (default: 1e-4).
+ * - normal_eps
+   - |float|
+   - Offset of the tetrahedral normal stencil (default: 1e-3).
+ * - ao_samples, ao_step, ao_strength
+   - |int|, |float|, |float|
+   - SDF ambient occlusion: taps along the normal, their spacing and the darkening strength;
+     ``ao_samples = 0`` disables AO (defaults: 5, 0.05, 1.0).
+ * - shadow_softness
+   - |float|
+   - Hardness ``k`` of SDF soft shadows, larger is sharper; 0 disables SDF shadows (default: 16).
+ * - shadow_max_steps
+   - |int|
+   - March steps of a shadow ray (default: 96).
+ * - shadow_bias
+   - |float|
+   - Offset of shadow rays off the surface (default: 2e-3).
+ * - background
+   - |color|
+   - Radiance of rays that miss everything; default: the scene's environment emitters.
+ * - aovs
+   - |string|
+   - Comma-separated extra outputs from ``depth, normal, mask, albedo, ao`` (default: none).
+ * - bodies
+   - |string|
+   - ``shape_id=key`` pairs naming the scene's ``sdfcsg_body`` shapes (``sdfcsg.render.scene_dict``
+     fills it in). Without it the bodies are found when the scene is first rendered, so their
+     parameters only show in ``mi.traverse`` after that.
+
+Shading is Lambertian: CSG surfaces take the albedo of the primitive they show
+(``node.sdf_albedo``), native shapes the diffuse reflectance of their BSDF. Delta emitters
+(``directional``, ``point``, ``spot``) are evaluated with their own ``sample_direction``; area
+emitters are sampled once per path; environment emitters light the surface as ``albedo * L(n) * AO``
+(exact for a constant environment without occlusion). CSG bodies cast SDF soft shadows, native
+shapes cast hard shadows (native shadow rays); AO comes from the CSG bodies only.
+
+Body parameters appear in ``mi.traverse`` as ``<integrator id>.<shape id>.<node key>``, e.g.
+``integrator.body.ball.radius``; writing them and calling ``params.update()`` changes the user's node
+in place (``body.set_params`` replaces the variables: call ``mi.traverse`` again after it).
+AOV ``depth`` is the distance along the ray from its origin (Mitsuba's perspective sensor starts
+rays on its near plane, ``near_clip`` = 0.01 by default), 0 on a miss. Hit distances are
+re-attached with one implicit step, so ``mi.render`` differentiates w.r.t. those parameters
+through interior pixels (no silhouette terms).
+"""
+
+from __future__ import annotations
+
+import math
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from sdfcsg import trace
+
+from .csg_shape import BOUNDS_PAD, lookup_body, proxies_in, shape_index
+
+#: AOV name -> channel names.
+AOV_CHANNELS = {"depth": ("depth",), "normal": ("normal.X", "normal.Y", "normal.Z"), "mask": ("mask",),
+                "albedo": ("albedo.R", "albedo.G", "albedo.B"), "ao": ("ao",)}
+
+
+# ---------------------------------------------------------------------------------------------
+# Property parsing (errors name the property)
+# ---------------------------------------------------------------------------------------------
+
+def _int_prop(props, name, default, minimum=1):
+    v = props.get(name, default)
+    if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+        what = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+        raise ValueError(f"{name}: must be {what}, got {v!r}")
+    return v
+
+
+def _float_prop(props, name, default, *, positive=False, nonnegative=False):
+    v = props.get(name, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ValueError(f"{name}: must be a finite number, got {v!r}")
+    if positive and not v > 0:
+        raise ValueError(f"{name}: must be > 0, got {v!r}")
+    if nonnegative and not v >= 0:
+        raise ValueError(f"{name}: must be >= 0, got {v!r}")
+    return float(v)
+
+
+def _color_prop(props, name):
+    if name not in props:
+        return None
+    v = props[name]
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        v = [v] * 3
+    try:
+        c = [float(x) for x in v]
+    except TypeError:
+        raise ValueError(f"{name}: must be an RGB color, got {v!r}") from None
+    if len(c) != 3 or not all(math.isfinite(x) and x >= 0 for x in c):
+        raise ValueError(f"{name}: must be 3 finite non-negative numbers, got {c}")
+    return c
+
+
+def _aovs_prop(props):
+    text = props.get("aovs", "")
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    for n in names:
+        if n not in AOV_CHANNELS:
+            raise ValueError(f"aovs: unknown output {n!r} (expected some of {', '.join(AOV_CHANNELS)})")
+    return names
+
+
+def _bodies_prop(props):
+    text = props.get("bodies", "")
+    out = []
+    for item in filter(None, (s.strip() for s in text.split(","))):
+        shape_id, sep, key = item.partition("=")
+        if not sep or not shape_id or not key:
+            raise ValueError(f"bodies: expected 'shape_id=key' pairs, got {item!r}")
+        out.append((shape_id, key, lookup_body(key)))
+    return out
+
+
+class _Hit:
+    """Nearest surface along a ray batch: a few arrays, no Mitsuba interaction record."""
+
+    def __init__(self, valid, t, p, n, albedo, emitted, csg=False):
+        self.valid, self.t, self.p, self.n, self.albedo, self.emitted = valid, t, p, n, albedo, emitted
+        self.csg = csg  # mask: the hit is on a CSG body
+
+
+class SphereTracer(mi.ad.integrators.common.ADIntegrator):
+    __doc__ = __doc__
+
+    def __init__(self, props):
+        super().__init__(props)
+        self.max_steps = _int_prop(props, "max_steps", 256)
+        self.eps = _float_prop(props, "eps", 1e-4, positive=True)
+        self.min_step = _float_prop(props, "min_step", 1e-4, positive=True)
+        self.normal_eps = _float_prop(props, "normal_eps", 1e-3, positive=True)
+        self.ao_samples = _int_prop(props, "ao_samples", 5, minimum=0)
+        self.ao_step = _float_prop(props, "ao_step", 0.05, positive=True)
+        self.ao_strength = _float_prop(props, "ao_strength", 1.0, nonnegative=True)
+        self.shadow_softness = _float_prop(props, "shadow_softness", 16.0, nonnegative=True)
+        self.shadow_max_steps = _int_prop(props, "shadow_max_steps", 96)
+        self.shadow_bias = _float_prop(props, "shadow_bias", 2e-3, positive=True)
+        self.background = _color_prop(props, "background")
+        self.aovs = _aovs_prop(props)
+        self.bodies = _bodies_prop(props)  # [(shape id, key, node)]; strong refs keep the nodes alive
+        self._bound = bool(self.bodies)
+
+    # -- Mitsuba object protocol ----------------------------------------------------------------
+    def aov_names(self):
+        return [c for a in self.aovs for c in AOV_CHANNELS[a]]
+
+    def traverse(self, callback):
+        # The live Dr.Jit variables of the node: SceneParameters assigns into them in place.
+        for shape_id, _, body in self.bodies:
+            for k, v in body.params().items():
+                callback.put(f"{shape_id}.{k}", v, mi.ParamFlags.Differentiable)
+
+    def parameters_changed(self, keys):
+        # In-place writes leave literal constants; opaque keeps one kernel for all values.
+        for _, _, body in self.bodies:
+            for v in body.params().values():
+                if not dr.grad_enabled(v):
+                    dr.make_opaque(v)
+
+    def to_string(self):
+        return (f"SphereTracer[bodies={[s for s, _, _ in self.bodies]}, max_steps={self.max_steps}, "
+                f"eps={self.eps}, aovs={self.aovs}]")
+
+    # -- scene binding ---------------------------------------------------------------------------
+    def _bind(self, scene):
+        """[(node, proxy registry index)] of the bodies in ``scene``."""
+        found = {s.id(): (s, key) for s, key in proxies_in(scene)}
+        if not self._bound:
+            self.bodies = [(sid, key, lookup_body(key)) for sid, (_, key) in found.items()]
+            self._bound = True
+        by_id = {s.id(): s for s in scene.shapes()}
+        out = []
+        for shape_id, _, body in self.bodies:
+            if shape_id not in by_id:
+                raise ValueError(f"bodies: the scene has no shape {shape_id!r}")
+            out.append((body, shape_index(by_id[shape_id])))
+        return out
+
+    # -- tracing ---------------------------------------------------------------------------------
+    @staticmethod
+    def _body_box(body):
+        lo, hi = body.bounds()
+        return trace.box_param(np.asarray(lo) - BOUNDS_PAD, np.asarray(hi) + BOUNDS_PAD), bool(np.all(lo <= hi))
+
+    def _trace_bodies(self, bodies, o, d, maxt, active):
+        """Nearest CSG hit: (hit mask, detached t, index of the body hit)."""
+        t_best = dr.full(mi.Float, dr.inf, dr.width(o))
+        which = mi.UInt32(0)
+        hit = mi.Bool(False)
+        for i, (body, _) in enumerate(bodies):
+            (lo, hi), nonempty = self._body_box(body)
+            if not nonempty:
+                continue
+            tn, tf = trace.ray_box(o, d, lo, hi)
+            t0, t1 = dr.maximum(tn, 0.0), dr.minimum(tf, maxt)
+            t, h = trace.sphere_trace(body._eval, o, d, t0, t1, active & (t0 <= t1), max_steps=self.max_steps,
+                                      eps=self.eps, min_step=self.min_step)
+            h = trace.is_surface(body._eval, o, d, t, h, self.eps, self.normal_eps)
+            h &= t < t_best
+            t_best = dr.select(h, t, t_best)
+            which = dr.select(h, i, which)
+            hit |= h
+        return hit, t_best, which
+
+    def _csg_surface(self, bodies, o, d, t, which, hit):
+        """Attached (t, p, n, albedo) of the CSG hit of body ``which``."""
+        t_att, n, albedo = mi.Float(t), mi.Vector3f(0.0), mi.Color3f(0.0)
+        for i, (body, _) in enumerate(bodies):
+            sel = hit & (which == i)
+            ti = trace.reattach(body._eval, o, d, t, h=self.normal_eps)
+            p = dr.fma(d, ti, o)
+            ni = trace.normal(body._eval, p, self.normal_eps)
+            _, ai = body.sdf_albedo(p)
+            t_att = dr.select(sel, ti, t_att)
+            n = dr.select(sel, mi.Vector3f(ni), n)
+            albedo = dr.select(sel, mi.Color3f(ai), albedo)
+        return t_att, dr.fma(d, t_att, o), n, albedo
+
+    @staticmethod
+    def _is_proxy(shape_ptr, proxy_ids):
+        rid = dr.reinterpret_array(mi.UInt32, shape_ptr)
+        m = mi.Bool(False)
+        for pid in proxy_ids:
+            m |= rid == pid
+        return m
+
+    def _native_hit(self, scene, o, d, maxt, active, proxy_ids):
+        """Nearest native intersection, skipping proxies (each can be crossed twice)."""
+        ray = mi.Ray3f(o, d, maxt, 0.0, mi.Color0f())
+        si = scene.ray_intersect(ray, active)
+        for _ in range(2 * len(proxy_ids)):
+            skip = active & si.is_valid() & self._is_proxy(si.shape, proxy_ids)
+            r2 = si.spawn_ray(d)
+            r2.maxt = dr.maximum(maxt - dr.norm(si.p - o), 0.0)
+            si = dr.select(skip, scene.ray_intersect(r2, skip), si)
+        valid = active & si.is_valid() & ~self._is_proxy(si.shape, proxy_ids)
+        return si, valid
+
+    def _native_surface(self, scene, ray_o, ray_d, maxt, active, proxy_ids):
+        si, valid = self._native_hit(scene, ray_o, ray_d, maxt, active, proxy_ids)
+        with dr.suspend_grad():
+            n = si.sh_frame.n
+            n = dr.select(dr.dot(n, ray_d) > 0, -n, n)  # two-sided shading
+            bsdf = si.bsdf()
+            albedo = dr.select(valid, bsdf.eval_diffuse_reflectance(si, valid), 0.0)
+            emitted = dr.select(valid, si.emitter(scene).eval(si, valid), 0.0)
+            t = dr.select(valid, dr.norm(si.p - ray_o), dr.inf)
+        return _Hit(valid, t, si.p, n, albedo, emitted)
+
+    def first_hit(self, scene, bodies, o, d, maxt, active):
+        """Nearest surface of CSG bodies and native shapes along the rays (CSG part attached)."""
+        proxy_ids = [pid for _, pid in bodies]
+        native = self._native_surface(scene, o, d, maxt, active, proxy_ids)
+        hit, t, which = self._trace_bodies(bodies, o, d, dr.minimum(maxt, native.t), active)
+        hit &= t < native.t
+        t_c, p_c, n_c, a_c = self._csg_surface(bodies, o, d, t, which, hit)
+        return _Hit(hit | native.valid, dr.select(hit, t_c, native.t), dr.select(hit, p_c, native.p),
+                    dr.select(hit, n_c, native.n), dr.select(hit, a_c, native.albedo),
+                    dr.select(hit, 0.0, native.emitted), csg=hit)
+
+    # -- shading ---------------------------------------------------------------------------------
+    def _scene_sdf(self, bodies):
+        def f(p):
+            d = bodies[0][0]._eval(p)
+            for body, _ in bodies[1:]:
+                d = dr.minimum(d, body._eval(p))
+            return d
+        return f
+
+    def _union_box(self, bodies):
+        los, his = zip(*[b.bounds() for b, _ in bodies])
+        lo, hi = np.min(los, axis=0) - BOUNDS_PAD, np.max(his, axis=0) + BOUNDS_PAD
+        return trace.box_param(lo, hi)
+
+    def _visibility(self, scene, bodies, sdf, p, n, wo, dist, active):
+        """Fraction of light arriving from direction ``wo`` at distance ``dist`` (soft SDF x native)."""
+        o = dr.fma(n, self.shadow_bias, p)
+        proxy_ids = [pid for _, pid in bodies]
+        _, blocked = self._native_hit(scene, o, wo, dist * (1.0 - 1e-4), active, proxy_ids)
+        vis = dr.select(blocked, 0.0, 1.0)
+        if bodies and self.shadow_softness > 0:
+            lo, hi = self._union_box(bodies)
+            _, tf = trace.ray_box(o, wo, lo, hi)
+            vis *= trace.soft_shadow(sdf, o, wo, self.shadow_bias, dr.minimum(tf, dist), active & ~blocked,
+                                     k=self.shadow_softness, max_steps=self.shadow_max_steps,
+                                     min_step=max(self.min_step, 1e-3))
+        return vis
+
+    def _env_radiance(self, scene, direction, active):
+        L = mi.Color3f(0.0)
+        si = dr.zeros(mi.SurfaceInteraction3f, dr.width(direction))
+        si.wi = -direction
+        for em in scene.emitters():
+            f = em.flags()
+            if mi.has_flag(f, mi.EmitterFlags.Infinite) and not mi.has_flag(f, mi.EmitterFlags.Delta):
+                L += em.eval(si, active)
+        return L
+
+    def shade(self, scene, sampler, bodies, hit, active):
+        """Lambert radiance at the hit points, and the AO factor."""
+        valid = active & hit.valid
+        sdf = self._scene_sdf(bodies) if bodies else None
+        with dr.suspend_grad():
+            p_d, n_d = dr.detach(hit.p), dr.detach(hit.n)
+            ao = mi.Float(1.0)
+            if sdf is not None and self.ao_samples > 0:
+                ao = dr.select(valid, trace.ambient_occlusion(sdf, p_d, n_d, self.ao_samples, self.ao_step,
+                                                              self.ao_strength), 1.0)
+        L = mi.Color3f(hit.emitted)
+        it = dr.zeros(mi.Interaction3f, dr.width(p_d))
+        it.p = p_d
+        for em in scene.emitters():
+            f = em.flags()
+            if mi.has_flag(f, mi.EmitterFlags.Infinite) and not mi.has_flag(f, mi.EmitterFlags.Delta):
+                with dr.suspend_grad():
+                    si = dr.zeros(mi.SurfaceInteraction3f, dr.width(p_d))
+                    si.wi = -n_d
+                    L_env = em.eval(si, valid)
+                L += hit.albedo * L_env * ao
+                continue
+            sample = mi.Point2f(0.5) if mi.has_flag(f, mi.EmitterFlags.Delta) else sampler.next_2d(valid)
+            with dr.suspend_grad():
+                ds, weight = em.sample_direction(it, sample, valid)
+                ok = valid & (ds.pdf > 0)
+                vis = self._visibility(scene, bodies, sdf, p_d, n_d, ds.d, ds.dist, ok)
+            cos = dr.maximum(dr.dot(hit.n, ds.d), 0.0)
+            L += dr.select(ok, hit.albedo * (weight * vis) * (cos * dr.inv_pi), 0.0)
+        return L, ao
+
+    def sample(self, mode, scene, sampler, ray, δL=None, state_in=None, active=True, **kwargs):
+        active = mi.Bool(active)
+        bodies = self._bind(scene)
+        o, d = mi.Point3f(ray.o), mi.Vector3f(ray.d)
+        hit = self.first_hit(scene, bodies, o, d, mi.Float(ray.maxt), active)
+        L, ao = self.shade(scene, sampler, bodies, hit, active)
+        if self.background is not None:
+            miss = mi.Color3f(*self.background)
+        else:
+            with dr.suspend_grad():
+                miss = self._env_radiance(scene, d, active)
+        L = dr.select(hit.valid, L, miss)
+        aovs = []
+        for name in self.aovs:
+            if name == "depth":
+                aovs.append(dr.select(hit.valid, hit.t, 0.0))
+            elif name == "mask":
+                aovs.append(dr.select(hit.valid, mi.Float(1.0), 0.0))
+            elif name == "ao":
+                aovs.append(dr.select(hit.valid, ao, 0.0))
+            else:
+                v = hit.n if name == "normal" else hit.albedo
+                aovs.extend(dr.select(hit.valid, v[i], 0.0) for i in range(3))
+        return L, hit.valid, aovs, None
+
+
+mi.register_integrator("sdfcsg", lambda props: SphereTracer(props))

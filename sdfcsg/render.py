@@ -1,0 +1,386 @@
+"""Rendering API: Mitsuba scene dictionaries for CSG bodies, ``render``, image I/O and the CLI.
+
+>>> img = render(body, camera=Camera(origin=(4, 3, 2)), resolution=(512, 384), spp=4)
+>>> save_image("out.png", img)
+
+A body enters a Mitsuba scene as an ``sdfcsg_body`` shape (:func:`csg_shape`) rendered by the
+``sdfcsg`` integrator (see ``sdfcsg/integrators/sphere_tracer.py`` for its parameters); both can
+be mixed with native Mitsuba shapes and emitters in a hand-written dictionary.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+from .camera import Camera
+from .nodes import Node
+from .scene import Scene
+
+VARIANT = "llvm_ad_rgb"
+#: Output names of ``render(aov=...)`` and their channel counts.
+AOVS = {"depth": 1, "normal": 3, "mask": 1, "albedo": 3, "ao": 1}
+#: Shape and integrator ids used by :func:`scene_dict`.
+BODY_ID = "body"
+INTEGRATOR_ID = "integrator"
+#: Lighting of a bare body: a dim sky and a key light from the upper front.
+DEFAULT_LIGHTS = (
+    {"type": "constant", "radiance": {"type": "rgb", "value": [0.2, 0.22, 0.25]}},
+    {"type": "directional", "direction": [-0.45, -0.3, -0.84],
+     "irradiance": {"type": "rgb", "value": [2.3, 2.2, 2.05]}},
+)
+DEFAULT_RESOLUTION = (512, 384)
+
+
+def mitsuba():
+    """``mitsuba`` with the variant set and the sdfcsg plugins registered."""
+    import mitsuba as mi
+
+    if mi.variant() != VARIANT:
+        mi.set_variant(VARIANT)
+    import sdfcsg.integrators  # noqa: F401  (registers the sdfcsg shape and integrator)
+    return mi
+
+
+# ---------------------------------------------------------------------------------------------
+# Argument checks
+# ---------------------------------------------------------------------------------------------
+
+def _check_resolution(resolution) -> tuple[int, int]:
+    try:
+        w, h = resolution
+    except (TypeError, ValueError):
+        raise ValueError(f"resolution: expected (width, height), got {resolution!r}") from None
+    for v in (w, h):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
+            raise ValueError(f"resolution: expected two positive integers, got {resolution!r}")
+    return int(w), int(h)
+
+
+def _check_spp(spp) -> int:
+    if isinstance(spp, bool) or not isinstance(spp, (int, np.integer)) or spp <= 0:
+        raise ValueError(f"spp: expected a positive integer, got {spp!r}")
+    return int(spp)
+
+
+def _check_aov(aov):
+    if aov is not None and aov not in AOVS:
+        raise ValueError(f"aov: unknown output {aov!r} (expected one of {', '.join(AOVS)})")
+    return aov
+
+
+def _check_seed(seed) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
+        raise ValueError(f"seed: expected an integer in [0, 2^32), got {seed!r}")
+    return int(seed)
+
+
+# ---------------------------------------------------------------------------------------------
+# Scene dictionaries
+# ---------------------------------------------------------------------------------------------
+
+class BodyDict(dict):
+    """A Mitsuba shape dict that also holds its node, so the (weak) body registry keeps it while
+    the dict lives: ``mi.load_dict(scene_dict(sc.sphere(1)))`` works without a named variable."""
+
+    body: Node
+
+
+def csg_shape(body: Node, bsdf: dict | None = None) -> dict:
+    """Mitsuba dict of an ``sdfcsg_body`` shape showing ``body`` (the node itself, not a copy).
+
+    The body must stay alive until the scene is loaded (the returned dict keeps it); the loaded
+    scene's ``sdfcsg`` integrator then holds it.
+    """
+    mitsuba()
+    from sdfcsg.integrators.csg_shape import SHAPE_TYPE, register_body
+
+    d = BodyDict({"type": SHAPE_TYPE, "body": register_body(body)})
+    d.body = body
+    if bsdf is not None:
+        d["bsdf"] = bsdf
+    return d
+
+
+def _transform(value, path):
+    """A JSON-friendly ``to_world``: 4x4 nested list or {"translate", "rotate", "scale"}."""
+    mi = mitsuba()
+    if isinstance(value, (mi.ScalarTransform4f, mi.ScalarTransform4d)):
+        return value
+    if isinstance(value, dict):
+        T = mi.ScalarTransform4f()
+        unknown = set(value) - {"translate", "rotate", "scale"}
+        if unknown:
+            raise ValueError(f"{path}: unknown transform keys {sorted(unknown)} (expected translate, rotate, scale)")
+        if "translate" in value:
+            T = T.translate(list(map(float, value["translate"])))
+        if "rotate" in value:
+            r = value["rotate"]
+            T = T.rotate(axis=list(map(float, r["axis"])), angle=float(r["angle"]))
+        if "scale" in value:
+            s = value["scale"]
+            T = T.scale([float(s)] * 3 if np.isscalar(s) else list(map(float, s)))
+        return T
+    m = np.asarray(value, dtype=np.float64)
+    if m.shape != (4, 4):
+        raise ValueError(f"{path}: expected a 4x4 matrix or a translate/rotate/scale object")
+    return mi.ScalarTransform4f(m.tolist())
+
+
+def _mitsuba_value(value, path):
+    """Shape dicts from a JSON file: turn ``to_world`` entries into Mitsuba transforms."""
+    if isinstance(value, dict):
+        return {k: (_transform(v, f"{path}.{k}") if k == "to_world" else _mitsuba_value(v, f"{path}.{k}"))
+                for k, v in value.items()}
+    return value
+
+
+def _as_scene(body_or_scene) -> Scene:
+    if isinstance(body_or_scene, Scene):
+        return body_or_scene
+    if isinstance(body_or_scene, Node):
+        return Scene(body=body_or_scene)
+    raise TypeError(f"body: expected an sdfcsg node or Scene, got {type(body_or_scene).__name__}")
+
+
+def integrator_dict(aov: str | None = None, bodies: dict[str, Node] | None = None, background=None,
+                    **options) -> dict:
+    """The ``sdfcsg`` integrator dict; ``options`` are its plugin parameters (``max_steps=...``)."""
+    from sdfcsg.integrators.csg_shape import register_body
+
+    mitsuba()
+    d = {"type": "sdfcsg", **options}
+    if aov is not None:
+        d["aovs"] = _check_aov(aov)
+    if bodies:
+        d["bodies"] = ",".join(f"{sid}={register_body(b)}" for sid, b in bodies.items())
+    if background is not None:
+        d["background"] = _background(background)
+    return d
+
+
+def _background(value):
+    try:
+        c = [float(v) for v in (value if np.ndim(value) else [value] * 3)]
+    except (TypeError, ValueError):
+        raise ValueError(f"background: expected an RGB color, got {value!r}") from None
+    if len(c) != 3 or not all(math.isfinite(v) and v >= 0 for v in c):
+        raise ValueError(f"background: expected 3 finite non-negative numbers, got {value!r}")
+    return c
+
+
+def scene_dict(body_or_scene, camera: Camera | None = None, resolution=DEFAULT_RESOLUTION, spp: int = 4,
+               lights: list[dict] | None = None, background=None, shapes: dict[str, dict] | None = None,
+               aov: str | None = None, integrator: dict | None = None) -> dict:
+    """The Mitsuba scene dictionary that :func:`render` loads.
+
+    Explicit arguments override the Scene's fields. The body is the shape ``"body"``; its
+    parameters show in ``mi.traverse`` as ``integrator.body.<key>`` (see :func:`param_key`).
+    ``integrator``: extra sphere-tracer plugin parameters, e.g. ``{"max_steps": 128}``.
+    """
+    mi = mitsuba()
+    scene = _as_scene(body_or_scene)
+    camera = camera if camera is not None else (scene.camera or Camera())
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera: expected sdfcsg.Camera, got {type(camera).__name__}")
+    lights = lights if lights is not None else scene.lights
+    if lights is None:
+        lights = [dict(x) for x in DEFAULT_LIGHTS]
+    background = background if background is not None else scene.background
+    shapes = dict(scene.extra_shapes) if shapes is None else dict(shapes)
+    if not isinstance(integrator or {}, dict):
+        raise TypeError(f"integrator: expected a dict of plugin parameters, got {type(integrator).__name__}")
+    d = {"type": "scene",
+         INTEGRATOR_ID: integrator_dict(aov, {BODY_ID: scene.body}, background, **(integrator or {})),
+         "sensor": camera.sensor_dict(_check_resolution(resolution), _check_spp(spp)),
+         BODY_ID: csg_shape(scene.body)}
+    for i, light in enumerate(lights):
+        if not isinstance(light, dict) or "type" not in light:
+            raise ValueError(f"lights[{i}]: expected a Mitsuba emitter dict with a 'type'")
+        d[f"light{i}"] = _mitsuba_value(light, f"lights[{i}]")
+    for sid, shape in shapes.items():
+        if sid in d:
+            raise ValueError(f"shapes.{sid}: id is reserved by the renderer")
+        d[sid] = _mitsuba_value(shape, f"shapes.{sid}")
+    del mi
+    return d
+
+
+def param_key(key: str, shape_id: str = BODY_ID, integrator_id: str = INTEGRATOR_ID) -> str:
+    """``mi.traverse`` key of the body parameter ``key`` (``"ball.radius"``)."""
+    return f"{integrator_id}.{shape_id}.{key}"
+
+
+def load_mitsuba_scene(d: dict):
+    """``mi.load_dict`` for hand-written dicts with ``sdfcsg`` shapes.
+
+    Fills in the ``bodies`` list of ``sdfcsg`` integrators from the ``sdfcsg_body`` shapes, so body parameters are in
+    ``mi.traverse`` right away (not only after the first render).
+    """
+    mi = mitsuba()
+    from sdfcsg.integrators.csg_shape import SHAPE_TYPE, lookup_body
+
+    d = dict(d)
+    shapes = {k: v for k, v in d.items() if isinstance(v, dict) and v.get("type") == SHAPE_TYPE}
+    for k, v in d.items():
+        if isinstance(v, dict) and v.get("type") == "sdfcsg" and "bodies" not in v:
+            d[k] = {**v, "bodies": ",".join(f"{sid}={s['body']}" for sid, s in shapes.items())}
+    for s in shapes.values():
+        lookup_body(s["body"])
+    return mi.load_dict(d)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rendering
+# ---------------------------------------------------------------------------------------------
+
+def render(body_or_scene, camera: Camera | None = None, resolution=DEFAULT_RESOLUTION, spp: int = 4,
+           seed: int = 0, aov: str | None = None, lights=None, background=None, shapes=None,
+           integrator: dict | None = None) -> np.ndarray:
+    """Render a node or :class:`~sdfcsg.scene.Scene`; numpy float32 (H, W, C), linear.
+
+    C is 3 (RGB radiance) or the channel count of ``aov`` (depth: ray distance, 0 on a miss;
+    normal; mask; albedo; ao). See :func:`scene_dict` for the other arguments.
+    """
+    mi = mitsuba()
+    seed = _check_seed(seed)
+    d = scene_dict(body_or_scene, camera, resolution, spp, lights, background, shapes, aov, integrator)
+    scene = mi.load_dict(d)
+    return render_loaded(scene, spp=_check_spp(spp), seed=seed, aov=aov)
+
+
+def render_loaded(scene, spp: int, seed: int = 0, aov: str | None = None, params=None) -> np.ndarray:
+    """Render an already loaded scene (from :func:`scene_dict`) to numpy, as :func:`render`."""
+    mi = mitsuba()
+    img = mi.render(scene, params=params, spp=spp, seed=seed)
+    arr = np.array(img, dtype=np.float32)
+    return arr[..., 3:3 + AOVS[aov]] if aov else arr[..., :3]
+
+
+# ---------------------------------------------------------------------------------------------
+# Image I/O
+# ---------------------------------------------------------------------------------------------
+
+_LINEAR_FORMATS = {".exr", ".hdr", ".pfm", ".tif", ".tiff"}
+
+
+def srgb_encode(x: np.ndarray) -> np.ndarray:
+    x = np.clip(np.asarray(x, dtype=np.float32), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
+
+
+def srgb_decode(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float32)
+    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4)).astype(np.float32)
+
+
+def _as_image(img) -> np.ndarray:
+    a = np.asarray(img, dtype=np.float32)
+    if a.ndim == 2:
+        a = a[..., None]
+    if a.ndim != 3 or a.shape[2] not in (1, 2, 3, 4) or a.shape[0] == 0 or a.shape[1] == 0:
+        raise ValueError(f"img: expected an (H, W), (H, W, 1|3|4) array, got shape {a.shape}")
+    return a
+
+
+def save_image(path, img, srgb: bool | None = None) -> None:
+    """Write a linear float image. PNG/JPEG: 8-bit, sRGB-encoded (``srgb=False``: values as they
+    are, e.g. for masks); EXR/HDR/TIFF: linear float32."""
+    import OpenImageIO as oiio
+
+    path = os.fspath(path)
+    a = _as_image(img)
+    ext = os.path.splitext(path)[1].lower()
+    if not ext:
+        raise ValueError(f"path: {path!r} has no file extension to choose the format")
+    linear = ext in _LINEAR_FORMATS
+    if linear:
+        data, fmt = np.ascontiguousarray(a), oiio.FLOAT
+    else:
+        enc = srgb_encode(a) if (srgb is None or srgb) else np.clip(a, 0, 1)
+        data, fmt = np.ascontiguousarray(np.round(enc * 255.0).astype(np.uint8)), oiio.UINT8
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    out = oiio.ImageOutput.create(path)
+    if out is None:
+        raise ValueError(f"path: no image writer for {path!r} ({oiio.geterror()})")
+    spec = oiio.ImageSpec(a.shape[1], a.shape[0], a.shape[2], fmt)
+    try:
+        if not out.open(path, spec) or not out.write_image(data):
+            raise OSError(f"{path}: {out.geterror()}")
+    finally:
+        out.close()
+
+
+def load_image(path, srgb: bool | None = None) -> np.ndarray:
+    """Read an image as linear float32 (H, W, C); 8/16-bit files are sRGB-decoded unless ``srgb=False``."""
+    import OpenImageIO as oiio
+
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path}: no such image file")
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        raise ValueError(f"{path}: cannot read image ({oiio.geterror()})")
+    try:
+        spec = inp.spec()
+        integer = spec.format.basetype in (oiio.UINT8, oiio.UINT16, oiio.INT8, oiio.INT16)
+        data = np.asarray(inp.read_image(oiio.FLOAT), dtype=np.float32)
+    finally:
+        inp.close()
+    if data.ndim == 2:
+        data = data[..., None]
+    if integer and (srgb is None or srgb):
+        data = srgb_decode(data)
+    return data
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------------------
+
+#: Samples per pass of ``sdfcsg render`` (the progress bar advances per pass).
+CLI_PASS_SPP = 4
+
+
+def aov_for_display(img: np.ndarray, aov: str | None) -> tuple[np.ndarray, bool]:
+    """(image, srgb) to write an output as an 8-bit picture: depth normalized, normals mapped to [0, 1]."""
+    if aov == "depth":
+        m = img.max()
+        return (img / m if m > 0 else img), False
+    if aov == "normal":
+        return 0.5 * (img + 1.0), False
+    return img, aov in (None, "albedo")
+
+
+def cli_render(args) -> int:
+    """``sdfcsg render scene.json -o out.png --res WxH --spp N [--aov name] [--seed S]``."""
+    from tqdm import tqdm
+
+    from .scene import load_scene
+
+    scene_obj = load_scene(args.scene)
+    resolution = args.res or DEFAULT_RESOLUTION
+    spp = _check_spp(args.spp if args.spp is not None else 16)
+    seed = _check_seed(args.seed)
+    aov = _check_aov(args.aov)
+    mi = mitsuba()
+    passes = [CLI_PASS_SPP] * (spp // CLI_PASS_SPP) + ([spp % CLI_PASS_SPP] if spp % CLI_PASS_SPP else [])
+    with tqdm(total=spp, unit="spp", desc=f"render {os.path.basename(args.scene)}", disable=None) as bar:
+        scene = mi.load_dict(scene_dict(scene_obj, resolution=resolution, spp=passes[0], aov=aov))
+        acc = None
+        for i, n in enumerate(passes):
+            # Distinct seeds per pass; the same --seed reproduces the same image.
+            img = render_loaded(scene, spp=n, seed=(seed * 7919 + i) % 2**32, aov=aov) * (n / spp)
+            acc = img if acc is None else acc + img
+            bar.update(n)
+    ext = os.path.splitext(args.output)[1].lower()
+    if ext in _LINEAR_FORMATS:
+        save_image(args.output, acc)
+    else:
+        shown, srgb = aov_for_display(acc, aov)
+        save_image(args.output, shown, srgb=srgb)
+    print(f"wrote {args.output} ({resolution[0]}x{resolution[1]}, {spp} spp{', aov ' + aov if aov else ''})")
+    return 0

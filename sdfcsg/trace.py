@@ -1,0 +1,171 @@
+"""Sphere tracing and SDF shading terms as pure Dr.Jit functions.
+
+Nothing here knows about Mitsuba scene objects: an ``sdf`` is any callable mapping a Dr.Jit
+``Array3f`` of points to a ``Float`` of signed distances (e.g. ``node._eval``), rays are given as
+origin/direction arrays. This keeps the functions reusable by a future native shape plugin.
+
+Tracing runs detached (``dr.suspend_grad``) in symbolic loops, so its memory does not grow with the
+step count; :func:`reattach` then re-introduces the dependence of the hit distance on the SDF
+parameters with one implicit-function (Newton) step.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import numpy as np
+from drjit.llvm.ad import Array3f, Bool, Float, UInt32
+
+#: Bounds beyond this are treated as infinite (float32 tracing loses precision far out anyway).
+BIG = 1e5
+
+#: Tetrahedral stencil for 4-tap gradients: sum_i k_i f(p + h k_i) ~= 4 h grad f(p).
+_TETRA = ((1.0, -1.0, -1.0), (-1.0, -1.0, 1.0), (-1.0, 1.0, -1.0), (1.0, 1.0, 1.0))
+
+
+def box_param(lo, hi) -> tuple[Array3f, Array3f]:
+    """Opaque Dr.Jit corners of a (possibly infinite) numpy AABB, clipped to +-BIG.
+
+    Opaque so that a moving body changes variables, not kernels.
+    """
+    lo = np.clip(np.asarray(lo, dtype=np.float64), -BIG, BIG)
+    hi = np.clip(np.asarray(hi, dtype=np.float64), -BIG, BIG)
+    a, b = Array3f(*lo.tolist()), Array3f(*hi.tolist())
+    dr.make_opaque(a, b)
+    return a, b
+
+
+def ray_box(o, d, lo, hi):
+    """Slab test: (t_near, t_far) of the ray o + t d against the box [lo, hi]; empty when t_near > t_far."""
+    inv = dr.rcp(d)  # +-inf for axis-parallel rays; the min/max below handle them
+    t0 = (lo - o) * inv
+    t1 = (hi - o) * inv
+    tn = dr.minimum(t0, t1)
+    tf = dr.maximum(t0, t1)
+    # 0 * inf = NaN when the origin lies on a slab plane: treat such axes as unconstrained.
+    tn = dr.select(dr.isnan(tn), -dr.inf, tn)
+    tf = dr.select(dr.isnan(tf), dr.inf, tf)
+    t_near = dr.maximum(dr.maximum(tn.x, tn.y), tn.z)
+    t_far = dr.minimum(dr.minimum(tf.x, tf.y), tf.z)
+    return t_near, t_far
+
+
+def sphere_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-4, min_step=1e-4):
+    """March o + t d from ``t_min`` to ``t_max``; returns detached (t, hit).
+
+    A lane stops with a hit when ``f < eps * max(t, 1e-3)`` (relative precision, so far surfaces
+    cost no more steps than near ones), with a miss past ``t_max`` or after ``max_steps``.
+    Steps are at least ``min_step`` so grazing rays make progress.
+    """
+    with dr.suspend_grad():
+        o, d = Array3f(dr.detach(o)), Array3f(dr.detach(d))
+        t = Float(dr.detach(t_min))
+        t_max = Float(dr.detach(t_max))
+        active = Bool(active) & (t <= t_max)
+        hit = Bool(False)
+        i = UInt32(0)
+
+        def cond(t, i, hit, active):
+            return active
+
+        def body(t, i, hit, active):
+            dist = sdf(dr.fma(d, t, o))
+            h = dist < eps * dr.maximum(t, 1e-3)
+            hit |= active & h
+            t = dr.select(active & ~h, t + dr.maximum(dist, min_step), t)
+            i += 1
+            active &= ~h & (t <= t_max) & (i < max_steps)
+            return t, i, hit, active
+
+        t, i, hit, active = dr.while_loop((t, i, hit, active), cond, body, labels=("t", "i", "hit", "active"),
+                                          label="sdfcsg.sphere_trace")
+    return t, hit
+
+
+def is_surface(sdf, o, d, t, hit, eps=1e-4, h=1e-3):
+    """Keep hits with solid behind them: f < 0 a little way inside along -grad f.
+
+    A zero set without interior (``a - a`` is ``|f_a|``: it touches zero on a's surface but is
+    never negative) stops the march like a surface would; this probe rejects it. The probe depth
+    ``(|f| + 4 eps t) / |grad f|`` reaches the inside also where smooth blends make |grad f| < 1.
+    """
+    with dr.suspend_grad():
+        p = dr.fma(dr.detach(d), dr.detach(t), dr.detach(o))
+        g = gradient(sdf, p, h)
+        glen = dr.sqrt(dr.maximum(dr.squared_norm(g), 1e-20))
+        f = sdf(p)
+        delta = (dr.abs(f) + 4.0 * eps * dr.maximum(dr.detach(t), 1e-3) + 1e-5) / dr.maximum(glen, 0.1)
+        return hit & (sdf(p - g * (delta / glen)) < 0.0)
+
+
+def gradient(sdf, p, h=1e-3):
+    """Tetrahedral 4-tap estimate of grad f(p) (not normalized); differentiable if ``sdf`` is."""
+    g = Array3f(0.0)
+    for k in _TETRA:
+        kv = Array3f(*k)
+        g += kv * sdf(dr.fma(kv, h, p))
+    return g * (0.25 / h)
+
+
+def normal(sdf, p, h=1e-3):
+    """Unit outward surface normal from the tetrahedral gradient."""
+    g = gradient(sdf, p, h)
+    return g * dr.rsqrt(dr.maximum(dr.squared_norm(g), 1e-20))
+
+
+def reattach(sdf, o, d, t, h=1e-3, min_cos=0.05):
+    """Hit distance with AD attached: ``t - (f(p) - detach f(p)) / dot(grad f, d)``.
+
+    The primal value stays the traced ``t``; derivatives follow the implicit function theorem
+    (dt/dθ = -∂f/∂θ / dot(∇f, d)). ``dot(∇f, d)`` is clamped to at most ``-min_cos`` so grazing
+    hits (silhouettes) do not produce unbounded gradients; silhouette terms need other means.
+    """
+    t = dr.detach(t)
+    p = dr.fma(dr.detach(d), t, dr.detach(o))
+    with dr.suspend_grad():
+        denom = dr.minimum(dr.dot(gradient(sdf, p, h), dr.detach(d)), -min_cos)
+    f = sdf(p)
+    return t - (f - dr.detach(f)) / denom
+
+
+def ambient_occlusion(sdf, p, n, samples=5, step=0.05, strength=1.0):
+    """SDF ambient occlusion in [0, 1] from ``samples`` taps along the normal.
+
+    Tap i at height h_i = i * step compares the free distance f(p + n h_i) with h_i: on an
+    isolated convex surface they are equal (AO = 1), in creases f < h_i darkens.
+    """
+    occ = Float(0.0)
+    for i in range(1, samples + 1):
+        h = i * step
+        occ += dr.maximum(h - sdf(dr.fma(n, h, p)), 0.0) / h
+    return dr.clip(1.0 - strength * occ / samples, 0.0, 1.0)
+
+
+def soft_shadow(sdf, o, d, t_min, t_max, active=True, *, k=16.0, max_steps=64, min_step=1e-3, max_step=0.5):
+    """Soft shadow factor in [0, 1] toward ``d`` (1 = unoccluded), after Inigo Quilez.
+
+    Marches o + t d for t in [t_min, t_max] and keeps ``min(k f / t)``: ``k`` is the hardness
+    (larger = sharper penumbrae). Detached; returns 1 for inactive lanes.
+    """
+    with dr.suspend_grad():
+        o, d = Array3f(dr.detach(o)), Array3f(dr.detach(d))
+        t = Float(dr.detach(t_min))
+        t_max = Float(dr.detach(t_max))
+        res = Float(1.0)
+        active = Bool(active) & (t < t_max)
+        i = UInt32(0)
+
+        def cond(t, i, res, active):
+            return active
+
+        def body(t, i, res, active):
+            f = sdf(dr.fma(d, t, o))
+            res = dr.select(active, dr.minimum(res, k * f / t), res)
+            t = dr.select(active, t + dr.clip(f, min_step, max_step), t)
+            i += 1
+            active &= (t < t_max) & (i < max_steps) & (res > 1e-3)
+            return t, i, res, active
+
+        t, i, res, active = dr.while_loop((t, i, res, active), cond, body, labels=("t", "i", "res", "active"),
+                                          label="sdfcsg.soft_shadow")
+        res = dr.clip(res, 0.0, 1.0)
+    return res * res * (3.0 - 2.0 * res)  # smoothstep: softer penumbra edge

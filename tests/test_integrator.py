@@ -1,0 +1,287 @@
+"""The sdfcsg integrator plugin: parameters, traversal, mixing with native shapes, radiometry, AD."""
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import sdfcsg as sc
+from sdfcsg.render import load_mitsuba_scene, mitsuba, param_key, render, render_loaded, save_image, scene_dict
+
+mitsuba()
+RES = (64, 64)
+FRONT = sc.Camera(origin=(0, -5, 0), target=(0, 0, 0), up=(0, 0, 1), fov=40)
+
+
+def _centre_sampler(d):
+    """Pixel-centre rays (no jitter) from the camera centre (Mitsuba starts rays on the near plane),
+    so pixels are exact functions of the geometry."""
+    d["sensor"]["sampler"] = {"type": "stratified", "sample_count": 1, "jitter": False}
+    d["sensor"]["near_clip"] = 1e-6
+    return d
+
+
+def _load(body, **kw):
+    kw.setdefault("camera", FRONT)
+    kw.setdefault("resolution", RES)
+    kw.setdefault("spp", 1)
+    return mi.load_dict(_centre_sampler(scene_dict(body, **kw)))
+
+
+def _save_failure(output_dir, name, actual, reference):
+    save_image(f"{output_dir}/{name}_actual.png", actual)
+    save_image(f"{output_dir}/{name}_reference.png", reference)
+    save_image(f"{output_dir}/{name}_difference.png", np.abs(actual - reference), srgb=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# Plugin parameters
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name, value", [("max_steps", 0), ("max_steps", 2.5), ("eps", -1.0), ("min_step", 0.0),
+                                         ("ao_samples", -1), ("ao_strength", -0.5), ("shadow_softness", -1.0),
+                                         ("shadow_max_steps", 0), ("aovs", "depth,colour"),
+                                         ("background", [1.0, 2.0]), ("bodies", "nokey")])
+def test_bad_plugin_parameters_name_the_property(name, value):
+    with pytest.raises(Exception, match=name):
+        mi.load_dict({"type": "sdfcsg", name: value})
+
+
+def test_unknown_plugin_parameter_is_refused():
+    with pytest.raises(Exception, match="max_stepz"):
+        mi.load_dict({"type": "scene", "integrator": {"type": "sdfcsg", "max_stepz": 3}})
+
+
+def test_docstring_lists_parameters():
+    from sdfcsg.integrators.sphere_tracer import SphereTracer
+
+    for p in ("max_steps", "eps", "min_step", "ao_samples", "ao_step", "ao_strength", "shadow_softness",
+              "shadow_max_steps", "background", "aovs", "bodies"):
+        assert p in SphereTracer.__doc__
+
+
+# ---------------------------------------------------------------------------------------------
+# Traversal: parameters write through to the user's node
+# ---------------------------------------------------------------------------------------------
+
+def test_traverse_exposes_body_parameters_and_update_changes_render():
+    ball = sc.sphere(0.8, name="ball")
+    body = ball.translate((0.1, 0, 0), name="move")
+    scene = _load(body)
+    params = mi.traverse(scene)
+    for k in ("ball.radius", "ball.center", "ball.albedo", "move.offset"):
+        assert param_key(k) in params
+    before = render_loaded(scene, spp=1)
+    params[param_key("ball.radius")] = 0.5
+    params[param_key("move.offset")] = mi.Vector3f(-0.3, 0.0, 0.0)
+    params.update()
+    # The user's own node object changed ...
+    assert ball.params()["ball.radius"][0] == pytest.approx(0.5)
+    after = render_loaded(scene, spp=1)
+    assert np.abs(after - before).max() > 0.1
+    # ... and a fresh scene of the modified node renders the same image.
+    fresh = render_loaded(_load(body), spp=1)
+    np.testing.assert_array_equal(after, fresh)
+
+
+def test_set_params_on_node_changes_next_render_of_loaded_scene():
+    ball = sc.sphere(0.8, name="ball")
+    scene = _load(ball, aov="mask")
+    a = render_loaded(scene, spp=1, aov="mask")
+    ball.set_params({"ball.radius": 0.4})
+    b = render_loaded(scene, spp=1, aov="mask")
+    assert b.sum() < 0.5 * a.sum()
+
+
+def test_hand_written_dict_finds_bodies():
+    ball = sc.sphere(0.8, name="ball")
+    d = _centre_sampler({"type": "scene", "integrator": {"type": "sdfcsg", "aovs": "mask"},
+                         "sensor": FRONT.sensor_dict(RES, 1), "thing": sc.csg_shape(ball),
+                         "sky": {"type": "constant"}})
+    scene = load_mitsuba_scene(d)
+    assert "integrator.thing.ball.radius" in mi.traverse(scene)
+    mask = render_loaded(scene, spp=1, aov="mask")
+    # Plain mi.load_dict works too: bodies are found on the first render.
+    mask2 = render_loaded(mi.load_dict(d), spp=1, aov="mask")
+    np.testing.assert_array_equal(mask, mask2)
+    assert 0.1 < mask.mean() < 0.3
+
+
+# ---------------------------------------------------------------------------------------------
+# Mixing with native shapes
+# ---------------------------------------------------------------------------------------------
+
+def _cube(center, half):
+    return {"type": "cube", "to_world": mi.ScalarTransform4f().translate(list(center)).scale(half),
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.2, 0.4, 0.6]}}}
+
+
+@pytest.mark.parametrize("cube_y, want_depth", [(-1.5, 5.0 - 1.8), (2.0, 4.0)])
+def test_nearest_hit_wins_between_body_and_native_mesh(cube_y, want_depth):
+    # Off-centre in x: the centre pixel's ray must not run along a triangle's diagonal edge.
+    scene = _load(sc.sphere(1.0), aov="depth", shapes={"cube": _cube((0.05, cube_y, 0), 0.3)})
+    depth = render_loaded(scene, spp=1, aov="depth")[..., 0]
+    assert depth[32, 32] == pytest.approx(want_depth, abs=2e-3)
+
+
+def test_two_bodies_nearest_wins_and_both_are_traversed():
+    near = sc.sphere(0.5, center=(0.0, -1.0, 0.0), name="near", albedo=(1.0, 0.0, 0.0))
+    far = sc.box(1.5, name="far", albedo=(0.0, 1.0, 0.0))
+    d = _centre_sampler({"type": "scene", "integrator": {"type": "sdfcsg", "aovs": "depth,albedo"},
+                         "sensor": FRONT.sensor_dict(RES, 1), "a": sc.csg_shape(far), "b": sc.csg_shape(near)})
+    scene = load_mitsuba_scene(d)
+    params = mi.traverse(scene)
+    assert "integrator.a.far.size" in params and "integrator.b.near.radius" in params
+    img = np.array(mi.render(scene, spp=1))
+    depth, albedo = img[..., 3], img[..., 4:7]
+    assert depth[32, 32] == pytest.approx(3.5, abs=2e-3)
+    np.testing.assert_allclose(albedo[32, 32], [1, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(albedo[32, 20], [0, 1, 0], atol=1e-6)  # beside the sphere: the box
+
+
+def test_native_albedo_comes_from_its_bsdf():
+    scene = _load(sc.sphere(0.3, center=(0, 3, 3)), aov="albedo", shapes={"cube": _cube((0.05, 0, 0), 0.5)})
+    albedo = render_loaded(scene, spp=1, aov="albedo")
+    np.testing.assert_allclose(albedo[32, 32], [0.2, 0.4, 0.6], atol=1e-4)
+
+
+def test_empty_body_renders_background_and_its_proxy_is_transparent():
+    a = sc.sphere(1.0)
+    empty = a - a
+    img = render(empty, camera=FRONT, resolution=RES, spp=1, background=(0.1, 0.2, 0.3))
+    np.testing.assert_allclose(img.reshape(-1, 3), np.tile([0.1, 0.2, 0.3], (RES[0] * RES[1], 1)), atol=1e-6)
+    # A native cube inside the proxy (bounding box of a) is seen through it.
+    scene = _load(empty, aov="depth", shapes={"cube": _cube((0.05, 0, 0), 0.5)})
+    depth = render_loaded(scene, spp=1, aov="depth")[..., 0]
+    assert depth[32, 32] == pytest.approx(4.5, abs=2e-3)
+
+
+# ---------------------------------------------------------------------------------------------
+# Radiometry, AO, shadows
+# ---------------------------------------------------------------------------------------------
+
+def test_lambert_under_directional_light_matches_analytic(output_dir):
+    E, a = 2.0, 0.6
+    ball = sc.sphere(1.0, albedo=a)
+    light = {"type": "directional", "direction": [0.3, 1.0, -0.5], "irradiance": E}
+    l_dir = -np.array(light["direction"]) / np.linalg.norm(light["direction"])
+    scene = _load(ball, lights=[light], background=0.0, integrator={"aovs": "normal,mask"})
+    img = np.array(mi.render(scene, spp=1))
+    rgb, n, mask = img[..., :3], img[..., 3:6], img[..., 6]
+    want = np.repeat(a * E / np.pi * np.maximum(n @ l_dir, 0.0)[..., None] * mask[..., None], 3, axis=-1)
+    inside = mask > 0
+    if not np.allclose(rgb[inside], want[inside], atol=2e-3):
+        _save_failure(output_dir, "lambert_directional", rgb, want)
+    np.testing.assert_allclose(rgb[inside], want[inside], atol=2e-3)
+    # Normals themselves: pixel (32, 32)'s centre ray is half a pixel right of and below the axis.
+    s = 0.5 * 2 * np.tan(np.radians(20)) / RES[0]
+    d = np.array([s, 1.0, -s]) / np.linalg.norm([s, 1.0, -s])
+    o = np.array([0.0, -5.0, 0.0])
+    t = -(o @ d) - np.sqrt((o @ d) ** 2 - (o @ o - 1.0))
+    np.testing.assert_allclose(n[32, 32], o + t * d, atol=2e-3)
+
+
+def test_constant_environment_on_isolated_sphere_gives_albedo_times_radiance():
+    a, Le = 0.7, 0.5
+    ball = sc.sphere(1.0, albedo=a)
+    scene = _load(ball, lights=[{"type": "constant", "radiance": Le}], integrator={"aovs": "mask,ao"})
+    img = np.array(mi.render(scene, spp=1))
+    mask, ao = img[..., 3], img[..., 4]
+    inside = mask > 0
+    np.testing.assert_allclose(ao[inside], 1.0, atol=1e-3)  # convex: no occlusion
+    np.testing.assert_allclose(img[..., :3][inside], a * Le, atol=2e-3)
+    np.testing.assert_allclose(img[..., :3][~inside], Le, atol=1e-6)  # misses see the environment
+
+
+def test_point_light_radiometry():
+    I, a = 5.0, 0.5
+    ball = sc.sphere(1.0, albedo=a)
+    light = {"type": "point", "position": [0, -3, 0], "intensity": I}
+    scene = _load(ball, lights=[light], background=0.0)
+    img = render_loaded(scene, spp=1)
+    # Centre pixel: point (0,-1,0), normal towards the light at distance 2.
+    assert img[32, 32, 0] == pytest.approx(a / np.pi * I / 4.0, rel=1e-2)
+
+
+def test_ao_darkens_concave_corner():
+    floor = sc.box((4, 4, 1), center=(0, 0, -0.5))
+    wall = sc.box((1, 4, 4), center=(-0.5, 0, 1.0))
+    cam = sc.Camera(origin=(3, -3, 2.5), target=(0, 0, 0), up=(0, 0, 1), fov=50)
+    ao = render(floor | wall, camera=cam, resolution=RES, spp=1, aov="ao", integrator={"ao_step": 0.1})[..., 0]
+    depth = render(floor | wall, camera=cam, resolution=RES, spp=1, aov="depth")[..., 0]
+    # Crease pixel = the image centre (target (0,0,0) lies on the crease line).
+    assert depth[32, 32] > 0
+    assert ao[32, 32] < 0.75
+    # Open floor near the front edge is unoccluded.
+    assert ao[56, 40] == pytest.approx(1.0, abs=2e-2)
+
+
+def _floor(z=0.0):
+    return {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, z]).scale(4.0),
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.5, 0.5, 0.5]}}}
+
+
+def test_sdf_shadow_falls_on_native_floor(output_dir):
+    cam = sc.Camera(origin=(5, 0, 3), target=(0, 0, 0), up=(0, 0, 1), fov=40)
+    light = [{"type": "directional", "direction": [0, 0, -1], "irradiance": 3.0}]
+    kw = dict(camera=cam, resolution=RES, spp=1, lights=light, background=0.0, shapes={"floor": _floor()})
+    lit = render(sc.sphere(0.5, center=(0, 0, -50)), **kw)  # body far below the floor: no shadow
+    shadowed = render(sc.sphere(0.5, center=(0, 0, 1.5)), **kw)
+    # Floor point (0,0,0) is the image centre, straight below the sphere.
+    if not shadowed[32, 32, 0] < 0.05 * lit[32, 32, 0]:
+        _save_failure(output_dir, "sdf_shadow", shadowed, lit)
+    assert lit[32, 32, 0] == pytest.approx(0.5 * 3.0 / np.pi, rel=1e-2)
+    assert shadowed[32, 32, 0] < 0.05 * lit[32, 32, 0]
+    # Far floor (image bottom corner) is as lit as without the sphere.
+    assert shadowed[60, 4, 0] == pytest.approx(lit[60, 4, 0], rel=1e-3)
+
+
+def test_native_shape_shadows_body():
+    light = [{"type": "directional", "direction": [-1, 0, -1], "irradiance": 2.0}]
+    cam = sc.Camera(origin=(5, 0, 0), target=(0, 0, 0), up=(0, 0, 1), fov=40)
+    blocker = {"type": "rectangle",
+               "to_world": mi.ScalarTransform4f().translate([2.5, 0, 2]).scale([1.0, 1.5, 1.0])}
+    kw = dict(camera=cam, resolution=RES, spp=1, lights=light, background=0.0)
+    lit = render(sc.sphere(1.0), **kw)
+    shadowed = render(sc.sphere(1.0), shapes={"blocker": blocker}, **kw)
+    # (the centre pixel's normal is half a pixel off the x axis)
+    assert lit[32, 32, 0] == pytest.approx(0.8 * 2.0 / np.pi * np.sqrt(0.5), rel=5e-2)
+    assert shadowed[32, 32, 0] < 1e-4
+
+
+# ---------------------------------------------------------------------------------------------
+# Differentiation
+# ---------------------------------------------------------------------------------------------
+
+def test_depth_gradient_of_sphere_centre_has_right_sign():
+    ball = sc.sphere(1.0, center=(0.2, 0.0, 0.0), name="ball")
+    scene = _load(ball, aov="depth")
+    params = mi.traverse(scene)
+    key = param_key("ball.center")
+    dr.enable_grad(params[key])
+    params.update()
+    img = mi.render(scene, params, spp=1)
+    depth = img[:, :, 3]
+    # Interior pixels only (the mean over hits): moving the sphere away (+y) increases depth.
+    inside = dr.detach(depth) > 0
+    loss = dr.sum(dr.select(inside, depth, 0.0)) / dr.maximum(dr.sum(dr.select(inside, 1.0, 0.0)), 1.0)
+    dr.backward(loss)
+    g = np.array(dr.grad(params[key])).ravel()
+    assert np.all(np.isfinite(g))
+    assert g[1] > 0.5  # d(mean depth)/d(center.y) ~ 1
+    assert abs(g[0]) < 0.2 * g[1]
+
+
+def test_radiance_gradient_is_finite_and_nonzero():
+    ball = sc.sphere(1.0, center=(0.2, 0.0, 0.0), name="ball")
+    scene = _load(ball)
+    params = mi.traverse(scene)
+    keys = [param_key("ball.center"), param_key("ball.radius"), param_key("ball.albedo")]
+    for k in keys:
+        dr.enable_grad(params[k])
+    params.update()
+    img = mi.render(scene, params, spp=1)
+    dr.backward(dr.mean(img[:, :32, :]) - dr.mean(img[:, 32:, :]))
+    for k in keys:
+        g = np.array(dr.grad(params[k])).ravel()
+        assert np.all(np.isfinite(g)) and np.abs(g).max() > 1e-5, k
