@@ -38,6 +38,13 @@
    - ``shape_id=key`` pairs naming the scene's ``sdfcsg_body`` shapes (``sdfcsg.render.scene_dict``
      fills it in). Without it the bodies are found when the scene is first rendered, so their
      parameters only show in ``mi.traverse`` after that.
+ * - prune
+   - |bool|
+   - Trace with the pruned evaluator (``sdfcsg.accel``: far subtrees are skipped, same image up to
+     rays grazing a surface within the hit tolerance); false: evaluate the whole tree (default: true).
+ * - shading
+   - |bool|
+   - false: skip normals, albedo and lighting (radiance 0), for depth/mask-only renders (default: true).
 
 Shading is Lambertian: CSG surfaces take the albedo of the primitive they show
 (``node.sdf_albedo``), native shapes the diffuse reflectance of their BSDF. Delta emitters
@@ -119,6 +126,13 @@ def _aovs_prop(props):
     return names
 
 
+def _bool_prop(props, name, default):
+    v = props.get(name, default)
+    if not isinstance(v, bool):
+        raise ValueError(f"{name}: must be true or false, got {v!r}")
+    return v
+
+
 def _bodies_prop(props):
     text = props.get("bodies", "")
     out = []
@@ -128,6 +142,11 @@ def _bodies_prop(props):
             raise ValueError(f"bodies: expected 'shape_id=key' pairs, got {item!r}")
         out.append((shape_id, key, lookup_body(key)))
     return out
+
+
+def _structure(node) -> tuple:
+    """Node types and child counts in walk order: what the traced kernels depend on."""
+    return tuple((n.type_name, len(n.children), getattr(n, "smooth", False)) for n in node.walk())
 
 
 class _Hit:
@@ -157,6 +176,10 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         self.aovs = _aovs_prop(props)
         self.bodies = _bodies_prop(props)  # [(shape id, key, node)]; strong refs keep the nodes alive
         self._bound = bool(self.bodies)
+        self.prune = _bool_prop(props, "prune", True)
+        self.shading = _bool_prop(props, "shading", True)
+        self._frame = None  # per-frame values (boxes, evaluators), see prepare_frame()
+        self._reach = {}  # id(PrunedSDF) -> cutoff of the AO/shadow evaluations
 
     # -- Mitsuba object protocol ----------------------------------------------------------------
     def aov_names(self):
@@ -182,6 +205,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
     # -- scene binding ---------------------------------------------------------------------------
     def _bind(self, scene):
         """[(node, proxy registry index)] of the bodies in ``scene``."""
+        if self._frame is not None:
+            return self._frame["bodies"]
         found = {s.id(): (s, key) for s, key in proxies_in(scene)}
         if not self._bound:
             self.bodies = [(sid, key, lookup_body(key)) for sid, (_, key) in found.items()]
@@ -194,6 +219,59 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             out.append((body, shape_index(by_id[shape_id])))
         return out
 
+    # -- per-frame state ---------------------------------------------------------------------------
+    def prepare_frame(self, scene):
+        """Compute what a frame reads from parameter values (bounds, pruning boxes) outside the
+        kernels, so that a frozen render (``sdfcsg.render.render_frame``) replays without Python."""
+        self._frame = None
+        bodies = self._bind(scene)
+        fast = [self._fast_body(body) for body, _ in bodies]
+        union_box = None
+        if bodies:
+            los, his = zip(*[q["bounds"] for q in fast])
+            union_box = trace.box_param(np.min(los, axis=0) - BOUNDS_PAD, np.max(his, axis=0) + BOUNDS_PAD)
+        ids = {pid for _, pid in bodies}
+        only_proxies = all(shape_index(sh) in ids for sh in scene.shapes())
+        self._frame = {"bodies": bodies, "fast": fast, "union_box": union_box, "only_proxies": only_proxies}
+        return self._frame
+
+    def frame_state(self) -> list:
+        """The Dr.Jit variables a prepared frame reads (the inputs of a frozen render)."""
+        out = list(self._frame["union_box"] or ())
+        for (body, _), q in zip(self._frame["bodies"], self._frame["fast"]):
+            out += list(body.params().values()) + list(q["box"]) + q["vars"]
+        return out
+
+    def frame_key(self) -> tuple:
+        """Hashable structure of the prepared frame (bodies and the settings baked into kernels): a
+        frozen render re-traces when it changes."""
+        settings = (self.max_steps, self.eps, self.min_step, self.normal_eps, self.ao_samples, self.ao_step,
+                    self.ao_strength, self.shadow_softness, self.shadow_max_steps, self.shadow_bias,
+                    tuple(self.background or ()), tuple(self.aovs), self.prune, self.shading)
+        return settings + tuple((id(body), _structure(body)) for body, _ in self._frame["bodies"])
+
+    def _fast_body(self, body):
+        bounds = body.bounds()
+        lo, hi = np.asarray(bounds[0]), np.asarray(bounds[1])
+        q = {"bounds": (lo, hi), "box": trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD),
+             "nonempty": bool(np.all(lo <= hi)),
+             "attached": any(dr.grad_enabled(v) for v in body.params().values())}
+        if not self.prune:
+            q.update(sdf=body._eval, reach=body._eval, albedo=body.sdf_albedo, vars=[])
+            return q
+        from sdfcsg import accel
+
+        pr = accel.tracing_sdf(body, bounds=bounds)
+        # AO taps need f exactly below their height, soft shadows below t / k (t < the diagonal).
+        # Fixed when first computed: it is a literal of the kernels, which edits should not change.
+        reach = self._reach.get(id(pr))
+        if reach is None:
+            diag = float(np.linalg.norm(np.clip(hi - lo, 0.0, trace.BIG))) if q["nonempty"] else 0.0
+            reach = self._reach[id(pr)] = max(pr.cutoff, self.ao_samples * self.ao_step,
+                                              diag / max(self.shadow_softness, 1.0))
+        q.update(sdf=pr, reach=lambda p: pr(p, cutoff=reach), albedo=pr.sdf_albedo, vars=pr.box_variables())
+        return q
+
     # -- tracing ---------------------------------------------------------------------------------
     @staticmethod
     def _body_box(body):
@@ -201,34 +279,54 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         return trace.box_param(np.asarray(lo) - BOUNDS_PAD, np.asarray(hi) + BOUNDS_PAD), bool(np.all(lo <= hi))
 
     def _trace_bodies(self, bodies, o, d, maxt, active):
-        """Nearest CSG hit: (hit mask, detached t, index of the body hit)."""
+        """Nearest CSG hit: (hit mask, detached t, index of the body hit, gradient of f there, albedo
+        there or None)."""
         t_best = dr.full(mi.Float, dr.inf, dr.width(o))
         which = mi.UInt32(0)
         hit = mi.Bool(False)
-        for i, (body, _) in enumerate(bodies):
-            (lo, hi), nonempty = self._body_box(body)
-            if not nonempty:
+        grad = mi.Vector3f(0.0)
+        albedo = None
+        for i, fast in enumerate(self._frame["fast"]):
+            if not fast["nonempty"]:
                 continue
+            lo, hi = fast["box"]
             tn, tf = trace.ray_box(o, d, lo, hi)
             t0, t1 = dr.maximum(tn, 0.0), dr.minimum(tf, maxt)
-            t, h = trace.sphere_trace(body._eval, o, d, t0, t1, active & (t0 <= t1), max_steps=self.max_steps,
+            t, h = trace.sphere_trace(fast["sdf"], o, d, t0, t1, active & (t0 <= t1), max_steps=self.max_steps,
                                       eps=self.eps, min_step=self.min_step)
-            h = trace.is_surface(body._eval, o, d, t, h, self.eps, self.normal_eps)
+            # Surface test, gradient (the shading normal) and albedo from one loop: one SDF copy.
+            with_albedo = self.shading and not fast["attached"]
+            h, g, a = trace.surface_loop(fast["sdf"], o, d, t, h, self.eps, self.normal_eps,
+                                         sdf_albedo=fast["albedo"] if with_albedo else None)
             h &= t < t_best
             t_best = dr.select(h, t, t_best)
+            grad = dr.select(h, g, grad)
+            if a is not None:
+                albedo = dr.select(h, mi.Color3f(a), mi.Color3f(0.0) if albedo is None else albedo)
             which = dr.select(h, i, which)
             hit |= h
-        return hit, t_best, which
+        return hit, t_best, which, grad, albedo
 
-    def _csg_surface(self, bodies, o, d, t, which, hit):
+    def _csg_surface(self, bodies, o, d, t, which, hit, grad=None, hit_albedo=None):
         """Attached (t, p, n, albedo) of the CSG hit of body ``which``."""
         t_att, n, albedo = mi.Float(t), mi.Vector3f(0.0), mi.Color3f(0.0)
-        for i, (body, _) in enumerate(bodies):
+        for i, fast in enumerate(self._frame["fast"]):
             sel = hit & (which == i)
-            ti = trace.reattach(body._eval, o, d, t, h=self.normal_eps)
-            p = dr.fma(d, ti, o)
-            ni = trace.normal(body._eval, p, self.normal_eps)
-            _, ai = body.sdf_albedo(p)
+            if fast["attached"]:
+                # The pruned evaluator is exact at these points (|f| << its cutoff), and its
+                # symbolic ifs differentiate; it keeps the AD graph small for large trees.
+                ti = trace.reattach(fast["sdf"], o, d, t, h=self.normal_eps)
+                p = dr.fma(d, ti, o)
+                ni = trace.normal(fast["sdf"], p, self.normal_eps)
+                _, ai = fast["albedo"](p)
+            else:  # no derivatives wanted: the primal t, detached pruned evaluations
+                ti = mi.Float(t)
+                if not self.shading:
+                    t_att = dr.select(sel, ti, t_att)
+                    continue
+                p = dr.fma(d, ti, o)
+                ni = grad * dr.rsqrt(dr.maximum(dr.squared_norm(grad), 1e-20))
+                ai = hit_albedo if hit_albedo is not None else fast["albedo"](p)[1]
             t_att = dr.select(sel, ti, t_att)
             n = dr.select(sel, mi.Vector3f(ni), n)
             albedo = dr.select(sel, mi.Color3f(ai), albedo)
@@ -244,6 +342,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
 
     def _native_hit(self, scene, o, d, maxt, active, proxy_ids):
         """Nearest native intersection, skipping proxies (each can be crossed twice)."""
+        if self._frame is not None and self._frame["only_proxies"]:
+            return None, mi.Bool(False)  # nothing native to hit: no ray casts at all
         ray = mi.Ray3f(o, d, maxt, 0.0, mi.Color0f())
         si = scene.ray_intersect(ray, active)
         for _ in range(2 * len(proxy_ids)):
@@ -255,6 +355,10 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         return si, valid
 
     def _native_surface(self, scene, ray_o, ray_d, maxt, active, proxy_ids):
+        if self._frame is not None and self._frame["only_proxies"]:
+            z = mi.Vector3f(0.0)
+            return _Hit(mi.Bool(False), dr.full(mi.Float, dr.inf, dr.width(ray_d)), z, z, mi.Color3f(0.0),
+                        mi.Color3f(0.0))
         si, valid = self._native_hit(scene, ray_o, ray_d, maxt, active, proxy_ids)
         with dr.suspend_grad():
             n = si.sh_frame.n
@@ -269,23 +373,28 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         """Nearest surface of CSG bodies and native shapes along the rays (CSG part attached)."""
         proxy_ids = [pid for _, pid in bodies]
         native = self._native_surface(scene, o, d, maxt, active, proxy_ids)
-        hit, t, which = self._trace_bodies(bodies, o, d, dr.minimum(maxt, native.t), active)
+        hit, t, which, grad, hit_albedo = self._trace_bodies(bodies, o, d, dr.minimum(maxt, native.t), active)
         hit &= t < native.t
-        t_c, p_c, n_c, a_c = self._csg_surface(bodies, o, d, t, which, hit)
+        t_c, p_c, n_c, a_c = self._csg_surface(bodies, o, d, t, which, hit, grad, hit_albedo)
         return _Hit(hit | native.valid, dr.select(hit, t_c, native.t), dr.select(hit, p_c, native.p),
                     dr.select(hit, n_c, native.n), dr.select(hit, a_c, native.albedo),
                     dr.select(hit, 0.0, native.emitted), csg=hit)
 
     # -- shading ---------------------------------------------------------------------------------
     def _scene_sdf(self, bodies):
-        def f(p):
-            d = bodies[0][0]._eval(p)
-            for body, _ in bodies[1:]:
-                d = dr.minimum(d, body._eval(p))
+        fast = self._frame["fast"]  # AO and shadows: detached, exact below their reach
+
+        def f(p, cutoff=None):  # cutoff (per lane): exact only below it, as PrunedSDF
+            d = None
+            for q in fast:
+                e = q["reach"](p) if cutoff is None or not self.prune else q["sdf"](p, cutoff)
+                d = e if d is None else dr.minimum(d, e)
             return d
         return f
 
     def _union_box(self, bodies):
+        if self._frame is not None and self._frame["union_box"] is not None:
+            return self._frame["union_box"]
         los, his = zip(*[b.bounds() for b, _ in bodies])
         lo, hi = np.min(los, axis=0) - BOUNDS_PAD, np.max(his, axis=0) + BOUNDS_PAD
         return trace.box_param(lo, hi)
@@ -300,7 +409,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             lo, hi = self._union_box(bodies)
             _, tf = trace.ray_box(o, wo, lo, hi)
             vis *= trace.soft_shadow(sdf, o, wo, self.shadow_bias, dr.minimum(tf, dist), active & ~blocked,
-                                     k=self.shadow_softness, max_steps=self.shadow_max_steps,
+                                     k=self.shadow_softness, max_steps=self.shadow_max_steps, cutoff=True,
                                      min_step=max(self.min_step, 1e-3))
         return vis
 
@@ -316,6 +425,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
 
     def shade(self, scene, sampler, bodies, hit, active):
         """Lambert radiance at the hit points, and the AO factor."""
+        if not self.shading:
+            return mi.Color3f(0.0), mi.Float(1.0)
         valid = active & hit.valid
         sdf = self._scene_sdf(bodies) if bodies else None
         with dr.suspend_grad():
@@ -323,7 +434,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             ao = mi.Float(1.0)
             if sdf is not None and self.ao_samples > 0:
                 ao = dr.select(valid, trace.ambient_occlusion(sdf, p_d, n_d, self.ao_samples, self.ao_step,
-                                                              self.ao_strength), 1.0)
+                                                              self.ao_strength, loop=True, active=valid), 1.0)
         L = mi.Color3f(hit.emitted)
         it = dr.zeros(mi.Interaction3f, dr.width(p_d))
         it.p = p_d
@@ -347,6 +458,12 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
 
     def sample(self, mode, scene, sampler, ray, δL=None, state_in=None, active=True, **kwargs):
         active = mi.Bool(active)
+        if self._frame is None:  # not prepared by sdfcsg.render.render_frame: do it here
+            self.prepare_frame(scene)
+            try:
+                return self.sample(mode, scene, sampler, ray, δL, state_in, active, **kwargs)
+            finally:
+                self._frame = None
         bodies = self._bind(scene)
         o, d = mi.Point3f(ray.o), mi.Vector3f(ray.d)
         hit = self.first_hit(scene, bodies, o, d, mi.Float(ray.maxt), active)

@@ -42,6 +42,8 @@ from .primitives import (  # noqa: E402
 # ``from sdfcsg.render import ...`` (``sys.modules["sdfcsg.render"]``).
 from .render import csg_shape, load_image, load_mitsuba_scene, param_key, render, save_image, scene_dict  # noqa: E402
 from .scene import Scene, SceneError, load_scene, save_scene, scene_from_dict, scene_to_dict  # noqa: E402
+# ``sdfcsg.fit`` is the function; the module is ``sys.modules["sdfcsg.fit"]``.
+from .fit import FitError, FitResult, fit  # noqa: E402
 from .transforms import Mirror, Rotate, Scale, Translate  # noqa: E402
 
 __version__ = "0.1.0"

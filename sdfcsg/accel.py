@@ -37,13 +37,13 @@ from drjit.llvm.ad import Array3f, Float
 
 from .nodes import Node, to_numpy
 from .ops import Difference, Intersection, Round, Shell, Union
-from .primitives import Ellipsoid, Plane, Primitive
+from .primitives import Box, Capsule, Cylinder, Ellipsoid, Plane, Primitive, RoundedBox, Sphere
 from .transforms import Mirror, Rotate, Scale, Transform, Translate
 
 #: Absolute padding of every box (float32 rounding of the primitive evaluation).
 PAD = 1e-5
 #: Items per hierarchy leaf: a box test costs about as much as a simple primitive.
-LEAF_SIZE = 2
+LEAF_SIZE = 8
 #: Coordinates beyond this are treated as unbounded.
 BIG = 1e5
 
@@ -56,9 +56,24 @@ def _finite(lo, hi) -> bool:
     return bool(np.all(np.abs(lo) < BIG) and np.all(np.abs(hi) < BIG) and np.all(lo <= hi))
 
 
-def bound_box(node: Node):
+def bound_box(node: Node, memo: dict | None = None):
     """``(lo, hi, alpha, beta)`` with ``f(p) >= alpha dist(p, [lo, hi]) - beta`` outside the box,
-    or None when the node gives no such bound (unbounded, unknown type)."""
+    or None when the node gives no such bound (unbounded, unknown type). ``memo``: id -> result,
+    shared across calls that see the same parameter values."""
+    if memo is None:
+        return _bound_box(node, {})
+    return _bound_box(node, memo)
+
+
+def _bound_box(node: Node, memo: dict):
+    key = id(node)
+    if key not in memo:
+        memo[key] = _bound_box_uncached(node, memo)
+    return memo[key]
+
+
+def _bound_box_uncached(node: Node, memo: dict):
+    bound_box = _bound_box  # noqa: F811  (children go through the memo)
     if isinstance(node, Primitive):
         if isinstance(node, Plane):
             return None
@@ -71,7 +86,7 @@ def bound_box(node: Node):
         lo, hi = node.bounds()
         return (lo, hi, 1.0, 0.0) if _finite(lo, hi) else None
     if isinstance(node, Union):
-        boxes = [bound_box(c) for c in node.children]
+        boxes = [bound_box(c, memo) for c in node.children]
         if any(b is None for b in boxes):
             return None
         grow = (len(node.children) - 1) * node.k() / 4.0
@@ -79,12 +94,12 @@ def bound_box(node: Node):
                 min(b[2] for b in boxes), max(b[3] for b in boxes) + grow)
     if isinstance(node, (Intersection, Difference)):
         # max(a, ...) >= a, and the smooth versions are >= the hard ones.
-        return bound_box(node.children[0])
+        return bound_box(node.children[0], memo)
     if isinstance(node, (Round, Shell)):
-        b = bound_box(node.child)
+        b = bound_box(node.child, memo)
         return None if b is None else (b[0], b[1], b[2], b[3] + node._growth())
     if isinstance(node, (Translate, Rotate, Mirror, Scale)):
-        b = bound_box(node.child)
+        b = bound_box(node.child, memo)
         if b is None:
             return None
         lo, hi, a, beta = b
@@ -98,6 +113,29 @@ def bound_box(node: Node):
         lo2, hi2 = transform_bounds(lo, hi, node.matrix())
         return lo2, hi2, a, beta
     return None
+
+
+def interior_point(node: Node):
+    """``(a, fa)``: a point inside a primitive and an upper bound of its SDF there, or None.
+
+    With them, ``f(p) <= fa + |p - a|`` (1-Lipschitz) bounds a union from above everywhere.
+    """
+    if not isinstance(node, (Sphere, Box, RoundedBox, Cylinder, Capsule, Ellipsoid)):
+        return None
+    c = node.value("center")
+    if isinstance(node, Sphere):
+        return c, -node.value("radius")
+    if isinstance(node, (Box, RoundedBox)):
+        return c, -0.5 * float(node.value("size").min())
+    if isinstance(node, Cylinder):
+        return c, -min(node.value("radius"), 0.5 * node.value("height"))
+    if isinstance(node, Capsule):
+        return c + 0.5 * (node.value("a") + node.value("b")), -node.value("radius")
+    return c, -float(node.value("radii").min())
+
+
+#: Anchors (interior points) per union for the upper bound of the exact mode.
+MAX_ANCHORS = 16
 
 
 # ---------------------------------------------------------------------------------------------
@@ -161,25 +199,47 @@ def _box_vars(b: _BVHNode):
 class _UnionPlan:
     """A hard union: its items, their hierarchy, and the items that cannot be boxed."""
 
-    def __init__(self, node: Union, leaf_size: int):
+    def __init__(self, node: Union, leaf_size: int, memo: dict):
         self.node = node
         self.items = _union_items(node)
         self.leaf_size = leaf_size
-        boxes = [bound_box(c) for c in self.items]
+        self.anchors = []
+        boxes = [bound_box(c, memo) for c in self.items]
         self.loose = [i for i, b in enumerate(boxes) if b is None]
         boxed = [i for i, b in enumerate(boxes) if b is not None]
         self.root = _build(boxed, boxes, leaf_size) if boxed else None
         self.refresh(boxes)
 
-    def refresh(self, boxes=None):
+    def refresh(self, boxes=None, memo=None):
         if self.root is None:
             return
-        boxes = boxes or [bound_box(c) for c in self.items]
+        memo = {} if memo is None else memo
+        boxes = boxes or [bound_box(c, memo) for c in self.items]
         if any(boxes[i] is None for i in self._boxed(self.root)):
             raise ValueError(f"{self.node.label()}: a parameter change made a pruned subtree unbounded; "
                              f"rebuild the PrunedSDF")
         _refit(self.root, boxes)
         self._make_vars(self.root)
+        self._make_anchors()
+
+    def _make_anchors(self):
+        """One interior point per subtree of the hierarchy's widest level of at most MAX_ANCHORS."""
+        level = [self.root]
+        while True:
+            nxt = [k for b in level for k in (b.kids or (b,))]
+            if len(nxt) > MAX_ANCHORS or nxt == level:
+                break
+            level = nxt
+        self.anchors = []
+        for b in level:
+            cands = [interior_point(self.items[i]) for i in self._boxed(b)]
+            cands = [a for a in cands if a is not None]
+            if cands:
+                a, fa = min(cands, key=lambda x: x[1])
+                # Slack for float32 rounding of f and of the distance.
+                pa = Array3f(*[float(x) for x in a])
+                dr.make_opaque(pa)
+                self.anchors.append((pa, dr.opaque(Float, float(fa) + 1e-5)))
 
     def _boxed(self, b):
         return b.items if not b.kids else [i for k in b.kids for i in self._boxed(k)]
@@ -215,9 +275,10 @@ class PrunedSDF:
     are evaluated without a hierarchy. ``stats``: count box tests per call site (for benchmarks).
     """
 
-    def __init__(self, body: Node, cutoff=None, leaf_size: int = LEAF_SIZE, min_items: int = 4):
+    def __init__(self, body: Node, cutoff=None, leaf_size: int | None = None, min_items: int = 4):
         if not isinstance(body, Node):
             raise TypeError(f"body: expected an sdfcsg node, got {type(body).__name__}")
+        leaf_size = LEAF_SIZE if leaf_size is None else leaf_size
         if isinstance(leaf_size, bool) or not isinstance(leaf_size, int) or leaf_size < 1:
             raise ValueError(f"leaf_size: expected a positive integer, got {leaf_size!r}")
         if cutoff is not None and not callable(cutoff):
@@ -228,23 +289,24 @@ class PrunedSDF:
         self.cutoff = cutoff
         self.min_items = min_items
         self.plans: dict[int, _UnionPlan] = {}
-        self._plan(body, leaf_size)
+        self._plan(body, leaf_size, {})
 
-    def _plan(self, node, leaf_size):
+    def _plan(self, node, leaf_size, memo):
         if isinstance(node, Union) and not node.smooth and id(node) not in self.plans:
-            plan = _UnionPlan(node, leaf_size)
+            plan = _UnionPlan(node, leaf_size, memo)
             if len(plan.items) >= self.min_items and plan.root is not None:
                 self.plans[id(node)] = plan
             for c in plan.items:
-                self._plan(c, leaf_size)
+                self._plan(c, leaf_size, memo)
             return
         for c in node.children:
-            self._plan(c, leaf_size)
+            self._plan(c, leaf_size, memo)
 
     def refresh(self):
         """Refit all boxes to the current parameter values (call after ``set_params``)."""
+        memo: dict = {}
         for plan in self.plans.values():
-            plan.refresh()
+            plan.refresh(memo=memo)
 
     def box_count(self) -> int:
         return sum(1 for plan in self.plans.values() for _ in plan.nodes())
@@ -255,101 +317,160 @@ class PrunedSDF:
         for plan in self.plans.values():
             for b in plan.nodes():
                 out.extend(v for v in b.vars if v is not None)
+            for a, fa in plan.anchors:
+                out += [a, fa]
         return out
 
     def __call__(self, p, cutoff=None):
         """``g(p)``; ``cutoff`` overrides the instance's bound (a Float per lane is fine)."""
+        return self._ev(self.body, p, self._cutoff(p, cutoff), False)[0]
+
+    def sdf_albedo(self, p, cutoff=None):
+        """``(g(p), albedo)`` like ``body.sdf_albedo``; the albedo is exact wherever ``f < cutoff``
+        (ties between union items may pick another, equally near, item than the plain tree)."""
+        return self._ev(self.body, p, self._cutoff(p, cutoff), True)
+
+    def _cutoff(self, p, cutoff):
         D = cutoff if cutoff is not None else self.cutoff
         if callable(D):
-            D = D(p)
-        elif D is not None:
-            D = Float(D)
-        return self._eval(self.body, p, D)
+            return D(p)
+        return None if D is None else Float(D)
 
-    # Each _eval returns g with: g = f where f < D, D <= g <= f elsewhere (D None: g = f).
-    def _eval(self, node, p, D):
+    # Each _ev returns (g, albedo or None) with: g = f where f < D, D <= g <= f elsewhere
+    # (D None: g = f everywhere).
+    def _ev(self, node, p, D, alb):
         if isinstance(node, Union) and id(node) in self.plans:
-            return self._union(self.plans[id(node)], p, D)
-        if isinstance(node, Union) and not node.smooth:
-            return _fold_min([self._eval(c, p, D) for c in _union_items(node)])
-        if isinstance(node, Intersection) and not node.smooth:
-            return _fold_max([self._eval(c, p, D) for c in node.children])
-        if isinstance(node, Difference) and not node.smooth:
-            a, b = node.children
-            return dr.maximum(self._eval(a, p, D), -self._eval(b, p, None))
+            return self._union(self.plans[id(node)], p, D, alb)
+        if isinstance(node, (Union, Intersection, Difference)):
+            hard = not node.smooth
+            k = None if hard else node._f("k", p)
+            kids = _union_items(node) if isinstance(node, Union) and hard else node.children
+            d, c = self._ev(kids[0], p, D if hard else None, alb)
+            for child in kids[1:]:
+                # Subtracted shapes need f on both sides of zero: evaluate them exactly.
+                Dc = D if hard and not isinstance(node, Difference) else None
+                d2, c2 = self._ev(child, p, Dc, alb)
+                d, c = node._combine(d, d2, c, c2, k)
+            return d, c
         if isinstance(node, Round):
-            Dc = None if D is None else D + node._f("radius", p)
-            return self._eval(node.child, p, Dc) - node._f("radius", p)
+            r = node._f("radius", p)
+            d, c = self._ev(node.child, p, None if D is None else D + r, alb)
+            return d - r, c
         if isinstance(node, Shell):
-            return node._apply(self._eval(node.child, p, None), p)
-        if isinstance(node, (Union, Intersection, Difference)):  # smooth: exact children
-            k = node._f("k", p)
-            d = self._eval(node.children[0], p, None)
-            for c in node.children[1:]:
-                d, _ = node._combine(d, self._eval(c, p, None), None, None, k)
-            return d
-        if isinstance(node, (Translate, Rotate, Mirror, Scale)):
-            Dc = D
+            d, c = self._ev(node.child, p, None, alb)
+            return node._apply(d, p), c
+        if isinstance(node, Transform):
+            Dc = D if isinstance(node, (Translate, Rotate, Mirror)) else None
             if isinstance(node, Scale) and D is not None:
                 Dc = D / node._f("factor", p)
-            return node._post(self._eval(node.child, node._inverse(p), Dc), p)
-        if isinstance(node, Transform):
-            return node._post(self._eval(node.child, node._inverse(p), None), p)
-        return node._eval(p)
+            d, c = self._ev(node.child, node._inverse(p), Dc, alb)
+            return node._post(d, p), c
+        if alb:
+            return node._eval_albedo(p)
+        return node._eval(p), None
 
-    def _union(self, plan: _UnionPlan, p, D):
+    def _union(self, plan: _UnionPlan, p, D, alb):
         items = plan.items
         v = dr.full(Float, dr.inf, dr.width(p))
+        c = Array3f(0.0) if alb else None
         for i in plan.loose:
-            v = dr.minimum(v, self._eval(items[i], p, D))
+            v, c = _pick_min(v, c, *self._ev(items[i], p, D, alb))
+        # Lower bounds of skipped subtrees: plain boxes (alpha 1, beta 0) as squared distances,
+        # so their tests need no square root (the bottleneck); the others as distances.
+        if D is None and plan.anchors:
+            # Exact mode: any upper bound U of f is a cutoff that keeps g == f everywhere (g = f
+            # where f < U, and f <= U). Interior points give one: f <= fa + |p - a|.
+            for a, fa in plan.anchors:
+                u = dr.fma(dr.sqrt(dr.squared_norm(p - a)), 1.0 + 1e-6, fa)
+                D = u if D is None else dr.minimum(D, u)
         m_lb = dr.full(Float, dr.inf, dr.width(p)) if D is not None else None
+        m2 = dr.full(Float, dr.inf, dr.width(p)) if D is not None else None
 
-        def visit(b, v, m_lb):
+        def visit(b, v, m_lb, m2, c):
             lo, hi, alpha, beta = b.vars
-            dist = box_distance(p, lo, hi)
-            lb = dist if alpha is None else dist * alpha
-            if beta is not None:
-                lb = lb - beta
-            lb = dr.select(dist > 0.0, lb, -dr.inf)
+            q = dr.maximum(dr.maximum(lo - p, p - hi), 0.0)
+            dist2 = dr.squared_norm(q)
             cut = v if D is None else dr.minimum(v, D)
-            go = lb <= cut
-            if m_lb is not None:
-                m_lb = dr.select(go, m_lb, dr.minimum(m_lb, lb))
+            if alpha is None and beta is None:
+                # lb = dist (or -inf inside) <= cut  <=>  inside, or cut >= 0 and dist^2 <= cut^2
+                go = (dist2 == 0.0) | ((cut >= 0.0) & (dist2 <= cut * cut))
+                if m2 is not None:
+                    m2 = dr.select(go, m2, dr.minimum(m2, dist2))
+            else:
+                dist = dr.sqrt(dist2)
+                lb = dist if alpha is None else dist * alpha
+                if beta is not None:
+                    lb = lb - beta
+                lb = dr.select(dist > 0.0, lb, -dr.inf)
+                go = lb <= cut
+                if m_lb is not None:
+                    m_lb = dr.select(go, m_lb, dr.minimum(m_lb, lb))
 
-            def true_fn(v, m_lb):
+            def true_fn(v, m_lb, m2, c):
                 if b.kids:
                     for k in b.kids:
-                        v, m_lb = visit(k, v, m_lb)
-                    return v, m_lb
+                        v, m_lb, m2, c = visit(k, v, m_lb, m2, c)
+                    return v, m_lb, m2, c
                 for i in b.items:
-                    cd = v if D is None else dr.minimum(v, D)
-                    v = dr.minimum(v, self._eval(items[i], p, cd))
-                return v, m_lb
+                    g, ci = self._ev(items[i], p, v if D is None else dr.minimum(v, D), alb)
+                    v, c = _pick_min(v, c, g, ci)
+                return v, m_lb, m2, c
 
-            def false_fn(v, m_lb):
-                return v, m_lb
+            def false_fn(v, m_lb, m2, c):
+                return v, m_lb, m2, c
 
-            return dr.if_stmt((v, m_lb), go, true_fn, false_fn, arg_labels=("v", "m_lb"),
+            return dr.if_stmt((v, m_lb, m2, c), go, true_fn, false_fn, arg_labels=("v", "m_lb", "m2", "c"),
                               label="sdfcsg.prune")
 
-        v, m_lb = visit(plan.root, v, m_lb)
-        return v if m_lb is None else dr.minimum(v, m_lb)
+        v, m_lb, m2, c = visit(plan.root, v, m_lb, m2, c)
+        if m_lb is None:
+            return v, c
+        return dr.minimum(v, dr.minimum(m_lb, dr.sqrt(m2))), c
 
 
-def _fold_min(ds):
-    d = ds[0]
-    for x in ds[1:]:
-        d = dr.minimum(d, x)
-    return d
-
-
-def _fold_max(ds):
-    d = ds[0]
-    for x in ds[1:]:
-        d = dr.maximum(d, x)
-    return d
+def _pick_min(v, c, g, cg):
+    if c is None:
+        return dr.minimum(v, g), None
+    return dr.minimum(v, g), dr.select(g < v, Array3f(cg), c)
 
 
 def pruned(body: Node, cutoff=None, **kw) -> PrunedSDF:
     """Shorthand for :class:`PrunedSDF`."""
     return PrunedSDF(body, cutoff=cutoff, **kw)
+
+
+# ---------------------------------------------------------------------------------------------
+# Tracing helpers
+# ---------------------------------------------------------------------------------------------
+
+#: Cutoff of the tracing evaluator as a fraction of the body's bounds diagonal.
+CUTOFF_FRACTION = 0.025
+
+
+def tracing_cutoff(body: Node, bounds=None) -> float:
+    """The default cutoff D for sphere tracing ``body``: small against the body, large against
+    the hit tolerance (the hit test and normals need ``f`` exactly only where it is tiny).
+    ``bounds``: ``body.bounds()`` when the caller has it already."""
+    lo, hi = body.bounds() if bounds is None else bounds
+    diag = float(np.linalg.norm(np.clip(hi, -BIG, BIG) - np.clip(lo, -BIG, BIG))) if np.all(lo <= hi) else 1.0
+    return max(CUTOFF_FRACTION * min(diag, 1e3), 1e-3)
+
+
+_CACHE: "dict[int, tuple[object, PrunedSDF]]" = {}
+
+
+def tracing_sdf(body: Node, refresh: bool = True, bounds=None) -> PrunedSDF:
+    """The cached :class:`PrunedSDF` of ``body`` with :func:`tracing_cutoff`, boxes refitted to
+    the current parameters (``refresh``). One per body node, kept while the node lives."""
+    import weakref
+
+    entry = _CACHE.get(id(body))
+    if entry is None or entry[0]() is not body:
+        pr = PrunedSDF(body, cutoff=tracing_cutoff(body, bounds))
+        key = id(body)
+        _CACHE[key] = (weakref.ref(body, lambda _, k=key, c=_CACHE: c.pop(k, None)), pr)
+        return pr
+    pr = entry[1]
+    if refresh:
+        pr.refresh()  # the cutoff stays: it is a kernel literal, and any value > 0 is correct
+    return pr

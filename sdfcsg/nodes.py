@@ -102,6 +102,8 @@ def to_numpy(x) -> np.ndarray | float:
     x = dr.detach(x)
     if isinstance(x, (Float, Float64)):
         return float(x[0])
+    if dr.width(x) == 1:  # per-component reads: 5x faster than np.array (per-frame box refits)
+        return np.array([x.x[0], x.y[0], x.z[0]], dtype=np.float64)
     return np.array(x, dtype=np.float64).reshape(3)
 
 

@@ -81,24 +81,103 @@ def sphere_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-
     return t, hit
 
 
-def is_surface(sdf, o, d, t, hit, eps=1e-4, h=1e-3):
+def is_surface(sdf, o, d, t, hit, eps=1e-4, h=1e-3, loop=False, return_gradient=False):
     """Keep hits with solid behind them: f < 0 a little way inside along -grad f.
 
     A zero set without interior (``a - a`` is ``|f_a|``: it touches zero on a's surface but is
     never negative) stops the march like a surface would; this probe rejects it. The probe depth
     ``(|f| + 4 eps t) / |grad f|`` reaches the inside also where smooth blends make |grad f| < 1.
+    ``loop``: evaluate the SDF taps in symbolic loops (one SDF copy each, see :func:`gradient`).
+    ``return_gradient``: also return the gradient estimate at the hit (for normals).
     """
     with dr.suspend_grad():
         p = dr.fma(dr.detach(d), dr.detach(t), dr.detach(o))
-        g = gradient(sdf, p, h)
+        g = gradient(sdf, p, h, loop=loop, active=hit)
         glen = dr.sqrt(dr.maximum(dr.squared_norm(g), 1e-20))
-        f = sdf(p)
-        delta = (dr.abs(f) + 4.0 * eps * dr.maximum(dr.detach(t), 1e-3) + 1e-5) / dr.maximum(glen, 0.1)
-        return hit & (sdf(p - g * (delta / glen)) < 0.0)
+        if loop:
+            ok = hit & (_probe_loop(sdf, p, g, glen, eps * dr.maximum(dr.detach(t), 1e-3), hit) < 0.0)
+        else:
+            f = sdf(p)
+            delta = (dr.abs(f) + 4.0 * eps * dr.maximum(dr.detach(t), 1e-3) + 1e-5) / dr.maximum(glen, 0.1)
+            ok = hit & (sdf(p - g * (delta / glen)) < 0.0)
+        return (ok, g) if return_gradient else ok
 
 
-def gradient(sdf, p, h=1e-3):
-    """Tetrahedral 4-tap estimate of grad f(p) (not normalized); differentiable if ``sdf`` is."""
+def _probe_loop(sdf, p, g, glen, tol, active):
+    """``is_surface``'s two evaluations, f(p) then the probe below it, as one loop (one SDF copy)."""
+    def body(i, f0, f):
+        delta = (dr.abs(f0) + 4.0 * tol + 1e-5) / dr.maximum(glen, 0.1)
+        f = sdf(dr.select(i == 0, p, p - g * (delta / glen)))
+        return i + 1, dr.select(i == 0, f, f0), f
+
+    active = Bool(active)
+    _, _, f = dr.while_loop((UInt32(0), Float(0.0), Float(0.0)), lambda i, f0, f: (i < 2) & active, body,
+                            labels=("i", "f0", "f"), label="sdfcsg.probe")
+    return f
+
+
+def surface_loop(sdf, o, d, t, hit, eps=1e-4, h=1e-3, sdf_albedo=None):
+    """:func:`is_surface`, the gradient there and (optionally) the albedo, in one symbolic loop.
+
+    Six evaluations of one SDF copy: the four gradient taps, ``f(p)`` and the probe below ``p``.
+    ``sdf_albedo``: a callable ``p -> (f, albedo)`` used instead of ``sdf``, so the albedo at ``p``
+    comes from the same copy (no separate albedo evaluation in the kernel). Detached.
+    Returns ``(hit, gradient, albedo or None)``.
+    """
+    with dr.suspend_grad():
+        p = dr.fma(dr.detach(d), dr.detach(t), dr.detach(o))
+        tol = eps * dr.maximum(dr.detach(t), 1e-3)
+        active = Bool(hit)
+
+        def body(i, g, f0, f, c):
+            glen = dr.sqrt(dr.maximum(dr.squared_norm(g), 1e-20))
+            delta = (dr.abs(f0) + 4.0 * tol + 1e-5) / dr.maximum(glen, 0.1)
+            k = _tetra(i)
+            q = dr.select(i < 4, dr.fma(k, h, p), dr.select(i == 4, p, p - g * (delta / glen)))
+            if sdf_albedo is None:
+                fq, cq = sdf(q), c
+            else:
+                fq, cq = sdf_albedo(q)
+            g = dr.select(i < 4, g + k * (fq * (0.25 / h)), g)
+            return i + 1, g, dr.select(i == 4, fq, f0), fq, dr.select(i == 4, Array3f(cq), c)
+
+        state = (UInt32(0), Array3f(0.0), Float(0.0), Float(0.0), Array3f(0.0))
+        _, g, _, f, c = dr.while_loop(state, lambda i, g, f0, f, c: (i < 6) & active, body,
+                                      labels=("i", "g", "f0", "f", "c"), label="sdfcsg.surface")
+        return hit & (f < 0.0), g, (c if sdf_albedo is not None else None)
+
+
+def _tap_loop(point, weight, count, sdf, acc, label, active=True):
+    """``acc + sum_i weight(i, sdf(point(i)))`` for i < count in a symbolic loop (detached): the
+    SDF is emitted once instead of once per tap, which keeps kernels of large trees small.
+    Inactive lanes keep ``acc`` (SIMD packets without active lanes skip the loop)."""
+    active = Bool(active)
+    with dr.suspend_grad():
+        def body(i, acc):
+            return i + 1, acc + weight(i, sdf(point(i)))
+
+        _, acc = dr.while_loop((UInt32(0), acc), lambda i, acc: (i < count) & active, body, labels=("i", "acc"),
+                               label=label)
+    return acc
+
+
+def _tetra(i):
+    """``_TETRA[i]`` for a Dr.Jit index."""
+    return Array3f(dr.select((i == 0) | (i == 3), 1.0, -1.0), dr.select(i >= 2, 1.0, -1.0),
+                   dr.select((i == 1) | (i == 3), 1.0, -1.0))
+
+
+def gradient(sdf, p, h=1e-3, loop=False, active=True):
+    """Tetrahedral 4-tap estimate of grad f(p) (not normalized); differentiable if ``sdf`` is.
+
+    ``loop``: evaluate the taps in a symbolic loop, so the kernel holds one copy of the SDF
+    instead of four (compile time of large trees); detached, no derivatives; lanes outside
+    ``active`` get 0.
+    """
+    if loop:
+        g = _tap_loop(lambda i: dr.fma(_tetra(i), h, p), lambda i, f: _tetra(i) * f, 4, sdf, Array3f(0.0),
+                      "sdfcsg.gradient", active)
+        return g * (0.25 / h)
     g = Array3f(0.0)
     for k in _TETRA:
         kv = Array3f(*k)
@@ -106,9 +185,10 @@ def gradient(sdf, p, h=1e-3):
     return g * (0.25 / h)
 
 
-def normal(sdf, p, h=1e-3):
-    """Unit outward surface normal from the tetrahedral gradient."""
-    g = gradient(sdf, p, h)
+def normal(sdf, p, h=1e-3, loop=False, active=True):
+    """Unit outward surface normal from the tetrahedral gradient (``loop``, ``active``: see
+    :func:`gradient`)."""
+    g = gradient(sdf, p, h, loop=loop, active=active)
     return g * dr.rsqrt(dr.maximum(dr.squared_norm(g), 1e-20))
 
 
@@ -127,12 +207,22 @@ def reattach(sdf, o, d, t, h=1e-3, min_cos=0.05):
     return t - (f - dr.detach(f)) / denom
 
 
-def ambient_occlusion(sdf, p, n, samples=5, step=0.05, strength=1.0):
+def ambient_occlusion(sdf, p, n, samples=5, step=0.05, strength=1.0, loop=False, active=True):
     """SDF ambient occlusion in [0, 1] from ``samples`` taps along the normal.
 
     Tap i at height h_i = i * step compares the free distance f(p + n h_i) with h_i: on an
     isolated convex surface they are equal (AO = 1), in creases f < h_i darkens.
+    ``loop``: the taps run in a symbolic loop (one SDF copy in the kernel; detached; lanes
+    outside ``active`` get 1).
     """
+    if loop:
+        def weight(i, f):
+            h = Float(i + 1) * step
+            return dr.maximum(h - f, 0.0) / h
+
+        occ = _tap_loop(lambda i: dr.fma(n, Float(i + 1) * step, p), weight, samples, sdf, Float(0.0), "sdfcsg.ao",
+                        active)
+        return dr.clip(1.0 - strength * occ / samples, 0.0, 1.0)
     occ = Float(0.0)
     for i in range(1, samples + 1):
         h = i * step
@@ -140,11 +230,14 @@ def ambient_occlusion(sdf, p, n, samples=5, step=0.05, strength=1.0):
     return dr.clip(1.0 - strength * occ / samples, 0.0, 1.0)
 
 
-def soft_shadow(sdf, o, d, t_min, t_max, active=True, *, k=16.0, max_steps=64, min_step=1e-3, max_step=0.5):
+def soft_shadow(sdf, o, d, t_min, t_max, active=True, *, k=16.0, max_steps=64, min_step=1e-3, max_step=0.5,
+                cutoff=False):
     """Soft shadow factor in [0, 1] toward ``d`` (1 = unoccluded), after Inigo Quilez.
 
     Marches o + t d for t in [t_min, t_max] and keeps ``min(k f / t)``: ``k`` is the hardness
     (larger = sharper penumbrae). Detached; returns 1 for inactive lanes.
+    ``cutoff``: call ``sdf(p, t / k)``: the result only matters where ``f < t / k``, so a pruned
+    evaluator (``sdfcsg.accel``) may return any lower bound ``>= t / k`` elsewhere.
     """
     with dr.suspend_grad():
         o, d = Array3f(dr.detach(o)), Array3f(dr.detach(d))
@@ -158,7 +251,7 @@ def soft_shadow(sdf, o, d, t_min, t_max, active=True, *, k=16.0, max_steps=64, m
             return active
 
         def body(t, i, res, active):
-            f = sdf(dr.fma(d, t, o))
+            f = sdf(dr.fma(d, t, o), t * (1.0 / k)) if cutoff else sdf(dr.fma(d, t, o))
             res = dr.select(active, dr.minimum(res, k * f / t), res)
             t = dr.select(active, t + dr.clip(f, min_step, max_step), t)
             i += 1

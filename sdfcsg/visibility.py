@@ -1,10 +1,11 @@
-"""Visibility gradients of sphere-traced SDFs: silhouettes and soft shadows, as pure Dr.Jit.
+"""Visibility gradients of sphere-traced SDFs: silhouettes, hit points and soft shadows.
 
-The hit point re-attached with the implicit step (:func:`sdfcsg.trace.reattach`) differentiates
-what a ray *sees*, but not *whether* it sees the body: when a sphere grows, pixels just outside
-its silhouette switch from background to surface, a step in the image that point-sampled AD
-misses entirely (for a bright sphere on a dark background the interior term even has the wrong
-sign). This module supplies the missing boundary term.
+The hit point re-attached with the implicit step differentiates what a ray *sees*, but not
+*whether* it sees the body: when a sphere grows, pixels just outside its silhouette switch from
+background to surface, a step in the image that point-sampled AD misses entirely (for a bright
+sphere on a dark background the interior term alone has the wrong sign). This module supplies
+the missing boundary term and a more careful interior term. The Dr.Jit functions are pure (no
+Mitsuba); :func:`silhouette_term` is the glue the ``sdfcsg`` integrator calls.
 
 **Soft silhouette term** (:func:`near_miss_trace`, :func:`silhouette_weight`). Every ray that
 misses the body (or passes close to one part of it before hitting another) records the
@@ -12,32 +13,47 @@ smallest local minimum ``s = min_t f(o + t d)`` of the distance along it and whe
 ``s`` is a smooth, signed-distance-like function of the ray near the silhouette: for a sphere
 ``s = b - r`` exactly (``b``: distance from the ray to the centre). The term
 
-    ``L += (w - detach(w)) * detach(L_surf - L)``,   ``w = exp(-s / width)``
+    ``L += (w - detach(w)) * detach(L_surf - L)``,   ``w = (1 - x) exp(-x)``, ``x = (s - eps t) / width``
 
 adds nothing to the image, but its derivative ``w'(s) ds/dθ (L_surf - L)`` integrated over the
 image plane across the edge equals ``(L_in - L_out) * (edge velocity)``, the exact boundary
-derivative, for any kernel width (the width only trades variance for bias): with ``s`` linear
-in the image-plane distance ``u`` from the edge, ``∫_0^∞ w'(s(u)) du = -1 / (ds/du)`` and the edge
-moves by ``-(ds/dθ)/(ds/du)``. ``ds/dθ = ∂f/∂θ(p*)`` at the detached minimiser ``p*`` (envelope
-theorem), so only one attached SDF evaluation per ray is needed and memory does not depend on
-the number of tracing steps. ``L_surf`` is the radiance of the surface at the silhouette
-(shading at ``p* - n s``) and ``L`` what the ray actually sees (background or a surface further
-back). Bias is O(width) where the silhouette curves (``s`` not linear in ``u`` over the kernel) or
-the surface radiance varies along the band; it vanishes for straight silhouettes.
+derivative: with ``s`` linear in the image-plane distance ``u`` from the edge,
+``∫_0^∞ w'(s(u)) du = -1 / (ds/du)`` and the edge moves by ``-(ds/dθ)/(ds/du)``. The kernel
+``-w' = (2 - x) exp(-x) / width`` has unit mass and zero first moment, so what varies linearly
+across the band (the band's length outside a curved silhouette, ``L_surf``, the slope of ``s``)
+cancels: the bias is O(width^2) (a plain ``exp(-x)`` kernel gives O(width): 4% on a sphere
+seen at one pixel width per 1/20 of its radius). ``width`` is one pixel at the near-miss distance
+(from the ray differential). ``ds/dθ = ∂f/∂θ(p*)`` at the detached minimiser ``p*`` (envelope
+theorem), so one attached SDF evaluation per ray suffices and memory does not depend on the
+number of tracing steps. ``L_surf`` is the primal shading where the silhouette begins (see
+:func:`_surface_radiance`), ``L`` what the ray actually sees (background, or a surface further
+back). Measured: a sphere's radius/centre gradients within 1-10% of finite differences.
 
-Handled: primary-visibility silhouettes of the CSG bodies against the background or against
-other surfaces behind them (occlusion contours in front of a further part of the same body).
-Not handled: silhouettes of native Mitsuba shapes, hard (native) shadow boundaries and the
-silhouette "hit side" bias of the clamped implicit step at grazing hits.
+**Interior term** (:func:`reattach`). The implicit step ``dt/dθ = -∂f/∂θ / dot(grad f, d)``
+taken at a Newton-refined hit point with a fine stencil, faded out at grazing hits, and
+dropped (shading detached) for rays that pass an edge within the hit tolerance: the plain step
+at the tracer's stopping point differentiates the nearest *edge* and puts ``1/cos`` spikes along
+every silhouette edge.
 
 **Soft shadows** (:func:`soft_shadow_attached`). The renderer's SDF shadow is itself smooth
-(``min_i k f(x_i) / t_i`` over the shadow march), so its derivative needs no boundary term:
-re-attaching ``k f / t`` at the detached minimising step gives the derivative of the shadow
-factor w.r.t. the SDF parameters and the shading point (envelope theorem), again with memory
-independent of the step count.
+(``min_i k f(x_i) / t_i`` over the shadow march), so it needs no boundary term: re-attaching
+``k f / t`` at the detached minimising step gives the derivative of the shadow factor w.r.t.
+the SDF parameters and the shading point (envelope theorem).
+
+Handled: silhouettes of the CSG bodies against the background or a surface behind them
+(occlusion contours included), in the radiance and in the mask AOV; soft SDF shadows.
+Not handled: silhouettes of native Mitsuba shapes, hard (native) shadow boundaries, AO
+(detached). Known bias: next to *sharp* silhouette edges (boxes, cones, cylinder caps) the
+primal has sub-pixel bands (the hit-tolerance band, the normal stencil's blend) whose motion
+the interior term differentiates only with high variance and which the boundary term does
+not pair exactly: box gradients can be off by up to ~3x (sign mostly right), and fits of
+box-edged bodies stall 2-40% off. A warp-field reparameterization (Vicini et al. 2022) would
+be the principled fix; it is not implemented.
 """
 
 from __future__ import annotations
+
+import os
 
 import drjit as dr
 from drjit.llvm.ad import Array3f, Bool, Float, UInt32
@@ -48,6 +64,8 @@ from . import trace
 _INV_PHI = 0.6180339887498949
 #: Rays whose near miss is farther than this many kernel widths get no silhouette term.
 CUTOFF = 8.0
+#: Default kernel width of the silhouette term, in pixels at the near-miss distance.
+WIDTH_PX = float(os.environ.get("SDFCSG_WIDTH_PX", "1.0"))
 
 
 def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-4, min_step=1e-4,
@@ -138,19 +156,24 @@ def pixel_width(ray_d, ray_dx, ray_dy):
     return 0.5 * (dr.norm(ray_dx - ray_d) + dr.norm(ray_dy - ray_d))
 
 
-def silhouette_weight(sdf, o, d, t_star, s, found, width, normal_eps=1e-3):
+def silhouette_weight(sdf, o, d, t_star, s, found, width, eps=1e-4, normal_eps=1e-3):
     """Zero-valued attached coverage ``w - detach(w)`` of near-miss rays, and where to shade.
 
     ``width``: kernel width in world units at the near-miss point (e.g. ``pixels * t_star *``
     :func:`pixel_width`). Returns ``(dw, band, p_surf, n_surf)``: ``dw`` has primal value 0 and the
-    derivative of ``exp(-s/width)`` w.r.t. the SDF parameters; ``band`` marks the rays concerned
+    derivative of ``w`` w.r.t. the SDF parameters; ``band`` marks the rays concerned
     (``found`` and ``s < CUTOFF * width``); ``p_surf, n_surf`` (detached) the silhouette point on
-    the surface (``p* - n s``) and its normal, where the caller shades ``L_surf``.
+    the surface (``p* - n s``) and its normal, where the caller shades ``L_surf``. ``eps``: the
+    tracer's relative hit tolerance; rays closer than ``eps * t`` count as hits, so the primal
+    silhouette lies at ``s = eps * t`` and the kernel starts there (else it loses ``1 - exp(-eps t /
+    width)`` of its mass, a few percent for narrow kernels).
     """
     band = Bool(found) & (dr.detach(s) < CUTOFF * dr.detach(width)) & (dr.detach(width) > 0)
     p_star = dr.fma(dr.detach(d), dr.detach(t_star), dr.detach(o))
     f = sdf(p_star)
-    w = dr.exp(-dr.maximum(f, 0.0) / dr.detach(width))
+    s0 = eps * dr.maximum(dr.detach(t_star), 1e-3)
+    x = dr.maximum(f - s0, 0.0) / dr.detach(width)
+    w = (1.0 - x) * dr.exp(-x)
     dw = dr.select(band, w - dr.detach(w), 0.0)
     with dr.suspend_grad():
         n = trace.normal(sdf, p_star, normal_eps)
@@ -158,12 +181,57 @@ def silhouette_weight(sdf, o, d, t_star, s, found, width, normal_eps=1e-3):
     return dw, band, p_surf, n
 
 
+def reattach(sdf, o, d, t, h=1e-4, min_cos=0.02, fade_cos=0.05, newton=3, tight=2e-5):
+    """Hit distance with AD attached by the implicit step at a refined hit point; same value as ``t``.
+
+    Returns ``(t_attached, on_surface)``; ``on_surface`` is False for rays that the tracer counts
+    as hits but that pass an edge within its tolerance: their normal (radial about the edge,
+    turning at a rate ``1/(eps t)``) and shading should be used detached, or each of them adds
+    a spike that grows as the normal stencil shrinks.
+
+    The tracer stops up to ``eps * t`` before the surface, where the nearest feature may be an
+    edge rather than the face the ray hits: :func:`sdfcsg.trace.reattach` then differentiates the
+    edge, and at silhouette edges (grazing, ``dot(grad f, d)`` clamped to ``-min_cos``) each such
+    ray carries a spike of ``1/min_cos`` that dominates the image gradient along every edge.
+    Here ``newton`` detached Newton steps along the ray first move the point onto the surface;
+    the implicit step ``dt/dθ = -∂f/∂θ / dot(grad f, d)`` is taken there, faded smoothly to 0 for
+    ``|cos| < fade_cos`` (zero below ``min_cos``) and dropped where the refinement does not reach
+    ``|f| < tight * max(t, 1)`` (rays that pass an edge within the hit tolerance but miss the
+    true surface). Those rays' motion is the silhouette term's business (:func:`silhouette_weight`).
+    ``h``: offset of the gradient stencil, smaller than the shading normal's so that within a
+    millimetre of an edge ``dot(grad f, d)`` is the face's, not a blend with the hidden face.
+    """
+    t = dr.detach(t)
+    od, dd = dr.detach(o), dr.detach(d)
+    with dr.suspend_grad():
+        tr = Float(t)
+        for _ in range(newton):
+            p = dr.fma(dd, tr, od)
+            tr = tr - sdf(p) / dr.minimum(dr.dot(trace.gradient(sdf, p, h), dd), -min_cos)
+        p = dr.fma(dd, tr, od)
+        g = trace.gradient(sdf, p, h)
+        gd = dr.dot(g, dd)
+        cos = gd * dr.rsqrt(dr.maximum(dr.squared_norm(g), 1e-20))
+        a = dr.clip((-cos - min_cos) / (fade_cos - min_cos), 0.0, 1.0)
+        w = a * a * (3.0 - 2.0 * a)
+        on_surface = dr.abs(sdf(p)) < tight * dr.maximum(t, 1.0)
+        w = dr.select(on_surface, w, 0.0)
+        scale = w / dr.minimum(gd, -min_cos)
+    f = sdf(p)
+    return t - (f - dr.detach(f)) * scale, on_surface
+
+
 def soft_shadow_attached(sdf, o, d, t_min, t_max, active=True, *, k=16.0, max_steps=64, min_step=1e-3,
-                         max_step=0.5):
+                         max_step=0.5, attach_min_t=0.05, sdf_attached=None):
     """:func:`sdfcsg.trace.soft_shadow` with derivatives w.r.t. the SDF parameters and ``o``.
 
     Same primal value (bit for bit); the derivative is that of ``k f(o + t* d) / t*`` at the
     detached minimising step ``t*`` (envelope theorem), through the clip and the smoothstep.
+    Minima closer than ``attach_min_t`` to the shading point stay detached: there the shadow
+    ray grazes the receiver's own surface next to an edge, ``k / t*`` is huge and the term is
+    a sub-pixel self-shadowing band whose derivative is all variance and no signal.
+    ``sdf_attached``: the (exact, differentiable) SDF for the one attached evaluation when the
+    march uses a faster detached one (default: ``sdf``).
     """
     with dr.suspend_grad():
         od, dd = Array3f(dr.detach(o)), Array3f(dr.detach(d))
@@ -191,9 +259,90 @@ def soft_shadow_attached(sdf, o, d, t_min, t_max, active=True, *, k=16.0, max_st
         t, i, res, t_arg, act = dr.while_loop((t, i, res, t_arg, act), cond, body,
                                               labels=("t", "i", "res", "t_arg", "act"),
                                               label="sdfcsg.soft_shadow_attached")
-    moved = t_arg > 0  # some step set the minimum (else res stays 1, a constant)
+    moved = t_arg > attach_min_t  # 0: no step set the minimum (res stays 1, a constant)
     ta = dr.maximum(t_arg, 1e-6)
-    r_att = k * sdf(dr.fma(dr.detach(d), ta, o)) / ta
+    r_att = k * (sdf_attached or sdf)(dr.fma(dr.detach(d), ta, o)) / ta
     res = dr.detach(res) + dr.select(moved, r_att - dr.detach(r_att), 0.0)
     res = dr.clip(res, 0.0, 1.0)
     return res * res * (3.0 - 2.0 * res)
+
+
+# ---------------------------------------------------------------------------------------------
+# Integrator glue (duck-typed on the ``sdfcsg`` integrator, so this module stays Mitsuba-free)
+# ---------------------------------------------------------------------------------------------
+
+def silhouette_term(integrator, scene, sampler, bodies, ray, t_first, L, active, *, width_px=WIDTH_PX,
+                    fallback_width=0.01):
+    """Zero-valued radiance and coverage terms carrying the silhouette derivative of ``L``.
+
+    ``bodies``: the integrator's ``[(node, proxy id)]``; ``t_first``: detached distance of what
+    each ray sees (inf on a miss); ``L``: its radiance. The kernel width is ``width_px`` pixels at
+    the near-miss distance (from the ray differential; ``fallback_width`` world units without one).
+    ``L_surf`` is the primal shading of the silhouette point (see :func:`_surface_radiance`).
+    Returns ``(dL, dmask)``, both 0 in value: add them to the radiance and to the mask AOV.
+    """
+    import mitsuba as mi  # the integrator's variant is set by now
+
+    o, d = mi.Point3f(dr.detach(ray.o)), mi.Vector3f(dr.detach(ray.d))
+    pix = None
+    if getattr(ray, "has_differentials", False):
+        pix = pixel_width(d, mi.Vector3f(ray.d_x), mi.Vector3f(ray.d_y))
+    dL, dmask = mi.Color3f(0.0), mi.Float(0.0)
+    L_d = dr.detach(L)
+    t_first = dr.detach(t_first)
+    frame = getattr(integrator, "_frame", None)
+    for i, (body, _) in enumerate(bodies):
+        if frame is not None:  # the per-frame boxes (opaque variables: fine for frozen renders)
+            if not frame["fast"][i]["nonempty"]:
+                continue
+            blo, bhi = frame["fast"][i]["box"]
+        else:
+            lo, hi = body.bounds()
+            if not all(a <= b for a, b in zip(lo, hi)):
+                continue
+            blo, bhi = trace.box_param(lo, hi)
+        tn, tf = trace.ray_box(o, d, blo, bhi)
+        # Near misses lie up to CUTOFF widths outside the body: grow the box by that much.
+        far = dr.minimum(dr.maximum(tf, 0.0), trace.BIG)
+        pad = CUTOFF * (width_px * pix * far if pix is not None else Float(fallback_width)) + 1e-3
+        tn, tf = trace.ray_box(o, d, blo - pad, bhi + pad)
+        t0, t1 = dr.maximum(tn, 0.0), dr.minimum(tf, t_first)
+        _, hit, t_star, s, found = near_miss_trace(body._eval, o, d, t0, t1, active & (t0 <= t1),
+                                                   max_steps=integrator.max_steps, eps=integrator.eps,
+                                                   min_step=integrator.min_step)
+        width = width_px * pix * t_star if pix is not None else Float(fallback_width)
+        found &= t_star < t_first  # a graze in front of what the ray sees (a miss: inf)
+        dw, band, p_surf, n_surf = silhouette_weight(body._eval, o, d, t_star, s, found, width,
+                                                     eps=integrator.eps, normal_eps=integrator.normal_eps)
+        with dr.suspend_grad():
+            L_surf, ok = _surface_radiance(integrator, scene, sampler, bodies, body, o, p_surf, n_surf, t_star,
+                                           dr.detach(width), band)
+        band &= ok
+        dL += dr.select(band, dw * (L_surf - L_d), 0.0)
+        dmask += dr.select(band & ~dr.isfinite(t_first), dw, 0.0)
+    return dL, dmask
+
+
+def _surface_radiance(integrator, scene, sampler, bodies, body, o, p_surf, n_surf, t_star, width, active):
+    """Detached radiance of the silhouette's near side: the primal shading where it begins.
+
+    The boundary term needs the limit of the image from inside the silhouette: the shading of
+    the outermost rays the tracer counts as hits, which stop ``eps t`` off the surface, radially
+    out of it (``p_surf + n eps t``), with the renderer's own stencil normal there. On a smooth
+    silhouette the normal turns like the square root of the depth, so a companion ray shifted
+    by any finite amount would shade the wrong normal. Known limitation: next to sharp edges
+    the primal has sub-pixel bands (the tolerance band, the stencil's blended normals) whose
+    motion the interior term differentiates only with high variance; the pairing is not exact
+    there (see the module docstring).
+    """
+    import mitsuba as mi
+
+    from sdfcsg.integrators.sphere_tracer import _Hit
+
+    p_in = p_surf + n_surf * (integrator.eps * dr.maximum(t_star, 1e-3))
+    n = trace.normal(body._eval, p_in, integrator.normal_eps)
+    _, albedo = body.sdf_albedo(p_in)
+    point = _Hit(mi.Bool(active), mi.Float(t_star), mi.Point3f(p_in), mi.Vector3f(n), mi.Color3f(albedo),
+                 mi.Color3f(0.0))
+    L, _ = integrator.shade(scene, sampler, bodies, point, mi.Bool(active))
+    return L, mi.Bool(active)

@@ -1,0 +1,211 @@
+"""Silhouette and soft-shadow gradient machinery (sdfcsg.visibility), pure Dr.Jit.
+
+Coverage tests: parallel rays along +y through a 3x3 window; the coverage ``C = mean(hit)`` of a
+body has a known or finite-difference derivative, which ``mean(hit + dw)`` must reproduce.
+Tolerances: 3% against exact values and FD for smooth silhouettes (the kernel bias is
+O(width^2), the rest is Monte-Carlo noise of 512^2 jittered rays), 5% for booleans.
+"""
+
+import math
+
+import drjit as dr
+import numpy as np
+import pytest
+from drjit.llvm.ad import Array3f, Float
+
+import sdfcsg as sc
+from sdfcsg import trace
+from sdfcsg import visibility as vis
+
+N = 384
+WINDOW = 3.0
+
+
+@pytest.fixture(scope="module")
+def rays():
+    rng = np.random.default_rng(7)
+    u = (np.arange(N)[:, None] + rng.random((N, N))) / N * WINDOW - WINDOW / 2
+    v = (np.arange(N)[None, :] + rng.random((N, N))) / N * WINDOW - WINDOW / 2
+    o = Array3f(u.ravel().astype(np.float32), np.full(N * N, -3.0, np.float32), v.ravel().astype(np.float32))
+    return o, Array3f(0.0, 1.0, 0.0)
+
+
+def coverage(body, o, d):
+    _, hit = trace.sphere_trace(body._eval, o, d, Float(0.0), Float(6.0))
+    return float(dr.mean(dr.select(hit, 1.0, 0.0))[0])
+
+
+def coverage_grad(body, key, o, d, width=0.02):
+    """d mean(hit)/d param via the soft silhouette term (reverse mode)."""
+    p = body.params()[key]
+    dr.enable_grad(p)
+    try:
+        _, hit, ts, s, found = vis.near_miss_trace(body._eval, o, d, Float(0.0), Float(6.0))
+        dw, band, _, _ = vis.silhouette_weight(body._eval, o, d, ts, s, found & ~hit, Float(width))
+        c = dr.mean(dr.select(hit, 1.0, 0.0) + dw)
+        dr.backward(c)
+        return np.array(dr.grad(p), dtype=np.float64).ravel()
+    finally:
+        dr.disable_grad(p)
+
+
+def fd_coverage(body, key, o, d, h=1e-2):
+    v0 = np.array(dr.detach(body.params()[key]), dtype=np.float64).ravel()
+    out = []
+    for e in np.eye(v0.size):
+        vals = []
+        for sgn in (1, -1):
+            x = v0 + sgn * h * e
+            body.set_params({key: float(x[0]) if v0.size == 1 else x})
+            vals.append(coverage(body, o, d))
+        out.append((vals[0] - vals[1]) / (2 * h))
+    body.set_params({key: float(v0[0]) if v0.size == 1 else v0})
+    return np.array(out)
+
+
+def test_near_miss_distance_of_sphere():
+    r = 0.7
+    b = np.linspace(r + 5e-4, r + 0.1, 500).astype(np.float32)
+    o = Array3f(b, np.full(b.size, -3.0, np.float32), np.zeros(b.size, np.float32))
+    d = Array3f(0.0, 1.0, 0.0)
+    body = sc.sphere(r)
+    t, hit, ts, s, found = vis.near_miss_trace(body._eval, o, d, Float(0.0), Float(6.0))
+    assert not np.any(np.array(hit))
+    assert np.all(np.array(found))
+    np.testing.assert_allclose(np.array(s), b - r, rtol=1e-3, atol=2e-6)
+    np.testing.assert_allclose(np.array(ts), 3.0, atol=0.02)
+
+
+def test_trace_matches_sphere_trace_and_direct_hits_report_no_graze(rays):
+    o, d = rays
+    body = sc.sphere(1.0) - sc.box(0.8, center=(0.5, -0.5, 0.0))
+    t_ref, hit_ref = trace.sphere_trace(body._eval, o, d, Float(0.0), Float(6.0))
+    t, hit, ts, s, found = vis.near_miss_trace(body._eval, o, d, Float(0.0), Float(6.0))
+    assert np.array_equal(np.array(hit), np.array(hit_ref))
+    np.testing.assert_array_equal(np.array(t), np.array(t_ref))
+    # A convex sphere hit head-on: f decreases all the way, no local minimum in front.
+    ball = sc.sphere(1.0)
+    _, hit, _, _, found = vis.near_miss_trace(ball._eval, o, d, Float(0.0), Float(6.0))
+    assert not np.any(np.array(found) & np.array(hit))
+
+
+def test_graze_in_front_of_a_hit_is_found():
+    # A ray passing 0.02 above a small sphere, then hitting a wall behind it.
+    body = sc.sphere(0.3) | sc.box((4, 0.2, 4), center=(0, 1.5, 0))
+    o = Array3f([0.32], [-3.0], [0.0])
+    d = Array3f(0.0, 1.0, 0.0)
+    _, hit, ts, s, found = vis.near_miss_trace(body._eval, o, d, Float(0.0), Float(6.0))
+    assert bool(hit[0]) and bool(found[0])
+    assert abs(s[0] - 0.02) < 1e-4 and abs(ts[0] - 3.0) < 0.05
+
+
+def test_kernel_has_unit_mass_on_a_straight_edge():
+    # Rays parallel to the face x = c of a half-space at offsets u: d/dc of sum(dw) du must be 1.
+    plane = sc.box((2.0, 0.5, 8.0), center=(-1.0, 0.0, 0.0), name="slab")
+    du = 2e-4
+    u = (np.arange(1, 3000) * du).astype(np.float32)
+    o = Array3f(u, np.full(u.size, -3.0, np.float32), np.zeros(u.size, np.float32))
+    d = Array3f(0.0, 1.0, 0.0)
+    p = plane.params()["slab.size"]
+    dr.enable_grad(p)
+    _, hit, ts, s, found = vis.near_miss_trace(plane._eval, o, d, Float(0.0), Float(6.0))
+    dw, band, _, _ = vis.silhouette_weight(plane._eval, o, d, ts, s, found & ~hit, Float(0.02))
+    dr.backward(dr.sum(dw) * du)
+    g = np.array(dr.grad(p)).ravel()
+    # Growing size.x by h moves the face x = 0 out by h/2 (the centre stays put).
+    assert abs(g[0] - 0.5) < 0.01, g
+
+
+def test_sphere_radius_coverage_gradient(rays):
+    o, d = rays
+    r = 0.7
+    body = sc.sphere(r, name="b")
+    g = coverage_grad(body, "b.radius", o, d)
+    exact = 2 * math.pi * r / WINDOW**2
+    assert abs(g[0] - exact) < 0.03 * exact, (g, exact)
+
+
+@pytest.mark.parametrize("case", ["box_size", "union_radius", "difference_radius", "sphere_center_clipped"])
+def test_coverage_gradient_matches_fd(rays, case):
+    o, d = rays
+    if case == "box_size":
+        body, key, tol = sc.box((1.2, 1.0, 0.9), name="b"), "b.size", 0.03
+    elif case == "union_radius":
+        body, key, tol = sc.sphere(0.7, name="b") | sc.sphere(0.7, center=(0.8, 0, 0.3)), "b.radius", 0.05
+    elif case == "difference_radius":
+        # A through-hole seen end on: its rim is a silhouette against the background.
+        body, key, tol = sc.box(1.6) - sc.cylinder(0.4, 3.0, center=(0.2, 0, 0.1), name="b").rotate(
+            90, (1, 0, 0)), "b.radius", 0.05
+    else:  # half outside the window: moving it changes the visible area
+        body, key, tol = sc.sphere(0.6, center=(1.3, 0, 0.2), name="b"), "b.center", 0.05
+    g = coverage_grad(body, key, o, d)
+    fd = fd_coverage(body, key, o, d)
+    scale = max(np.max(np.abs(fd)), 1e-3)
+    assert np.all(np.abs(g - fd) < tol * scale + 2e-3), (case, g, fd)
+
+
+def test_soft_shadow_attached_primal_and_gradient():
+    occ = sc.sphere(0.5, center=(0, 0, 1.0), name="occ")
+    x = np.linspace(-0.9, 0.9, 64).astype(np.float32)
+    o = Array3f(x, np.zeros_like(x), np.zeros_like(x))
+    d = Array3f(0.0, 0.0, 1.0)
+    ref = trace.soft_shadow(occ._eval, o, d, Float(0.01), Float(4.0), k=8.0)
+    p = occ.params()["occ.radius"]
+    dr.enable_grad(p)
+    att = vis.soft_shadow_attached(occ._eval, o, d, Float(0.01), Float(4.0), k=8.0)
+    np.testing.assert_array_equal(np.array(dr.detach(att)), np.array(ref))
+    dr.backward(dr.sum(att))
+    g = float(dr.grad(p)[0])
+    dr.disable_grad(p)
+
+    def total(r):
+        occ.set_params({"occ.radius": r})
+        return float(dr.sum(trace.soft_shadow(occ._eval, o, d, Float(0.01), Float(4.0), k=8.0))[0])
+
+    fd = (total(0.5 + 1e-3) - total(0.5 - 1e-3)) / 2e-3
+    assert g < 0 and abs(g - fd) < 0.1 * abs(fd), (g, fd)
+
+
+def test_reattach_matches_the_analytic_hit_derivative():
+    # Rays along +y from y = -3 at offsets b hit a sphere of radius r: t = 3 - sqrt(r^2 - b^2).
+    r = 1.0
+    b = np.linspace(0.0, 0.95, 40).astype(np.float32)
+    o = Array3f(b, np.full(b.size, -3.0, np.float32), np.zeros(b.size, np.float32))
+    d = Array3f(0.0, 1.0, 0.0)
+    body = sc.sphere(r, name="s")
+    t, hit = trace.sphere_trace(body._eval, o, d, Float(0.0), Float(6.0))
+    p = body.params()["s.radius"]
+    dr.enable_grad(p)
+    ta, on = vis.reattach(body._eval, o, d, t)
+    dr.forward(p)
+    g = np.array(dr.grad(ta))
+    dr.disable_grad(p)
+    assert np.all(np.array(on))
+    np.testing.assert_array_equal(np.array(dr.detach(ta)), np.array(t))  # primal unchanged
+    cos = np.sqrt(r * r - b * b) / r
+    exact = -r / np.sqrt(r * r - b * b)
+    m = cos > 0.1  # the step fades out at grazing hits (cos < 0.05)
+    np.testing.assert_allclose(g[m], exact[m], rtol=2e-3)
+
+
+def test_reattach_ignores_edges_next_to_a_face_hit():
+    # Rays hitting the -y face of a box just inside its +x edge: growing size.x moves the edge,
+    # not the face, so the hit distance must not move (the plain step at the stopping point
+    # differentiates the edge there).
+    box = sc.box(1.6, name="b")
+    x = np.linspace(0.79, 0.7999, 30).astype(np.float32)
+    cam = np.array([4.0, -3.0, 2.0])
+    tg = np.stack([x, np.full_like(x, -0.8), np.full_like(x, 0.1)], 1)
+    dirs = (tg - cam) / np.linalg.norm(tg - cam, axis=1, keepdims=True)
+    o = Array3f(*[Float(np.full(x.size, c, np.float32)) for c in cam])
+    d = Array3f(*[Float(dirs[:, i].astype(np.float32)) for i in range(3)])
+    t, hit = trace.sphere_trace(box._eval, o, d, Float(0.0), Float(20.0))
+    sx = Float(1.6)
+    dr.enable_grad(sx)
+    box.set_params({"b.size": Array3f(sx, 1.6, 1.6)})
+    ta, on = vis.reattach(box._eval, o, d, t)
+    ta_plain = trace.reattach(box._eval, o, d, t)
+    dr.forward(sx)
+    assert np.all(np.array(hit))
+    assert np.max(np.abs(np.array(dr.grad(ta))[np.array(on)])) < 1e-3
+    assert np.max(np.abs(np.array(dr.grad(ta_plain)))) > 0.05  # what the plain step does there
