@@ -58,8 +58,10 @@ Body parameters appear in ``mi.traverse`` as ``<integrator id>.<shape id>.<node 
 in place (``body.set_params`` replaces the variables: call ``mi.traverse`` again after it).
 AOV ``depth`` is the distance along the ray from its origin (Mitsuba's perspective sensor starts
 rays on its near plane, ``near_clip`` = 0.01 by default), 0 on a miss. Hit distances are
-re-attached with one implicit step, so ``mi.render`` differentiates w.r.t. those parameters
-through interior pixels (no silhouette terms).
+re-attached with a refined implicit step, so ``mi.render`` differentiates w.r.t. those
+parameters; silhouettes (and the mask AOV) get the soft boundary term of
+:mod:`sdfcsg.visibility`, SDF soft shadows a re-attached minimum, so forward and reverse mode
+(``render_forward`` / ``render_backward``) include visibility changes. AO stays detached.
 """
 
 from __future__ import annotations
@@ -70,7 +72,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from sdfcsg import trace
+from sdfcsg import trace, visibility
 
 from .csg_shape import BOUNDS_PAD, lookup_body, proxies_in, shape_index
 
@@ -310,15 +312,20 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
     def _csg_surface(self, bodies, o, d, t, which, hit, grad=None, hit_albedo=None):
         """Attached (t, p, n, albedo) of the CSG hit of body ``which``."""
         t_att, n, albedo = mi.Float(t), mi.Vector3f(0.0), mi.Color3f(0.0)
+        smooth = mi.Bool(False)  # hits whose shading carries derivatives
         for i, fast in enumerate(self._frame["fast"]):
             sel = hit & (which == i)
             if fast["attached"]:
                 # The pruned evaluator is exact at these points (|f| << its cutoff), and its
                 # symbolic ifs differentiate; it keeps the AD graph small for large trees.
-                ti = trace.reattach(fast["sdf"], o, d, t, h=self.normal_eps)
+                # Refined, faded implicit step (sdfcsg.visibility.reattach); rays that only graze
+                # an edge within the hit tolerance shade detached (the silhouette term moves them).
+                ti, on = visibility.reattach(fast["sdf"], o, d, t)
                 p = dr.fma(d, ti, o)
                 ni = trace.normal(fast["sdf"], p, self.normal_eps)
                 _, ai = fast["albedo"](p)
+                ni, ai = dr.select(on, ni, dr.detach(ni)), dr.select(on, ai, dr.detach(ai))
+                smooth = dr.select(sel, on, smooth)
             else:  # no derivatives wanted: the primal t, detached pruned evaluations
                 ti = mi.Float(t)
                 if not self.shading:
@@ -330,6 +337,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             t_att = dr.select(sel, ti, t_att)
             n = dr.select(sel, mi.Vector3f(ni), n)
             albedo = dr.select(sel, mi.Color3f(ai), albedo)
+        self._smooth = smooth
         return t_att, dr.fma(d, t_att, o), n, albedo
 
     @staticmethod
@@ -376,9 +384,11 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         hit, t, which, grad, hit_albedo = self._trace_bodies(bodies, o, d, dr.minimum(maxt, native.t), active)
         hit &= t < native.t
         t_c, p_c, n_c, a_c = self._csg_surface(bodies, o, d, t, which, hit, grad, hit_albedo)
-        return _Hit(hit | native.valid, dr.select(hit, t_c, native.t), dr.select(hit, p_c, native.p),
-                    dr.select(hit, n_c, native.n), dr.select(hit, a_c, native.albedo),
-                    dr.select(hit, 0.0, native.emitted), csg=hit)
+        out = _Hit(hit | native.valid, dr.select(hit, t_c, native.t), dr.select(hit, p_c, native.p),
+                   dr.select(hit, n_c, native.n), dr.select(hit, a_c, native.albedo),
+                   dr.select(hit, 0.0, native.emitted), csg=hit)
+        out.smooth = hit & self._smooth
+        return out
 
     # -- shading ---------------------------------------------------------------------------------
     def _scene_sdf(self, bodies):
@@ -412,6 +422,30 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                                      k=self.shadow_softness, max_steps=self.shadow_max_steps, cutoff=True,
                                      min_step=max(self.min_step, 1e-3))
         return vis
+
+    def _shadow_derivative(self, bodies, sdf, hit, wo, dist, active):
+        """Zero-valued term carrying d(soft shadow)/d(parameters, shading point); 0 without AD."""
+        smooth = getattr(hit, "smooth", None)
+        if smooth is None or not bodies or self.shadow_softness <= 0 or not any(
+                q["attached"] for q in self._frame["fast"]):
+            return mi.Float(0.0)
+        # Differentiable CSG hits, and native surfaces (fixed receivers of moving SDF shadows).
+        smooth = smooth | (hit.valid & ~mi.Bool(hit.csg))
+        o = dr.fma(hit.n, self.shadow_bias, hit.p)
+        lo, hi = self._union_box(bodies)
+        _, tf = trace.ray_box(dr.detach(o), wo, lo, hi)
+
+        def exact(p):
+            f = bodies[0][0]._eval(p)
+            for body, _ in bodies[1:]:
+                f = dr.minimum(f, body._eval(p))
+            return f
+
+        att = visibility.soft_shadow_attached(lambda p: sdf(p), o, wo, self.shadow_bias, dr.minimum(tf, dist),
+                                              active & smooth, k=self.shadow_softness,
+                                              max_steps=self.shadow_max_steps, min_step=max(self.min_step, 1e-3),
+                                              sdf_attached=exact)
+        return dr.select(active & smooth, att - dr.detach(att), 0.0)
 
     def _env_radiance(self, scene, direction, active):
         L = mi.Color3f(0.0)
@@ -452,6 +486,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 ds, weight = em.sample_direction(it, sample, valid)
                 ok = valid & (ds.pdf > 0)
                 vis = self._visibility(scene, bodies, sdf, p_d, n_d, ds.d, ds.dist, ok)
+            vis = vis + self._shadow_derivative(bodies, sdf, hit, ds.d, ds.dist, ok & (vis > 0))
             cos = dr.maximum(dr.dot(hit.n, ds.d), 0.0)
             L += dr.select(ok, hit.albedo * (weight * vis) * (cos * dr.inv_pi), 0.0)
         return L, ao
@@ -474,12 +509,18 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             with dr.suspend_grad():
                 miss = self._env_radiance(scene, d, active)
         L = dr.select(hit.valid, L, miss)
+        dmask = mi.Float(0.0)
+        if mode != dr.ADMode.Primal and any(q["attached"] for q in self._frame["fast"]):
+            # Visibility derivatives at silhouettes (zero-valued; see sdfcsg.visibility).
+            dL, dmask = visibility.silhouette_term(self, scene, sampler, bodies, ray,
+                                                   dr.select(hit.valid, dr.detach(hit.t), dr.inf), L, active)
+            L = L + dL
         aovs = []
         for name in self.aovs:
             if name == "depth":
                 aovs.append(dr.select(hit.valid, hit.t, 0.0))
             elif name == "mask":
-                aovs.append(dr.select(hit.valid, mi.Float(1.0), 0.0))
+                aovs.append(dr.select(hit.valid, mi.Float(1.0), 0.0) + dmask)
             elif name == "ao":
                 aovs.append(dr.select(hit.valid, ao, 0.0))
             else:

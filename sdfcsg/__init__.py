@@ -14,6 +14,9 @@ LLVM_PATH = _ensure_llvm()
 
 from .camera import Camera  # noqa: E402
 from .compare import compare  # noqa: E402
+
+# ``sdfcsg.fit`` is the function; the module is ``sys.modules["sdfcsg.fit"]``.
+from .fit import FitError, FitResult, fit  # noqa: E402
 from .nodes import DEFAULT_ALBEDO, DEFAULT_SEGMENTS, REGISTRY, Node, NoExactMeshError  # noqa: E402
 from .ops import Difference, Intersection, Round, Shell, Union, difference, intersection, union  # noqa: E402
 from .primitives import (  # noqa: E402
@@ -42,8 +45,6 @@ from .primitives import (  # noqa: E402
 # ``from sdfcsg.render import ...`` (``sys.modules["sdfcsg.render"]``).
 from .render import csg_shape, load_image, load_mitsuba_scene, param_key, render, save_image, scene_dict  # noqa: E402
 from .scene import Scene, SceneError, load_scene, save_scene, scene_from_dict, scene_to_dict  # noqa: E402
-# ``sdfcsg.fit`` is the function; the module is ``sys.modules["sdfcsg.fit"]``.
-from .fit import FitError, FitResult, fit  # noqa: E402
 from .transforms import Mirror, Rotate, Scale, Translate  # noqa: E402
 
 __version__ = "0.1.0"
@@ -56,5 +57,5 @@ __all__ = [
     "rounded_box", "sphere", "torus", "Mirror", "Rotate", "Scale", "Translate",
     "Scene", "SceneError", "load_scene", "save_scene", "scene_from_dict", "scene_to_dict",
     "csg_shape", "load_image", "load_mitsuba_scene", "param_key", "render", "save_image", "scene_dict",
-    "compare",
+    "compare", "fit", "FitResult", "FitError",
 ]

@@ -53,8 +53,6 @@ be the principled fix; it is not implemented.
 
 from __future__ import annotations
 
-import os
-
 import drjit as dr
 from drjit.llvm.ad import Array3f, Bool, Float, UInt32
 
@@ -65,7 +63,7 @@ _INV_PHI = 0.6180339887498949
 #: Rays whose near miss is farther than this many kernel widths get no silhouette term.
 CUTOFF = 8.0
 #: Default kernel width of the silhouette term, in pixels at the near-miss distance.
-WIDTH_PX = float(os.environ.get("SDFCSG_WIDTH_PX", "1.0"))
+WIDTH_PX = 1.0
 
 
 def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-4, min_step=1e-4,

@@ -151,6 +151,13 @@ def test_targets_from_files_and_masks(tmp_path):
     assert abs(r.params["ball.radius"] - 1.0) < 0.1
 
 
+def test_l1_loss_fits_a_radius(sphere_target):
+    r = fit(sc.sphere(0.8, name="ball"), [(CAM, sphere_target)], ["ball.radius"], iterations=40, lr=0.03, loss="l1",
+            progress=False)
+    assert r.history[-1] < 0.3 * r.history[0]
+    assert abs(r.params["ball.radius"] - 1.0) < 0.05
+
+
 def test_silhouette_loss_grows_a_sphere():
     true = sc.sphere(1.0, name="ball")
     mask = _target(true, aov="mask")
