@@ -95,7 +95,9 @@ def main(argv=None) -> int:
     try:
         return int(args.func(args) or 0)
     except (ValueError, TypeError, KeyError, FileNotFoundError) as e:
-        print(f"sdfcsg {args.command}: error: {e}", file=sys.stderr)
+        # KeyError's str() is the repr of its argument; show the message itself.
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"sdfcsg {args.command}: error: {msg}", file=sys.stderr)
         return 2
 
 

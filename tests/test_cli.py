@@ -26,3 +26,21 @@ def test_bad_resolution_names_the_flag(res, capsys):
     with pytest.raises(SystemExit):
         cli.main(["render", "scene.json", "--res", res])
     assert "--res" in capsys.readouterr().err
+
+
+def test_errors_are_one_line_without_traceback(tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": "sdfcsg-scene", "version": 1, "body": {"type": "sphere", "radius": -1}}')
+    assert cli.main(["render", str(bad), "-o", str(tmp_path / "x.png")]) == 2
+    err = capsys.readouterr().err
+    assert "body.radius" in err and "Traceback" not in err
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_key_errors_are_not_quoted(monkeypatch, capsys):
+    def boom(args):
+        raise KeyError("params: 'x.y': no such parameter")
+
+    monkeypatch.setattr(cli, "cmd_info", boom)
+    assert cli.main(["info"]) == 2
+    assert "error: params: 'x.y'" in capsys.readouterr().err
