@@ -16,6 +16,7 @@ from drjit.llvm.ad import Array3f, Array3f64, Float, Float64
 
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)
 DEFAULT_SEGMENTS = 128
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 #: name -> Node subclass; serves the scene file and the CLI.
 REGISTRY: dict[str, type["Node"]] = {}
@@ -43,11 +44,16 @@ def _as_float(value, name: str) -> float:
         if dr.width(value) != 1:
             raise ValueError(f"{name}: expected a scalar, got an array of width {dr.width(value)}")
         value = value[0]
+    if value is None:
+        raise TypeError(f"{name}: expected a number, got null/None")
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise TypeError(f"{name}: expected a number, got {type(value).__name__}")
     v = float(value)
     if not math.isfinite(v):
         raise ValueError(f"{name}: expected a finite number, got {v}")
+    if abs(v) > FLOAT32_MAX:
+        # Parameters are float32: a larger value would silently become infinite.
+        raise ValueError(f"{name}: {v} is out of float32 range (|x| <= {FLOAT32_MAX:.3g})")
     return v
 
 

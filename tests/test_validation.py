@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from drjit.llvm.ad import Float
 
 import sdfcsg as sc
 from sdfcsg.scene import SceneError
@@ -24,6 +25,8 @@ BAD_ARGS = [
     ("sphere-zero-radius", lambda: sc.sphere(0.0), ValueError, "radius"),
     ("sphere-nan-radius", lambda: sc.sphere(NAN), ValueError, "radius"),
     ("sphere-inf-radius", lambda: sc.sphere(INF), ValueError, "radius"),
+    ("sphere-float32-overflow-radius", lambda: sc.sphere(1e39), ValueError, "radius"),
+    ("sphere-none-radius", lambda: sc.sphere(None), TypeError, "radius"),
     ("sphere-string-radius", lambda: sc.sphere("1"), TypeError, "radius"),
     ("sphere-bool-radius", lambda: sc.sphere(True), TypeError, "radius"),
     ("sphere-list-radius", lambda: sc.sphere([1.0]), TypeError, "radius"),
@@ -369,8 +372,10 @@ def test_scene_from_dict_rejects_python_nan():
 
 
 def test_save_refuses_non_finite_and_non_json(tmp_path):
-    # A float32 overflow: a valid float64 radius becomes inf in the parameter.
-    huge = sc.sphere(1e39)
+    # Constructors refuse float32 overflow; a parameter can still turn infinite in place (e.g. a
+    # diverging optimizer writing into the live variable), and saving must refuse it.
+    huge = sc.sphere(1.0)
+    huge._params["radius"] = Float(math.inf)
     with pytest.raises(SceneError) as info:
         sc.save_scene(huge, tmp_path / "huge.json")
     assert info.value.path == "body.radius"
