@@ -53,6 +53,20 @@ class Transform(Node):
         return cls(children[0], **fields)
 
 
+class _Linear(Transform):
+    """A transform x -> M x with an orthogonal ``matrix()``: bounds are the mapped child box."""
+
+    def matrix(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def bounds(self):
+        return self._sublevel_bounds(0.0)
+
+    def _sublevel_bounds(self, level):
+        lo, hi = self.child._sublevel_bounds(level)
+        return transform_bounds(lo, hi, self.matrix())
+
+
 @register
 class Translate(Transform):
     type_name = "translate"
@@ -80,7 +94,7 @@ class Translate(Transform):
 
 
 @register
-class Rotate(Transform):
+class Rotate(_Linear):
     """Rotation by ``angle`` degrees about the unit ``axis`` through the origin (axis is fixed)."""
     type_name = "rotate"
 
@@ -100,13 +114,6 @@ class Rotate(Transform):
         c, s = dr.cos(theta), -dr.sin(theta)
         k = A(*[float(x) for x in self.axis])
         return p * c + dr.cross(k, p) * s + k * (dr.dot(k, p) * (1.0 - c))
-
-    def bounds(self):
-        return self._sublevel_bounds(0.0)
-
-    def _sublevel_bounds(self, level):
-        lo, hi = self.child._sublevel_bounds(level)
-        return transform_bounds(lo, hi, self.matrix())
 
     def _to_manifold(self, segments):
         M = np.hstack([self.matrix(), np.zeros((3, 1))])
@@ -149,7 +156,7 @@ class Scale(Transform):
 
 
 @register
-class Mirror(Transform):
+class Mirror(_Linear):
     """Reflection across the plane through the origin with normal ``axis`` (fixed)."""
     type_name = "mirror"
 
@@ -165,13 +172,6 @@ class Mirror(Transform):
     def _inverse(self, p):
         n = type(p)(*[float(x) for x in self.axis])
         return p - n * (2.0 * dr.dot(p, n))
-
-    def bounds(self):
-        return self._sublevel_bounds(0.0)
-
-    def _sublevel_bounds(self, level):
-        lo, hi = self.child._sublevel_bounds(level)
-        return transform_bounds(lo, hi, self.matrix())
 
     def _to_manifold(self, segments):
         return self.child._to_manifold(segments).mirror(tuple(self.axis))
