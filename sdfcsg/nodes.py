@@ -375,6 +375,13 @@ class Node:
         return Shell(self, thickness, name=name)
 
 
+class CompositeNode(Node):
+    """A node built from children: its box is the sublevel box of its children at level 0."""
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._sublevel_bounds(0.0)
+
+
 def empty_bounds() -> tuple[np.ndarray, np.ndarray]:
     return np.full(3, np.inf), np.full(3, -np.inf)
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from .nodes import Node, check_scalar, register, scalar_param, to_numpy
+from .nodes import CompositeNode, Node, check_scalar, register, scalar_param, to_numpy
 
 
 def smin(a, b, k):
@@ -24,7 +24,7 @@ def _mix(ca, cb, h):
     return cb + (ca - cb) * h
 
 
-class Boolean(Node):
+class Boolean(CompositeNode):
     """n-ary boolean; ``k > 0`` makes it smooth (``k`` is then a differentiable parameter)."""
 
     constraints = {"k": {"positive": True}}
@@ -92,9 +92,6 @@ class Union(Boolean):
         d, h = smin(a, b, k)
         return d, None if ca is None else _mix(ca, cb, h)
 
-    def bounds(self):
-        return self._sublevel_bounds(0.0)
-
     def _sublevel_bounds(self, level):
         # Each pairwise smin fold is >= min - k/4, so {f < level} lies in the children's
         # {f < level + (n-1) k/4}.
@@ -117,9 +114,6 @@ class Intersection(Boolean):
             return dr.maximum(a, b), _pick(a >= b, ca, cb)
         d, h = smin(-a, -b, k)
         return -d, None if ca is None else _mix(ca, cb, h)
-
-    def bounds(self):
-        return self._sublevel_bounds(0.0)
 
     def _sublevel_bounds(self, level):
         # The smooth intersection is >= the hard one (max), so no growth is needed.
@@ -146,9 +140,6 @@ class Difference(Boolean):
         d, h = smin(-a, b, k)
         return -d, None if ca is None else _mix(ca, cb, h)
 
-    def bounds(self):
-        return self._sublevel_bounds(0.0)
-
     def _sublevel_bounds(self, level):
         return self.children[0]._sublevel_bounds(level)
 
@@ -164,7 +155,7 @@ class Difference(Boolean):
         return cls(*children, **fields)
 
 
-class Modifier(Node):
+class Modifier(CompositeNode):
     """A node with one child and one scalar parameter ``pname``."""
 
     pname = ""
@@ -190,9 +181,6 @@ class Modifier(Node):
 
     def _eval(self, p):
         return self._apply(self.child._eval(p), p)
-
-    def bounds(self):
-        return self._sublevel_bounds(0.0)
 
     def _sublevel_bounds(self, level):
         # Both modifiers satisfy f_mod >= f_child - growth; a distance bound (ellipsoid) below

@@ -6,6 +6,7 @@ import drjit as dr
 import numpy as np
 
 from .nodes import (
+    CompositeNode,
     Node,
     check_scalar,
     check_vec3,
@@ -25,7 +26,7 @@ def _unit(a: np.ndarray) -> np.ndarray:
     return a if abs(n - 1.0) <= 1e-15 else a / n
 
 
-class Transform(Node):
+class Transform(CompositeNode):
     """One child seen through a point map."""
 
     def __init__(self, child: Node, name=None):
@@ -59,9 +60,6 @@ class _Linear(Transform):
     def matrix(self) -> np.ndarray:
         raise NotImplementedError
 
-    def bounds(self):
-        return self._sublevel_bounds(0.0)
-
     def _sublevel_bounds(self, level):
         lo, hi = self.child._sublevel_bounds(level)
         return transform_bounds(lo, hi, self.matrix())
@@ -77,9 +75,6 @@ class Translate(Transform):
 
     def _inverse(self, p):
         return p - self._v("offset", p)
-
-    def bounds(self):
-        return self._sublevel_bounds(0.0)
 
     def _sublevel_bounds(self, level):
         lo, hi = self.child._sublevel_bounds(level)
@@ -138,9 +133,6 @@ class Scale(Transform):
 
     def _post(self, d, p):
         return d * self._f("factor", p)
-
-    def bounds(self):
-        return self._sublevel_bounds(0.0)
 
     def _sublevel_bounds(self, level):
         # s f(p/s) < level  <=>  p/s in {f < level/s}.
