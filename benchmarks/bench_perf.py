@@ -24,7 +24,7 @@ import numpy as np
 # isort: off
 import sdfcsg as sc  # first: picks libLLVM before drjit/mitsuba load
 import drjit as dr
-from drjit.llvm.ad import Array3f, Bool, Float, UInt32
+from drjit.llvm.ad import Array3f
 # isort: on
 
 from sdfcsg import accel, trace
@@ -357,27 +357,16 @@ def pinhole_rays(res: int, camera=CAMERA):
 
 
 def steps_per_ray(body, res: int, sdf=None, max_steps: int = 256, eps: float = 1e-4) -> dict:
-    """Mean sphere-tracing steps of primary rays (same loop as ``trace.sphere_trace``, counting)."""
+    """Mean sphere-tracing steps of primary rays (``trace.sphere_trace`` as the integrator runs it:
+    over-relaxed, rays in 4x4 tiles)."""
     sdf = sdf or accel.tracing_sdf(body)
     o, d = pinhole_rays(res)
     lo, hi = trace.box_param(*body.bounds())
     tn, tf = trace.ray_box(o, d, lo, hi)
     t = dr.maximum(tn, 0.0)
-    active = Bool(t <= tf)
-    hit, i = Bool(False), UInt32(0)
-
-    def body_fn(t, i, hit, active):
-        dist = sdf(dr.fma(d, t, o))
-        h = dist < eps * dr.maximum(t, 1e-3)
-        hit |= active & h
-        t = dr.select(active & ~h, t + dr.maximum(dist, 1e-4), t)
-        i = dr.select(active, i + 1, i)
-        active &= ~h & (t <= tf) & (i < max_steps)
-        return t, i, hit, active
-
-    box = Bool(tn <= tf)
-    t, i, hit, active = dr.while_loop((Float(t), i, hit, active), lambda t, i, h, a: a, body_fn)
-    i, box, hit = np.array(i), np.array(box), np.array(hit)
+    _, hit, i = trace.sphere_trace(sdf, o, d, t, tf, t <= tf, max_steps=max_steps, eps=eps, return_steps=True,
+                                   image_size=(res, res))
+    i, box, hit = np.array(i), np.array(tn <= tf), np.array(hit)
     return {"steps_per_ray": float(i.mean()), "steps_per_box_ray": float(i[box].mean()) if box.any() else 0.0,
             "hit_fraction": float(hit.mean())}
 

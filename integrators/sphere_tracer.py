@@ -60,7 +60,8 @@ AOV ``depth`` is the distance along the ray from its origin (Mitsuba's perspecti
 rays on its near plane, ``near_clip`` = 0.01 by default), 0 on a miss. Hit distances are
 re-attached with a refined implicit step, so ``mi.render`` differentiates w.r.t. those
 parameters; silhouettes (and the mask AOV) get the soft boundary term of
-:mod:`sdfcsg.visibility`, SDF soft shadows a re-attached minimum, so forward and reverse mode
+:mod:`sdfcsg.visibility`, creases a pixel-wide normal for the shading's derivative,
+SDF soft shadows a re-attached minimum, so forward and reverse mode
 (``render_forward`` / ``render_backward``) include visibility changes. AO stays detached.
 """
 
@@ -146,6 +147,20 @@ def _bodies_prop(props):
     return out
 
 
+def _wavefront_size(scene):
+    """(width, height) of the pixel grid of Mitsuba's wavefront (film crop, plus the filter border
+    when sampled), for the tiled march (``trace.sphere_trace(image_size=...)``); None without one."""
+    try:
+        film = scene.sensors()[0].film()
+        w, h = (int(x) for x in film.crop_size())
+        if film.sample_border():
+            b = int(film.rfilter().border_size())
+            w, h = w + 2 * b, h + 2 * b
+        return w, h
+    except (IndexError, AttributeError):
+        return None
+
+
 def _structure(node) -> tuple:
     """Node types and child counts in walk order: what the traced kernels depend on."""
     return tuple((n.type_name, len(n.children), getattr(n, "smooth", False)) for n in node.walk())
@@ -182,6 +197,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         self.shading = _bool_prop(props, "shading", True)
         self._frame = None  # per-frame values (boxes, evaluators), see prepare_frame()
         self._reach = {}  # id(PrunedSDF) -> cutoff of the AO/shadow evaluations
+        self._pix = None  # during a differentiable sample(): normal stencil width / distance
 
     # -- Mitsuba object protocol ----------------------------------------------------------------
     def aov_names(self):
@@ -234,7 +250,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             union_box = trace.box_param(np.min(los, axis=0) - BOUNDS_PAD, np.max(his, axis=0) + BOUNDS_PAD)
         ids = {pid for _, pid in bodies}
         only_proxies = all(shape_index(sh) in ids for sh in scene.shapes())
-        self._frame = {"bodies": bodies, "fast": fast, "union_box": union_box, "only_proxies": only_proxies}
+        self._frame = {"bodies": bodies, "fast": fast, "union_box": union_box, "only_proxies": only_proxies,
+                       "image": _wavefront_size(scene)}
         return self._frame
 
     def frame_state(self) -> list:
@@ -249,7 +266,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         frozen render re-traces when it changes."""
         settings = (self.max_steps, self.eps, self.min_step, self.normal_eps, self.ao_samples, self.ao_step,
                     self.ao_strength, self.shadow_softness, self.shadow_max_steps, self.shadow_bias,
-                    tuple(self.background or ()), tuple(self.aovs), self.prune, self.shading)
+                    tuple(self.background or ()), tuple(self.aovs), self.prune, self.shading, self._frame["image"])
         return settings + tuple((id(body), _structure(body)) for body, _ in self._frame["bodies"])
 
     def _fast_body(self, body):
@@ -294,12 +311,17 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             lo, hi = fast["box"]
             tn, tf = trace.ray_box(o, d, lo, hi)
             t0, t1 = dr.maximum(tn, 0.0), dr.minimum(tf, maxt)
-            t, h = trace.sphere_trace(fast["sdf"], o, d, t0, t1, active & (t0 <= t1), max_steps=self.max_steps,
-                                      eps=self.eps, min_step=self.min_step)
-            # Surface test, gradient (the shading normal) and albedo from one loop: one SDF copy.
+            # Surface test, gradient (the shading normal) and albedo from one loop: one SDF copy; run
+            # by sphere_trace on its (tiled) lanes.
             with_albedo = self.shading and not fast["attached"]
-            h, g, a = trace.surface_loop(fast["sdf"], o, d, t, h, self.eps, self.normal_eps,
-                                         sdf_albedo=fast["albedo"] if with_albedo else None)
+
+            def surface(o_, d_, t_, h_, fast=fast, with_albedo=with_albedo):
+                return trace.surface_loop(fast["sdf"], o_, d_, t_, h_, self.eps, self.normal_eps,
+                                          sdf_albedo=fast["albedo"] if with_albedo else None)
+
+            t, _, (h, g, a) = trace.sphere_trace(fast["sdf"], o, d, t0, t1, active & (t0 <= t1),
+                                                 max_steps=self.max_steps, eps=self.eps, min_step=self.min_step,
+                                                 image_size=self._frame["image"], then=surface)
             h &= t < t_best
             t_best = dr.select(h, t, t_best)
             grad = dr.select(h, g, grad)
@@ -313,6 +335,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         """Attached (t, p, n, albedo) of the CSG hit of body ``which``."""
         t_att, n, albedo = mi.Float(t), mi.Vector3f(0.0), mi.Color3f(0.0)
         smooth = mi.Bool(False)  # hits whose shading carries derivatives
+        n_grad = mi.Vector3f(0.0)
         for i, fast in enumerate(self._frame["fast"]):
             sel = hit & (which == i)
             if fast["attached"]:
@@ -323,6 +346,10 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 ti, on = visibility.reattach(fast["sdf"], o, d, t)
                 p = dr.fma(d, ti, o)
                 ni = trace.normal(fast["sdf"], p, self.normal_eps)
+                if self._pix is not None:  # derivative-carrying normal (sdfcsg.visibility.pixel_normal)
+                    ng = visibility.pixel_normal(fast["sdf"], p, visibility.pixel_stencil(self._pix, ti, ni, d),
+                                                 self.normal_eps)
+                    n_grad = dr.select(sel & on, ng, n_grad)
                 _, ai = fast["albedo"](p)
                 ni, ai = dr.select(on, ni, dr.detach(ni)), dr.select(on, ai, dr.detach(ai))
                 smooth = dr.select(sel, on, smooth)
@@ -338,6 +365,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             n = dr.select(sel, mi.Vector3f(ni), n)
             albedo = dr.select(sel, mi.Color3f(ai), albedo)
         self._smooth = smooth
+        self._n_grad = n_grad
         return t_att, dr.fma(d, t_att, o), n, albedo
 
     @staticmethod
@@ -388,6 +416,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                    dr.select(hit, n_c, native.n), dr.select(hit, a_c, native.albedo),
                    dr.select(hit, 0.0, native.emitted), csg=hit)
         out.smooth = hit & self._smooth
+        if self._pix is not None:
+            out.n_grad = dr.select(out.smooth, self._n_grad, dr.detach(out.n))
         return out
 
     # -- shading ---------------------------------------------------------------------------------
@@ -431,7 +461,11 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             return mi.Float(0.0)
         # Differentiable CSG hits, and native surfaces (fixed receivers of moving SDF shadows).
         smooth = smooth | (hit.valid & ~mi.Bool(hit.csg))
-        o = dr.fma(hit.n, self.shadow_bias, hit.p)
+        n = hit.n
+        n_grad = getattr(hit, "n_grad", None)
+        if n_grad is not None:  # the fine normal's motion across a crease band is a spike (see shade)
+            n = dr.detach(n) + (n_grad - dr.detach(n_grad))
+        o = dr.fma(n, self.shadow_bias, hit.p)
         lo, hi = self._union_box(bodies)
         _, tf = trace.ray_box(dr.detach(o), wo, lo, hi)
 
@@ -488,7 +522,17 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 vis = self._visibility(scene, bodies, sdf, p_d, n_d, ds.d, ds.dist, ok)
             vis = vis + self._shadow_derivative(bodies, sdf, hit, ds.d, ds.dist, ok & (vis > 0))
             cos = dr.maximum(dr.dot(hit.n, ds.d), 0.0)
-            L += dr.select(ok, hit.albedo * (weight * vis) * (cos * dr.inv_pi), 0.0)
+            n_grad = getattr(hit, "n_grad", None)
+            if n_grad is None:  # primal renders: this exact expression (bit-identical images)
+                L += dr.select(ok, hit.albedo * (weight * vis) * (cos * dr.inv_pi), 0.0)
+                continue
+            # Same value; the normal's derivative is the pixel-wide normal's (visibility.pixel_normal).
+            cos_g = dr.maximum(dr.dot(n_grad, ds.d), 0.0)
+            # A face turned away is black whatever its shadow: count it unshadowed, so that the
+            # blend across a crease to it is continuous with the lit side.
+            vis_g = dr.detach(dr.select(cos > 0, vis, 1.0))
+            lit = vis * dr.detach(cos) + vis_g * (cos_g - dr.detach(cos_g))
+            L += dr.select(ok, hit.albedo * weight * (lit * dr.inv_pi), 0.0)
         return L, ao
 
     def sample(self, mode, scene, sampler, ray, δL=None, state_in=None, active=True, **kwargs):
@@ -501,7 +545,13 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 self._frame = None
         bodies = self._bind(scene)
         o, d = mi.Point3f(ray.o), mi.Vector3f(ray.d)
+        self._pix = None
+        if mode != dr.ADMode.Primal and getattr(ray, "has_differentials", False) and any(
+                q["attached"] for q in self._frame["fast"]):
+            self._pix = visibility.NORMAL_PX * visibility.pixel_width(
+                dr.detach(d), mi.Vector3f(dr.detach(ray.d_x)), mi.Vector3f(dr.detach(ray.d_y)))
         hit = self.first_hit(scene, bodies, o, d, mi.Float(ray.maxt), active)
+        self._pix = None
         L, ao = self.shade(scene, sampler, bodies, hit, active)
         if self.background is not None:
             miss = mi.Color3f(*self.background)

@@ -311,6 +311,13 @@ class PrunedSDF:
     def box_count(self) -> int:
         return sum(1 for plan in self.plans.values() for _ in plan.nodes())
 
+    @property
+    def prunes(self) -> bool:
+        """Whether some union has a hierarchy below its root box: only then does the work per
+        SIMD packet depend on how near its lanes are to each other (``trace.sphere_trace``
+        regroups rays into tiles for it)."""
+        return self.box_count() > len(self.plans)
+
     def box_variables(self) -> list:
         """The opaque box variables (inputs of the kernels; e.g. for ``dr.freeze``)."""
         out = []
@@ -346,12 +353,21 @@ class PrunedSDF:
             k = None if hard else node._f("k", p)
             kids = _union_items(node) if isinstance(node, Union) and hard else node.children
             d, c = self._ev(kids[0], p, D if hard else None, alb)
-            for child in kids[1:]:
-                # Subtracted shapes need f on both sides of zero: evaluate them exactly.
-                Dc = D if hard and not isinstance(node, Difference) else None
-                d2, c2 = self._ev(child, p, Dc, alb)
-                d, c = node._combine(d, d2, c, c2, k)
-            return d, c
+
+            def rest(d, c):
+                for child in kids[1:]:
+                    # Subtracted shapes need f on both sides of zero: evaluate them exactly.
+                    Dc = D if hard and not isinstance(node, Difference) else None
+                    d2, c2 = self._ev(child, p, Dc, alb)
+                    d, c = node._combine(d, d2, c, c2, k)
+                return d, c
+
+            if hard and D is not None and not isinstance(node, Union):
+                # A hard intersection or difference is >= its first child: where that is already
+                # >= D, it is a valid result (D <= g <= f), and the other children are skipped.
+                return dr.if_stmt((d, c), d < D, rest, lambda d, c: (d, c), arg_labels=("d", "c"),
+                                  label="sdfcsg.prune_rest")
+            return rest(d, c)
         if isinstance(node, Round):
             r = node._f("radius", p)
             d, c = self._ev(node.child, p, None if D is None else D + r, alb)

@@ -49,36 +49,155 @@ def ray_box(o, d, lo, hi):
     return t_near, t_far
 
 
-def sphere_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-4, min_step=1e-4):
-    """March o + t d from ``t_min`` to ``t_max``; returns detached (t, hit).
+#: Largest over-relaxation factor of :func:`sphere_trace` (after Keinert et al. 2014, "Enhanced
+#: Sphere Tracing").
+OMEGA = 1.8
+#: Fraction of the longest covered step (``2 f / (1 + c)``) that an over-relaxed step takes.
+RELAX_SAFETY = 0.95
+
+
+def sphere_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-4, min_step=1e-4, omega=None,
+                 return_steps=False, image_size=None, then=None):
+    """March o + t d from ``t_min`` to ``t_max``; returns detached (t, hit) (and the step count per
+    lane with ``return_steps``).
 
     A lane stops with a hit when ``f < eps * max(t, 1e-3)`` (relative precision, so far surfaces
     cost no more steps than near ones), with a miss past ``t_max`` or after ``max_steps``.
     Steps are at least ``min_step`` so grazing rays make progress.
+
+    Over-relaxed (``omega`` > 1, default :data:`OMEGA`): steps are ``w f`` with
+    ``w = RELAX_SAFETY * 2 / (1 + c)`` clipped to ``[1, omega]``, ``c`` the slope of f along the
+    ray from the last two points (where f falls linearly, ``2 f / (1 + c)`` is the longest step the
+    two empty spheres still cover). The step from ``t_prev`` to ``t`` is accepted when the spheres
+    of radius ``f(t_prev)`` and ``f(t)`` cover it (``f(t_prev) + f(t) >= t - t_prev``); otherwise
+    the lane goes back to the plain step ``t_prev + f(t_prev)``. So every stretch a lane passes is
+    covered by empty spheres (no thin part is tunnelled through), and hits are only accepted at
+    covered points. ``sdf`` may return any lower bound of the distance (``sdfcsg.accel.PrunedSDF``):
+    its spheres are still empty. ``omega=1`` is the plain march.
+
+    ``image_size``: ``(width, height)`` when the lanes are the pixels of an image in row-major
+    order (``spp`` consecutive lanes per pixel, as Mitsuba's wavefront lays them out): the march
+    then runs on the lanes regrouped into 4x4-pixel tiles, so a SIMD packet holds rays that are
+    near each other in space and a pruned SDF (one with ``prunes`` true) skips more (results are
+    put back in the original order; any other layout only costs coherence, never correctness).
+    ``then``: a callable ``(o, d, t, hit) -> tuple`` of per-lane work on the result (e.g. the
+    surface test) run on the same, regrouped lanes; its tuple (``None`` entries allowed) comes
+    back last, in the caller's order.
     """
+    omega = OMEGA if omega is None else float(omega)
+    if not omega >= 1.0:
+        raise ValueError(f"omega: expected >= 1, got {omega!r}")
     with dr.suspend_grad():
         o, d = Array3f(dr.detach(o)), Array3f(dr.detach(d))
         t = Float(dr.detach(t_min))
         t_max = Float(dr.detach(t_max))
-        active = Bool(active) & (t <= t_max)
+        active = Bool(active)
+        n = max(dr.width(o), dr.width(d), dr.width(t), dr.width(t_max), dr.width(active))
+        # Regrouping costs a kernel boundary: only worth it for an SDF whose cost per packet
+        # depends on coherence (``PrunedSDF.prunes``).
+        tiled = image_size is not None and getattr(sdf, "prunes", False) and not dr.flag(dr.JitFlag.SymbolicScope)
+        src = tile_order(n, image_size) if tiled else None
+        if src is not None:
+            dr.eval(o, d, t, t_max, active)  # one kernel for the inputs, then gathered by the march
+            o, d, t, t_max, active = (dr.gather(type(x), x, src) if dr.width(x) == n else x
+                                      for x in (o, d, t, t_max, active))
+        active &= t <= t_max
         hit = Bool(False)
         i = UInt32(0)
+        if omega == 1.0:
+            def cond(t, i, hit, active):
+                return active
 
-        def cond(t, i, hit, active):
-            return active
+            def body(t, i, hit, active):
+                dist = sdf(dr.fma(d, t, o))
+                h = dist < eps * dr.maximum(t, 1e-3)
+                hit |= active & h
+                t = dr.select(active & ~h, t + dr.maximum(dist, min_step), t)
+                i += 1
+                active &= ~h & (t <= t_max) & (i < max_steps)
+                return t, i, hit, active
 
-        def body(t, i, hit, active):
-            dist = sdf(dr.fma(d, t, o))
-            h = dist < eps * dr.maximum(t, 1e-3)
-            hit |= active & h
-            t = dr.select(active & ~h, t + dr.maximum(dist, min_step), t)
-            i += 1
-            active &= ~h & (t <= t_max) & (i < max_steps)
-            return t, i, hit, active
+            t, i, hit, active = dr.while_loop((t, i, hit, active), cond, body, labels=("t", "i", "hit", "active"),
+                                              label="sdfcsg.sphere_trace")
+        else:
+            # State: the previous covered point t_prev, its distance f_prev, and whether the
+            # step to t was a plain one (covered by f_prev alone, no check needed). The first
+            # point is covered (f_prev = inf).
+            t_prev, f_prev = Float(t), dr.full(Float, dr.inf, dr.width(t))
+            plain = Bool(True)
 
-        t, i, hit, active = dr.while_loop((t, i, hit, active), cond, body, labels=("t", "i", "hit", "active"),
-                                          label="sdfcsg.sphere_trace")
-    return t, hit
+            def cond(t, i, hit, active, t_prev, f_prev, plain):
+                return active
+
+            def body(t, i, hit, active, t_prev, f_prev, plain):
+                dist = sdf(dr.fma(d, t, o))
+                step = t - t_prev
+                ok = plain | (f_prev + dist >= step)
+                h = ok & (dist < eps * dr.maximum(t, 1e-3))
+                hit |= active & h
+                go = active & ~h
+                # The largest covered step where f falls linearly with slope c along the ray is
+                # 2 f / (1 + c); c from the last two points (f = distance with slope <= 1).
+                c = dr.clip((f_prev - dist) / dr.maximum(step, 1e-20), 0.0, 1.0)
+                w_new = dr.clip(RELAX_SAFETY * 2.0 / (1.0 + c), 1.0, omega)
+                # Past t_max only where the plain step gets there (an over-relaxed step that would
+                # leave stops at t_max, so the stretch before it is still checked).
+                t_plain = t + dr.maximum(dist, min_step)
+                t_relax = dr.select(t_plain > t_max, t_plain, dr.minimum(t + dr.maximum(w_new * dist, min_step), t_max))
+                t_new = dr.select(ok, t_relax, t_prev + dr.maximum(f_prev, min_step))
+                t_prev = dr.select(go & ok, t, t_prev)
+                f_prev = dr.select(go & ok, dist, f_prev)
+                plain = dr.select(ok, (w_new == 1.0) | (t_plain > t_max), True)
+                t = dr.select(go, t_new, t)
+                i += 1
+                active &= ~h & (t <= t_max) & (i < max_steps)
+                return t, i, hit, active, t_prev, f_prev, plain
+
+            t, i, hit, active, _, _, _ = dr.while_loop(
+                (t, i, hit, active, t_prev, f_prev, plain), cond, body,
+                labels=("t", "i", "hit", "active", "t_prev", "f_prev", "plain"), label="sdfcsg.sphere_trace")
+        out = (t, hit, i) if return_steps else (t, hit)
+    if then is not None:
+        out += (tuple(then(o, d, t, hit)),)
+    if src is not None:  # back to the caller's lane order
+        out = tuple(_unpermute(x, src) for x in out)
+    return out
+
+
+#: Pixels per tile side of :func:`tile_order`.
+TILE = 4
+
+
+def tile_order(n, image_size, tile=TILE):
+    """``UInt32`` permutation of ``n`` lanes: lane ``j`` of the tiled order reads lane ``src[j]``
+    of a row-major image of ``image_size`` pixels with ``spp = n / (w h)`` consecutive lanes per
+    pixel, so that consecutive lanes walk ``tile x tile`` pixel tiles. None when the lane count
+    or the size does not fit (then the caller keeps its order)."""
+    w, h = (int(x) for x in image_size)
+    spp = n // max(w * h, 1)
+    if w < 1 or h < 1 or spp < 1 or w * h * spp != n or w % tile or h % tile:
+        return None
+    j = dr.arange(UInt32, n)
+    band = tile * w * spp  # lanes of one row of tiles
+    b = j // band
+    r = j - b * band
+    k = r // (tile * tile * spp)  # tile within the band
+    q = r - k * (tile * tile * spp)
+    iy = q // (tile * spp)
+    rest = q - iy * (tile * spp)
+    ix = rest // spp
+    s = rest - ix * spp
+    return ((b * tile + iy) * w + k * tile + ix) * spp + s
+
+
+def _unpermute(x, src):
+    if x is None:
+        return None
+    if isinstance(x, tuple):
+        return tuple(_unpermute(y, src) for y in x)
+    out = dr.empty(type(x), dr.width(src))
+    dr.scatter(out, x, src)
+    return out
 
 
 def is_surface(sdf, o, d, t, hit, eps=1e-4, h=1e-3, loop=False, return_gradient=False):

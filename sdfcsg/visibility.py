@@ -35,20 +35,29 @@ dropped (shading detached) for rays that pass an edge within the hit tolerance: 
 at the tracer's stopping point differentiates the nearest *edge* and puts ``1/cos`` spikes along
 every silhouette edge.
 
+**Creases** (:func:`pixel_normal`). The shading's derivative goes through a normal from a
+stencil about a pixel wide (:func:`pixel_stencil`), its value through the renderer's fine one.
+Across a crease (box edges, CSG seams) the image jumps; the fine stencil's sub-pixel blend band
+turned that jump into a derivative of huge variance (box centre 3x off, sign flipping with the
+seed), the pixel-wide blend spreads the same ``(L_a - L_b) * velocity`` over about a pixel. At a
+sharp silhouette the silhouette term's ``L_surf`` is that image's limit (the faces' blend at
+the edge), so the two terms pair; a face turned away from a light counts as unshadowed in the
+blend (its shadow factor is irrelevant to its black value), so the blend toward it is continuous.
+
 **Soft shadows** (:func:`soft_shadow_attached`). The renderer's SDF shadow is itself smooth
 (``min_i k f(x_i) / t_i`` over the shadow march), so it needs no boundary term: re-attaching
 ``k f / t`` at the detached minimising step gives the derivative of the shadow factor w.r.t.
 the SDF parameters and the shading point (envelope theorem).
 
 Handled: silhouettes of the CSG bodies against the background or a surface behind them
-(occlusion contours included), in the radiance and in the mask AOV; soft SDF shadows.
-Not handled: silhouettes of native Mitsuba shapes, hard (native) shadow boundaries, AO
-(detached). Known bias: next to *sharp* silhouette edges (boxes, cones, cylinder caps) the
-primal has sub-pixel bands (the hit-tolerance band, the normal stencil's blend) whose motion
-the interior term differentiates only with high variance and which the boundary term does
-not pair exactly: box gradients can be off by up to ~3x (sign mostly right), and fits of
-box-edged bodies stall 2-40% off. A warp-field reparameterization (Vicini et al. 2022) would
-be the principled fix; it is not implemented.
+(occlusion contours included), in the radiance and in the mask AOV; creases between visible
+faces; soft SDF shadows. Not handled: silhouettes of native Mitsuba shapes, hard (native)
+shadow boundaries, AO (detached). Measured (48x48, 64 spp, against central FD): box size,
+centre and translation within 6-34%, a cone's radius 39% and a box-sphere intersection 11% low,
+a torus seen edge-on (occlusion contour over its own hole) has the wrong sign. The kernels
+spread derivatives over about a pixel: at low resolution (a box 12 px wide) per-pixel losses
+see them in the wrong pixel, and the fit of a translated box still stalls. A warp-field
+reparameterization (Vicini et al. 2022) is not implemented.
 """
 
 from __future__ import annotations
@@ -64,14 +73,53 @@ _INV_PHI = 0.6180339887498949
 CUTOFF = 8.0
 #: Default kernel width of the silhouette term, in pixels at the near-miss distance.
 WIDTH_PX = 1.0
+#: Offset of the derivative-carrying normal stencil, in pixels at the hit (see :func:`pixel_normal`).
+NORMAL_PX = 0.5
+
+
+#: Largest widening of the pixel-wide stencil on oblique faces (see :func:`pixel_stencil`).
+OBLIQUE_MAX = 2.0
+
+
+def pixel_stencil(pix, t, n, d):
+    """Offset of :func:`pixel_normal` at a hit: ``pix * t`` (``pix``: the stencil's angular size),
+    widened by ``1 / |cos|`` up to ``OBLIQUE_MAX`` so that a crease band on an oblique face spans
+    as many pixels in the image as on a frontal one (foreshortening would make it sub-pixel
+    again). Detached."""
+    with dr.suspend_grad():
+        c = dr.abs(dr.dot(dr.detach(n), dr.detach(d)))
+        return dr.detach(pix) * dr.detach(t) / dr.maximum(c, 1.0 / OBLIQUE_MAX)
+
+
+def pixel_normal(sdf, p, h, min_h=1e-3):
+    """Unit normal from the tetrahedral stencil of offset ``max(h, min_h)`` (``h``: per lane).
+
+    The derivative of the shading goes through this normal, its value through the renderer's
+    fine one. At a crease (box edge, CSG seam, the rim of a silhouette edge) the fine stencil
+    blends the faces over a band ``normal_eps`` wide, a sub-pixel step of the image: its motion,
+    differentiated pointwise, is an almost unbiased but very high-variance edge estimator (a pixel
+    hits the band with probability ``normal_eps / pixel``, each hit weighing ``pixel /
+    normal_eps``); box gradients were 3x off and flipped sign from seed to seed. A stencil about a
+    pixel wide spreads the same edge derivative ``(L_a - L_b) * velocity`` over a pixel, like the
+    silhouette kernel; on smooth surfaces it changes the normal by O(h^2 curvature).
+    """
+    h = dr.maximum(Float(dr.detach(h)), min_h)
+    g = Array3f(0.0)
+    # Both tetrahedra (central differences along the four diagonals): the single tetrahedron's
+    # error is O(h |f_xy|), which at a pixel-wide offset tilts a sphere's normal by ~1%.
+    for k in trace._TETRA:
+        kv = Array3f(*k)
+        g += kv * (sdf(dr.fma(kv, h, p)) - sdf(dr.fma(kv, -h, p)))
+    return g * dr.rsqrt(dr.maximum(dr.squared_norm(g), 1e-20))
 
 
 def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-4, min_step=1e-4,
                     refine=8):
     """Sphere trace that also finds the ray's closest approach to the surface before any hit.
 
-    Detached. Returns ``(t, hit, t_star, s, found)``: ``t, hit`` exactly as
-    :func:`sdfcsg.trace.sphere_trace`; ``t_star`` the position of the smallest *local* minimum of
+    Detached. Returns ``(t, hit, t_star, s, found)``: ``t, hit`` exactly as the plain
+    (not over-relaxed, ``omega=1``) :func:`sdfcsg.trace.sphere_trace`; ``t_star`` the position
+    of the smallest *local* minimum of
     ``f`` along the marched samples (the final approach to a hit is not a local minimum, so a hit
     ray only reports a graze in front of its hit), refined by ``refine`` golden-section steps in
     the bracketing samples; ``s = f(o + t_star d)``; ``found`` whether a minimum was seen.
@@ -328,10 +376,9 @@ def _surface_radiance(integrator, scene, sampler, bodies, body, o, p_surf, n_sur
     the outermost rays the tracer counts as hits, which stop ``eps t`` off the surface, radially
     out of it (``p_surf + n eps t``), with the renderer's own stencil normal there. On a smooth
     silhouette the normal turns like the square root of the depth, so a companion ray shifted
-    by any finite amount would shade the wrong normal. Known limitation: next to sharp edges
-    the primal has sub-pixel bands (the tolerance band, the stencil's blended normals) whose
-    motion the interior term differentiates only with high variance; the pairing is not exact
-    there (see the module docstring).
+    by any finite amount would shade the wrong normal. The normal is :func:`pixel_normal`'s
+    (widest stencil): the limit of the image whose derivative the interior term takes, which at
+    a sharp edge blends the visible face with the hidden one (see the module docstring).
     """
     import mitsuba as mi
 
@@ -339,6 +386,9 @@ def _surface_radiance(integrator, scene, sampler, bodies, body, o, p_surf, n_sur
 
     p_in = p_surf + n_surf * (integrator.eps * dr.maximum(t_star, 1e-3))
     n = trace.normal(body._eval, p_in, integrator.normal_eps)
+    # The interior derivative is that of the shading with pixel-wide normals (pixel_normal):
+    # the silhouette's jump is from that image's limit, the blend of the faces at an edge.
+    n = pixel_normal(body._eval, p_in, width * (NORMAL_PX * OBLIQUE_MAX / WIDTH_PX), integrator.normal_eps)
     _, albedo = body.sdf_albedo(p_in)
     point = _Hit(mi.Bool(active), mi.Float(t_star), mi.Point3f(p_in), mi.Vector3f(n), mi.Color3f(albedo),
                  mi.Color3f(0.0))

@@ -254,3 +254,16 @@ def test_pruned_gradients_match_unpruned():
     assert np.linalg.norm(grads[1]) > 0
     # Equal up to the loss weights: penumbrae of the two renders differ a little (other steps).
     np.testing.assert_allclose(grads[0], grads[1], rtol=2e-2, atol=1e-2 * np.abs(grads[1]).max())
+
+
+def test_prunes_only_with_a_hierarchy_below_the_root(rng):
+    def spheres(n):
+        parts = [sc.sphere(0.1, center=tuple(c)) for c in rng.uniform(-1, 1, size=(n, 3))]
+        body = parts[0]
+        for p in parts[1:]:
+            body = body | p
+        return body
+
+    assert not accel.PrunedSDF(spheres(accel.LEAF_SIZE)).prunes  # one leaf: nothing to skip per packet
+    assert accel.PrunedSDF(spheres(4 * accel.LEAF_SIZE)).prunes
+    assert not accel.PrunedSDF(sc.sphere(1.0)).prunes

@@ -232,18 +232,19 @@ def _recover(case, iterations=150):
     return err / scale, r
 
 
-#: Scenes whose fit is held back by the known gradient bias at sharp box edges.
-EDGE_CASES = {"box", "hole", "translate"}
+#: Scenes whose fit is still held back at 32x32 (box creases a few pixels long; see the test).
+EDGE_CASES = {"hole", "translate"}
 
 
 @pytest.mark.slow
 def test_recovery_on_ten_scenes():
     """Each parameter within 1% of the body's scale (half its largest extent).
 
-    The goal was 9 of 10 scenes; measured: the 7 scenes with smooth silhouettes recover within
-    0.01-0.8%, the three with box edges stall at 2-45% (biased edge gradients give the descent
-    spurious fixed points). The test holds what is achieved: all 7 smooth scenes within 1%, and
-    the box-edge scenes at least closer to the truth than where they started.
+    The goal is 9 of 10 scenes; measured: 8 (the 7 with smooth silhouettes within 0.01-0.7%,
+    the box within 0.4-0.6% since creases and sharp silhouettes carry pixel-wide derivatives).
+    The box with a hole stalls at 1.4-1.8%, the translated box at 33-53% (at 32x32 its gradient
+    is still 50-70% off per view; the loss has a spurious basin there). The test holds what is
+    achieved: those 8 within 1%, and the two others closer to the truth than where they started.
     """
     errors, starts = {}, {}
     for case in _recovery_cases():

@@ -8,14 +8,16 @@ Cameras are seeded, at random azimuths and elevations.
 Stated tolerances (48x48, 64 spp, FD step 0.03 or 0.5 degree):
 
 * scenes whose silhouettes are smooth (spheres, tori, capsules, ellipsoids, rounded and
-  smooth-blended shapes, a cylinder's radius, transforms of them): for each scene
+  smooth-blended shapes, a cylinder's radius, transforms of them) and the box scenes (size,
+  centre, translation, a cylinder's height: sharp silhouette edges and creases, handled by the
+  pixel-wide shading normal of ``sdfcsg.visibility.pixel_normal``): for each scene
   ``|g - fd| <= 0.25 |fd| + 1.5e-3`` (norms over the components) and the dominant FD component
-  has the same sign in ``g``;
-* scenes with sharp silhouette edges (boxes, cones, box-sphere intersections, a cylinder's
-  height) and a torus seen edge-on carry a known bias (sub-pixel bands at edges, see
-  ``sdfcsg.visibility``): checked only for the sign of the dominant component and magnitude
-  within a factor 3, on at least 4 of these 7 (measured: box size, cone, intersection and
-  translated box pass; box centre is 3x too large, the edge-on torus has the wrong sign).
+  has the same sign in ``g``; measured: box size 6%, box centre 34% (of which 1.5e-3 is
+  allowed; seeds 0-3 give its x component 0.75-1.0x FD), translated box 8%;
+* a cone's radius, a box-sphere intersection and a torus seen edge-on still carry a bias
+  (measured: cone 39% low, intersection 11% low, the edge-on torus has the wrong sign, an
+  occlusion-contour problem): checked for the sign of the dominant component and magnitude
+  within a factor 3 on at least 2 of these 3.
 
 Also: the growing sphere's radius gradient against the closed-form coverage derivative (10%),
 per-pixel forward-mode derivatives against per-pixel FD in the interior (10% RMS), and the AD
@@ -107,9 +109,8 @@ def _scenes():
 
 
 SCENES = _scenes()
-#: Scenes with sharp silhouette edges or strong self-occlusion: known bias, weaker check.
-EDGE_SCENES = {"box_size", "box_center", "cone_radius", "intersection_radius", "translate_offset", "torus_minor",
-               "cylinder_height"}
+#: Scenes with a known bias (a cone's rim and apex, sphere-box creases, edge-on self-occlusion): weaker check.
+EDGE_SCENES = {"cone_radius", "intersection_radius", "torus_minor"}
 SMOOTH = [i for i, s in enumerate(SCENES) if s[0] not in EDGE_SCENES]
 EDGES = [i for i, s in enumerate(SCENES) if s[0] in EDGE_SCENES]
 
@@ -139,7 +140,7 @@ def test_sharp_edge_gradients_sign_and_magnitude():
         good = np.sign(g[j]) == np.sign(fd[j]) and 1 / 3 <= abs(g[j]) / abs(fd[j]) <= 3
         ok += bool(good)
         report.append(f"{name}: grad {np.round(g, 5)} FD {np.round(fd, 5)} {'ok' if good else 'BAD'}")
-    assert ok >= 4, "\n".join(report)
+    assert ok >= 2, "\n".join(report)
 
 
 def test_growing_sphere_has_positive_coverage_gradient():

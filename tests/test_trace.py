@@ -134,3 +134,101 @@ def test_is_surface_rejects_zero_set_without_interior():
         t, hit = trace.sphere_trace(body._eval, O, D, Float(0.0), Float(10.0))
         assert np.array(hit)[0]  # both stop at |f| ~ 0 ...
         assert np.array(trace.is_surface(body._eval, O, D, t, hit))[0] == want  # ... only one is a solid
+
+
+def _plates_and_shells():
+    """Thin parts a too-long step would jump: plates and a spherical shell 2e-3 thick."""
+    plates = [sc.box((1.6, 0.002, 1.6), center=(0.0, y, 0.0)) for y in (-0.6, 0.0, 0.45)]
+    shell = sc.sphere(0.35, center=(0.9, 0.2, -0.3)).shell(0.002)
+    body = plates[0]
+    for part in plates[1:] + [shell]:
+        body = body | part
+    return body
+
+
+@pytest.mark.parametrize("omega", [1.3, 1.8, 2.0])
+def test_over_relaxed_trace_does_not_tunnel_through_thin_parts(rng, omega):
+    body = _plates_and_shells()
+    n = 1500
+    o = rng.uniform(-1.5, 1.5, size=(n, 3)) + np.array([0.0, 3.5, 0.0])
+    aim = rng.uniform(-1.0, 1.0, size=(n, 3))
+    O, D, dn = _rays(o, aim - o)
+    t1, h1 = (np.array(x) for x in trace.sphere_trace(body._eval, O, D, Float(0.0), Float(20.0), omega=1.0))
+    t2, h2, steps2 = (np.array(x) for x in trace.sphere_trace(body._eval, O, D, Float(0.0), Float(20.0), omega=omega,
+                                                              return_steps=True))
+    # Exact first hit: dense samples of f along each ray (step 4e-4 < half the thickness).
+    ts = np.arange(0.0, 7.0, 4e-4, dtype=np.float32)
+    first = np.full(n, np.inf)
+    for j in range(0, n, 250):
+        P = (o[j:j + 250, None, :] + ts[None, :, None] * dn[j:j + 250, None, :]).astype(np.float32)
+        f = np.array(body._eval(Array3f(P.reshape(-1, 3).T.copy()))).reshape(P.shape[:2])
+        inside = f < 0
+        any_in = inside.any(axis=1)
+        first[j:j + 250][any_in] = ts[np.argmax(inside[any_in], axis=1)]
+    solid = np.isfinite(first)
+    assert solid.mean() > 0.5  # the rays do meet the thin parts
+    assert np.all(h2[solid]) and np.all(h1[solid])
+    # No hit behind the first thin part: the over-relaxed march stops where the plain one does.
+    assert np.all(t2[solid] <= first[solid] + 1e-3)
+    assert np.all(np.abs(t2[solid] - t1[solid]) < 2e-3)
+    assert np.mean(steps2) > 0
+
+
+def test_over_relaxed_trace_matches_plain_hits_on_a_sphere(rng):
+    ball = sc.sphere(0.8)
+    o = rng.normal(size=(2000, 3)) * 0.1 + np.array([0, -4.0, 0])
+    aim = rng.uniform(-1.2, 1.2, size=(2000, 3)) * np.array([1, 0, 1])
+    O, D, _ = _rays(o, aim - o)
+    t1, h1, s1 = (np.array(x) for x in trace.sphere_trace(ball._eval, O, D, Float(0.0), Float(20.0), omega=1.0,
+                                                          return_steps=True))
+    t2, h2, s2 = (np.array(x) for x in trace.sphere_trace(ball._eval, O, D, Float(0.0), Float(20.0), return_steps=True))
+    d = np.array(D).T
+    miss = np.linalg.norm(np.cross(-o, d), axis=1)  # distance of the line from the centre
+    sure = np.abs(miss - 0.8) > 1e-2
+    assert np.array_equal(h1[sure], h2[sure])
+    both = h1 & h2
+    assert np.all(np.abs(t1[both] - t2[both]) < 2e-3)
+    assert s2.mean() < s1.mean()  # the point of over-relaxing: fewer steps
+
+
+def test_sphere_trace_rejects_omega_below_one():
+    O, D, _ = _rays([[0, -5, 0]], [[0, 1, 0]])
+    with pytest.raises(ValueError, match="omega"):
+        trace.sphere_trace(sc.sphere(1.0)._eval, O, D, Float(0.0), Float(10.0), omega=0.5)
+
+
+@pytest.mark.parametrize("size,spp", [((8, 4), 1), ((12, 8), 3)])
+def test_tile_order_is_a_permutation_of_4x4_tiles(size, spp):
+    w, h = size
+    n = w * h * spp
+    src = np.array(trace.tile_order(n, size))
+    assert np.array_equal(np.sort(src), np.arange(n))
+    pix = src // spp
+    x, y = pix % w, pix // w
+    # Each run of 16 spp lanes is one 4x4 pixel tile.
+    for k in range(0, n, 16 * spp):
+        assert x[k:k + 16 * spp].max() - x[k:k + 16 * spp].min() == 3
+        assert y[k:k + 16 * spp].max() - y[k:k + 16 * spp].min() == 3
+    assert trace.tile_order(n + 1, size) is None
+    assert trace.tile_order(6 * 4, (6, 4)) is None  # width not a multiple of the tile
+
+
+def test_tiled_trace_equals_untiled(rng):
+    from sdfcsg import accel
+
+    parts = [sc.sphere(0.12, center=tuple(c)) for c in rng.uniform(-1, 1, size=(40, 3))]
+    body = parts[0]
+    for p in parts[1:]:
+        body = body | p
+    pr = accel.PrunedSDF(body, cutoff=0.05)
+    assert pr.prunes
+    w, h = 32, 24
+    x, y = np.meshgrid((np.arange(w) + 0.5) / w * 2 - 1, (np.arange(h) + 0.5) / h * 2 - 1)
+    d = np.stack([x.ravel(), np.full(w * h, -3.0), y.ravel()], axis=1)
+    O, D, _ = _rays(np.tile([0.0, 3.0, 0.0], (w * h, 1)), d)
+    a = [np.array(v) for v in trace.sphere_trace(pr, O, D, Float(0.0), Float(10.0), return_steps=True)]
+    b = [np.array(v) for v in trace.sphere_trace(pr, O, D, Float(0.0), Float(10.0), return_steps=True,
+                                                 image_size=(w, h))]
+    assert a[1].any() and not a[1].all()
+    for u, v in zip(a, b):
+        assert np.array_equal(u, v)

@@ -6,6 +6,7 @@ Tolerances: 3% against exact values and FD for smooth silhouettes (the kernel bi
 O(width^2), the rest is Monte-Carlo noise of 512^2 jittered rays), 5% for booleans.
 """
 
+import inspect
 import math
 
 import drjit as dr
@@ -79,7 +80,9 @@ def test_near_miss_distance_of_sphere():
 def test_trace_matches_sphere_trace_and_direct_hits_report_no_graze(rays):
     o, d = rays
     body = sc.sphere(1.0) - sc.box(0.8, center=(0.5, -0.5, 0.0))
-    t_ref, hit_ref = trace.sphere_trace(body._eval, o, d, Float(0.0), Float(6.0))
+    # The plain march (sdfcsg.trace may over-relax by default; the near-miss trace does not).
+    plain = {"omega": 1.0} if "omega" in inspect.signature(trace.sphere_trace).parameters else {}
+    t_ref, hit_ref = trace.sphere_trace(body._eval, o, d, Float(0.0), Float(6.0), **plain)
     t, hit, ts, s, found = vis.near_miss_trace(body._eval, o, d, Float(0.0), Float(6.0))
     assert np.array_equal(np.array(hit), np.array(hit_ref))
     np.testing.assert_array_equal(np.array(t), np.array(t_ref))
@@ -209,3 +212,51 @@ def test_reattach_ignores_edges_next_to_a_face_hit():
     assert np.all(np.array(hit))
     assert np.max(np.abs(np.array(dr.grad(ta))[np.array(on)])) < 1e-3
     assert np.max(np.abs(np.array(dr.grad(ta_plain)))) > 0.05  # what the plain step does there
+
+
+def test_pixel_normal_is_the_normal_on_smooth_surfaces():
+    s = sc.sphere(1.0, name="s")
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=(200, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    p = Array3f(*[Float(v[:, i].astype(np.float32)) for i in range(3)])
+    n = vis.pixel_normal(s._eval, p, Float(0.02))
+    assert np.max(np.abs(np.array(n).T - v)) < 1e-3
+    # The offset is one pixel at the hit, widened on oblique faces up to OBLIQUE_MAX.
+    h = vis.pixel_stencil(Float(0.01), Float(2.0), Array3f(0, 0, 1), Array3f(0, 0.6, -0.8))
+    assert abs(h[0] - 0.02 / 0.8) < 1e-6
+    h = vis.pixel_stencil(Float(0.01), Float(2.0), Array3f(0, 0, 1), Array3f(0, 1, 0))
+    assert abs(h[0] - 0.02 * vis.OBLIQUE_MAX) < 1e-6
+
+
+def test_pixel_normal_carries_the_crease_step_of_the_shading():
+    """Across a box crease the shading jumps; the derivative of the pixel-normal shading over the
+    rays must integrate to that jump times the crease's motion (the fine normal's FD)."""
+    # Parallel rays at 45 degrees see the box's -x face for u < cx and its top for u > cx.
+    n = 4000
+    u = ((np.arange(n) + 0.5) / n * 2.0 - 1.0).astype(np.float32)
+    o = Array3f(Float(u - 5.0), Float(np.zeros(n, np.float32)), Float(np.full(n, 5.0, np.float32)))
+    d = Array3f(1.0, 0.0, -1.0) * (1.0 / math.sqrt(2.0))
+    light = Array3f(-0.5, 0.0, 1.0) * (1.0 / math.sqrt(1.25))
+    box = sc.box(2.0, name="b")
+
+    def image(cx, fine):
+        box.set_params({"b.center": Array3f(cx, 0.0, 0.0)})
+        t, hit = trace.sphere_trace(box._eval, o, d, Float(0.0), Float(20.0))
+        assert np.all(np.array(hit))
+        if fine:
+            nrm = trace.normal(box._eval, dr.fma(d, t, o))
+        else:
+            ta, _ = vis.reattach(box._eval, o, d, t)
+            nrm = vis.pixel_normal(box._eval, dr.fma(d, ta, o), Float(0.02))
+        return dr.mean(dr.maximum(dr.dot(nrm, light), 0.0)) * 2.0  # integral over u
+
+    cx = Float(0.0)
+    dr.enable_grad(cx)
+    img = image(cx, fine=False)
+    dr.forward(cx)
+    g = float(dr.grad(img)[0])
+    fd = (float(image(0.01, True)[0]) - float(image(-0.01, True)[0])) / 0.02
+    jump = (0.5 - 1.0) / math.sqrt(1.25)  # side face minus top: the crease moves to larger u
+    assert abs(fd - jump) < 0.03 * abs(jump), (fd, jump)
+    assert abs(g - fd) < 0.05 * abs(fd), (g, fd)
