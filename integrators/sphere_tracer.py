@@ -359,7 +359,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                     t_att = dr.select(sel, ti, t_att)
                     continue
                 p = dr.fma(d, ti, o)
-                ni = grad * dr.rsqrt(dr.maximum(dr.squared_norm(grad), 1e-20))
+                ni = trace.unit(grad)
                 ai = hit_albedo if hit_albedo is not None else fast["albedo"](p)[1]
             t_att = dr.select(sel, ti, t_att)
             n = dr.select(sel, mi.Vector3f(ni), n)

@@ -304,11 +304,15 @@ def gradient(sdf, p, h=1e-3, loop=False, active=True):
     return g * (0.25 / h)
 
 
+def unit(v):
+    """``v / |v|``, finite (zero) where ``v`` vanishes."""
+    return v * dr.rsqrt(dr.maximum(dr.squared_norm(v), 1e-20))
+
+
 def normal(sdf, p, h=1e-3, loop=False, active=True):
     """Unit outward surface normal from the tetrahedral gradient (``loop``, ``active``: see
     :func:`gradient`)."""
-    g = gradient(sdf, p, h, loop=loop, active=active)
-    return g * dr.rsqrt(dr.maximum(dr.squared_norm(g), 1e-20))
+    return unit(gradient(sdf, p, h, loop=loop, active=active))
 
 
 def reattach(sdf, o, d, t, h=1e-3, min_cos=0.05):

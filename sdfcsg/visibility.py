@@ -110,7 +110,7 @@ def pixel_normal(sdf, p, h, min_h=1e-3):
     for k in trace._TETRA:
         kv = Array3f(*k)
         g += kv * (sdf(dr.fma(kv, h, p)) - sdf(dr.fma(kv, -h, p)))
-    return g * dr.rsqrt(dr.maximum(dr.squared_norm(g), 1e-20))
+    return trace.unit(g)
 
 
 def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-4, min_step=1e-4,
