@@ -329,6 +329,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 albedo = dr.select(h, mi.Color3f(a), mi.Color3f(0.0) if albedo is None else albedo)
             which = dr.select(h, i, which)
             hit |= h
+        self._store(hit, t_best, which, grad, albedo)  # not re-marched by each backward kernel
         return hit, t_best, which, grad, albedo
 
     def _csg_surface(self, bodies, o, d, t, which, hit, grad=None, hit_albedo=None):
@@ -343,14 +344,27 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 # symbolic ifs differentiate; it keeps the AD graph small for large trees.
                 # Refined, faded implicit step (sdfcsg.visibility.reattach); rays that only graze
                 # an edge within the hit tolerance shade detached (the silhouette term moves them).
-                ti, on = visibility.reattach(fast["sdf"], o, d, t)
+                def sdf_a(p_, sdf=fast["sdf"]):  # every attached tap's value stored once
+                    v = sdf(p_)
+                    self._store(v)
+                    return v
+
+                ti, on = visibility.reattach(sdf_a, o, d, t)
                 p = dr.fma(d, ti, o)
-                ni = trace.normal(fast["sdf"], p, self.normal_eps)
+                if self._pix is not None and "normal" not in self.aovs:
+                    # The shading's derivative goes through the pixel-wide normal: no attached taps.
+                    with dr.suspend_grad():
+                        ni = trace.normal(fast["sdf"], dr.detach(p), self.normal_eps)
+                else:
+                    ni = trace.normal(sdf_a, p, self.normal_eps)
+                self._store(ti, p, ni)  # primal values the backward kernels would recompute
                 if self._pix is not None:  # derivative-carrying normal (sdfcsg.visibility.pixel_normal)
-                    ng = visibility.pixel_normal(fast["sdf"], p, visibility.pixel_stencil(self._pix, ti, ni, d),
-                                                 self.normal_eps)
+                    h = visibility.pixel_stencil(self._pix, ti, ni, d)
+                    self._store(h)
+                    ng = visibility.pixel_normal(sdf_a, p, h, self.normal_eps)
                     n_grad = dr.select(sel & on, ng, n_grad)
                 _, ai = fast["albedo"](p)
+                self._store(ai)
                 ni, ai = dr.select(on, ni, dr.detach(ni)), dr.select(on, ai, dr.detach(ai))
                 smooth = dr.select(sel, on, smooth)
             else:  # no derivatives wanted: the primal t, detached pruned evaluations
@@ -420,6 +434,15 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             out.n_grad = dr.select(out.smooth, self._n_grad, dr.detach(out.n))
         return out
 
+    def _store(self, *values):
+        """In differentiable frames, store these detached values with the primal kernel.
+
+        The backward pass runs one kernel per attached (pruned, symbolic-if) SDF evaluation; a
+        weight left unevaluated (a shadow factor, AO, the silhouette's radiance jump) would be
+        recomputed, marches and all, inside every one of them."""
+        if self._frame is not None and self._frame.get("ad"):
+            dr.schedule(*values)
+
     # -- shading ---------------------------------------------------------------------------------
     def _scene_sdf(self, bodies):
         fast = self._frame["fast"]  # AO and shadows: detached, exact below their reach
@@ -440,24 +463,30 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         return trace.box_param(lo, hi)
 
     def _visibility(self, scene, bodies, sdf, p, n, wo, dist, active):
-        """Fraction of light arriving from direction ``wo`` at distance ``dist`` (soft SDF x native)."""
+        """Fraction of light arriving from direction ``wo`` at distance ``dist`` (soft SDF x native),
+        and the soft march's raw minimum and its step (None without SDF shadows)."""
         o = dr.fma(n, self.shadow_bias, p)
         proxy_ids = [pid for _, pid in bodies]
         _, blocked = self._native_hit(scene, o, wo, dist * (1.0 - 1e-4), active, proxy_ids)
         vis = dr.select(blocked, 0.0, 1.0)
+        argmin = None
         if bodies and self.shadow_softness > 0:
             lo, hi = self._union_box(bodies)
             _, tf = trace.ray_box(o, wo, lo, hi)
-            vis *= trace.soft_shadow(sdf, o, wo, self.shadow_bias, dr.minimum(tf, dist), active & ~blocked,
-                                     k=self.shadow_softness, max_steps=self.shadow_max_steps, cutoff=True,
-                                     min_step=max(self.min_step, 1e-3))
-        return vis
+            soft, res, t_arg = trace.soft_shadow(sdf, o, wo, self.shadow_bias, dr.minimum(tf, dist), active & ~blocked,
+                                                 k=self.shadow_softness, max_steps=self.shadow_max_steps, cutoff=True,
+                                                 min_step=max(self.min_step, 1e-3), return_argmin=True)
+            vis *= soft
+            argmin = (res, t_arg)
+        return vis, argmin
 
-    def _shadow_derivative(self, bodies, sdf, hit, wo, dist, active):
-        """Zero-valued term carrying d(soft shadow)/d(parameters, shading point); 0 without AD."""
+    def _shadow_derivative(self, bodies, sdf, hit, wo, argmin, active):
+        """Zero-valued term carrying d(soft shadow)/d(parameters, shading point); 0 without AD.
+
+        Re-attaches the primal shadow march's minimum (``argmin``: its raw value and step, from
+        :meth:`_visibility`): one attached SDF evaluation per lane, no second march."""
         smooth = getattr(hit, "smooth", None)
-        if smooth is None or not bodies or self.shadow_softness <= 0 or not any(
-                q["attached"] for q in self._frame["fast"]):
+        if smooth is None or argmin is None or not any(q["attached"] for q in self._frame["fast"]):
             return mi.Float(0.0)
         # Differentiable CSG hits, and native surfaces (fixed receivers of moving SDF shadows).
         smooth = smooth | (hit.valid & ~mi.Bool(hit.csg))
@@ -466,19 +495,15 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         if n_grad is not None:  # the fine normal's motion across a crease band is a spike (see shade)
             n = dr.detach(n) + (n_grad - dr.detach(n_grad))
         o = dr.fma(n, self.shadow_bias, hit.p)
-        lo, hi = self._union_box(bodies)
-        _, tf = trace.ray_box(dr.detach(o), wo, lo, hi)
+        k = self.shadow_softness
 
-        def exact(p):
-            f = bodies[0][0]._eval(p)
-            for body, _ in bodies[1:]:
-                f = dr.minimum(f, body._eval(p))
-            return f
+        def attached(p, t):  # exact below t / k, where the clip passes a derivative
+            v = sdf(p, t * (1.0 / k))
+            self._store(v)
+            return v
 
-        att = visibility.soft_shadow_attached(lambda p: sdf(p), o, wo, self.shadow_bias, dr.minimum(tf, dist),
-                                              active & smooth, k=self.shadow_softness,
-                                              max_steps=self.shadow_max_steps, min_step=max(self.min_step, 1e-3),
-                                              sdf_attached=exact)
+        res, t_arg = argmin
+        att = visibility.shadow_derivative(attached, o, wo, res, t_arg, k=k)
         return dr.select(active & smooth, att - dr.detach(att), 0.0)
 
     def _env_radiance(self, scene, direction, active):
@@ -503,6 +528,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             if sdf is not None and self.ao_samples > 0:
                 ao = dr.select(valid, trace.ambient_occlusion(sdf, p_d, n_d, self.ao_samples, self.ao_step,
                                                               self.ao_strength, loop=True, active=valid), 1.0)
+                self._store(ao)
         L = mi.Color3f(hit.emitted)
         it = dr.zeros(mi.Interaction3f, dr.width(p_d))
         it.p = p_d
@@ -519,8 +545,9 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             with dr.suspend_grad():
                 ds, weight = em.sample_direction(it, sample, valid)
                 ok = valid & (ds.pdf > 0)
-                vis = self._visibility(scene, bodies, sdf, p_d, n_d, ds.d, ds.dist, ok)
-            vis = vis + self._shadow_derivative(bodies, sdf, hit, ds.d, ds.dist, ok & (vis > 0))
+                vis, argmin = self._visibility(scene, bodies, sdf, p_d, n_d, ds.d, ds.dist, ok)
+                self._store(vis, weight, ok, *(argmin or ()))
+            vis = vis + self._shadow_derivative(bodies, sdf, hit, ds.d, argmin, ok & (vis > 0))
             cos = dr.maximum(dr.dot(hit.n, ds.d), 0.0)
             n_grad = getattr(hit, "n_grad", None)
             if n_grad is None:  # primal renders: this exact expression (bit-identical images)
@@ -546,8 +573,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         bodies = self._bind(scene)
         o, d = mi.Point3f(ray.o), mi.Vector3f(ray.d)
         self._pix = None
-        if mode != dr.ADMode.Primal and getattr(ray, "has_differentials", False) and any(
-                q["attached"] for q in self._frame["fast"]):
+        self._frame["ad"] = mode != dr.ADMode.Primal and any(q["attached"] for q in self._frame["fast"])
+        if self._frame["ad"] and getattr(ray, "has_differentials", False):
             self._pix = visibility.NORMAL_PX * visibility.pixel_width(
                 dr.detach(d), mi.Vector3f(dr.detach(ray.d_x)), mi.Vector3f(dr.detach(ray.d_y)))
         hit = self.first_hit(scene, bodies, o, d, mi.Float(ray.maxt), active)

@@ -354,34 +354,46 @@ def ambient_occlusion(sdf, p, n, samples=5, step=0.05, strength=1.0, loop=False,
 
 
 def soft_shadow(sdf, o, d, t_min, t_max, active=True, *, k=16.0, max_steps=64, min_step=1e-3, max_step=0.5,
-                cutoff=False):
+                cutoff=False, return_argmin=False):
     """Soft shadow factor in [0, 1] toward ``d`` (1 = unoccluded), after Inigo Quilez.
 
     Marches o + t d for t in [t_min, t_max] and keeps ``min(k f / t)``: ``k`` is the hardness
     (larger = sharper penumbrae). Detached; returns 1 for inactive lanes.
     ``cutoff``: call ``sdf(p, t / k)``: the result only matters where ``f < t / k``, so a pruned
     evaluator (``sdfcsg.accel``) may return any lower bound ``>= t / k`` elsewhere.
+    ``return_argmin``: also return the raw minimum ``min(k f / t)`` (before the clip and the
+    smoothstep) and the step ``t*`` where it was taken (0 where no step set it), for
+    :func:`sdfcsg.visibility.shadow_derivative`.
     """
     with dr.suspend_grad():
         o, d = Array3f(dr.detach(o)), Array3f(dr.detach(d))
         t = Float(dr.detach(t_min))
         t_max = Float(dr.detach(t_max))
         res = Float(1.0)
+        t_arg = Float(0.0)
         active = Bool(active) & (t < t_max)
         i = UInt32(0)
 
-        def cond(t, i, res, active):
+        def cond(t, i, res, t_arg, active):
             return active
 
-        def body(t, i, res, active):
+        def body(t, i, res, t_arg, active):
             f = sdf(dr.fma(d, t, o), t * (1.0 / k)) if cutoff else sdf(dr.fma(d, t, o))
-            res = dr.select(active, dr.minimum(res, k * f / t), res)
+            r = k * f / t
+            better = active & (r < res)
+            res = dr.select(better, r, res)
+            t_arg = dr.select(better, t, t_arg)
             t = dr.select(active, t + dr.clip(f, min_step, max_step), t)
             i += 1
             active &= (t < t_max) & (i < max_steps) & (res > 1e-3)
-            return t, i, res, active
+            return t, i, res, t_arg, active
 
-        t, i, res, active = dr.while_loop((t, i, res, active), cond, body, labels=("t", "i", "res", "active"),
-                                          label="sdfcsg.soft_shadow")
+        t, i, res, t_arg, active = dr.while_loop((t, i, res, t_arg, active), cond, body,
+                                                 labels=("t", "i", "res", "t_arg", "active"),
+                                                 label="sdfcsg.soft_shadow")
+        raw = res
         res = dr.clip(res, 0.0, 1.0)
-    return res * res * (3.0 - 2.0 * res)  # smoothstep: softer penumbra edge
+        factor = res * res * (3.0 - 2.0 * res)  # smoothstep: softer penumbra edge
+    if return_argmin:
+        return factor, raw, t_arg
+    return factor

@@ -104,6 +104,8 @@ def pixel_normal(sdf, p, h, min_h=1e-3):
     silhouette kernel; on smooth surfaces it changes the normal by O(h^2 curvature).
     """
     h = dr.maximum(Float(dr.detach(h)), min_h)
+    if dr.grad_enabled(p):
+        return trace.unit(_batched_gradient(sdf, p, h))
     g = Array3f(0.0)
     # Both tetrahedra (central differences along the four diagonals): the single tetrahedron's
     # error is O(h |f_xy|), which at a pixel-wide offset tilts a sphere's normal by ~1%.
@@ -111,6 +113,24 @@ def pixel_normal(sdf, p, h, min_h=1e-3):
         kv = Array3f(*k)
         g += kv * (sdf(dr.fma(kv, h, p)) - sdf(dr.fma(kv, -h, p)))
     return trace.unit(g)
+
+
+def _batched_gradient(sdf, p, h):
+    """The 8-tap gradient of :func:`pixel_normal` (unnormalised) from one evaluation of ``sdf`` on
+    8 lanes per point. Same values; for attached evaluations, whose reverse pass costs a kernel per
+    call of a pruned (symbolic-if) evaluator: one call instead of eight."""
+    n = dr.width(p)
+    idx = dr.arange(UInt32, 8 * n)
+    tap = idx // n  # lanes [2j n, (2j+1) n): +k_j taps, then the -k_j taps
+    src = idx - tap * n
+    sign = dr.select((tap & 1) == 0, 1.0, -1.0)
+    off = trace._tetra(tap >> 1) * (sign * dr.gather(Float, h, src))
+    y = sdf(Array3f(*(dr.gather(Float, Float(p[c]), src) for c in range(3))) + off)
+    base = dr.arange(UInt32, n)
+    g = Array3f(0.0)
+    for j, k in enumerate(trace._TETRA):
+        g += Array3f(*k) * (dr.gather(Float, y, base + 2 * j * n) - dr.gather(Float, y, base + (2 * j + 1) * n))
+    return g
 
 
 def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-4, min_step=1e-4,
@@ -176,6 +196,8 @@ def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=
         worse = s > best
         t_star = dr.select(worse, 0.5 * (lo + hi), t_star)
         s = dr.select(worse, best, s)
+        # Stored once: the attached terms (and every kernel of a backward pass) read these.
+        dr.schedule(t, hit, t_star, s, found)
     return t, hit, t_star, s, found
 
 
@@ -263,54 +285,49 @@ def reattach(sdf, o, d, t, h=1e-4, min_cos=0.02, fade_cos=0.05, newton=3, tight=
         on_surface = dr.abs(sdf(p)) < tight * dr.maximum(t, 1.0)
         w = dr.select(on_surface, w, 0.0)
         scale = w / dr.minimum(gd, -min_cos)
+        # Stored once: else each kernel of a backward pass re-runs the Newton steps.
+        dr.schedule(p, scale, on_surface)
     f = sdf(p)
     return t - (f - dr.detach(f)) * scale, on_surface
 
 
+#: Shadow minima closer than this to the shading point stay detached (see :func:`shadow_derivative`).
+ATTACH_MIN_T = 0.05
+
+
+def shadow_derivative(sdf_attached, o, d, res, t_arg, *, k=16.0, attach_min_t=ATTACH_MIN_T):
+    """The soft shadow factor ``smoothstep(clip(res))`` with the derivative of ``k f(o + t* d) / t*``
+    at the detached minimising step ``t* = t_arg`` (envelope theorem), through the clip and the
+    smoothstep; ``res, t_arg``: the raw minimum and its step from
+    ``trace.soft_shadow(..., return_argmin=True)``. Same value as that march's factor.
+
+    Minima closer than ``attach_min_t`` to the shading point stay detached: there the shadow ray
+    grazes the receiver's own surface next to an edge, ``k / t*`` is huge and the term is a
+    sub-pixel self-shadowing band whose derivative is all variance and no signal.
+    ``sdf_attached``: the exact, differentiable SDF (exact wherever ``f < t / k`` is enough: only
+    there does the clip pass a derivative). One attached evaluation per lane.
+    """
+    t_arg = dr.detach(t_arg)
+    moved = t_arg > attach_min_t  # 0: no step set the minimum (res stays 1, a constant)
+    ta = dr.maximum(t_arg, 1e-6)
+    r_att = k * sdf_attached(dr.fma(dr.detach(d), ta, o), ta) / ta
+    r = dr.detach(res) + dr.select(moved, r_att - dr.detach(r_att), 0.0)
+    r = dr.clip(r, 0.0, 1.0)
+    return r * r * (3.0 - 2.0 * r)
+
+
 def soft_shadow_attached(sdf, o, d, t_min, t_max, active=True, *, k=16.0, max_steps=64, min_step=1e-3,
-                         max_step=0.5, attach_min_t=0.05, sdf_attached=None):
+                         max_step=0.5, attach_min_t=ATTACH_MIN_T, sdf_attached=None):
     """:func:`sdfcsg.trace.soft_shadow` with derivatives w.r.t. the SDF parameters and ``o``.
 
-    Same primal value (bit for bit); the derivative is that of ``k f(o + t* d) / t*`` at the
-    detached minimising step ``t*`` (envelope theorem), through the clip and the smoothstep.
-    Minima closer than ``attach_min_t`` to the shading point stay detached: there the shadow
-    ray grazes the receiver's own surface next to an edge, ``k / t*`` is huge and the term is
-    a sub-pixel self-shadowing band whose derivative is all variance and no signal.
+    Same primal value (bit for bit); the derivative is :func:`shadow_derivative`'s.
     ``sdf_attached``: the (exact, differentiable) SDF for the one attached evaluation when the
     march uses a faster detached one (default: ``sdf``).
     """
-    with dr.suspend_grad():
-        od, dd = Array3f(dr.detach(o)), Array3f(dr.detach(d))
-        t = Float(dr.detach(t_min))
-        t_max = Float(dr.detach(t_max))
-        res = Float(1.0)
-        t_arg = Float(0.0)
-        act = Bool(active) & (t < t_max)
-        i = UInt32(0)
-
-        def cond(t, i, res, t_arg, act):
-            return act
-
-        def body(t, i, res, t_arg, act):
-            f = sdf(dr.fma(dd, t, od))
-            r = k * f / t
-            better = act & (r < res)
-            res = dr.select(better, r, res)
-            t_arg = dr.select(better, t, t_arg)
-            t = dr.select(act, t + dr.clip(f, min_step, max_step), t)
-            i += 1
-            act &= (t < t_max) & (i < max_steps) & (res > 1e-3)
-            return t, i, res, t_arg, act
-
-        t, i, res, t_arg, act = dr.while_loop((t, i, res, t_arg, act), cond, body,
-                                              labels=("t", "i", "res", "t_arg", "act"),
-                                              label="sdfcsg.soft_shadow_attached")
-    moved = t_arg > attach_min_t  # 0: no step set the minimum (res stays 1, a constant)
-    ta = dr.maximum(t_arg, 1e-6)
-    r_att = k * (sdf_attached or sdf)(dr.fma(dr.detach(d), ta, o)) / ta
-    res = dr.detach(res) + dr.select(moved, r_att - dr.detach(r_att), 0.0)
-    res = dr.clip(res, 0.0, 1.0)
-    return res * res * (3.0 - 2.0 * res)
+    _, res, t_arg = trace.soft_shadow(sdf, o, d, t_min, t_max, active, k=k, max_steps=max_steps, min_step=min_step,
+                                      max_step=max_step, return_argmin=True)
+    f = sdf_attached or sdf
+    return shadow_derivative(lambda p, _t: f(p), o, d, res, t_arg, k=k, attach_min_t=attach_min_t)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -338,10 +355,12 @@ def silhouette_term(integrator, scene, sampler, bodies, ray, t_first, L, active,
     t_first = dr.detach(t_first)
     frame = getattr(integrator, "_frame", None)
     for i, (body, _) in enumerate(bodies):
+        sdf, sdf_albedo = body._eval, body.sdf_albedo
         if frame is not None:  # the per-frame boxes (opaque variables: fine for frozen renders)
             if not frame["fast"][i]["nonempty"]:
                 continue
             blo, bhi = frame["fast"][i]["box"]
+            sdf, sdf_albedo = _near_miss_sdf(frame["fast"][i]["sdf"], body, o, pix, width_px, fallback_width)
         else:
             lo, hi = body.bounds()
             if not all(a <= b for a, b in zip(lo, hi)):
@@ -353,23 +372,51 @@ def silhouette_term(integrator, scene, sampler, bodies, ray, t_first, L, active,
         pad = CUTOFF * (width_px * pix * far if pix is not None else Float(fallback_width)) + 1e-3
         tn, tf = trace.ray_box(o, d, blo - pad, bhi + pad)
         t0, t1 = dr.maximum(tn, 0.0), dr.minimum(tf, t_first)
-        _, hit, t_star, s, found = near_miss_trace(body._eval, o, d, t0, t1, active & (t0 <= t1),
+        _, hit, t_star, s, found = near_miss_trace(sdf, o, d, t0, t1, active & (t0 <= t1),
                                                    max_steps=integrator.max_steps, eps=integrator.eps,
                                                    min_step=integrator.min_step)
         width = width_px * pix * t_star if pix is not None else Float(fallback_width)
         found &= t_star < t_first  # a graze in front of what the ray sees (a miss: inf)
-        dw, band, p_surf, n_surf = silhouette_weight(body._eval, o, d, t_star, s, found, width,
+        dw, band, p_surf, n_surf = silhouette_weight(sdf, o, d, t_star, s, found, width,
                                                      eps=integrator.eps, normal_eps=integrator.normal_eps)
         with dr.suspend_grad():
-            L_surf, ok = _surface_radiance(integrator, scene, sampler, bodies, body, o, p_surf, n_surf, t_star,
-                                           dr.detach(width), band)
+            L_surf, ok = _surface_radiance(integrator, scene, sampler, bodies, sdf, sdf_albedo, o, p_surf, n_surf,
+                                           t_star, dr.detach(width), band)
         band &= ok
-        dL += dr.select(band, dw * (L_surf - L_d), 0.0)
+        jump = dr.select(band, L_surf - L_d, 0.0)
+        store = getattr(integrator, "_store", None)
+        if store is not None:
+            store(jump, band, width)
+        dL += dr.select(band, dw * jump, 0.0)
         dmask += dr.select(band & ~dr.isfinite(t_first), dw, 0.0)
     return dL, dmask
 
 
-def _surface_radiance(integrator, scene, sampler, bodies, body, o, p_surf, n_surf, t_star, width, active):
+def _near_miss_sdf(pruned, body, o, pix, width_px, fallback_width):
+    """The frame's evaluator for the silhouette term: exact wherever a near miss can count.
+
+    A near miss counts below ``CUTOFF`` kernel widths, ``CUTOFF * width_px * pix * t`` at distance
+    ``t`` from the ray origin; the pruned evaluator with a per-lane cutoff above that (and above
+    its own tracing cutoff, for the normals) returns the exact distance there and a lower bound
+    elsewhere, which keeps the march safe and adds no minimum that could count.
+    """
+    if not callable(getattr(pruned, "box_variables", None)):
+        return body._eval, body.sdf_albedo  # not pruned (``prune=false``): the plain tree
+
+    c = pruned.cutoff
+    base = Float(c) if isinstance(c, (int, float)) else Float(0.0)
+    o = dr.detach(o)
+
+    def reach(p):
+        if pix is None:
+            r = Float(2.0 * CUTOFF * fallback_width)
+        else:
+            r = 2.0 * CUTOFF * width_px * dr.detach(pix) * dr.norm(dr.detach(p) - o)
+        return dr.maximum(r, base)
+    return (lambda p: pruned(p, cutoff=reach(p))), (lambda p: pruned.sdf_albedo(p, cutoff=reach(p)))
+
+
+def _surface_radiance(integrator, scene, sampler, bodies, sdf, sdf_albedo, o, p_surf, n_surf, t_star, width, active):
     """Detached radiance of the silhouette's near side: the primal shading where it begins.
 
     The boundary term needs the limit of the image from inside the silhouette: the shading of
@@ -385,11 +432,10 @@ def _surface_radiance(integrator, scene, sampler, bodies, body, o, p_surf, n_sur
     from sdfcsg.integrators.sphere_tracer import _Hit
 
     p_in = p_surf + n_surf * (integrator.eps * dr.maximum(t_star, 1e-3))
-    n = trace.normal(body._eval, p_in, integrator.normal_eps)
     # The interior derivative is that of the shading with pixel-wide normals (pixel_normal):
     # the silhouette's jump is from that image's limit, the blend of the faces at an edge.
-    n = pixel_normal(body._eval, p_in, width * (NORMAL_PX * OBLIQUE_MAX / WIDTH_PX), integrator.normal_eps)
-    _, albedo = body.sdf_albedo(p_in)
+    n = pixel_normal(sdf, p_in, width * (NORMAL_PX * OBLIQUE_MAX / WIDTH_PX), integrator.normal_eps)
+    _, albedo = sdf_albedo(p_in)
     point = _Hit(mi.Bool(active), mi.Float(t_star), mi.Point3f(p_in), mi.Vector3f(n), mi.Color3f(albedo),
                  mi.Color3f(0.0))
     L, _ = integrator.shade(scene, sampler, bodies, point, mi.Bool(active))
