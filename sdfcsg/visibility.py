@@ -44,20 +44,28 @@ sharp silhouette the silhouette term's ``L_surf`` is that image's limit (the fac
 the edge), so the two terms pair; a face turned away from a light counts as unshadowed in the
 blend (its shadow factor is irrelevant to its black value), so the blend toward it is continuous.
 
-**Soft shadows** (:func:`soft_shadow_attached`). The renderer's SDF shadow is itself smooth
+**Soft shadows** (:func:`shadow_derivative`). The renderer's SDF shadow is itself smooth
 (``min_i k f(x_i) / t_i`` over the shadow march), so it needs no boundary term: re-attaching
-``k f / t`` at the detached minimising step gives the derivative of the shadow factor w.r.t.
-the SDF parameters and the shading point (envelope theorem).
+``k f / t`` at the minimising step of the primal shadow march (``trace.soft_shadow(...,
+return_argmin=True)``) gives the derivative of the shadow factor w.r.t. the SDF parameters and
+the shading point (envelope theorem), with no second march.
+
+**Cost.** In differentiable frames the integrator stores (``dr.schedule``) the detached marches,
+the value of every attached SDF tap and the detached weights (shadow factors, AO, the
+silhouette's radiance jump): Dr.Jit runs one backward kernel per attached call of a pruned
+(symbolic-if) evaluator, and each of them would otherwise recompute everything upstream. The
+pixel-wide normal's 8 taps are one call on 8 lanes per point (:func:`pixel_normal`), and the
+silhouette march uses the pruned evaluator with a per-lane cutoff above the kernel's reach.
 
 Handled: silhouettes of the CSG bodies against the background or a surface behind them
 (occlusion contours included), in the radiance and in the mask AOV; creases between visible
 faces; soft SDF shadows. Not handled: silhouettes of native Mitsuba shapes, hard (native)
-shadow boundaries, AO (detached). Measured (48x48, 64 spp, against central FD): box size,
-centre and translation within 6-34%, a cone's radius 39% and a box-sphere intersection 11% low,
-a torus seen edge-on (occlusion contour over its own hole) has the wrong sign. The kernels
-spread derivatives over about a pixel: at low resolution (a box 12 px wide) per-pixel losses
-see them in the wrong pixel, and the fit of a translated box still stalls. A warp-field
-reparameterization (Vicini et al. 2022) is not implemented.
+shadow boundaries, AO (detached). Measured (48x48, 64 spp, two smooth weight images, against
+central FD; ``tests/test_gradients.py``): 16 of 20 scenes within 0.3-20%, a cone's radius 34%
+low, a hole's centre seen through its rim 84% off, a smooth union's blend radius 62% high, a
+box's rotation 37% low. The kernels spread derivatives over about a pixel: at 32x32 the
+sphere-centre fit still carries a 1% bias; at 64x64 fits recover 9 of 10 test scenes within
+0.21%. A warp-field reparameterization (Vicini et al. 2022) is not implemented.
 """
 
 from __future__ import annotations
@@ -134,7 +142,7 @@ def _batched_gradient(sdf, p, h):
 
 
 def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-4, min_step=1e-4,
-                    refine=8):
+                    refine=8, t_hit=None):
     """Sphere trace that also finds the ray's closest approach to the surface before any hit.
 
     Detached. Returns ``(t, hit, t_star, s, found)``: ``t, hit`` exactly as the plain
@@ -143,6 +151,9 @@ def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=
     ``f`` along the marched samples (the final approach to a hit is not a local minimum, so a hit
     ray only reports a graze in front of its hit), refined by ``refine`` golden-section steps in
     the bracketing samples; ``s = f(o + t_star d)``; ``found`` whether a minimum was seen.
+    ``t_hit``: where the ray is known to hit a surface behind (e.g. the first tracer's hit, inf
+    on a miss; ``t_max`` should not exceed it). A lane that stops there is approaching that hit,
+    not grazing: its last sample is not reported as a minimum.
     """
     with dr.suspend_grad():
         o, d = Array3f(dr.detach(o)), Array3f(dr.detach(d))
@@ -155,21 +166,24 @@ def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=
         f_prev = dr.full(Float, dr.inf, n)
         t_prev = Float(t)
         t_prev2 = Float(t)
+        t_hit = dr.full(Float, dr.inf, n) if t_hit is None else Float(dr.detach(t_hit))
         best = dr.full(Float, dr.inf, n)
         lo = Float(t)
         hi = Float(t)
-        state = (t, i, hit, active, f_prev, t_prev, t_prev2, best, lo, hi)
+        tb = Float(t)  # where the best sample was taken
+        state = (t, i, hit, active, f_prev, t_prev, t_prev2, best, lo, hi, tb)
 
-        def cond(t, i, hit, active, f_prev, t_prev, t_prev2, best, lo, hi):
+        def cond(t, i, hit, active, f_prev, t_prev, t_prev2, best, lo, hi, tb):
             return active
 
-        def body(t, i, hit, active, f_prev, t_prev, t_prev2, best, lo, hi):
+        def body(t, i, hit, active, f_prev, t_prev, t_prev2, best, lo, hi, tb):
             dist = sdf(dr.fma(d, t, o))
             # The previous sample was a local minimum (f went down, now up): keep the smallest.
             commit = active & (dist > f_prev) & (f_prev < best)
             best = dr.select(commit, f_prev, best)
             lo = dr.select(commit, t_prev2, lo)
             hi = dr.select(commit, t, hi)
+            tb = dr.select(commit, t_prev, tb)
             h = dist < eps * dr.maximum(t, 1e-3)
             hit |= active & h
             t_prev2 = dr.select(active, t_prev, t_prev2)
@@ -179,22 +193,26 @@ def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=
             i += 1
             still = ~h & (t <= t_max) & (i < max_steps)
             # A lane leaving the box or out of steps (flat f along a face, long grazes) while f
-            # still decreases or stays flat: its last sample is the minimum seen.
-            last = active & ~h & ~still & (dist < best)
+            # still decreases or stays flat: its last sample is the minimum seen. Not a lane
+            # running into the surface it hits (f falls to the hit tolerance there).
+            last = active & ~h & ~still & (dist < best) & (t < t_hit)
             best = dr.select(last, dist, best)
             lo = dr.select(last, t_prev2, lo)
             hi = dr.select(last, t, hi)
+            tb = dr.select(last, t_prev, tb)
             active &= still
-            return t, i, hit, active, f_prev, t_prev, t_prev2, best, lo, hi
+            return t, i, hit, active, f_prev, t_prev, t_prev2, best, lo, hi, tb
 
-        t, i, hit, active, f_prev, t_prev, t_prev2, best, lo, hi = dr.while_loop(
-            state, cond, body, labels=("t", "i", "hit", "active", "f_prev", "t_prev", "t_prev2", "best", "lo", "hi"),
+        t, i, hit, active, f_prev, t_prev, t_prev2, best, lo, hi, tb = dr.while_loop(
+            state, cond, body,
+            labels=("t", "i", "hit", "active", "f_prev", "t_prev", "t_prev2", "best", "lo", "hi", "tb"),
             label="sdfcsg.near_miss_trace")
         found = dr.isfinite(best)
         t_star, s = _golden_min(sdf, o, d, lo, hi, refine)
-        # The refinement can only improve on the best sample; keep the sample if it did not.
+        # The refinement can only improve on the best sample; keep the sample (value and place:
+        # the attached evaluation must see the same point) if it did not.
         worse = s > best
-        t_star = dr.select(worse, 0.5 * (lo + hi), t_star)
+        t_star = dr.select(worse, tb, t_star)
         s = dr.select(worse, best, s)
         # Stored once: the attached terms (and every kernel of a backward pass) read these.
         dr.schedule(t, hit, t_star, s, found)
@@ -374,7 +392,7 @@ def silhouette_term(integrator, scene, sampler, bodies, ray, t_first, L, active,
         t0, t1 = dr.maximum(tn, 0.0), dr.minimum(tf, t_first)
         _, hit, t_star, s, found = near_miss_trace(sdf, o, d, t0, t1, active & (t0 <= t1),
                                                    max_steps=integrator.max_steps, eps=integrator.eps,
-                                                   min_step=integrator.min_step)
+                                                   min_step=integrator.min_step, t_hit=t_first)
         width = width_px * pix * t_star if pix is not None else Float(fallback_width)
         found &= t_star < t_first  # a graze in front of what the ray sees (a miss: inf)
         dw, band, p_surf, n_surf = silhouette_weight(sdf, o, d, t_star, s, found, width,

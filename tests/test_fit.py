@@ -13,7 +13,7 @@ from sdfcsg.fit import FitError, FitResult, clamp_params, fit
 
 fitmod = importlib.import_module("sdfcsg.fit")  # ``sdfcsg.fit`` itself is the function
 
-RES = (32, 32)
+RES = (64, 64)
 CAM = sc.Camera(origin=(3.5, -3.0, 2.0), fov=40)
 CAM2 = sc.Camera(origin=(-3.0, -3.5, -1.5), fov=40)
 
@@ -232,19 +232,22 @@ def _recover(case, iterations=150):
     return err / scale, r
 
 
-#: Scenes whose fit is still held back at 32x32 (box creases a few pixels long; see the test).
-EDGE_CASES = {"hole", "translate"}
+#: The scene whose fit is still held back (see the test).
+EDGE_CASES = {"translate"}
 
 
 @pytest.mark.slow
 def test_recovery_on_ten_scenes():
-    """Each parameter within 1% of the body's scale (half its largest extent).
+    """Each parameter within 1% of the body's scale (half its largest extent), at 64x64.
 
-    The goal is 9 of 10 scenes; measured: 8 (the 7 with smooth silhouettes within 0.01-0.7%,
-    the box within 0.4-0.6% since creases and sharp silhouettes carry pixel-wide derivatives).
-    The box with a hole stalls at 1.4-1.8%, the translated box at 33-53% (at 32x32 its gradient
-    is still 50-70% off per view; the loss has a spurious basin there). The test holds what is
-    achieved: those 8 within 1%, and the two others closer to the truth than where they started.
+    The goal is 9 of 10 scenes; measured: 9 (0.002-0.21%). The translated box stalls at 28%
+    (offset 0.06, 0.14, 0.03 against 0.2, 0, 0.1): the error left is nearly along the first
+    view's axis, where that view sees only a slight change of scale, and the second view (from
+    below) sees three unlit faces barely darker than the background, whose gradient for that
+    direction is a small difference of opposite silhouette edges (each within 5% of finite
+    differences, their difference not). At 32x32 the sphere's centre still carried a 1% bias of
+    the pixel-wide normal stencil and the box with a hole stalled at 1.4%. The test holds what
+    is achieved: the 9 within 1%, and the translated box closer to the truth than its start.
     """
     errors, starts = {}, {}
     for case in _recovery_cases():

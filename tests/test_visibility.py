@@ -102,6 +102,50 @@ def test_graze_in_front_of_a_hit_is_found():
     assert abs(s[0] - 0.02) < 1e-4 and abs(ts[0] - 3.0) < 0.05
 
 
+def test_rays_running_into_their_hit_report_no_graze():
+    """A ray whose march is cut at its hit (``t_max = t_hit``) is approaching that surface: its
+    last sample (f at the hit tolerance) is no near miss. Reporting it gave every hit ray a
+    spurious kernel term right in front of its hit."""
+    box = sc.box(1.0)
+    x = np.linspace(-0.45, 0.45, 64).astype(np.float32)
+    o = Array3f(x, np.full(x.size, -4.0, np.float32), np.full(x.size, 0.1, np.float32))
+    d = Array3f(0.0, 1.0, 0.0)
+    t_hit, hit = trace.sphere_trace(box._eval, o, d, Float(0.0), Float(8.0))
+    assert np.all(np.array(hit))
+    # Cut just before the surface, as where the first tracer stopped within its hit tolerance.
+    _, _, _, _, found = vis.near_miss_trace(box._eval, o, d, Float(0.0), t_hit - 2e-3, t_hit=t_hit)
+    assert not np.any(np.array(found))
+
+
+def test_box_edge_mask_derivative_through_the_integrator():
+    """A box seen face-on: moving it sideways moves each side edge of its image by the same
+    amount. The mask AOV's derivative summed over each half of the image must match that edge
+    motion (the minimiser must be the sample the distance came from: a fallback to the bracket's
+    midpoint put it in front of the face, where the distance does not depend on x; 9% lost)."""
+    from sdfcsg.render import mitsuba, param_key, scene_dict
+
+    mi = mitsuba()
+    res, spp, D = 64, 32, 4.0
+    cam = sc.Camera(origin=(0, -D, 0), target=(0, 0, 0), fov=45)
+    body = sc.box(1.0).translate((0, 0, 0), name="t")
+    scene = mi.load_dict(scene_dict(body, camera=cam, resolution=(res, res), spp=spp, aov="mask",
+                                    lights=[{"type": "constant", "radiance": {"type": "rgb", "value": [1, 1, 1]}}],
+                                    integrator={"type": "sdfcsg", "ao_samples": 0}))
+    sp = mi.traverse(scene)
+    k = param_key("t.offset")
+    dr.enable_grad(sp[k])
+    sp.update()
+    dr.set_grad(sp[k], mi.Vector3f(1.0, 0.0, 0.0))
+    img = mi.render(scene, params=sp, spp=spp, seed=0, seed_grad=1)
+    ad = np.array(dr.forward_to(img))[..., -1]
+    dr.disable_grad(sp[k])
+    # Front face (1 x 1 at depth D - 0.5) in pixels: its edge moves 1 unit -> `side` pixels.
+    side = (1.0 / (D - 0.5)) / (2 * math.tan(math.radians(22.5))) * res
+    exact = side * side  # pixels of coverage per unit of x, per side edge
+    left, right = ad[:, : res // 2].sum(), ad[:, res // 2:].sum()
+    assert abs(left + exact) < 0.06 * exact and abs(right - exact) < 0.06 * exact, (left, right, exact)
+
+
 def test_kernel_has_unit_mass_on_a_straight_edge():
     # Rays parallel to the face x = c of a half-space at offsets u: d/dc of sum(dw) du must be 1.
     plane = sc.box((2.0, 0.5, 8.0), center=(-1.0, 0.0, 0.0), name="slab")
