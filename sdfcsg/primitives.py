@@ -241,16 +241,24 @@ class Cone(Primitive):
             "top_radius": ("scalar", NONNEG, 0.0)}
 
     def _local(self, q, p):
+        # In the (radial, axial) half-plane the section is the convex trapezoid (0,-h), (r1,-h),
+        # (r2,h), (0,h). Inside and outside the face regions the distance is the largest signed
+        # distance to the edge lines (linear: a well-defined derivative on the surface itself,
+        # where the length of a closest-point difference has a direction made of rounding noise);
+        # in the two vertex regions outside it is the distance to the vertex.
         h = 0.5 * self._f("height", p)
         r1, r2 = self._f("radius", p), self._f("top_radius", p)
-        qx, qy = safe_len2(q.x, q.y), q.z
-        k2x, k2y = r2 - r1, 2.0 * h
-        cax = qx - dr.minimum(qx, dr.select(qy < 0, r1, r2))
-        cay = dr.abs(qy) - h
-        t = dr.clip(((r2 - qx) * k2x + (h - qy) * k2y) / (k2x * k2x + k2y * k2y), 0.0, 1.0)
-        cbx, cby = qx - r2 + k2x * t, qy - h + k2y * t
-        s = dr.select((cbx < 0) & (cay < 0), -1.0, 1.0)
-        return s * dr.sqrt(dr.maximum(dr.minimum(cax * cax + cay * cay, cbx * cbx + cby * cby), 1e-30))
+        x, y = safe_len2(q.x, q.y), q.z
+        ex, ey = r2 - r1, 2.0 * h  # side edge from V1 = (r1, -h) to V2 = (r2, h)
+        inv = dr.rsqrt(ex * ex + ey * ey)
+        side = (ey * (x - r1) - ex * (y + h)) * inv  # outward normal (ey, -ex) / |e|
+        planes = dr.maximum(dr.maximum(-y - h, y - h), side)
+        t = ((x - r1) * ex + (y + h) * ey) * (inv * inv)
+        at_v1 = (t < 0.0) & (x > r1)
+        at_v2 = (t > 1.0) & (x > r2)
+        d1 = safe_len2(x - r1, y + h)
+        d2 = safe_len2(x - r2, y - h)
+        return dr.select(at_v1, d1, dr.select(at_v2, d2, planes))
 
     def _local_bounds(self):
         r = max(self.value("radius"), self.value("top_radius"))

@@ -61,9 +61,10 @@ Handled: silhouettes of the CSG bodies against the background or a surface behin
 (occlusion contours included), in the radiance and in the mask AOV; creases between visible
 faces; soft SDF shadows. Not handled: silhouettes of native Mitsuba shapes, hard (native)
 shadow boundaries, AO (detached). Measured (48x48, 64 spp, two smooth weight images, against
-central FD; ``tests/test_gradients.py``): 16 of 20 scenes within 0.3-20%, a cone's radius 34%
-low, a hole's centre seen through its rim 84% off, a smooth union's blend radius 62% high, a
-box's rotation 37% low. The kernels spread derivatives over about a pixel: at 32x32 the
+central FD; ``tests/test_gradients.py``): 17 of 20 scenes within 0.3-20% (a cone's radius 8%),
+a hole's centre seen through its rim 84% off, a smooth union's blend radius 62% high, a box's
+rotation 37% low. The implicit step differentiates ``f`` *on* the surface, so every SDF needs a
+defined parameter derivative there (``tests/test_primitives.py``). The kernels spread derivatives over about a pixel: at 32x32 the
 sphere-centre fit still carries a 1% bias; at 64x64 fits recover 9 of 10 test scenes within
 0.21%. A warp-field reparameterization (Vicini et al. 2022) is not implemented.
 """

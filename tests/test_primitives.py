@@ -132,3 +132,55 @@ def test_bad_parameters_are_named(make, param):
 def test_unknown_parameter():
     with pytest.raises(TypeError, match="radius2"):
         sc.Sphere(radius2=1.0)
+
+
+@pytest.mark.parametrize("name", sorted(PRIMS))
+def test_parameter_derivatives_on_the_surface(name):
+    """d f / d parameter at points on the surface itself (where the renderer's implicit step takes
+    it) matches central differences. A distance written as the length of a closest-point
+    difference has no defined direction there (rounding noise): the cone's side gave 0.23-0.83
+    instead of 0.86, and the fits' gradients with it."""
+    import drjit as dr
+    from drjit.llvm.ad import Array3f, Float
+
+    from sdfcsg import trace
+
+    node = PRIMS[name]()
+    rng = np.random.default_rng(3)
+    n = 2000
+    lo, hi = node.bounds()
+    c = 0.5 * (np.asarray(lo) + np.asarray(hi))
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = c - 4.0 * d + rng.uniform(-0.2, 0.2, size=(n, 3))
+    O, D = Array3f(o.T.astype(np.float32)), Array3f(d.T.astype(np.float32))
+    t, hit = trace.sphere_trace(node._eval, O, D, Float(0.0), Float(8.0), eps=1e-6)
+    for _ in range(3):  # Newton along the ray, as the renderer's refined implicit step: |f| ~ 1e-7
+        q = dr.fma(D, t, O)
+        t = t - node._eval(q) / dr.minimum(dr.dot(trace.gradient(node._eval, q, 1e-4), D), -0.02)
+    P = np.array(dr.fma(D, t, O)).T[np.array(hit)]
+    p = Array3f(P.T.astype(np.float32))
+    for key, v in node.params().items():
+        if key.endswith("center") or key.endswith("albedo"):
+            continue
+        base = np.array(v, dtype=np.float64).ravel()
+        for j in range(base.size):
+            x = node.params()[key]
+            dr.enable_grad(x)
+            f = node._eval(p)
+            e = np.zeros(base.size)
+            e[j] = 1.0
+            dr.set_grad(x, type(x)(*[float(a) for a in e]) if base.size > 1 else 1.0)
+            ad = np.array(dr.forward_to(f), dtype=np.float64)
+            dr.disable_grad(x)
+            steps = (1e-3, -1e-3) if np.all(base - 1e-3 * e > 0) else (1e-3, 0.0)  # one-sided at a bound
+            vals = []
+            for step in steps:
+                w = base + step * e
+                node.set_params({key: w if base.size > 1 else float(w[0])})
+                vals.append(np.array(node._eval(p), dtype=np.float64))
+            node.set_params({key: base if base.size > 1 else float(base[0])})
+            fd = (vals[0] - vals[1]) / (steps[0] - steps[1])
+            good = np.abs(ad - fd) < 0.02 + 0.02 * np.abs(fd)
+            # Points on edges and vertices (kinks) may differ: at most 2%.
+            assert good.mean() > 0.98, (name, key, j, float(good.mean()))
