@@ -62,7 +62,8 @@ re-attached with a refined implicit step, so ``mi.render`` differentiates w.r.t.
 parameters; silhouettes (and the mask AOV) get the soft boundary term of
 :mod:`sdfcsg.visibility`, creases a pixel-wide normal for the shading's derivative,
 SDF soft shadows a re-attached minimum, so forward and reverse mode
-(``render_forward`` / ``render_backward``) include visibility changes. AO stays detached.
+(``render_forward`` / ``render_backward``) include visibility changes; AO is differentiated
+through its taps.
 """
 
 from __future__ import annotations
@@ -506,6 +507,26 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         att = visibility.shadow_derivative(attached, o, wo, res, t_arg, k=k)
         return dr.select(active & smooth, att - dr.detach(att), 0.0)
 
+    def _ao_derivative(self, bodies, sdf, hit, valid):
+        """Zero-valued term carrying d(AO)/d(parameters, shading point); 0 without AD."""
+        smooth = getattr(hit, "smooth", None)
+        if smooth is None or sdf is None or self.ao_samples <= 0 or self.ao_strength <= 0 or not any(
+                q["attached"] for q in self._frame["fast"]):
+            return mi.Float(0.0)
+        n = hit.n
+        n_grad = getattr(hit, "n_grad", None)
+        if n_grad is not None:  # as the shadow term: the fine normal's motion across a crease is a spike
+            n = dr.detach(n) + (n_grad - dr.detach(n_grad))
+
+        def attached(q, cutoff):
+            v = sdf(q, cutoff)
+            self._store(v)
+            return v
+
+        att = visibility.ambient_occlusion_attached(attached, hit.p, n, self.ao_samples, self.ao_step,
+                                                    self.ao_strength)
+        return dr.select(valid & smooth, att - dr.detach(att), 0.0)
+
     def _env_radiance(self, scene, direction, active):
         L = mi.Color3f(0.0)
         si = dr.zeros(mi.SurfaceInteraction3f, dr.width(direction))
@@ -529,6 +550,9 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 ao = dr.select(valid, trace.ambient_occlusion(sdf, p_d, n_d, self.ao_samples, self.ao_step,
                                                               self.ao_strength, loop=True, active=valid), 1.0)
                 self._store(ao)
+        if any(mi.has_flag(em.flags(), mi.EmitterFlags.Infinite) and not mi.has_flag(em.flags(), mi.EmitterFlags.Delta)
+               for em in scene.emitters()):  # AO only scales the environment's light
+            ao = ao + self._ao_derivative(bodies, sdf, hit, valid)
         L = mi.Color3f(hit.emitted)
         it = dr.zeros(mi.Interaction3f, dr.width(p_d))
         it.p = p_d

@@ -60,10 +60,11 @@ silhouette march uses the pruned evaluator with a per-lane cutoff above the kern
 Handled: silhouettes of the CSG bodies against the background or a surface behind them
 (occlusion contours included), in the radiance and in the mask AOV; creases between visible
 faces; soft SDF shadows. Not handled: silhouettes of native Mitsuba shapes, hard (native)
-shadow boundaries, AO (detached). Measured (48x48, 64 spp, two smooth weight images, against
-central FD; ``tests/test_gradients.py``): 17 of 20 scenes within 0.3-20% (a cone's radius 8%),
-a hole's centre seen through its rim 84% off, a smooth union's blend radius 62% high, a box's
-rotation 37% low. The implicit step differentiates ``f`` *on* the surface, so every SDF needs a
+shadow boundaries. AO is differentiated through its taps (:func:`ambient_occlusion_attached`).
+Measured (48x48, 64 spp, two smooth weight images, against
+central FD; ``tests/test_gradients.py``): 18 of 20 scenes within 0.8-20% (a cone's radius 8%, a
+smooth union's blend radius 7%); a box's rotation 37% low and a hole's centre seen at a grazing
+angle through its rim 86% off, both shrinking with resolution. The implicit step differentiates ``f`` *on* the surface, so every SDF needs a
 defined parameter derivative there (``tests/test_primitives.py``). The kernels spread derivatives over about a pixel: at 32x32 the
 sphere-centre fit still carries a 1% bias; at 64x64 fits recover 9 of 10 test scenes within
 0.21%. A warp-field reparameterization (Vicini et al. 2022) is not implemented.
@@ -308,6 +309,32 @@ def reattach(sdf, o, d, t, h=1e-4, min_cos=0.02, fade_cos=0.05, newton=3, tight=
         dr.schedule(p, scale, on_surface)
     f = sdf(p)
     return t - (f - dr.detach(f)) * scale, on_surface
+
+
+def ambient_occlusion_attached(sdf, p, n, samples=5, step=0.05, strength=1.0):
+    """:func:`sdfcsg.trace.ambient_occlusion` with derivatives w.r.t. the SDF parameters, ``p`` and
+    ``n``: the taps ``f(p + n h_i)`` in one call of ``sdf(q, cutoff)`` on ``samples`` lanes per
+    point (cutoff ``h_i``: a tap only counts where ``f < h_i``, so a pruned evaluator may return any
+    lower bound above it). Same value up to the evaluator's rounding; the integrator adds it as a
+    zero-valued term. In concave places (smooth blends, CSG seams) AO changes with the shape:
+    detached, a smooth union's blend-radius gradient was 62% high."""
+    m = int(samples)
+    if m < 1:
+        return Float(1.0)
+    w = dr.width(p)
+    idx = dr.arange(UInt32, m * w)
+    tap = idx // w
+    src = idx - tap * w
+    h = Float(tap + 1) * step
+    q = Array3f(*(dr.gather(Float, Float(p[c]) + dr.zeros(Float, w), src) for c in range(3)))
+    nq = Array3f(*(dr.gather(Float, Float(n[c]) + dr.zeros(Float, w), src) for c in range(3)))
+    y = sdf(dr.fma(nq, h, q), h)
+    base = dr.arange(UInt32, w)
+    occ = Float(0.0)
+    for i in range(m):
+        hi = (i + 1) * step
+        occ += dr.maximum(hi - dr.gather(Float, y, base + i * w), 0.0) / hi
+    return dr.clip(1.0 - strength * occ / m, 0.0, 1.0)
 
 
 #: Shadow minima closer than this to the shading point stay detached (see :func:`shadow_derivative`).

@@ -10,16 +10,19 @@ an edge. Cameras are seeded, at random azimuths and elevations above the horizon
 
 Stated tolerances (48x48, 64 spp, FD step 0.03 or 0.5 degree; angles compared per radian):
 
-* 17 scenes (spheres, boxes, cylinders, tori, capsule, ellipsoid, cone, union, intersection,
-  the hole's radius, translate, scale, round): for each scene ``|g - fd| <= 0.25 |fd| + 5e-4``
-  (norms over the components and both losses) and the dominant FD component has the same sign
-  in ``g``; measured 0.3-20% (cone 8%, box centre 13%, ellipsoid 12%, intersection 11%, the
-  hole's radius 20%). The cone was 34% low until its SDF got a defined derivative on the surface
-  (``tests/test_primitives.py::test_parameter_derivatives_on_the_surface``);
-* the hole's centre (seen through the hole's rim, an occlusion contour: 84% off), a smooth
-  union's blend radius (62% high) and a box's rotation angle (37% low) are checked for the sign
-  of the dominant component and magnitude within a factor 3 on at least 2 of these 3 (measured:
-  all 3, the hole's centre at 0.35x).
+* 18 scenes (spheres, boxes, cylinders, tori, capsule, ellipsoid, cone, union, intersection,
+  the hole's radius, smooth union, translate, scale, round): for each scene
+  ``|g - fd| <= 0.25 |fd| + 5e-4`` (norms over the components and both losses) and the
+  dominant FD component has the same sign in ``g``; measured 0.8-20% (cone 8%, smooth union 7%,
+  box centre 13%, intersection 11%, the hole's radius 20%). Two fixes made them so: the cone
+  was 34% low until its SDF got a defined derivative on the surface
+  (``tests/test_primitives.py::test_parameter_derivatives_on_the_surface``), the smooth union 62%
+  high until AO got its derivative (concave blends darken as they fill);
+* a box's rotation angle (37% low in this metric; the interior shading's derivative is 21% /
+  9% / 5% low at 32 / 64 / 128 pixels: the pixel-wide crease bands) and the hole's centre seen
+  at 17 degrees through a 4-pixel-tall ellipse (an occlusion contour over the inner wall; AD
+  0.39x / 0.56x of FD at 64 / 128 pixels) are checked for the sign of the dominant component
+  and the norm within a factor 3 (measured 0.71x and 0.67x).
 
 Not in the set: views from below the horizon; one measured torus view from below has its major
 radius 65% high (a torus seen edge-on is within 5%).
@@ -137,9 +140,9 @@ def _scenes():
 
 
 SCENES = _scenes()
-#: Scenes with a known bias (an occlusion contour through a hole's rim, a smooth blend's radius, a
-#: rotation): weaker check.
-EDGE_SCENES = {"difference_hole_center", "smooth_union_k", "rotate_angle"}
+#: Scenes with a resolution-dependent bias (an occlusion contour through a hole's rim seen at a grazing
+#: angle, a rotation's crease bands): weaker check.
+EDGE_SCENES = {"difference_hole_center", "rotate_angle"}
 SMOOTH = [i for i, s in enumerate(SCENES) if s[0] not in EDGE_SCENES]
 EDGES = [i for i, s in enumerate(SCENES) if s[0] in EDGE_SCENES]
 
@@ -169,10 +172,10 @@ def test_sharp_edge_gradients_sign_and_magnitude():
     for idx in EDGES:
         name, cam, g, fd = _case(idx)
         j = int(np.argmax(np.abs(fd)))
-        good = np.sign(g[j]) == np.sign(fd[j]) and 1 / 3 <= abs(g[j]) / abs(fd[j]) <= 3
+        good = np.sign(g[j]) == np.sign(fd[j]) and 1 / 3 <= np.linalg.norm(g) / np.linalg.norm(fd) <= 3
         ok += bool(good)
         report.append(f"{name}: grad {np.round(g, 5)} FD {np.round(fd, 5)} {'ok' if good else 'BAD'}")
-    assert ok >= 2, "\n".join(report)
+    assert ok == len(EDGES), "\n".join(report)
 
 
 def test_growing_sphere_has_positive_coverage_gradient():

@@ -304,3 +304,34 @@ def test_pixel_normal_carries_the_crease_step_of_the_shading():
     jump = (0.5 - 1.0) / math.sqrt(1.25)  # side face minus top: the crease moves to larger u
     assert abs(fd - jump) < 0.03 * abs(jump), (fd, jump)
     assert abs(g - fd) < 0.05 * abs(fd), (g, fd)
+
+
+def test_ambient_occlusion_attached_value_and_gradient():
+    """Same value as the renderer's AO; its derivative w.r.t. a parameter matches FD in a concave
+    corner (a floor slab and a wall block, the block moving towards the shading points)."""
+    body = sc.box((3.0, 3.0, 0.2), center=(0, 0, -0.1)) | sc.box((0.4, 3.0, 1.0), center=(0.3, 0, 0.5), name="w")
+    xs = np.linspace(-0.3, 0.0, 40).astype(np.float32)
+    p = Array3f(xs, np.zeros_like(xs), np.zeros_like(xs))  # on the floor, in front of the wall
+    n = Array3f(0.0, 0.0, 1.0)
+
+    def sdf(q, cutoff=None):
+        return body._eval(q)
+
+    ref = trace.ambient_occlusion(body._eval, p, n, 5, 0.05, 1.0)
+    key = "w.center"
+    c = body.params()[key]
+    dr.enable_grad(c)
+    ao = vis.ambient_occlusion_attached(sdf, p, n, 5, 0.05, 1.0)
+    np.testing.assert_allclose(np.array(ao), np.array(ref), atol=1e-6)
+    dr.set_grad(c, Array3f(1.0, 0.0, 0.0))
+    g = np.array(dr.forward_to(ao), dtype=np.float64)
+    dr.disable_grad(c)
+    vals = []
+    for sgn in (1, -1):
+        body.set_params({key: (0.3 + sgn * 2e-4, 0.0, 0.5)})
+        vals.append(np.array(trace.ambient_occlusion(body._eval, p, n, 5, 0.05, 1.0), dtype=np.float64))
+    fd = (vals[0] - vals[1]) / 4e-4
+    assert np.abs(fd).max() > 0.1  # the wall does shade these points
+    # A tap within the FD step of a kink (floor and wall equally near) sees the mean slope: a few.
+    good = np.abs(g - fd) < 0.02 + 0.05 * np.abs(fd).max()
+    assert good.mean() >= 0.9, (g, fd)
