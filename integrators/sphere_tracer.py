@@ -345,11 +345,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 # symbolic ifs differentiate; it keeps the AD graph small for large trees.
                 # Refined, faded implicit step (sdfcsg.visibility.reattach); rays that only graze
                 # an edge within the hit tolerance shade detached (the silhouette term moves them).
-                def sdf_a(p_, sdf=fast["sdf"]):  # every attached tap's value stored once
-                    v = sdf(p_)
-                    self._store(v)
-                    return v
-
+                sdf_a = self._storing(fast["sdf"])  # every attached tap's value stored once
                 ti, on = visibility.reattach(sdf_a, o, d, t)
                 p = dr.fma(d, ti, o)
                 if self._pix is not None and "normal" not in self.aovs:
@@ -444,6 +440,14 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         if self._frame is not None and self._frame.get("ad"):
             dr.schedule(*values)
 
+    def _storing(self, sdf):
+        """``sdf`` whose results are stored as by :meth:`_store` (for attached evaluations)."""
+        def f(*args):
+            v = sdf(*args)
+            self._store(v)
+            return v
+        return f
+
     # -- shading ---------------------------------------------------------------------------------
     def _scene_sdf(self, bodies):
         fast = self._frame["fast"]  # AO and shadows: detached, exact below their reach
@@ -497,12 +501,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             n = dr.detach(n) + (n_grad - dr.detach(n_grad))
         o = dr.fma(n, self.shadow_bias, hit.p)
         k = self.shadow_softness
-
-        def attached(p, t):  # exact below t / k, where the clip passes a derivative
-            v = sdf(p, t * (1.0 / k))
-            self._store(v)
-            return v
-
+        # Exact below t / k, where the clip passes a derivative.
+        attached = self._storing(lambda p, t: sdf(p, t * (1.0 / k)))
         res, t_arg = argmin
         att = visibility.shadow_derivative(attached, o, wo, res, t_arg, k=k)
         return dr.select(active & smooth, att - dr.detach(att), 0.0)
@@ -517,13 +517,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         n_grad = getattr(hit, "n_grad", None)
         if n_grad is not None:  # as the shadow term: the fine normal's motion across a crease is a spike
             n = dr.detach(n) + (n_grad - dr.detach(n_grad))
-
-        def attached(q, cutoff):
-            v = sdf(q, cutoff)
-            self._store(v)
-            return v
-
-        att = visibility.ambient_occlusion_attached(attached, hit.p, n, self.ao_samples, self.ao_step,
+        att = visibility.ambient_occlusion_attached(self._storing(sdf), hit.p, n, self.ao_samples, self.ao_step,
                                                     self.ao_strength)
         return dr.select(valid & smooth, att - dr.detach(att), 0.0)
 

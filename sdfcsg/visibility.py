@@ -130,17 +130,32 @@ def _batched_gradient(sdf, p, h):
     8 lanes per point. Same values; for attached evaluations, whose reverse pass costs a kernel per
     call of a pruned (symbolic-if) evaluator: one call instead of eight."""
     n = dr.width(p)
-    idx = dr.arange(UInt32, 8 * n)
-    tap = idx // n  # lanes [2j n, (2j+1) n): +k_j taps, then the -k_j taps
-    src = idx - tap * n
+    tap, src = _tap_lanes(n, 8)  # lanes [2j n, (2j+1) n): +k_j taps, then the -k_j taps
     sign = dr.select((tap & 1) == 0, 1.0, -1.0)
     off = trace._tetra(tap >> 1) * (sign * dr.gather(Float, h, src))
-    y = sdf(Array3f(*(dr.gather(Float, Float(p[c]), src) for c in range(3))) + off)
-    base = dr.arange(UInt32, n)
+    y = sdf(_gather3(p, src) + off)
     g = Array3f(0.0)
     for j, k in enumerate(trace._TETRA):
-        g += Array3f(*k) * (dr.gather(Float, y, base + 2 * j * n) - dr.gather(Float, y, base + (2 * j + 1) * n))
+        g += Array3f(*k) * (_tap(y, 2 * j, n) - _tap(y, 2 * j + 1, n))
     return g
+
+
+def _tap_lanes(n, m):
+    """``(tap, src)`` of ``m`` taps for each of ``n`` points, tap-major: lane ``j n + i`` is tap
+    ``j`` of point ``i``. Each tap's lanes stay in the points' order (as coherent as they are)."""
+    idx = dr.arange(UInt32, m * n)
+    tap = idx // n
+    return tap, idx - tap * n
+
+
+def _gather3(v, src):
+    n = max(dr.width(v[c]) for c in range(3))
+    return Array3f(*(dr.gather(Float, Float(v[c]) + dr.zeros(Float, n), src) for c in range(3)))
+
+
+def _tap(y, j, n):
+    """Tap ``j`` of the ``n`` points from a tap-major evaluation (see :func:`_tap_lanes`)."""
+    return dr.gather(Float, y, dr.arange(UInt32, n) + j * n)
 
 
 def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-4, min_step=1e-4,
@@ -321,19 +336,14 @@ def ambient_occlusion_attached(sdf, p, n, samples=5, step=0.05, strength=1.0):
     m = int(samples)
     if m < 1:
         return Float(1.0)
-    w = dr.width(p)
-    idx = dr.arange(UInt32, m * w)
-    tap = idx // w
-    src = idx - tap * w
+    w = max(dr.width(p), dr.width(n))
+    tap, src = _tap_lanes(w, m)
     h = Float(tap + 1) * step
-    q = Array3f(*(dr.gather(Float, Float(p[c]) + dr.zeros(Float, w), src) for c in range(3)))
-    nq = Array3f(*(dr.gather(Float, Float(n[c]) + dr.zeros(Float, w), src) for c in range(3)))
-    y = sdf(dr.fma(nq, h, q), h)
-    base = dr.arange(UInt32, w)
+    y = sdf(dr.fma(_gather3(n, src), h, _gather3(p, src)), h)
     occ = Float(0.0)
     for i in range(m):
         hi = (i + 1) * step
-        occ += dr.maximum(hi - dr.gather(Float, y, base + i * w), 0.0) / hi
+        occ += dr.maximum(hi - _tap(y, i, w), 0.0) / hi
     return dr.clip(1.0 - strength * occ / m, 0.0, 1.0)
 
 
