@@ -507,7 +507,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         att = visibility.shadow_derivative(attached, o, wo, res, t_arg, k=k)
         return dr.select(active & smooth, att - dr.detach(att), 0.0)
 
-    def _ao_derivative(self, bodies, sdf, hit, valid):
+    def _ao_derivative(self, sdf, hit, valid):
         """Zero-valued term carrying d(AO)/d(parameters, shading point); 0 without AD."""
         smooth = getattr(hit, "smooth", None)
         if smooth is None or sdf is None or self.ao_samples <= 0 or self.ao_strength <= 0 or not any(
@@ -546,7 +546,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 self._store(ao)
         if any(mi.has_flag(em.flags(), mi.EmitterFlags.Infinite) and not mi.has_flag(em.flags(), mi.EmitterFlags.Delta)
                for em in scene.emitters()):  # AO only scales the environment's light
-            ao = ao + self._ao_derivative(bodies, sdf, hit, valid)
+            ao = ao + self._ao_derivative(sdf, hit, valid)
         L = mi.Color3f(hit.emitted)
         it = dr.zeros(mi.Interaction3f, dr.width(p_d))
         it.p = p_d
