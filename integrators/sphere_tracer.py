@@ -167,6 +167,12 @@ def _structure(node) -> tuple:
     return tuple((n.type_name, len(n.children), getattr(n, "smooth", False)) for n in node.walk())
 
 
+def _is_environment(emitter) -> bool:
+    """Infinite and not a delta (constant, envmap): lights every surface, attenuated by AO."""
+    f = emitter.flags()
+    return mi.has_flag(f, mi.EmitterFlags.Infinite) and not mi.has_flag(f, mi.EmitterFlags.Delta)
+
+
 class _Hit:
     """Nearest surface along a ray batch: a few arrays, no Mitsuba interaction record."""
 
@@ -526,8 +532,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         si = dr.zeros(mi.SurfaceInteraction3f, dr.width(direction))
         si.wi = -direction
         for em in scene.emitters():
-            f = em.flags()
-            if mi.has_flag(f, mi.EmitterFlags.Infinite) and not mi.has_flag(f, mi.EmitterFlags.Delta):
+            if _is_environment(em):
                 L += em.eval(si, active)
         return L
 
@@ -544,15 +549,14 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 ao = dr.select(valid, trace.ambient_occlusion(sdf, p_d, n_d, self.ao_samples, self.ao_step,
                                                               self.ao_strength, loop=True, active=valid), 1.0)
                 self._store(ao)
-        if any(mi.has_flag(em.flags(), mi.EmitterFlags.Infinite) and not mi.has_flag(em.flags(), mi.EmitterFlags.Delta)
-               for em in scene.emitters()):  # AO only scales the environment's light
+        if any(_is_environment(em) for em in scene.emitters()):  # AO only scales the environment's light
             ao = ao + self._ao_derivative(sdf, hit, valid)
         L = mi.Color3f(hit.emitted)
         it = dr.zeros(mi.Interaction3f, dr.width(p_d))
         it.p = p_d
         for em in scene.emitters():
             f = em.flags()
-            if mi.has_flag(f, mi.EmitterFlags.Infinite) and not mi.has_flag(f, mi.EmitterFlags.Delta):
+            if _is_environment(em):
                 with dr.suspend_grad():
                     si = dr.zeros(mi.SurfaceInteraction3f, dr.width(p_d))
                     si.wi = -n_d

@@ -353,6 +353,13 @@ def ambient_occlusion(sdf, p, n, samples=5, step=0.05, strength=1.0, loop=False,
     return dr.clip(1.0 - strength * occ / samples, 0.0, 1.0)
 
 
+def penumbra(res):
+    """Shadow factor from the raw soft-shadow minimum ``min(k f / t)``: clipped to [0, 1] and
+    smoothstepped (a softer penumbra edge). Shared by the march and its derivative."""
+    res = dr.clip(res, 0.0, 1.0)
+    return res * res * (3.0 - 2.0 * res)
+
+
 def soft_shadow(sdf, o, d, t_min, t_max, active=True, *, k=16.0, max_steps=64, min_step=1e-3, max_step=0.5,
                 cutoff=False, return_argmin=False):
     """Soft shadow factor in [0, 1] toward ``d`` (1 = unoccluded), after Inigo Quilez.
@@ -392,8 +399,7 @@ def soft_shadow(sdf, o, d, t_min, t_max, active=True, *, k=16.0, max_steps=64, m
                                                  labels=("t", "i", "res", "t_arg", "active"),
                                                  label="sdfcsg.soft_shadow")
         raw = res
-        res = dr.clip(res, 0.0, 1.0)
-        factor = res * res * (3.0 - 2.0 * res)  # smoothstep: softer penumbra edge
+        factor = penumbra(res)
     if return_argmin:
         return factor, raw, t_arg
     return factor

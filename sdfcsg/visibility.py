@@ -367,9 +367,7 @@ def shadow_derivative(sdf_attached, o, d, res, t_arg, *, k=16.0, attach_min_t=AT
     moved = t_arg > attach_min_t  # 0: no step set the minimum (res stays 1, a constant)
     ta = dr.maximum(t_arg, 1e-6)
     r_att = k * sdf_attached(dr.fma(dr.detach(d), ta, o), ta) / ta
-    r = dr.detach(res) + dr.select(moved, r_att - dr.detach(r_att), 0.0)
-    r = dr.clip(r, 0.0, 1.0)
-    return r * r * (3.0 - 2.0 * r)
+    return trace.penumbra(dr.detach(res) + dr.select(moved, r_att - dr.detach(r_att), 0.0))
 
 
 def soft_shadow_attached(sdf, o, d, t_min, t_max, active=True, *, k=16.0, max_steps=64, min_step=1e-3,
