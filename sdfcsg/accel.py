@@ -204,6 +204,7 @@ class _UnionPlan:
         self.items = _union_items(node)
         self.leaf_size = leaf_size
         self.anchors = []
+        self.item_buf = None
         boxes = [bound_box(c, memo) for c in self.items]
         self.loose = [i for i, b in enumerate(boxes) if b is None]
         boxed = [i for i, b in enumerate(boxes) if b is not None]
@@ -221,6 +222,8 @@ class _UnionPlan:
         _refit(self.root, boxes)
         self._make_vars(self.root)
         self._make_anchors()
+        from .cast import item_boxes
+        self.item_buf = Float(item_boxes(boxes, PAD))  # one upload per refresh (sdfcsg.cast)
 
     def _make_anchors(self):
         """One interior point per subtree of the hierarchy's widest level of at most MAX_ANCHORS."""
@@ -326,7 +329,16 @@ class PrunedSDF:
                 out.extend(v for v in b.vars if v is not None)
             for a, fa in plan.anchors:
                 out += [a, fa]
+            if plan.item_buf is not None:
+                out.append(plan.item_buf)
         return out
+
+    def cast(self, o, d, t_min, t_max, active, **kw):
+        """``(t, hit, steps)`` of the first hits by :func:`sdfcsg.cast.cast` (item by item), or None
+        when this body cannot be cast that way (its root is not a pruned hard union of boxed items)."""
+        from . import cast
+
+        return cast.cast(self, o, d, t_min, t_max, active, **kw) if cast.applicable(self) else None
 
     def __call__(self, p, cutoff=None):
         """``g(p)``; ``cutoff`` overrides the instance's bound (a Float per lane is fine)."""

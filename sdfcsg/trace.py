@@ -57,7 +57,7 @@ RELAX_SAFETY = 0.95
 
 
 def sphere_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-4, min_step=1e-4, omega=None,
-                 return_steps=False, image_size=None, then=None):
+                 return_steps=False, image_size=None, then=None, by_items=True):
     """March o + t d from ``t_min`` to ``t_max``; returns detached (t, hit) (and the step count per
     lane with ``return_steps``).
 
@@ -83,6 +83,11 @@ def sphere_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-
     ``then``: a callable ``(o, d, t, hit) -> tuple`` of per-lane work on the result (e.g. the
     surface test) run on the same, regrouped lanes; its tuple (``None`` entries allowed) comes
     back last, in the caller's order.
+
+    ``by_items``: when ``sdf`` has a ``cast`` method (``sdfcsg.accel.PrunedSDF`` of a hard union),
+    the first hit is found item by item instead (:mod:`sdfcsg.cast`: the same hits up to the
+    tolerance, much less work in dense bodies); the steps it reports are item-SDF evaluations.
+    ``omega`` does not apply there (item marches are plain).
     """
     omega = OMEGA if omega is None else float(omega)
     if not omega >= 1.0:
@@ -104,7 +109,11 @@ def sphere_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-
         active &= t <= t_max
         hit = Bool(False)
         i = UInt32(0)
-        if omega == 1.0:
+        cast = getattr(sdf, "cast", None) if by_items else None
+        res = cast(o, d, t, t_max, active, max_steps=max_steps, eps=eps, min_step=min_step) if cast else None
+        if res is not None:
+            t, hit, i = res
+        elif omega == 1.0:
             def cond(t, i, hit, active):
                 return active
 
