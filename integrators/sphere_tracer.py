@@ -265,7 +265,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         """The Dr.Jit variables a prepared frame reads (the inputs of a frozen render)."""
         out = list(self._frame["union_box"] or ())
         for (body, _), q in zip(self._frame["bodies"], self._frame["fast"]):
-            out += list(body.params().values()) + list(q["box"]) + q["vars"]
+            out += body.param_values() + list(q["box"]) + q["vars"]
         return out
 
     def frame_key(self) -> tuple:
@@ -281,7 +281,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         lo, hi = np.asarray(bounds[0]), np.asarray(bounds[1])
         q = {"bounds": (lo, hi), "box": trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD),
              "nonempty": bool(np.all(lo <= hi)),
-             "attached": any(dr.grad_enabled(v) for v in body.params().values())}
+             "attached": body.grad_enabled()}
         if not self.prune:
             q.update(sdf=body._eval, reach=body._eval, albedo=body.sdf_albedo, vars=[])
             return q

@@ -35,6 +35,7 @@ import drjit as dr
 import numpy as np
 from drjit.llvm.ad import Array3f, Float
 
+from .fastmath import fmax, fmin
 from .nodes import Node, to_numpy
 from .ops import Difference, Intersection, Round, Shell, Union
 from .primitives import Box, Capsule, Cylinder, Ellipsoid, Plane, Primitive, RoundedBox, Sphere
@@ -75,16 +76,7 @@ def _bound_box(node: Node, memo: dict):
 def _bound_box_uncached(node: Node, memo: dict):
     bound_box = _bound_box  # noqa: F811  (children go through the memo)
     if isinstance(node, Primitive):
-        if isinstance(node, Plane):
-            return None
-        if isinstance(node, Ellipsoid):
-            r = node.value("radii")
-            c = node.value("center")
-            return c - r.max(), c + r.max(), float(r.min() / r.max()), 0.0
-        if type(node)._eval_albedo is not Primitive._eval_albedo or not node.exact:
-            return None
-        lo, hi = node.bounds()
-        return (lo, hi, 1.0, 0.0) if _finite(lo, hi) else None
+        return node.memo("bound_box", lambda: _primitive_box(node))
     if isinstance(node, Union):
         boxes = [bound_box(c, memo) for c in node.children]
         if any(b is None for b in boxes):
@@ -115,6 +107,19 @@ def _bound_box_uncached(node: Node, memo: dict):
     return None
 
 
+def _primitive_box(node: Primitive):
+    if isinstance(node, Plane):
+        return None
+    if isinstance(node, Ellipsoid):
+        r = node.value("radii")
+        c = node.value("center")
+        return c - r.max(), c + r.max(), float(r.min() / r.max()), 0.0
+    if type(node)._eval_albedo is not Primitive._eval_albedo or not node.exact:
+        return None
+    lo, hi = node.bounds()
+    return (lo, hi, 1.0, 0.0) if _finite(lo, hi) else None
+
+
 def interior_point(node: Node):
     """``(a, fa)``: a point inside a primitive and an upper bound of its SDF there, or None.
 
@@ -122,6 +127,10 @@ def interior_point(node: Node):
     """
     if not isinstance(node, (Sphere, Box, RoundedBox, Cylinder, Capsule, Ellipsoid)):
         return None
+    return node.memo("interior_point", lambda: _interior_point(node))
+
+
+def _interior_point(node):
     c = node.value("center")
     if isinstance(node, Sphere):
         return c, -node.value("radius")
@@ -266,7 +275,7 @@ class _UnionPlan:
 
 def box_distance(p, lo, hi):
     """Euclidean distance from ``p`` to the box [lo, hi] (0 inside)."""
-    q = dr.maximum(dr.maximum(lo - p, p - hi), 0.0)
+    q = fmax(fmax(lo - p, p - hi), 0.0)
     return dr.sqrt(dr.squared_norm(q))
 
 
@@ -410,20 +419,20 @@ class PrunedSDF:
             # where f < U, and f <= U). Interior points give one: f <= fa + |p - a|.
             for a, fa in plan.anchors:
                 u = dr.fma(dr.sqrt(dr.squared_norm(p - a)), 1.0 + 1e-6, fa)
-                D = u if D is None else dr.minimum(D, u)
+                D = u if D is None else fmin(D, u)
         m_lb = dr.full(Float, dr.inf, dr.width(p)) if D is not None else None
         m2 = dr.full(Float, dr.inf, dr.width(p)) if D is not None else None
 
         def visit(b, v, m_lb, m2, c):
             lo, hi, alpha, beta = b.vars
-            q = dr.maximum(dr.maximum(lo - p, p - hi), 0.0)
+            q = fmax(fmax(lo - p, p - hi), 0.0)
             dist2 = dr.squared_norm(q)
-            cut = v if D is None else dr.minimum(v, D)
+            cut = v if D is None else fmin(v, D)
             if alpha is None and beta is None:
                 # lb = dist (or -inf inside) <= cut  <=>  inside, or cut >= 0 and dist^2 <= cut^2
                 go = (dist2 == 0.0) | ((cut >= 0.0) & (dist2 <= cut * cut))
                 if m2 is not None:
-                    m2 = dr.select(go, m2, dr.minimum(m2, dist2))
+                    m2 = dr.select(go, m2, fmin(m2, dist2))
             else:
                 dist = dr.sqrt(dist2)
                 lb = dist if alpha is None else dist * alpha
@@ -432,7 +441,7 @@ class PrunedSDF:
                 lb = dr.select(dist > 0.0, lb, -dr.inf)
                 go = lb <= cut
                 if m_lb is not None:
-                    m_lb = dr.select(go, m_lb, dr.minimum(m_lb, lb))
+                    m_lb = dr.select(go, m_lb, fmin(m_lb, lb))
 
             def true_fn(v, m_lb, m2, c):
                 if b.kids:
@@ -440,7 +449,7 @@ class PrunedSDF:
                         v, m_lb, m2, c = visit(k, v, m_lb, m2, c)
                     return v, m_lb, m2, c
                 for i in b.items:
-                    g, ci = self._ev(items[i], p, v if D is None else dr.minimum(v, D), alb)
+                    g, ci = self._ev(items[i], p, v if D is None else fmin(v, D), alb)
                     v, c = _pick_min(v, c, g, ci)
                 return v, m_lb, m2, c
 
@@ -453,13 +462,13 @@ class PrunedSDF:
         v, m_lb, m2, c = visit(plan.root, v, m_lb, m2, c)
         if m_lb is None:
             return v, c
-        return dr.minimum(v, dr.minimum(m_lb, dr.sqrt(m2))), c
+        return fmin(v, fmin(m_lb, dr.sqrt(m2))), c
 
 
 def _pick_min(v, c, g, cg):
     if c is None:
-        return dr.minimum(v, g), None
-    return dr.minimum(v, g), dr.select(g < v, Array3f(cg), c)
+        return fmin(v, g), None
+    return fmin(v, g), dr.select(g < v, Array3f(cg), c)
 
 
 def pruned(body: Node, cutoff=None, **kw) -> PrunedSDF:

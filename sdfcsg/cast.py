@@ -20,6 +20,8 @@ import drjit as dr
 import numpy as np
 from drjit.llvm.ad import Array3f, Bool, Float, UInt32
 
+from .fastmath import fmax, fmin
+
 #: Values per item in the box buffer: lo (3), hi (3), 1 / alpha, beta / alpha.
 STRIDE = 8
 
@@ -37,18 +39,6 @@ def item_boxes(boxes, pad: float) -> np.ndarray:
         out[i, 3:6] = np.nextafter((np.asarray(hi, np.float64) + pad).astype(np.float32), np.float32(np.inf))
         out[i, 6], out[i, 7] = 1.0 / alpha, beta / alpha
     return out.ravel()
-
-
-def fmin(a, b):
-    """``min(a, b)`` as one compare and blend (``vminps``). ``dr.minimum`` follows IEEE 754-2019
-    (NaN-propagating, signed zeros), which costs several instructions per call on x86. A NaN in
-    ``b`` gives ``a``."""
-    return dr.select(b < a, b, a)
-
-
-def fmax(a, b):
-    """``max(a, b)`` like :func:`fmin`."""
-    return dr.select(b > a, b, a)
 
 
 def safe_rcp(d):
@@ -81,7 +71,7 @@ def cast(pr, o, d, t_min, t_max, active, *, max_steps=256, eps=1e-4, min_step=1e
         o, d = Array3f(o), Array3f(d)
         t_min, t_max, active = Float(t_min), Float(t_max), Bool(active)
         inv = safe_rcp(d)
-        tol_far = eps * dr.maximum(t_max, 1e-3)  # the largest hit tolerance of each lane
+        tol_far = eps * fmax(t_max, 1e-3)  # the largest hit tolerance of each lane
         D = pr._cutoff(o, None)
 
         def item_fn(i):
@@ -126,9 +116,9 @@ def _march(f, o, d, t0, t1, best, hit, steps, max_steps, eps, min_step):
 
     def body(t, i, h, act):
         dist = f(dr.fma(d, t, o))
-        h_now = dist < eps * dr.maximum(t, 1e-3)
+        h_now = dist < eps * fmax(t, 1e-3)
         h |= act & h_now
-        t = dr.select(act & ~h_now, t + dr.maximum(dist, min_step), t)
+        t = dr.select(act & ~h_now, t + fmax(dist, min_step), t)
         i += 1
         act &= ~h_now & (t <= t1) & (i < max_steps)
         return t, i, h, act

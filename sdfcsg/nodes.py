@@ -14,6 +14,8 @@ import drjit as dr
 import numpy as np
 from drjit.llvm.ad import Array3f, Array3f64, Float, Float64
 
+from .fastmath import fmax
+
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)
 DEFAULT_SEGMENTS = 128
 FLOAT32_MAX = float(np.finfo(np.float32).max)
@@ -103,8 +105,43 @@ def vec3_param(v) -> Array3f:
     return a
 
 
+def value_key(arrays) -> tuple[list, list]:
+    """``(kept, indices)``: references to the Dr.Jit variables of ``arrays`` and their JIT indices.
+
+    While ``kept`` lives, equal indices mean equal values: the kept references stop the indices
+    from being recycled, and make in-place writes (``x[0] = v`` writes in place when nothing else
+    holds the variable) copy to a new index instead."""
+    kept = [type(a)(dr.detach(a)) for a in arrays]
+    return kept, dr.detail.collect_indices(kept)
+
+
+def _current_indices(arrays) -> list:
+    return dr.detail.collect_indices([dr.detach(a) for a in arrays])
+
+
+#: id(array) -> (kept variables, their indices, value): reads of unchanged parameters (every
+#: frame reads every parameter for bounds and boxes). See :func:`value_key`.
+_READS: dict = {}
+_READS_MAX = 1 << 14
+
+
 def to_numpy(x) -> np.ndarray | float:
     """Detached numpy copy of a parameter (float for scalars, shape (3,) for vectors)."""
+    if dr.width(x) == 1 and isinstance(x, (Float, Float64, Array3f, Array3f64)):
+        hit = _READS.get(id(x))
+        if hit is not None and hit[1] == _current_indices((x,)):
+            v = hit[2]
+        else:
+            kept, idx = value_key((x,))
+            v = _read(x)
+            if len(_READS) >= _READS_MAX:
+                _READS.clear()
+            _READS[id(x)] = (kept, idx, v)
+        return v if isinstance(v, float) else v.copy()
+    return _read(x)
+
+
+def _read(x):
     x = dr.detach(x)
     if isinstance(x, (Float, Float64)):
         return float(x[0])
@@ -119,15 +156,15 @@ def to_numpy(x) -> np.ndarray | float:
 
 def safe_norm(v):
     """|v| with finite gradients at v = 0 (``dr.norm`` gives NaN there)."""
-    return dr.sqrt(dr.maximum(dr.squared_norm(v), 1e-30))
+    return dr.sqrt(fmax(dr.squared_norm(v), 1e-30))
 
 
 def safe_len2(x, y):
-    return dr.sqrt(dr.maximum(x * x + y * y, 1e-30))
+    return dr.sqrt(fmax(x * x + y * y, 1e-30))
 
 
 def max3(v):
-    return dr.maximum(dr.maximum(v.x, v.y), v.z)
+    return fmax(fmax(v.x, v.y), v.z)
 
 
 def points_like(p):
@@ -163,6 +200,28 @@ class Node:
         self.name = name
         self.children = tuple(children)
         self._params: dict[str, Any] = {}
+        self._memo: dict[str, tuple] = {}
+
+    def memo(self, name: str, compute):
+        """``compute()``, kept until one of this node's own parameters changes (values derived
+        from parameters that every frame needs, such as primitive boxes; see :func:`value_key`)."""
+        objs = tuple(self._params.values())
+        hit = self._memo.get(name)
+        if hit is not None and hit[1] == _current_indices(objs):
+            return hit[2]
+        kept, idx = value_key(objs)
+        value = compute()
+        self._memo[name] = (kept, idx, value)
+        return value
+
+    def param_values(self) -> list:
+        """The parameter arrays of this subtree, in the order of ``params()`` (without building
+        the keys: per-frame code needs only the variables)."""
+        return [v for n in self.walk() for v in n._params.values()]
+
+    def grad_enabled(self) -> bool:
+        """Whether a parameter of this node or below has gradients enabled."""
+        return any(dr.grad_enabled(v) for v in self.param_values())
 
     # -- evaluation ---------------------------------------------------------------------------
     def sdf(self, points):

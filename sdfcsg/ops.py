@@ -11,12 +11,13 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
+from .fastmath import fclip, fmax, fmin
 from .nodes import CompositeNode, Node, check_scalar, register, scalar_param, to_numpy
 
 
 def smin(a, b, k):
     """Quadratic smooth minimum and the blend weight of ``a`` (1 where a wins)."""
-    h = dr.clip(0.5 + 0.5 * (b - a) / k, 0.0, 1.0)
+    h = fclip(0.5 + 0.5 * (b - a) / k, 0.0, 1.0)
     return dr.lerp(b, a, h) - k * h * (1.0 - h), h
 
 
@@ -88,7 +89,7 @@ class Union(Boolean):
 
     def _combine(self, a, b, ca, cb, k):
         if k is None:
-            return dr.minimum(a, b), _pick(a <= b, ca, cb)
+            return fmin(a, b), _pick(a <= b, ca, cb)
         d, h = smin(a, b, k)
         return d, None if ca is None else _mix(ca, cb, h)
 
@@ -111,7 +112,7 @@ class Intersection(Boolean):
 
     def _combine(self, a, b, ca, cb, k):
         if k is None:
-            return dr.maximum(a, b), _pick(a >= b, ca, cb)
+            return fmax(a, b), _pick(a >= b, ca, cb)
         d, h = smin(-a, -b, k)
         return -d, None if ca is None else _mix(ca, cb, h)
 
@@ -136,7 +137,7 @@ class Difference(Boolean):
 
     def _combine(self, a, b, ca, cb, k):
         if k is None:
-            return dr.maximum(a, -b), _pick(a >= -b, ca, cb)
+            return fmax(a, -b), _pick(a >= -b, ca, cb)
         d, h = smin(-a, b, k)
         return -d, None if ca is None else _mix(ca, cb, h)
 

@@ -12,6 +12,7 @@ import drjit as dr
 import manifold3d as m3
 import numpy as np
 
+from .fastmath import fclip, fmax, fmin
 from .nodes import (
     DEFAULT_ALBEDO,
     Node,
@@ -75,6 +76,10 @@ class Primitive(Node):
         raise NotImplementedError
 
     def bounds(self):
+        lo, hi = self.memo("bounds", self._bounds)
+        return lo.copy(), hi.copy()
+
+    def _bounds(self):
         lo, hi = self._local_bounds()
         c = self.value("center")
         return lo + c, hi + c
@@ -119,7 +124,7 @@ class Sphere(Primitive):
 
 def _box_sdf(q, half):
     d = dr.abs(q) - half
-    return safe_norm(dr.maximum(d, 0)) + dr.minimum(max3(d), 0)
+    return safe_norm(fmax(d, 0)) + fmin(max3(d), 0)
 
 
 @register
@@ -174,7 +179,7 @@ class Cylinder(Primitive):
     def _local(self, q, p):
         dxy = safe_len2(q.x, q.y) - self._f("radius", p)
         dz = dr.abs(q.z) - 0.5 * self._f("height", p)
-        return dr.minimum(dr.maximum(dxy, dz), 0) + safe_len2(dr.maximum(dxy, 0), dr.maximum(dz, 0))
+        return fmin(fmax(dxy, dz), 0) + safe_len2(fmax(dxy, 0), fmax(dz, 0))
 
     def _local_bounds(self):
         r, h = self.value("radius"), 0.5 * self.value("height")
@@ -195,7 +200,7 @@ class Capsule(Primitive):
     def _local(self, q, p):
         a, b = self._v("a", p), self._v("b", p)
         pa, ba = q - a, b - a
-        h = dr.clip(dr.dot(pa, ba) / dr.maximum(dr.dot(ba, ba), 1e-30), 0.0, 1.0)
+        h = fclip(dr.dot(pa, ba) / fmax(dr.dot(ba, ba), 1e-30), 0.0, 1.0)
         return safe_norm(pa - ba * h) - self._f("radius", p)
 
     def _local_bounds(self):
@@ -252,7 +257,7 @@ class Cone(Primitive):
         ex, ey = r2 - r1, 2.0 * h  # side edge from V1 = (r1, -h) to V2 = (r2, h)
         inv = dr.rsqrt(ex * ex + ey * ey)
         side = (ey * (x - r1) - ex * (y + h)) * inv  # outward normal (ey, -ex) / |e|
-        planes = dr.maximum(dr.maximum(-y - h, y - h), side)
+        planes = fmax(fmax(-y - h, y - h), side)
         t = ((x - r1) * ex + (y + h) * ey) * (inv * inv)
         at_v1 = (t < 0.0) & (x > r1)
         at_v2 = (t > 1.0) & (x > r2)
@@ -279,7 +284,7 @@ class Ellipsoid(Primitive):
 
     def _local(self, q, p):
         r = self._v("radii", p)
-        rmin = dr.minimum(dr.minimum(r.x, r.y), r.z)
+        rmin = fmin(fmin(r.x, r.y), r.z)
         return (safe_norm(q / r) - 1.0) * rmin
 
     def _local_bounds(self):

@@ -15,6 +15,8 @@ import drjit as dr
 import numpy as np
 from drjit.llvm.ad import Array3f, Bool, Float, UInt32
 
+from .fastmath import fclip, fmax, fmin
+
 #: Bounds beyond this are treated as infinite (float32 tracing loses precision far out anyway).
 BIG = 1e5
 
@@ -119,9 +121,9 @@ def sphere_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-
 
             def body(t, i, hit, active):
                 dist = sdf(dr.fma(d, t, o))
-                h = dist < eps * dr.maximum(t, 1e-3)
+                h = dist < eps * fmax(t, 1e-3)
                 hit |= active & h
-                t = dr.select(active & ~h, t + dr.maximum(dist, min_step), t)
+                t = dr.select(active & ~h, t + fmax(dist, min_step), t)
                 i += 1
                 active &= ~h & (t <= t_max) & (i < max_steps)
                 return t, i, hit, active
@@ -142,18 +144,18 @@ def sphere_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-
                 dist = sdf(dr.fma(d, t, o))
                 step = t - t_prev
                 ok = plain | (f_prev + dist >= step)
-                h = ok & (dist < eps * dr.maximum(t, 1e-3))
+                h = ok & (dist < eps * fmax(t, 1e-3))
                 hit |= active & h
                 go = active & ~h
                 # The largest covered step where f falls linearly with slope c along the ray is
                 # 2 f / (1 + c); c from the last two points (f = distance with slope <= 1).
-                c = dr.clip((f_prev - dist) / dr.maximum(step, 1e-20), 0.0, 1.0)
-                w_new = dr.clip(RELAX_SAFETY * 2.0 / (1.0 + c), 1.0, omega)
+                c = fclip((f_prev - dist) / fmax(step, 1e-20), 0.0, 1.0)
+                w_new = fclip(RELAX_SAFETY * 2.0 / (1.0 + c), 1.0, omega)
                 # Past t_max only where the plain step gets there (an over-relaxed step that would
                 # leave stops at t_max, so the stretch before it is still checked).
-                t_plain = t + dr.maximum(dist, min_step)
-                t_relax = dr.select(t_plain > t_max, t_plain, dr.minimum(t + dr.maximum(w_new * dist, min_step), t_max))
-                t_new = dr.select(ok, t_relax, t_prev + dr.maximum(f_prev, min_step))
+                t_plain = t + fmax(dist, min_step)
+                t_relax = dr.select(t_plain > t_max, t_plain, fmin(t + fmax(w_new * dist, min_step), t_max))
+                t_new = dr.select(ok, t_relax, t_prev + fmax(f_prev, min_step))
                 t_prev = dr.select(go & ok, t, t_prev)
                 f_prev = dr.select(go & ok, dist, f_prev)
                 plain = dr.select(ok, (w_new == 1.0) | (t_plain > t_max), True)
@@ -221,12 +223,12 @@ def is_surface(sdf, o, d, t, hit, eps=1e-4, h=1e-3, loop=False, return_gradient=
     with dr.suspend_grad():
         p = dr.fma(dr.detach(d), dr.detach(t), dr.detach(o))
         g = gradient(sdf, p, h, loop=loop, active=hit)
-        glen = dr.sqrt(dr.maximum(dr.squared_norm(g), 1e-20))
+        glen = dr.sqrt(fmax(dr.squared_norm(g), 1e-20))
         if loop:
-            ok = hit & (_probe_loop(sdf, p, g, glen, eps * dr.maximum(dr.detach(t), 1e-3), hit) < 0.0)
+            ok = hit & (_probe_loop(sdf, p, g, glen, eps * fmax(dr.detach(t), 1e-3), hit) < 0.0)
         else:
             f = sdf(p)
-            delta = (dr.abs(f) + 4.0 * eps * dr.maximum(dr.detach(t), 1e-3) + 1e-5) / dr.maximum(glen, 0.1)
+            delta = (dr.abs(f) + 4.0 * eps * fmax(dr.detach(t), 1e-3) + 1e-5) / fmax(glen, 0.1)
             ok = hit & (sdf(p - g * (delta / glen)) < 0.0)
         return (ok, g) if return_gradient else ok
 
@@ -234,7 +236,7 @@ def is_surface(sdf, o, d, t, hit, eps=1e-4, h=1e-3, loop=False, return_gradient=
 def _probe_loop(sdf, p, g, glen, tol, active):
     """``is_surface``'s two evaluations, f(p) then the probe below it, as one loop (one SDF copy)."""
     def body(i, f0, f):
-        delta = (dr.abs(f0) + 4.0 * tol + 1e-5) / dr.maximum(glen, 0.1)
+        delta = (dr.abs(f0) + 4.0 * tol + 1e-5) / fmax(glen, 0.1)
         f = sdf(dr.select(i == 0, p, p - g * (delta / glen)))
         return i + 1, dr.select(i == 0, f, f0), f
 
@@ -254,12 +256,12 @@ def surface_loop(sdf, o, d, t, hit, eps=1e-4, h=1e-3, sdf_albedo=None):
     """
     with dr.suspend_grad():
         p = dr.fma(dr.detach(d), dr.detach(t), dr.detach(o))
-        tol = eps * dr.maximum(dr.detach(t), 1e-3)
+        tol = eps * fmax(dr.detach(t), 1e-3)
         active = Bool(hit)
 
         def body(i, g, f0, f, c):
-            glen = dr.sqrt(dr.maximum(dr.squared_norm(g), 1e-20))
-            delta = (dr.abs(f0) + 4.0 * tol + 1e-5) / dr.maximum(glen, 0.1)
+            glen = dr.sqrt(fmax(dr.squared_norm(g), 1e-20))
+            delta = (dr.abs(f0) + 4.0 * tol + 1e-5) / fmax(glen, 0.1)
             k = _tetra(i)
             q = dr.select(i < 4, dr.fma(k, h, p), dr.select(i == 4, p, p - g * (delta / glen)))
             if sdf_albedo is None:
@@ -315,7 +317,7 @@ def gradient(sdf, p, h=1e-3, loop=False, active=True):
 
 def unit(v):
     """``v / |v|``, finite (zero) where ``v`` vanishes."""
-    return v * dr.rsqrt(dr.maximum(dr.squared_norm(v), 1e-20))
+    return v * dr.rsqrt(fmax(dr.squared_norm(v), 1e-20))
 
 
 def normal(sdf, p, h=1e-3, loop=False, active=True):
@@ -334,7 +336,7 @@ def reattach(sdf, o, d, t, h=1e-3, min_cos=0.05):
     t = dr.detach(t)
     p = dr.fma(dr.detach(d), t, dr.detach(o))
     with dr.suspend_grad():
-        denom = dr.minimum(dr.dot(gradient(sdf, p, h), dr.detach(d)), -min_cos)
+        denom = fmin(dr.dot(gradient(sdf, p, h), dr.detach(d)), -min_cos)
     f = sdf(p)
     return t - (f - dr.detach(f)) / denom
 
@@ -350,22 +352,22 @@ def ambient_occlusion(sdf, p, n, samples=5, step=0.05, strength=1.0, loop=False,
     if loop:
         def weight(i, f):
             h = Float(i + 1) * step
-            return dr.maximum(h - f, 0.0) / h
+            return fmax(h - f, 0.0) / h
 
         occ = _tap_loop(lambda i: dr.fma(n, Float(i + 1) * step, p), weight, samples, sdf, Float(0.0), "sdfcsg.ao",
                         active)
-        return dr.clip(1.0 - strength * occ / samples, 0.0, 1.0)
+        return fclip(1.0 - strength * occ / samples, 0.0, 1.0)
     occ = Float(0.0)
     for i in range(1, samples + 1):
         h = i * step
-        occ += dr.maximum(h - sdf(dr.fma(n, h, p)), 0.0) / h
-    return dr.clip(1.0 - strength * occ / samples, 0.0, 1.0)
+        occ += fmax(h - sdf(dr.fma(n, h, p)), 0.0) / h
+    return fclip(1.0 - strength * occ / samples, 0.0, 1.0)
 
 
 def penumbra(res):
     """Shadow factor from the raw soft-shadow minimum ``min(k f / t)``: clipped to [0, 1] and
     smoothstepped (a softer penumbra edge). Shared by the march and its derivative."""
-    res = dr.clip(res, 0.0, 1.0)
+    res = fclip(res, 0.0, 1.0)
     return res * res * (3.0 - 2.0 * res)
 
 
@@ -399,7 +401,7 @@ def soft_shadow(sdf, o, d, t_min, t_max, active=True, *, k=16.0, max_steps=64, m
             better = active & (r < res)
             res = dr.select(better, r, res)
             t_arg = dr.select(better, t, t_arg)
-            t = dr.select(active, t + dr.clip(f, min_step, max_step), t)
+            t = dr.select(active, t + fclip(f, min_step, max_step), t)
             i += 1
             active &= (t < t_max) & (i < max_steps) & (res > 1e-3)
             return t, i, res, t_arg, active

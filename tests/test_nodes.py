@@ -363,6 +363,37 @@ def test_set_params_keeps_attached_variables():
     assert dr.grad(r)[0] == pytest.approx(-1.0)
 
 
+def test_cached_reads_and_bounds_follow_every_kind_of_parameter_change():
+    from sdfcsg import accel
+
+    body = S() | B()
+    ball = body.children[0]
+    assert np.allclose(ball.bounds()[0], [-0.5, -0.8, -0.6])
+    body.set_params({"ball.center": (1.0, 0.0, 0.0)})  # a new variable
+    assert np.allclose(ball.bounds()[0], [0.3, -0.7, -0.7])
+    c = body.params()["ball.center"]
+    c.x[0] = 2.0  # an in-place write (keeps the variable index when nothing else holds it)
+    assert np.allclose(ball.bounds()[0], [1.3, -0.7, -0.7])
+    assert np.allclose(to_numpy(c), [2.0, 0.0, 0.0])
+    c.x += 1.0  # a new variable for one component
+    assert np.allclose(to_numpy(c), [3.0, 0.0, 0.0])
+    # Alternating values: freed variable indices are recycled, the reads must still follow.
+    for i in range(20):
+        body.set_params({"ball.radius": 0.5 + 0.1 * (i % 3)})
+        assert ball.bounds()[1][0] == pytest.approx(3.0 + 0.5 + 0.1 * (i % 3))
+    body.set_params({"ball.radius": 0.7})
+    assert np.allclose(accel.bound_box(ball)[0], [2.3, -0.7, -0.7])
+    lo, _ = ball.bounds()
+    lo += 100.0  # callers get copies: the cache is not changed through them
+    assert np.allclose(ball.bounds()[0], [2.3, -0.7, -0.7])
+    assert np.allclose(body.bounds()[1], [3.7, 0.7, 0.7])
+    values, by_key = body.param_values(), list(body.params().values())
+    assert len(values) == len(by_key) and all(a is b for a, b in zip(values, by_key))
+    assert not body.grad_enabled()
+    dr.enable_grad(body.params()["brick.size"])
+    assert body.grad_enabled()
+
+
 # ---------------------------------------------------------------------------------------------
 # JSON round trip
 # ---------------------------------------------------------------------------------------------
