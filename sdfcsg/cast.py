@@ -46,9 +46,9 @@ def safe_rcp(d):
     return dr.rcp(dr.select(dr.abs(d) < 1e-30, dr.copysign(1e-30, d), d))
 
 
-def _slab(o, inv, lo, hi):
-    t0 = (lo - o) * inv
-    t1 = (hi - o) * inv
+def _slab(oi, inv, lo, hi):
+    t0 = dr.fma(lo, inv, -oi)  # (lo - o) / d
+    t1 = dr.fma(hi, inv, -oi)
     tn, tf = fmin(t0, t1), fmax(t0, t1)
     return fmax(fmax(tn.x, tn.y), tn.z), fmin(fmin(tf.x, tf.y), tf.z)
 
@@ -71,6 +71,7 @@ def cast(pr, o, d, t_min, t_max, active, *, max_steps=256, eps=1e-4, min_step=1e
         o, d = Array3f(o), Array3f(d)
         t_min, t_max, active = Float(t_min), Float(t_max), Bool(active)
         inv = safe_rcp(d)
+        oi = o * inv  # slab planes as fma(plane, inv, -o inv)
         tol_far = eps * fmax(t_max, 1e-3)  # the largest hit tolerance of each lane
         D = pr._cutoff(o, None)
 
@@ -81,7 +82,7 @@ def cast(pr, o, d, t_min, t_max, active, *, max_steps=256, eps=1e-4, min_step=1e
             k = UInt32(STRIDE * i)
             v = [dr.gather(Float, buf, k + j) for j in range(STRIDE)]
             grow = dr.fma(tol_far, v[6], v[7])  # (beta + eps t) / alpha
-            tn, tf = _slab(o, inv, Array3f(v[0], v[1], v[2]) - grow, Array3f(v[3], v[4], v[5]) + grow)
+            tn, tf = _slab(oi, inv, Array3f(v[0], v[1], v[2]) - grow, Array3f(v[3], v[4], v[5]) + grow)
             t0, t1 = fmax(tn, t_min), fmin(tf, best)
             go = active & (t0 <= t1)
             return dr.if_stmt((best, hit, steps), go, lambda b, h, s: _march(item_fn(i), o, d, t0, t1, b, h, s,
@@ -94,7 +95,7 @@ def cast(pr, o, d, t_min, t_max, active, *, max_steps=256, eps=1e-4, min_step=1e
             grow = tol_far if beta is None else tol_far + beta
             if alpha is not None:
                 grow = grow / alpha
-            tn, tf = _slab(o, inv, lo - grow, hi + grow)
+            tn, tf = _slab(oi, inv, lo - grow, hi + grow)
             go = active & (fmax(tn, t_min) <= fmin(tf, best))
 
             def inner(best, hit, steps):
