@@ -356,19 +356,53 @@ def pinhole_rays(res: int, camera=CAMERA):
     return Array3f(*o.tolist()), Array3f(d.T.astype(np.float32).copy())
 
 
-def steps_per_ray(body, res: int, sdf=None, max_steps: int = 256, eps: float = 1e-4) -> dict:
-    """Mean sphere-tracing steps of primary rays (``trace.sphere_trace`` as the integrator runs it:
-    over-relaxed, rays in 4x4 tiles)."""
-    sdf = sdf or accel.tracing_sdf(body)
+def _rays(body, res: int):
+    """Pixel-centre primary rays and their interval in the body's box (evaluated once)."""
     o, d = pinhole_rays(res)
     lo, hi = trace.box_param(*body.bounds())
     tn, tf = trace.ray_box(o, d, lo, hi)
     t = dr.maximum(tn, 0.0)
+    dr.eval(o, d, t, tf)
+    return o, d, t, tf
+
+
+def _primary(rays, res: int, sdf, by_items: bool, max_steps: int = 256, eps: float = 1e-4):
+    o, d, t, tf = rays
     _, hit, i = trace.sphere_trace(sdf, o, d, t, tf, t <= tf, max_steps=max_steps, eps=eps, return_steps=True,
-                                   image_size=(res, res))
-    i, box, hit = np.array(i), np.array(tn <= tf), np.array(hit)
+                                   image_size=(res, res), by_items=by_items)
+    return t <= tf, hit, i
+
+
+def steps_per_ray(body, res: int, sdf=None, by_items: bool = True) -> dict:
+    """Mean steps of primary rays as the integrator traces them (rays in 4x4 tiles): item by item
+    (``sdfcsg.cast``, a step evaluates the items whose box holds it) or, with ``by_items=False``,
+    the over-relaxed march of the pruned union (a step evaluates the union)."""
+    sdf = sdf or accel.tracing_sdf(body)
+    box, hit, i = (np.array(x) for x in _primary(_rays(body, res), res, sdf, by_items))
     return {"steps_per_ray": float(i.mean()), "steps_per_box_ray": float(i[box].mean()) if box.any() else 0.0,
             "hit_fraction": float(hit.mean())}
+
+
+def march_times(body, res: int, repeats: int, warmup: int) -> dict:
+    """Primary-ray kernel alone (pinhole rays, no Mitsuba): the cast (``sdfcsg.cast``, here also
+    above its item limit) vs the union march, side by side, and the union march's steps."""
+    from sdfcsg import cast
+
+    sdf = accel.tracing_sdf(body)
+    rays = _rays(body, res)
+
+    def run(by_items):
+        _finish(*_primary(rays, res, sdf, by_items))
+
+    limit, cast.MAX_ITEMS = cast.MAX_ITEMS, 1 << 30
+    try:
+        cast_s, union_s = timed_pair(lambda: run(True), lambda: run(False), repeats, warmup)
+        c = steps_per_ray(body, res, sdf, by_items=True)
+    finally:
+        cast.MAX_ITEMS = limit
+    u = steps_per_ray(body, res, sdf, by_items=False)
+    return {"march_cast_s": cast_s, "march_union_s": union_s, "march_ratio": union_s / cast_s,
+            "cast_steps_per_box_ray": c["steps_per_box_ray"], "union_steps_per_box_ray": u["steps_per_box_ray"]}
 
 
 def bench_growth(bodies: dict, n_res: int, resolutions, repeats: int, warmup: int, render_rows: dict,
@@ -377,7 +411,8 @@ def bench_growth(bodies: dict, n_res: int, resolutions, repeats: int, warmup: in
     per_n = {}
     for n, body in bodies.items():
         row = render_rows.get(n, {})
-        per_n[n] = {"depth_s": row.get("sdf_depth_s"), "full_s": row.get("sdf_full_s"), **steps_per_ray(body, res)}
+        per_n[n] = {"depth_s": row.get("sdf_depth_s"), "full_s": row.get("sdf_full_s"), **steps_per_ray(body, res),
+                    **march_times(body, res, repeats, warmup)}
     per_res = {}
     body = bodies[n_res]
     for res in resolutions:
@@ -528,6 +563,11 @@ def targets(res: dict) -> list[dict]:
     return out
 
 
+def _cast_limit() -> int:
+    from sdfcsg import cast
+    return cast.MAX_ITEMS
+
+
 def print_report(res: dict) -> None:
     p = print
     p(f"sdfcsg benchmarks ({res['machine']}); medians; ratios measured side by side in this run")
@@ -565,9 +605,13 @@ def print_report(res: dict) -> None:
     if "growth" in res:
         g = res["growth"]
         p(f"\nCost growth: per frame against N ({res['config']['res']}^2) and steps per primary ray")
+        p("  primary-ray kernel alone: cast (sdfcsg.cast, used up to %d union items) vs the pruned union march,"
+          % _cast_limit())
+        p("  side by side; steps of rays entering the box (cast: leaf-march steps; union: union evaluations)")
         for n, r in g["per_n"].items():
-            p(f"  N={n:>4}: depth {_fmt_t(r['depth_s'])}  full {_fmt_t(r['full_s'])}  steps/ray "
-              f"{r['steps_per_ray']:.1f} (rays entering the box: {r['steps_per_box_ray']:.1f})")
+            p(f"  N={n:>4}: depth {_fmt_t(r['depth_s'])}  full {_fmt_t(r['full_s'])}  march: cast "
+              f"{_fmt_t(r['march_cast_s'])} union {_fmt_t(r['march_union_s'])} ({r['march_ratio']:.2f}x)  steps "
+              f"cast {r['cast_steps_per_box_ray']:.1f} union {r['union_steps_per_box_ray']:.1f}")
         p(f"  against resolution (N={g['n_res']}):")
         for rr, r in g["per_res"].items():
             p(f"  {rr:>5}^2: depth {_fmt_t(r['depth_s'])}  full {_fmt_t(r['full_s'])}")

@@ -1,17 +1,22 @@
-"""First hits of a hard union by tracing its items one by one (ray casting through the hierarchy).
+"""First hits of a hard union by marching only the items a ray passes through.
 
 Sphere tracing a union steps by ``min_i f_i``: near the surface of a dense body every item within
 the cutoff is evaluated at every step, although the ray only ever meets the few items whose boxes
-it passes through. The first hit of a union is the nearest of its items' first hits, so
-:func:`cast` walks the box hierarchy of :class:`sdfcsg.accel.PrunedSDF` with per-lane slab tests
-(a subtree is skipped when no lane of the SIMD packet enters its box before the best hit so far)
-and sphere-traces each entered item with its own SDF inside its box interval.
+it passes through. :func:`cast` walks the box hierarchy of :class:`sdfcsg.accel.PrunedSDF` with
+per-lane slab tests (a subtree is skipped when no lane of the SIMD packet enters its box before
+the best hit so far); in each entered leaf one march covers the intervals of the leaf's items
+along the ray, and a step evaluates only the items whose interval holds it.
 
 Same results as :func:`sdfcsg.trace.sphere_trace` on the union, up to the hit tolerance: an item can
-only satisfy ``f < eps t`` inside its lower-bound box grown by ``(beta + eps t) / alpha``, and its
-march covers that interval with empty spheres of its own SDF (a lower bound of the distance to
-that item). Used by ``sphere_trace`` for evaluators whose root is a pruned union with no unboxed
-item; anything else keeps the union march.
+only satisfy ``f < eps t`` inside its lower-bound box grown by ``(beta + eps t) / alpha``, a step is
+covered by the empty spheres of the items whose interval holds it, and it never passes the start
+of a later interval.
+
+When it pays (measured on 2 cores, 512^2 pinhole rays through the seeded bodies of
+``benchmarks/bench_perf.py``, primary-ray kernel cast vs the pruned union march): 1.6x at 23 items,
+1.4x at 48, 1.0-1.1x at 76-104, 0.77x at 190. The hierarchy is walked in a fixed order, not front
+to back, so with many items a ray marches leaves behind its first hit; the union march's cost
+grows only with the items near each step. Hence :data:`MAX_ITEMS`.
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ from drjit.llvm.ad import Array3f, Bool, Float, UInt32
 
 from .fastmath import fmax, fmin
 
+#: Unions with more items keep the union march (see the module doc).
+MAX_ITEMS = 64
 #: Values per item in the box buffer: lo (3), hi (3), 1 / alpha, beta / alpha.
 STRIDE = 8
 
@@ -54,19 +61,19 @@ def _slab(oi, inv, lo, hi):
 
 
 def applicable(pr) -> bool:
-    """Whether :func:`cast` can trace ``pr`` (a ``PrunedSDF``): its root is a pruned hard union
-    whose items all have boxes."""
+    """Whether :func:`cast` should trace ``pr`` (a ``PrunedSDF``): its root is a pruned hard union
+    of at most :data:`MAX_ITEMS` items, all with boxes."""
     plan = pr.plans.get(id(pr.body))
-    return plan is not None and not plan.loose and plan.item_buf is not None
+    return (plan is not None and not plan.loose and plan.item_buf is not None
+            and len(plan.items) <= MAX_ITEMS)
 
 
 def cast(pr, o, d, t_min, t_max, active, *, max_steps=256, eps=1e-4, min_step=1e-4):
     """Detached ``(t, hit, steps)`` of the rays ``o + t d`` against the body of ``pr`` (see the
-    module doc); ``t`` is the first hit where ``hit`` (``t_max`` elsewhere), ``steps`` the SDF
-    evaluations of all item marches. Each item march takes at most ``max_steps`` steps.
+    module doc); ``t`` is the first hit where ``hit`` (``t_max`` elsewhere), ``steps`` the
+    marching steps of all leaves. Each leaf's march takes at most ``max_steps`` steps.
     Requires :func:`applicable`."""
     plan = pr.plans[id(pr.body)]
-    items, buf = plan.items, plan.item_buf
     with dr.suspend_grad():
         o, d = Array3f(o), Array3f(d)
         t_min, t_max, active = Float(t_min), Float(t_max), Bool(active)
@@ -74,21 +81,7 @@ def cast(pr, o, d, t_min, t_max, active, *, max_steps=256, eps=1e-4, min_step=1e
         oi = o * inv  # slab planes as fma(plane, inv, -o inv)
         tol_far = eps * fmax(t_max, 1e-3)  # the largest hit tolerance of each lane
         D = pr._cutoff(o, None)
-
-        def item_fn(i):
-            return lambda p: pr._ev(items[i], p, D, False)[0]
-
-        def leaf(i, best, hit, steps):
-            k = UInt32(STRIDE * i)
-            v = [dr.gather(Float, buf, k + j) for j in range(STRIDE)]
-            grow = dr.fma(tol_far, v[6], v[7])  # (beta + eps t) / alpha
-            tn, tf = _slab(oi, inv, Array3f(v[0], v[1], v[2]) - grow, Array3f(v[3], v[4], v[5]) + grow)
-            t0, t1 = fmax(tn, t_min), fmin(tf, best)
-            go = active & (t0 <= t1)
-            return dr.if_stmt((best, hit, steps), go, lambda b, h, s: _march(item_fn(i), o, d, t0, t1, b, h, s,
-                                                                             max_steps, eps, min_step),
-                              lambda b, h, s: (b, h, s), arg_labels=("best", "hit", "steps"),
-                              label="sdfcsg.cast_item")
+        ray = (o, d, inv, oi, t_min, tol_far)
 
         def visit(b, best, hit, steps):
             lo, hi, alpha, beta = b.vars
@@ -101,29 +94,56 @@ def cast(pr, o, d, t_min, t_max, active, *, max_steps=256, eps=1e-4, min_step=1e
             def inner(best, hit, steps):
                 for k in b.kids:
                     best, hit, steps = visit(k, best, hit, steps)
-                for i in b.items:
-                    best, hit, steps = leaf(i, best, hit, steps)
+                if b.items:
+                    best, hit, steps = _leaf(pr, plan, b.items, ray, D, best, hit, steps, max_steps, eps, min_step)
                 return best, hit, steps
 
             return dr.if_stmt((best, hit, steps), go, inner, lambda b_, h, s: (b_, h, s),
                               arg_labels=("best", "hit", "steps"), label="sdfcsg.cast_node")
 
-        best, hit, steps = visit(plan.root, Float(t_max), Bool(False), UInt32(0))
-        return best, hit, steps
+        return visit(plan.root, Float(t_max), Bool(False), UInt32(0))
 
 
-def _march(f, o, d, t0, t1, best, hit, steps, max_steps, eps, min_step):
-    """Plain sphere trace of one item from t0 to t1 (<= best); a hit replaces best."""
+def _leaf(pr, plan, idx, ray, D, best, hit, steps, max_steps, eps, min_step):
+    """One march over the entered intervals of a leaf's items, evaluating at each step only the
+    items whose interval holds ``t``.
 
-    def body(t, i, h, act):
-        dist = f(dr.fma(d, t, o))
-        h_now = dist < eps * fmax(t, 1e-3)
-        h |= act & h_now
-        t = dr.select(act & ~h_now, t + fmax(dist, min_step), t)
-        i += 1
-        act &= ~h_now & (t <= t1) & (i < max_steps)
-        return t, i, h, act
+    Safe: an item can only be hit inside its interval (its grown box); steps are the smallest
+    distance of the items holding ``t`` and never pass the start of a later interval (they jump
+    onto it). So the first ``t`` with ``f < eps t`` is this leaf's first hit before ``best``."""
+    o, d, inv, oi, t_min, tol_far = ray
+    buf = plan.item_buf
+    spans = []
+    for i in idx:
+        v = [dr.gather(Float, buf, UInt32(STRIDE * i + j)) for j in range(STRIDE)]
+        grow = dr.fma(tol_far, v[6], v[7])  # (beta + eps t) / alpha
+        tn, tf = _slab(oi, inv, Array3f(v[0], v[1], v[2]) - grow, Array3f(v[3], v[4], v[5]) + grow)
+        t0, t1 = fmax(tn, t_min), fmin(tf, best)
+        spans.append((i, dr.select(t0 <= t1, t0, dr.inf), t1))
+    start = spans[0][1]
+    end = spans[0][2]
+    for _, t0, t1 in spans[1:]:
+        start, end = fmin(start, t0), fmax(end, dr.select(dr.isinf(t0), -dr.inf, t1))
 
-    t, i, h, _ = dr.while_loop((Float(t0), UInt32(0), Bool(False), Bool(True)), lambda t, i, h, a: a, body,
-                               labels=("t", "i", "h", "act"), label="sdfcsg.cast_march")
-    return dr.select(h, t, best), hit | h, steps + i
+    def body(t, n, h, act):
+        p = dr.fma(d, t, o)
+        dist = dr.full(Float, dr.inf, dr.width(t))
+        nxt = dr.full(Float, dr.inf, dr.width(t))
+        for i, t0, t1 in spans:
+            inside = (t0 <= t) & (t <= t1)
+            dist = dr.if_stmt((dist,), act & inside,
+                              lambda x, i=i: (fmin(x, pr._ev(plan.items[i], p, D, False)[0]),),
+                              lambda x: (x,), arg_labels=("dist",), label="sdfcsg.cast_item")[0]
+            nxt = dr.select(t0 > t, fmin(nxt, t0), nxt)
+        h_now = act & (dist < eps * fmax(t, 1e-3))
+        h |= h_now
+        step = fmax(dist, min_step)
+        t = dr.select(act & ~h_now, dr.select(nxt - t < step, nxt, t + step), t)
+        n += 1
+        act &= ~h_now & (t <= end) & (n < max_steps)
+        return t, n, h, act
+
+    go = start <= end
+    t, n, h, _ = dr.while_loop((Float(start), UInt32(0), Bool(False), Bool(go)), lambda t, n, h, a: a, body,
+                               labels=("t", "n", "h", "act"), label="sdfcsg.cast_leaf")
+    return dr.select(h, t, best), hit | h, steps + n

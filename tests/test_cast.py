@@ -118,6 +118,14 @@ def test_cast_applies_only_to_pruned_unions_of_boxed_items(rng):
     assert bool(hit[0]) and float(t[0]) <= 7.0 + 1e-3
 
 
+def test_cast_is_left_to_the_union_march_for_large_unions(rng):
+    many = _union([sc.sphere(0.05, center=tuple(c)) for c in rng.uniform(-1, 1, (cast.MAX_ITEMS + 1, 3))])
+    pr = accel.PrunedSDF(many)
+    assert len(pr.plans[id(many)].items) == cast.MAX_ITEMS + 1
+    assert not cast.applicable(pr)
+    assert pr.cast(Array3f(0.0, 0.0, 5.0), Array3f(0.0, 0.0, -1.0), Float(0.0), Float(20.0), True) is None
+
+
 def test_cast_follows_refreshed_parameters():
     body = _union([sc.sphere(0.3, center=(x, 0.0, 0.0)) for x in (-1.0, 0.0, 1.0)] +
                   [sc.sphere(0.3, center=(0.0, 1.0, 0.0))])
