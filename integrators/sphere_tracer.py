@@ -45,6 +45,11 @@
  * - shading
    - |bool|
    - false: skip normals, albedo and lighting (radiance 0), for depth/mask-only renders (default: true).
+ * - cast
+   - |bool|
+   - Primary rays of a pruned hard union of at most ``sdfcsg.cast.MAX_ITEMS`` items march only the
+     items they pass through (``sdfcsg.cast``; about 1.4x faster at 48 items, but the kernel takes
+     about twice as long to compile); false: march the union (default: true).
 
 Shading is Lambertian: CSG surfaces take the albedo of the primitive they show
 (``node.sdf_albedo``), native shapes the diffuse reflectance of their BSDF. Delta emitters
@@ -202,6 +207,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         self._bound = bool(self.bodies)
         self.prune = _bool_prop(props, "prune", True)
         self.shading = _bool_prop(props, "shading", True)
+        self.cast = _bool_prop(props, "cast", True)
         self._frame = None  # per-frame values (boxes, evaluators), see prepare_frame()
         self._reach = {}  # id(PrunedSDF) -> cutoff of the AO/shadow evaluations
         self._pix = None  # during a differentiable sample(): normal stencil width / distance
@@ -273,7 +279,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         frozen render re-traces when it changes."""
         settings = (self.max_steps, self.eps, self.min_step, self.normal_eps, self.ao_samples, self.ao_step,
                     self.ao_strength, self.shadow_softness, self.shadow_max_steps, self.shadow_bias,
-                    tuple(self.background or ()), tuple(self.aovs), self.prune, self.shading, self._frame["image"])
+                    tuple(self.background or ()), tuple(self.aovs), self.prune, self.shading, self.cast,
+                    self._frame["image"])
         return settings + tuple((id(body), _structure(body)) for body, _ in self._frame["bodies"])
 
     def _fast_body(self, body):
@@ -328,7 +335,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
 
             t, _, (h, g, a) = trace.sphere_trace(fast["sdf"], o, d, t0, t1, active & (t0 <= t1),
                                                  max_steps=self.max_steps, eps=self.eps, min_step=self.min_step,
-                                                 image_size=self._frame["image"], then=surface)
+                                                 image_size=self._frame["image"], then=surface, by_items=self.cast)
             h &= t < t_best
             t_best = dr.select(h, t, t_best)
             grad = dr.select(h, g, grad)

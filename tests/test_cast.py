@@ -1,5 +1,6 @@
 """Item-by-item first hits of hard unions (sdfcsg.cast), checked against dense samples of the SDF."""
 
+import drjit as dr
 import numpy as np
 import pytest
 from csg_random import random_primitive
@@ -138,3 +139,33 @@ def test_cast_follows_refreshed_parameters():
     pr.refresh()
     t, hit, _ = pr.cast(O, D, Float(0.0), Float(20.0), True)
     assert bool(hit[0]) and float(t[0]) == pytest.approx(4.7, abs=1e-3)
+
+
+def test_integrator_cast_switch_gives_the_same_depth(output_dir):
+    """The integrator's ``cast`` property: the item-by-item and the union march see the same surface."""
+    from sdfcsg.render import mitsuba, render_loaded, save_image, scene_dict
+
+    mi = mitsuba()
+    rng = np.random.default_rng(7)
+    body = _dense_union(rng, 20, kinds=("sphere", "box", "cylinder", "rounded_box"))
+    cam = sc.Camera(origin=(4.0, 3.0, 2.5), target=(0.0, 0.0, 0.0), fov=45)
+    depth, ops = {}, {}
+    for on in (True, False):
+        d = scene_dict(body, camera=cam, resolution=(96, 96), spp=1, aov="depth",
+                       integrator={"shading": False, "cast": on})
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        try:
+            depth[on] = render_loaded(mi.load_dict(d), spp=1, aov="depth")[..., 0]
+            ops[on] = max(k.get("operation_count", 0) for k in dr.kernel_history())
+        finally:
+            dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert ops[True] != ops[False]  # the switch changes the traced kernel
+    a, b = depth[True], depth[False]
+    if not np.array_equal(a > 0, b > 0):
+        save_image(f"{output_dir}/cast_on.png", a / max(a.max(), 1e-6), srgb=False)
+        save_image(f"{output_dir}/cast_off.png", b / max(b.max(), 1e-6), srgb=False)
+    assert (a > 0).sum() > 1000
+    assert np.sum((a > 0) != (b > 0)) <= 3  # rays grazing a surface within the hit tolerance
+    both = (a > 0) & (b > 0)
+    close = np.abs(a[both] - b[both]) <= 2e-4 * b[both] + 1e-5
+    assert close.mean() > 0.998
