@@ -36,7 +36,7 @@ import numpy as np
 from drjit.llvm.ad import Array3f, Float
 
 from .fastmath import fmax, fmin
-from .nodes import Node, to_numpy
+from .nodes import Node, elementwise_max, elementwise_min, to_numpy
 from .ops import Difference, Intersection, Round, Shell, Union
 from .primitives import Box, Capsule, Cylinder, Ellipsoid, Plane, Primitive, RoundedBox, Sphere
 from .transforms import Mirror, Rotate, Scale, Transform, Translate
@@ -82,7 +82,7 @@ def _bound_box_uncached(node: Node, memo: dict):
         if any(b is None for b in boxes):
             return None
         grow = (len(node.children) - 1) * node.k() / 4.0
-        return (np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0),
+        return (elementwise_min(x[0] for x in boxes), elementwise_max(x[1] for x in boxes),
                 min(b[2] for b in boxes), max(b[3] for b in boxes) + grow)
     if isinstance(node, (Intersection, Difference)):
         # max(a, ...) >= a, and the smooth versions are >= the hard ones.
@@ -187,8 +187,8 @@ def _refit(b: _BVHNode, boxes) -> None:
         parts = [(k.lo, k.hi, k.alpha, k.beta) for k in b.kids]
     else:
         parts = [boxes[i] for i in b.items]
-    b.lo = np.min([q[0] for q in parts], axis=0)
-    b.hi = np.max([q[1] for q in parts], axis=0)
+    b.lo = elementwise_min(x[0] for x in parts)
+    b.hi = elementwise_max(x[1] for x in parts)
     b.alpha = min(q[2] for q in parts)
     b.beta = max(q[3] for q in parts)
 

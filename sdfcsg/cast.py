@@ -37,14 +37,16 @@ def item_boxes(boxes, pad: float) -> np.ndarray:
     """The flat float32 buffer of the items' lower-bound boxes (``accel.bound_box`` tuples),
     rounded outward and padded by ``pad``; unboxed items get an empty box."""
     out = np.zeros((len(boxes), STRIDE), np.float32)
-    for i, b in enumerate(boxes):
-        if b is None:
-            out[i, :3], out[i, 3:6] = np.inf, -np.inf
-            continue
-        lo, hi, alpha, beta = b
-        out[i, :3] = np.nextafter((np.asarray(lo, np.float64) - pad).astype(np.float32), np.float32(-np.inf))
-        out[i, 3:6] = np.nextafter((np.asarray(hi, np.float64) + pad).astype(np.float32), np.float32(np.inf))
-        out[i, 6], out[i, 7] = 1.0 / alpha, beta / alpha
+    ok = np.array([b is not None for b in boxes])
+    out[~ok, :3], out[~ok, 3:6] = np.inf, -np.inf
+    if ok.any():
+        bs = [b for b in boxes if b is not None]
+        lo = np.array([b[0] for b in bs], np.float64) - pad
+        hi = np.array([b[1] for b in bs], np.float64) + pad
+        ab = np.array([(b[2], b[3]) for b in bs], np.float64)
+        out[ok, :3] = np.nextafter(lo.astype(np.float32), np.float32(-np.inf))
+        out[ok, 3:6] = np.nextafter(hi.astype(np.float32), np.float32(np.inf))
+        out[ok, 6], out[ok, 7] = 1.0 / ab[:, 0], ab[:, 1] / ab[:, 0]
     return out.ravel()
 
 

@@ -116,7 +116,9 @@ def value_key(arrays) -> tuple[list, list]:
 
 
 def _current_indices(arrays) -> list:
-    return dr.detail.collect_indices([dr.detach(a) for a in arrays])
+    # AD + JIT indices: equal to the kept JIT indices only for the same variables (where no
+    # gradients are enabled); with gradients a key misses, which is safe.
+    return dr.detail.collect_indices(arrays)
 
 
 #: id(array) -> (kept variables, their indices, value): reads of unchanged parameters (every
@@ -161,6 +163,25 @@ def safe_norm(v):
 
 def safe_len2(x, y):
     return dr.sqrt(fmax(x * x + y * y, 1e-30))
+
+
+def elementwise_min(arrays) -> np.ndarray:
+    """Componentwise minimum of a sequence of small numpy arrays (``np.min(list, axis=0)`` first
+    converts the list to an array, which dominates for the 3-vectors of boxes)."""
+    it = iter(arrays)
+    out = np.array(next(it), dtype=np.float64)
+    for a in it:
+        np.minimum(out, a, out=out)
+    return out
+
+
+def elementwise_max(arrays) -> np.ndarray:
+    """Componentwise maximum, as :func:`elementwise_min`."""
+    it = iter(arrays)
+    out = np.array(next(it), dtype=np.float64)
+    for a in it:
+        np.maximum(out, a, out=out)
+    return out
 
 
 def max3(v):

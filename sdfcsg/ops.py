@@ -9,10 +9,9 @@ at most ``(n-1) k/4``), and the result stays 1-Lipschitz.
 from __future__ import annotations
 
 import drjit as dr
-import numpy as np
 
 from .fastmath import fclip, fmax, fmin
-from .nodes import CompositeNode, Node, check_scalar, register, scalar_param, to_numpy
+from .nodes import CompositeNode, Node, check_scalar, elementwise_max, elementwise_min, register, scalar_param, to_numpy
 
 
 def smin(a, b, k):
@@ -98,7 +97,7 @@ class Union(Boolean):
         # {f < level + (n-1) k/4}.
         grow = (len(self.children) - 1) * self.k() / 4.0
         boxes = [c._sublevel_bounds(level + grow) for c in self.children]
-        return np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)
+        return elementwise_min(x[0] for x in boxes), elementwise_max(x[1] for x in boxes)
 
     def _to_manifold(self, segments):
         self._check_hard()
@@ -119,7 +118,7 @@ class Intersection(Boolean):
     def _sublevel_bounds(self, level):
         # The smooth intersection is >= the hard one (max), so no growth is needed.
         boxes = [c._sublevel_bounds(level) for c in self.children]
-        return np.max([b[0] for b in boxes], axis=0), np.min([b[1] for b in boxes], axis=0)
+        return elementwise_max(x[0] for x in boxes), elementwise_min(x[1] for x in boxes)
 
     def _to_manifold(self, segments):
         self._check_hard()
