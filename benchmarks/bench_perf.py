@@ -219,12 +219,15 @@ def mitsuba():
     return _mi()
 
 
-def sdf_scene(body, res: int, aov: str | None, prune: bool = True):
-    """Loaded Mitsuba scene of ``body`` with the sdfcsg integrator (``aov``: depth/mask or None)."""
+def sdf_scene(body, res: int, aov: str | None, prune: bool = True, cast: bool = True):
+    """Loaded Mitsuba scene of ``body`` with the sdfcsg integrator (``aov``: depth/mask or None;
+    ``prune``, ``cast``: the integrator's properties)."""
     from sdfcsg.render import scene_dict
 
     mi = mitsuba()
     opts = {} if prune else {"prune": False}
+    if not cast:
+        opts["cast"] = False
     if aov in ("depth", "mask"):
         opts["shading"] = False  # as sdfcsg.render(aov=...) does: only the AOV is wanted
     return mi.load_dict(scene_dict(body, camera=CAMERA, resolution=(res, res), spp=1, aov=aov, lights=[LIGHT],
@@ -383,25 +386,20 @@ def steps_per_ray(body, res: int, sdf=None, by_items: bool = True) -> dict:
             "hit_fraction": float(hit.mean())}
 
 
-def march_times(body, res: int, repeats: int, warmup: int) -> dict:
-    """Primary-ray kernel alone (pinhole rays, no Mitsuba): the cast (``sdfcsg.cast``, here also
-    above its item limit) vs the union march, side by side, and the union march's steps."""
+def cast_times(body, res: int, repeats: int, warmup: int) -> dict:
+    """Depth frames with the integrator's ``cast`` on and off (item-by-item primary rays vs the
+    pruned union march), side by side, and the steps of each on pinhole rays."""
     from sdfcsg import cast
 
-    sdf = accel.tracing_sdf(body)
-    rays = _rays(body, res)
-
-    def run(by_items):
-        _finish(*_primary(rays, res, sdf, by_items))
-
-    limit, cast.MAX_ITEMS = cast.MAX_ITEMS, 1 << 30
+    on, off = sdf_scene(body, res, "depth", cast=True), sdf_scene(body, res, "depth", cast=False)
+    limit, cast.MAX_ITEMS = cast.MAX_ITEMS, 1 << 30  # also above its item limit
     try:
-        cast_s, union_s = timed_pair(lambda: run(True), lambda: run(False), repeats, warmup)
-        c = steps_per_ray(body, res, sdf, by_items=True)
+        cast_s, union_s = timed_pair(lambda: sdf_frame(on), lambda: sdf_frame(off), repeats, warmup)
+        c = steps_per_ray(body, res, by_items=True)
     finally:
         cast.MAX_ITEMS = limit
-    u = steps_per_ray(body, res, sdf, by_items=False)
-    return {"march_cast_s": cast_s, "march_union_s": union_s, "march_ratio": union_s / cast_s,
+    u = steps_per_ray(body, res, by_items=False)
+    return {"depth_cast_s": cast_s, "depth_union_s": union_s, "cast_ratio": union_s / cast_s,
             "cast_steps_per_box_ray": c["steps_per_box_ray"], "union_steps_per_box_ray": u["steps_per_box_ray"]}
 
 
@@ -412,7 +410,7 @@ def bench_growth(bodies: dict, n_res: int, resolutions, repeats: int, warmup: in
     for n, body in bodies.items():
         row = render_rows.get(n, {})
         per_n[n] = {"depth_s": row.get("sdf_depth_s"), "full_s": row.get("sdf_full_s"), **steps_per_ray(body, res),
-                    **march_times(body, res, repeats, warmup)}
+                    **cast_times(body, res, repeats, warmup)}
     per_res = {}
     body = bodies[n_res]
     for res in resolutions:
@@ -605,12 +603,13 @@ def print_report(res: dict) -> None:
     if "growth" in res:
         g = res["growth"]
         p(f"\nCost growth: per frame against N ({res['config']['res']}^2) and steps per primary ray")
-        p("  primary-ray kernel alone: cast (sdfcsg.cast, used up to %d union items) vs the pruned union march,"
+        p("  depth frame with the integrator's cast on (sdfcsg.cast; by default up to %d union items) and off"
           % _cast_limit())
-        p("  side by side; steps of rays entering the box (cast: leaf-march steps; union: union evaluations)")
+        p("  (the pruned union march), side by side; steps of pinhole rays entering the box (cast: leaf-march")
+        p("  steps; union: union evaluations)")
         for n, r in g["per_n"].items():
-            p(f"  N={n:>4}: depth {_fmt_t(r['depth_s'])}  full {_fmt_t(r['full_s'])}  march: cast "
-              f"{_fmt_t(r['march_cast_s'])} union {_fmt_t(r['march_union_s'])} ({r['march_ratio']:.2f}x)  steps "
+            p(f"  N={n:>4}: depth {_fmt_t(r['depth_s'])}  full {_fmt_t(r['full_s'])}  depth cast on "
+              f"{_fmt_t(r['depth_cast_s'])} off {_fmt_t(r['depth_union_s'])} ({r['cast_ratio']:.2f}x)  steps "
               f"cast {r['cast_steps_per_box_ray']:.1f} union {r['union_steps_per_box_ray']:.1f}")
         p(f"  against resolution (N={g['n_res']}):")
         for rr, r in g["per_res"].items():

@@ -48,7 +48,7 @@
  * - cast
    - |bool|
    - Primary rays of a pruned hard union of at most ``sdfcsg.cast.MAX_ITEMS`` items march only the
-     items they pass through (``sdfcsg.cast``; about 1.4x faster at 48 items, but the kernel takes
+     items they pass through (``sdfcsg.cast``; depth frames 1.2-1.45x faster at 12-190 items, but the kernel takes
      about twice as long to compile); false: march the union (default: true).
 
 Shading is Lambertian: CSG surfaces take the albedo of the primitive they show

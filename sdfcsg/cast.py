@@ -12,11 +12,13 @@ only satisfy ``f < eps t`` inside its lower-bound box grown by ``(beta + eps t) 
 covered by the empty spheres of the items whose interval holds it, and it never passes the start
 of a later interval.
 
-When it pays (measured on 2 cores, 512^2 pinhole rays through the seeded bodies of
-``benchmarks/bench_perf.py``, primary-ray kernel cast vs the pruned union march): 1.6x at 23 items,
-1.4x at 48, 1.0-1.1x at 76-104, 0.77x at 190. The hierarchy is walked in a fixed order, not front
-to back, so with many items a ray marches leaves behind its first hit; the union march's cost
-grows only with the items near each step. Hence :data:`MAX_ITEMS`.
+When it pays (measured on 2 cores, 512^2 depth frames of the integrator with ``cast`` on and off,
+the seeded bodies of ``benchmarks/bench_perf.py``): 1.2x at 12 items, 1.3x at 48, 1.25x at 104,
+1.3-1.45x at 190 (full frames: 1.2x at 48 and 190). Its cost is compile time: the kernel holds
+each item's SDF twice (the cast and the union for the surface test), about 1.7x the operations
+and twice the LLVM time (0.5 -> 1.2 s at 48 items, 3.2 -> 7.9 s at 190). The hierarchy is walked
+in a fixed order, not front to back; :data:`MAX_ITEMS` keeps larger unions, not measured, on the
+union march.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from drjit.llvm.ad import Array3f, Bool, Float, UInt32
 from .fastmath import fmax, fmin
 
 #: Unions with more items keep the union march (see the module doc).
-MAX_ITEMS = 64
+MAX_ITEMS = 256
 #: Values per item in the box buffer: lo (3), hi (3), 1 / alpha, beta / alpha.
 STRIDE = 8
 
