@@ -211,6 +211,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         self._frame = None  # per-frame values (boxes, evaluators), see prepare_frame()
         self._reach = {}  # id(PrunedSDF) -> cutoff of the AO/shadow evaluations
         self._pix = None  # during a differentiable sample(): normal stencil width / distance
+        self._lanes_tiled = False  # whether sample_rays generated the lanes in 4x4 tiles
 
     # -- Mitsuba object protocol ----------------------------------------------------------------
     def aov_names(self):
@@ -305,6 +306,40 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         q.update(sdf=pr, reach=lambda p: pr(p, cutoff=reach), albedo=pr.sdf_albedo, vars=pr.box_variables())
         return q
 
+    # -- primary rays ----------------------------------------------------------------------------
+    def sample_rays(self, scene, sensor, sampler):
+        """Mitsuba's primary rays (``ADIntegrator.sample_rays``), generated with the lanes walking
+        4x4-pixel tiles (:func:`sdfcsg.trace.tile_order`), so a SIMD packet holds neighbouring
+        rays from the start: the tiled march needs no regrouping kernel and no scatter back (the
+        film splats by position, in any lane order). Falls back to Mitsuba's order when the
+        sampled size is not a multiple of the tile."""
+        self._lanes_tiled = False
+        film = sensor.film()
+        size = film.crop_size()
+        border = film.rfilter().border_size() if film.sample_border() else 0
+        w, h = int(size[0]) + 2 * border, int(size[1]) + 2 * border
+        spp = sampler.sample_count()
+        src = trace.tile_order(w * h * spp, (w, h))
+        if src is None:
+            return super().sample_rays(scene, sensor, sampler)
+        self._lanes_tiled = True
+        pixel = src // spp
+        y = pixel // w
+        pos = mi.Vector2i(mi.Int32(pixel - y * w), mi.Int32(y)) - border + mi.Vector2i(film.crop_offset())
+        pos_f = mi.Vector2f(pos) + sampler.next_2d()
+        scale = dr.rcp(mi.ScalarVector2f(size))
+        uv = dr.fma(pos_f, scale, -mi.ScalarVector2f(film.crop_offset()) * scale)
+        aperture = sampler.next_2d() if sensor.needs_aperture_sample() else mi.Vector2f(0.0)
+        time = sensor.shutter_open()
+        if sensor.shutter_open_time() > 0:
+            time += sampler.next_1d() * sensor.shutter_open_time()
+        wavelength = sampler.next_1d() if mi.is_spectral else 0.0
+        with dr.resume_grad():
+            ray, weight = sensor.sample_ray_differential(time=time, sample1=wavelength, sample2=uv,
+                                                         sample3=aperture)
+        # A box filter splats at the pixel itself (as Mitsuba does: no random offset).
+        return ray, weight, (mi.Vector2f(pos) if film.rfilter().is_box_filter() else pos_f)
+
     # -- tracing ---------------------------------------------------------------------------------
     @staticmethod
     def _body_box(body):
@@ -335,7 +370,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
 
             t, _, (h, g, a) = trace.sphere_trace(fast["sdf"], o, d, t0, t1, active & (t0 <= t1),
                                                  max_steps=self.max_steps, eps=self.eps, min_step=self.min_step,
-                                                 image_size=self._frame["image"], then=surface, by_items=self.cast)
+                                                 image_size=None if self._lanes_tiled else self._frame["image"],
+                                                 then=surface, by_items=self.cast)
             h &= t < t_best
             t_best = dr.select(h, t, t_best)
             grad = dr.select(h, g, grad)

@@ -64,6 +64,32 @@ def test_docstring_lists_parameters():
 # Traversal: parameters write through to the user's node
 # ---------------------------------------------------------------------------------------------
 
+@pytest.mark.parametrize("res, spp, tiled", [((16, 12), 1, True), ((16, 12), 3, True), ((10, 6), 1, False)])
+def test_primary_rays_are_generated_in_4x4_pixel_tiles(res, spp, tiled):
+    d = scene_dict(sc.sphere(0.8), camera=FRONT, resolution=res, spp=spp)
+    d["sensor"]["film"]["rfilter"] = {"type": "box"}  # splats at the pixel itself
+    scene = mi.load_dict(d)
+    sensor, integ = scene.sensors()[0], scene.integrator()
+    w, h = res
+
+    def rays(sample_rays):
+        sampler, _ = integ.prepare(sensor, seed=0, spp=spp)
+        ray, _, pos = sample_rays(scene, sensor, sampler)
+        px = np.array(pos).T.astype(np.int64)
+        return px[:, 1] * w + px[:, 0], px, np.array(ray.d).T
+
+    pix, px, dirs = rays(integ.sample_rays)
+    assert integ._lanes_tiled == tiled
+    assert np.array_equal(np.bincount(pix, minlength=w * h), np.full(w * h, spp))  # every pixel spp times
+    ref_pix, _, ref_dirs = rays(lambda *a: mi.ad.integrators.common.ADIntegrator.sample_rays(integ, *a))
+    # The rays of a pixel pass through that pixel (jittered within it, as Mitsuba's).
+    a, b = dirs[np.argsort(pix, kind="stable")], ref_dirs[np.argsort(ref_pix, kind="stable")]
+    assert np.max(np.abs(a - b)) < 2.0 / w
+    if tiled:  # each run of 16 spp lanes is one 4x4 tile
+        for k in range(0, len(px), 16 * spp):
+            assert np.ptp(px[k:k + 16 * spp, 0]) == 3 and np.ptp(px[k:k + 16 * spp, 1]) == 3
+
+
 def test_traverse_exposes_body_parameters_and_update_changes_render():
     ball = sc.sphere(0.8, name="ball")
     body = ball.translate((0.1, 0, 0), name="move")
