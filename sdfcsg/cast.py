@@ -5,7 +5,7 @@ the cutoff is evaluated at every step, although the ray only ever meets the few 
 it passes through. :func:`cast` walks the box hierarchy of :class:`sdfcsg.accel.PrunedSDF` with
 per-lane slab tests (a subtree is skipped when no lane of the SIMD packet enters its box before
 the best hit so far); in each entered leaf one march covers the intervals of the leaf's items
-along the ray, and a step evaluates only the items whose interval holds it.
+along the ray, and a step takes the smallest distance of the items whose interval holds it.
 
 Same results as :func:`sdfcsg.trace.sphere_trace` on the union, up to the hit tolerance: an item can
 only satisfy ``f < eps t`` inside its lower-bound box grown by ``(beta + eps t) / alpha``, a step is
@@ -15,8 +15,8 @@ of a later interval.
 When it pays (measured on 2 cores, 512^2 depth frames of the integrator with ``cast`` on and off,
 the seeded bodies of ``benchmarks/bench_perf.py``): 1.2x at 12 items, 1.3x at 48, 1.25x at 104,
 1.3-1.45x at 190 (full frames: 1.2x at 48 and 190). Its cost is compile time: the kernel holds
-each item's SDF twice (the cast and the union for the surface test), about 1.7x the operations
-and twice the LLVM time (0.5 -> 1.2 s at 48 items, 3.2 -> 7.9 s at 190). The hierarchy is walked
+each item's SDF twice (the cast and the union for the surface test): LLVM time for the full
+frame 0.7 -> 0.95-1.3 s at 48 items, 3.8 -> 7.8 s at 190. The hierarchy is walked
 in a fixed order, not front to back; :data:`MAX_ITEMS` keeps larger unions, not measured, on the
 union march.
 """
@@ -109,8 +109,8 @@ def cast(pr, o, d, t_min, t_max, active, *, max_steps=256, eps=1e-4, min_step=1e
 
 
 def _leaf(pr, plan, idx, ray, D, best, hit, steps, max_steps, eps, min_step):
-    """One march over the entered intervals of a leaf's items, evaluating at each step only the
-    items whose interval holds ``t``.
+    """One march over the entered intervals of a leaf's items; a step takes the smallest distance
+    of the items whose interval holds ``t``.
 
     Safe: an item can only be hit inside its interval (its grown box); steps are the smallest
     distance of the items holding ``t`` and never pass the start of a later interval (they jump
@@ -135,9 +135,9 @@ def _leaf(pr, plan, idx, ray, D, best, hit, steps, max_steps, eps, min_step):
         nxt = dr.full(Float, dr.inf, dr.width(t))
         for i, t0, t1 in spans:
             inside = (t0 <= t) & (t <= t1)
-            dist = dr.if_stmt((dist,), act & inside,
-                              lambda x, i=i: (fmin(x, pr._ev(plan.items[i], p, D, False)[0]),),
-                              lambda x: (x,), arg_labels=("dist",), label="sdfcsg.cast_item")[0]
+            # Blended, not branched: as fast (the items of a leaf are cheap against a branch per
+            # item) and ~1.5x less LLVM time at 190 items.
+            dist = dr.select(inside, fmin(dist, pr._ev(plan.items[i], p, D, False)[0]), dist)
             nxt = dr.select(t0 > t, fmin(nxt, t0), nxt)
         h_now = act & (dist < eps * fmax(t, 1e-3))
         h |= h_now
