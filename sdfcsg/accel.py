@@ -193,11 +193,16 @@ def _refit(b: _BVHNode, boxes) -> None:
     b.beta = max(q[3] for q in parts)
 
 
+def padded_f32(lo, hi, pad: float = PAD):
+    """float32 corners of the boxes ``[lo, hi]`` (any shape ending in 3) grown by ``pad`` and
+    rounded outward, so the float32 box still holds the float64 one."""
+    lo = (np.asarray(lo, np.float64) - pad).astype(np.float32)
+    hi = (np.asarray(hi, np.float64) + pad).astype(np.float32)
+    return np.nextafter(lo, np.float32(-np.inf)), np.nextafter(hi, np.float32(np.inf))
+
+
 def _box_vars(b: _BVHNode):
-    lo = (np.asarray(b.lo, np.float64) - PAD).astype(np.float32)
-    hi = (np.asarray(b.hi, np.float64) + PAD).astype(np.float32)
-    lo = np.nextafter(lo, np.float32(-np.inf))  # round outward
-    hi = np.nextafter(hi, np.float32(np.inf))
+    lo, hi = padded_f32(b.lo, b.hi)
     a, c = Array3f(*lo.tolist()), Array3f(*hi.tolist())
     alpha = dr.opaque(Float, b.alpha) if b.alpha != 1.0 else None
     beta = dr.opaque(Float, b.beta) if b.beta != 0.0 else None
@@ -232,7 +237,7 @@ class _UnionPlan:
         self._make_vars(self.root)
         self._make_anchors()
         from .cast import item_boxes
-        self.item_buf = Float(item_boxes(boxes, PAD))  # one upload per refresh (sdfcsg.cast)
+        self.item_buf = Float(item_boxes(boxes))  # one upload per refresh (sdfcsg.cast)
 
     def _make_anchors(self):
         """One interior point per subtree of the hierarchy's widest level of at most MAX_ANCHORS."""

@@ -35,19 +35,18 @@ MAX_ITEMS = 256
 STRIDE = 8
 
 
-def item_boxes(boxes, pad: float) -> np.ndarray:
+def item_boxes(boxes) -> np.ndarray:
     """The flat float32 buffer of the items' lower-bound boxes (``accel.bound_box`` tuples),
-    rounded outward and padded by ``pad``; unboxed items get an empty box."""
+    padded and rounded outward (``accel.padded_f32``); unboxed items get an empty box."""
+    from .accel import padded_f32
+
     out = np.zeros((len(boxes), STRIDE), np.float32)
     ok = np.array([b is not None for b in boxes])
     out[~ok, :3], out[~ok, 3:6] = np.inf, -np.inf
     if ok.any():
         bs = [b for b in boxes if b is not None]
-        lo = np.array([b[0] for b in bs], np.float64) - pad
-        hi = np.array([b[1] for b in bs], np.float64) + pad
+        out[ok, :3], out[ok, 3:6] = padded_f32([b[0] for b in bs], [b[1] for b in bs])
         ab = np.array([(b[2], b[3]) for b in bs], np.float64)
-        out[ok, :3] = np.nextafter(lo.astype(np.float32), np.float32(-np.inf))
-        out[ok, 3:6] = np.nextafter(hi.astype(np.float32), np.float32(np.inf))
         out[ok, 6], out[ok, 7] = 1.0 / ab[:, 0], ab[:, 1] / ab[:, 0]
     return out.ravel()
 

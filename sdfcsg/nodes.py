@@ -127,18 +127,24 @@ _READS: dict = {}
 _READS_MAX = 1 << 14
 
 
+def cached(store: dict, key, arrays, compute):
+    """``compute()`` kept in ``store[key]`` until one of the Dr.Jit ``arrays`` it derives from
+    changes (see :func:`value_key`)."""
+    hit = store.get(key)
+    if hit is not None and hit[1] == _current_indices(arrays):
+        return hit[2]
+    kept, idx = value_key(arrays)
+    value = compute()
+    store[key] = (kept, idx, value)
+    return value
+
+
 def to_numpy(x) -> np.ndarray | float:
     """Detached numpy copy of a parameter (float for scalars, shape (3,) for vectors)."""
     if dr.width(x) == 1 and isinstance(x, (Float, Float64, Array3f, Array3f64)):
-        hit = _READS.get(id(x))
-        if hit is not None and hit[1] == _current_indices((x,)):
-            v = hit[2]
-        else:
-            kept, idx = value_key((x,))
-            v = _read(x)
-            if len(_READS) >= _READS_MAX:
-                _READS.clear()
-            _READS[id(x)] = (kept, idx, v)
+        if len(_READS) >= _READS_MAX:
+            _READS.clear()
+        v = cached(_READS, id(x), (x,), lambda: _read(x))
         return v if isinstance(v, float) else v.copy()
     return _read(x)
 
@@ -225,15 +231,8 @@ class Node:
 
     def memo(self, name: str, compute):
         """``compute()``, kept until one of this node's own parameters changes (values derived
-        from parameters that every frame needs, such as primitive boxes; see :func:`value_key`)."""
-        objs = tuple(self._params.values())
-        hit = self._memo.get(name)
-        if hit is not None and hit[1] == _current_indices(objs):
-            return hit[2]
-        kept, idx = value_key(objs)
-        value = compute()
-        self._memo[name] = (kept, idx, value)
-        return value
+        from parameters that every frame needs, such as primitive boxes; see :func:`cached`)."""
+        return cached(self._memo, name, tuple(self._params.values()), compute)
 
     def param_values(self) -> list:
         """The parameter arrays of this subtree, in the order of ``params()`` (without building
