@@ -349,7 +349,8 @@ class PrunedSDF:
 
     def cast(self, o, d, t_min, t_max, active, **kw):
         """``(t, hit, steps)`` of the first hits by :func:`sdfcsg.cast.cast` (item by item), or None
-        when this body cannot be cast that way (its root is not a pruned hard union of boxed items)."""
+        where :func:`sdfcsg.cast.applicable` says no (the root is not a pruned hard union of boxed
+        items, or has more than ``cast.MAX_ITEMS`` of them)."""
         from . import cast
 
         return cast.cast(self, o, d, t_min, t_max, active, **kw) if cast.applicable(self) else None

@@ -87,9 +87,9 @@ def sphere_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-
     back last, in the caller's order.
 
     ``by_items``: when ``sdf`` has a ``cast`` method (``sdfcsg.accel.PrunedSDF`` of a hard union),
-    the first hit is found item by item instead (:mod:`sdfcsg.cast`: the same hits up to the
-    tolerance, much less work in dense bodies); the steps it reports are item-SDF evaluations.
-    ``omega`` does not apply there (item marches are plain).
+    the first hit is found by marching only the items each ray passes through instead
+    (:mod:`sdfcsg.cast`: the same hits up to the tolerance, less work in dense bodies); the steps
+    it reports are those of its leaf marches. ``omega`` does not apply there (they are plain).
     """
     omega = OMEGA if omega is None else float(omega)
     if not omega >= 1.0:
