@@ -64,18 +64,23 @@ def test_docstring_lists_parameters():
 # Traversal: parameters write through to the user's node
 # ---------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("res, spp, tiled", [((16, 12), 1, True), ((16, 12), 3, True), ((10, 6), 1, False)])
-def test_primary_rays_are_generated_in_4x4_pixel_tiles(res, spp, tiled):
+@pytest.mark.parametrize("res, spp, crop, tiled", [((16, 12), 1, None, True), ((16, 12), 3, None, True),
+                                                   ((10, 6), 1, None, False), ((16, 12), 1, (4, 2, 8, 8), True)])
+def test_primary_rays_are_generated_in_4x4_pixel_tiles(res, spp, crop, tiled):
     d = scene_dict(sc.sphere(0.8), camera=FRONT, resolution=res, spp=spp)
     d["sensor"]["film"]["rfilter"] = {"type": "box"}  # splats at the pixel itself
+    if crop is not None:
+        d["sensor"]["film"].update(crop_offset_x=crop[0], crop_offset_y=crop[1], crop_width=crop[2],
+                                   crop_height=crop[3])
     scene = mi.load_dict(d)
     sensor, integ = scene.sensors()[0], scene.integrator()
-    w, h = res
+    w, h = res if crop is None else crop[2:]
+    ox, oy = (0, 0) if crop is None else crop[:2]
 
     def rays(sample_rays):
         sampler, _ = integ.prepare(sensor, seed=0, spp=spp)
         ray, _, pos = sample_rays(scene, sensor, sampler)
-        px = np.array(pos).T.astype(np.int64)
+        px = np.array(pos).T.astype(np.int64) - (ox, oy)
         return px[:, 1] * w + px[:, 0], px, np.array(ray.d).T
 
     pix, px, dirs = rays(integ.sample_rays)
