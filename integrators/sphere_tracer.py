@@ -610,9 +610,12 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             with dr.suspend_grad():
                 ds, weight = em.sample_direction(it, sample, valid)
                 ok = valid & (ds.pdf > 0)
-                vis, argmin = self._visibility(scene, bodies, sdf, p_d, n_d, ds.d, ds.dist, ok)
+                # A face turned away from the light gets nothing from it whatever its shadow (below,
+                # its visibility only ever multiplies cos = 0): no shadow ray.
+                facing = ok & (dr.dot(dr.detach(hit.n), ds.d) > 0)
+                vis, argmin = self._visibility(scene, bodies, sdf, p_d, n_d, ds.d, ds.dist, facing)
                 self._store(vis, weight, ok, *(argmin or ()))
-            vis = vis + self._shadow_derivative(bodies, sdf, hit, ds.d, argmin, ok & (vis > 0))
+            vis = vis + self._shadow_derivative(bodies, sdf, hit, ds.d, argmin, facing & (vis > 0))
             cos = dr.maximum(dr.dot(hit.n, ds.d), 0.0)
             n_grad = getattr(hit, "n_grad", None)
             if n_grad is None:  # primal renders: this exact expression (bit-identical images)
