@@ -171,23 +171,23 @@ def safe_len2(x, y):
     return dr.sqrt(fmax(x * x + y * y, 1e-30))
 
 
-def elementwise_min(arrays) -> np.ndarray:
-    """Componentwise minimum of a sequence of small numpy arrays (``np.min(list, axis=0)`` first
-    converts the list to an array, which dominates for the 3-vectors of boxes)."""
+def _fold(ufunc, arrays) -> np.ndarray:
     it = iter(arrays)
     out = np.array(next(it), dtype=np.float64)
     for a in it:
-        np.minimum(out, a, out=out)
+        ufunc(out, a, out=out)
     return out
+
+
+def elementwise_min(arrays) -> np.ndarray:
+    """Componentwise minimum of a sequence of small numpy arrays (``np.min(list, axis=0)`` first
+    converts the list to an array, which dominates for the 3-vectors of boxes)."""
+    return _fold(np.minimum, arrays)
 
 
 def elementwise_max(arrays) -> np.ndarray:
     """Componentwise maximum, as :func:`elementwise_min`."""
-    it = iter(arrays)
-    out = np.array(next(it), dtype=np.float64)
-    for a in it:
-        np.maximum(out, a, out=out)
-    return out
+    return _fold(np.maximum, arrays)
 
 
 def max3(v):
