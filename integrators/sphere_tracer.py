@@ -289,7 +289,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         lo, hi = np.asarray(bounds[0]), np.asarray(bounds[1])
         q = {"bounds": (lo, hi), "box": trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD),
              "nonempty": bool(np.all(lo <= hi)),
-             "attached": body.grad_enabled()}
+             "grad": body.grad_enabled()}
+        q["attached"] = q["grad"]  # per sample() call: only where derivatives are wanted
         if not self.prune:
             q.update(sdf=body._eval, reach=body._eval, albedo=body.sdf_albedo, vars=[])
             return q
@@ -383,7 +384,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         return hit, t_best, which, grad, albedo
 
     def _csg_surface(self, bodies, o, d, t, which, hit, grad=None, hit_albedo=None):
-        """Attached (t, p, n, albedo) of the CSG hit of body ``which``."""
+        """Attached (t, p, n, albedo) of the CSG hit of body ``which``, the mask of hits whose shading
+        carries derivatives and their derivative-carrying normal."""
         t_att, n, albedo = mi.Float(t), mi.Vector3f(0.0), mi.Color3f(0.0)
         smooth = mi.Bool(False)  # hits whose shading carries derivatives
         n_grad = mi.Vector3f(0.0)
@@ -395,7 +397,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 # Refined, faded implicit step (sdfcsg.visibility.reattach); rays that only graze
                 # an edge within the hit tolerance shade detached (the silhouette term moves them).
                 sdf_a = self._storing(fast["sdf"])  # every attached tap's value stored once
-                ti, on = visibility.reattach(sdf_a, o, d, t)
+                ti, on = visibility.reattach(sdf_a, o, d, t, active=sel)
                 p = dr.fma(d, ti, o)
                 if self._pix is not None and "normal" not in self.aovs:
                     # The shading's derivative goes through the pixel-wide normal: no attached taps.
@@ -424,9 +426,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             t_att = dr.select(sel, ti, t_att)
             n = dr.select(sel, mi.Vector3f(ni), n)
             albedo = dr.select(sel, mi.Color3f(ai), albedo)
-        self._smooth = smooth
-        self._n_grad = n_grad
-        return t_att, dr.fma(d, t_att, o), n, albedo
+        return t_att, dr.fma(d, t_att, o), n, albedo, smooth, n_grad
 
     @staticmethod
     def _is_proxy(shape_ptr, proxy_ids):
@@ -471,13 +471,13 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         native = self._native_surface(scene, o, d, maxt, active, proxy_ids)
         hit, t, which, grad, hit_albedo = self._trace_bodies(bodies, o, d, dr.minimum(maxt, native.t), active)
         hit &= t < native.t
-        t_c, p_c, n_c, a_c = self._csg_surface(bodies, o, d, t, which, hit, grad, hit_albedo)
+        t_c, p_c, n_c, a_c, smooth, n_grad = self._csg_surface(bodies, o, d, t, which, hit, grad, hit_albedo)
         out = _Hit(hit | native.valid, dr.select(hit, t_c, native.t), dr.select(hit, p_c, native.p),
                    dr.select(hit, n_c, native.n), dr.select(hit, a_c, native.albedo),
                    dr.select(hit, 0.0, native.emitted), csg=hit)
-        out.smooth = hit & self._smooth
+        out.smooth = hit & smooth
         if self._pix is not None:
-            out.n_grad = dr.select(out.smooth, self._n_grad, dr.detach(out.n))
+            out.n_grad = dr.select(out.smooth, n_grad, dr.detach(out.n))
         return out
 
     def _store(self, *values):
@@ -486,7 +486,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         The backward pass runs one kernel per attached (pruned, symbolic-if) SDF evaluation; a
         weight left unevaluated (a shadow factor, AO, the silhouette's radiance jump) would be
         recomputed, marches and all, inside every one of them."""
-        if self._frame is not None and self._frame.get("ad"):
+        # (Not inside symbolic loops: their values are per iteration, and cannot be stored.)
+        if self._frame is not None and self._frame.get("ad") and not dr.flag(dr.JitFlag.SymbolicScope):
             dr.schedule(*values)
 
     def _storing(self, sdf):
@@ -631,17 +632,28 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         return L, ao
 
     def sample(self, mode, scene, sampler, ray, δL=None, state_in=None, active=True, **kwargs):
-        active = mi.Bool(active)
-        if self._frame is None:  # not prepared by sdfcsg.render.render_frame: do it here
+        prepared_here = self._frame is None  # not prepared by sdfcsg.render.render_frame: do it here
+        if prepared_here:
             self.prepare_frame(scene)
-            try:
-                return self.sample(mode, scene, sampler, ray, δL, state_in, active, **kwargs)
-            finally:
+        try:
+            return self._sample(mode, scene, sampler, ray, mi.Bool(active))
+        finally:
+            if prepared_here:
                 self._frame = None
+            # Nothing of this frame stays on the integrator: dr.freeze compares its attributes
+            # between calls, and a leftover would make the next frame record again.
+            self._pix = None
+            self._lanes_tiled = False
+
+    def _sample(self, mode, scene, sampler, ray, active):
         bodies = self._bind(scene)
         o, d = mi.Point3f(ray.o), mi.Vector3f(ray.d)
         self._pix = None
-        self._frame["ad"] = mode != dr.ADMode.Primal and any(q["attached"] for q in self._frame["fast"])
+        # A primal pass (mi.render's image, also with grad-enabled parameters, which a frame prepared
+        # outside mi.render sees) takes the detached path: plain normals, no stored AD values.
+        for q in self._frame["fast"]:
+            q["attached"] = q["grad"] and mode != dr.ADMode.Primal
+        self._frame["ad"] = any(q["attached"] for q in self._frame["fast"])
         if self._frame["ad"] and getattr(ray, "has_differentials", False):
             self._pix = visibility.NORMAL_PX * visibility.pixel_width(
                 dr.detach(d), mi.Vector3f(dr.detach(ray.d_x)), mi.Vector3f(dr.detach(ray.d_y)))
@@ -655,7 +667,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 miss = self._env_radiance(scene, d, active)
         L = dr.select(hit.valid, L, miss)
         dmask = mi.Float(0.0)
-        if mode != dr.ADMode.Primal and any(q["attached"] for q in self._frame["fast"]):
+        if self._frame["ad"]:
             # Visibility derivatives at silhouettes (zero-valued; see sdfcsg.visibility).
             dL, dmask = visibility.silhouette_term(self, scene, sampler, bodies, ray,
                                                    dr.select(hit.valid, dr.detach(hit.t), dr.inf), L, active)

@@ -271,22 +271,28 @@ def clamp_params(body: Node, values: dict[str, Any]) -> dict[str, Any]:
 # Loss
 # ---------------------------------------------------------------------------------------------
 
-def _loss(kind: str, img, view: _View):
+def _view_loss(img, kind: str, target, weight, scale: float):
+    """Image loss of one view (``scale``: 1 / the number of views); module-level, so a frozen step
+    (:func:`sdfcsg.frozen.backward_frame`) sees the same function every iteration."""
+    if kind in ("silhouette", "mask"):
+        img = img[:, :, 3:4]
+    elif img.shape[2] != 3:
+        img = img[:, :, 0:3]
+    diff = img - target
+    err = dr.abs(diff) if kind == "l1" else dr.square(diff)
+    if weight is not None:
+        err = err * weight
+    return dr.mean(err, axis=None) * scale
+
+
+def _loss_args(kind: str, view: _View, scale: float) -> tuple:
     import mitsuba as mi
 
     if view.target_t is None:
         view.target_t = mi.TensorXf(view.target)
         if view.weight is not None:
             view.weight_t = mi.TensorXf(np.repeat(view.weight[..., None], view.target.shape[2], axis=2))
-    if kind in ("silhouette", "mask"):
-        img = img[:, :, 3:4]
-    elif img.shape[2] != 3:
-        img = img[:, :, 0:3]
-    diff = img - view.target_t
-    err = dr.abs(diff) if kind == "l1" else dr.square(diff)
-    if view.weight_t is not None:
-        err = err * view.weight_t
-    return dr.mean(err, axis=None)
+    return kind, view.target_t, view.weight_t, scale
 
 
 def _value(v):
@@ -320,6 +326,7 @@ def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: st
     Raises KeyError for an unknown parameter key, ValueError for bad ``iterations``/``lr``/``loss``,
     :class:`FitError` when the loss or a gradient becomes non-finite.
     """
+    from .frozen import backward_frame
     from .render import _check_seed, _check_spp, mitsuba, param_key, render_loaded, scene_dict
 
     _check_args(iterations, lr, loss, tol, patience)
@@ -371,9 +378,9 @@ def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: st
             s = seed + it if vary_seed else seed
             total = 0.0
             for v in views:
-                img = mi.render(v.scene, params=v.sp, spp=spp, seed=s, seed_grad=s + 0x9E3779B)
-                value = _loss(loss, img, v) / len(views)
-                dr.backward(value)
+                # render + loss + dr.backward, recorded once and replayed (sdfcsg.frozen)
+                value = backward_frame(v.scene, v.sp, _view_loss, _loss_args(loss, v, 1.0 / len(views)), spp=spp,
+                                       seed=s)
                 total += float(value.array[0])
             _check_finite(it, total, {k: dr.grad(opt[k]) for k in keys}, initial)
             history.append(total)

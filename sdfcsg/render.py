@@ -10,14 +10,13 @@ be mixed with native Mitsuba shapes and emitters in a hand-written dictionary.
 
 from __future__ import annotations
 
-import gc
 import math
 import os
-import weakref
 
 import numpy as np
 
 from .camera import Camera
+from .frozen import render_frame
 from .nodes import Node
 from .scene import Scene
 
@@ -263,68 +262,6 @@ def render_loaded(scene, spp: int, seed: int = 0, aov: str | None = None, params
     img = render_frame(scene, spp=spp, seed=seed, params=params)
     arr = np.array(img, dtype=np.float32)
     return arr[..., 3:3 + AOVS[aov]] if aov else arr[..., :3]
-
-
-#: Freeze frames of the sdfcsg integrator (set False to trace every frame in Python).
-FREEZE = True
-#: Frozen configurations kept per integrator (body structures, spp); older ones are dropped.
-FREEZE_LIMIT = 4
-_FROZEN: dict = {}  # id(integrator) -> frozen render function
-_DROPPED: list = []  # frozen functions of dead integrators, freed outside any recording
-
-
-def _drop_frozen(key):
-    # A finalizer may run from the garbage collector in the middle of another recording, where
-    # destroying a frozen function aborts: park it until the next frame starts.
-    f = _FROZEN.pop(key, None)
-    if f is not None:
-        _DROPPED.append(f)
-
-
-def _render_frozen(key, scene, state, seed, spp):
-    # ``key`` (hashable: scene, integrator, body structure) and ``state`` (the variables the
-    # frame reads) are inputs only, so that dr.freeze re-traces when they change.
-    return mitsuba().render(scene, spp=spp, seed=seed)
-
-
-def render_frame(scene, spp: int = 1, seed: int = 0, params=None):
-    """One frame of a loaded scene as a Dr.Jit tensor, like ``mi.render``, without per-frame Python.
-
-    With the ``sdfcsg`` integrator, values the frame needs from parameters (bounds, pruning boxes)
-    are computed first and the render itself runs through ``dr.freeze``: after the first frame of
-    a scene, calls replay the recorded kernels with the current parameter values (edits through
-    ``set_params`` or ``mi.traverse`` included). Differentiable renders (``params`` given or
-    gradients enabled on a body parameter) and other integrators use ``mi.render`` directly.
-    """
-    import drjit as dr
-
-    mi = mitsuba()
-    integ = scene.integrator()
-    if params is not None or not FREEZE or not hasattr(integ, "prepare_frame"):
-        return mi.render(scene, params=params, spp=spp, seed=seed)
-    _DROPPED.clear()
-    integ.prepare_frame(scene)
-    try:
-        state = integ.frame_state()
-        if any(dr.grad_enabled(v) for v in state):
-            return mi.render(scene, spp=spp, seed=seed)
-        # One frozen function per integrator (so per scene), dropped with it. Kept off the
-        # integrator's attributes, which dr.freeze traverses as part of the scene.
-        frozen = _FROZEN.get(id(integ))
-        if frozen is None:
-            frozen = _FROZEN[id(integ)] = dr.freeze(_render_frozen, limit=FREEZE_LIMIT, warn_after=10**9)
-            weakref.finalize(integ, _drop_frozen, id(integ))
-        # No cyclic garbage collection inside the call: freeing some Dr.Jit objects (numpy-mapped
-        # buffers of dead scenes) enqueues host callbacks, which abort a recording.
-        gc_was_on = gc.isenabled()
-        gc.disable()
-        try:
-            return frozen((id(scene), integ.frame_key()), scene, state, mi.UInt32(seed), spp)
-        finally:
-            if gc_was_on:
-                gc.enable()
-    finally:
-        integ._frame = None
 
 
 # ---------------------------------------------------------------------------------------------

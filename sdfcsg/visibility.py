@@ -102,8 +102,11 @@ def pixel_stencil(pix, t, n, d):
         return dr.detach(pix) * dr.detach(t) / dr.maximum(c, 1.0 / OBLIQUE_MAX)
 
 
-def pixel_normal(sdf, p, h, min_h=1e-3):
+def pixel_normal(sdf, p, h, min_h=1e-3, active=None):
     """Unit normal from the tetrahedral stencil of offset ``max(h, min_h)`` (``h``: per lane).
+
+    ``active`` (detached ``p`` only): evaluate the taps in a symbolic loop for these lanes (one
+    SDF copy; the others get 0).
 
     The derivative of the shading goes through this normal, its value through the renderer's
     fine one. At a crease (box edge, CSG seam, the rim of a silhouette edge) the fine stencil
@@ -117,6 +120,13 @@ def pixel_normal(sdf, p, h, min_h=1e-3):
     h = dr.maximum(Float(dr.detach(h)), min_h)
     if dr.grad_enabled(p):
         return trace.unit(_batched_gradient(sdf, p, h))
+    if active is not None:
+        def point(i):
+            return dr.fma(trace._tetra(i >> 1), dr.select((i & 1) == 0, h, -h), p)
+
+        def weight(i, f):
+            return trace._tetra(i >> 1) * dr.select((i & 1) == 0, f, -f)
+        return trace.unit(trace._tap_loop(point, weight, 8, sdf, Array3f(0.0), "sdfcsg.pixel_normal", active))
     g = Array3f(0.0)
     # Both tetrahedra (central differences along the four diagonals): the single tetrahedron's
     # error is O(h |f_xy|), which at a pixel-wide offset tilts a sphere's normal by ~1%.
@@ -226,7 +236,7 @@ def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=
             labels=("t", "i", "hit", "active", "f_prev", "t_prev", "t_prev2", "best", "lo", "hi", "tb"),
             label="sdfcsg.near_miss_trace")
         found = dr.isfinite(best)
-        t_star, s = _golden_min(sdf, o, d, lo, hi, refine)
+        t_star, s = _golden_min(sdf, o, d, lo, hi, refine, active=found)
         # The refinement can only improve on the best sample; keep the sample (value and place:
         # the attached evaluation must see the same point) if it did not.
         worse = s > best
@@ -237,22 +247,39 @@ def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=
     return t, hit, t_star, s, found
 
 
-def _golden_min(sdf, o, d, a, b, iterations):
-    """Golden-section minimum of ``f(o + t d)`` for t in [a, b] (unrolled; detached)."""
+def _golden_min(sdf, o, d, a, b, iterations, active=True):
+    """Golden-section minimum ``(t, f)`` of ``f(o + t d)`` for t in [a, b] (detached).
+
+    One symbolic loop (one SDF copy; packets without ``active`` lanes skip it); lanes outside
+    ``active`` return ``(a, 0)`` (finite, so that unselected lanes carry no NaN into derivatives)."""
+    active = Bool(active)
     c = b - _INV_PHI * (b - a)
     e = a + _INV_PHI * (b - a)
-    fc, fe = sdf(dr.fma(d, c, o)), sdf(dr.fma(d, e, o))
-    for _ in range(iterations):
+
+    def body(i, a, b, c, e, fc, fe):
+        # Iteration 0 and 1 evaluate the two interior points; each later one a new point.
+        first = i < 2
         left = fc < fe
-        b = dr.select(left, e, b)
-        a = dr.select(left, a, c)
-        c_new = dr.select(left, b - _INV_PHI * (b - a), e)
-        e_new = dr.select(left, c, a + _INV_PHI * (b - a))
-        f_new = sdf(dr.fma(d, dr.select(left, c_new, e_new), o))
-        fc, fe = dr.select(left, f_new, fe), dr.select(left, fc, f_new)
-        c, e = c_new, e_new
+        b_n = dr.select(left, e, b)
+        a_n = dr.select(left, a, c)
+        c_n = dr.select(left, b_n - _INV_PHI * (b_n - a_n), e)
+        e_n = dr.select(left, c, a_n + _INV_PHI * (b_n - a_n))
+        x = dr.select(first, dr.select(i == 0, c, e), dr.select(left, c_n, e_n))
+        f = sdf(dr.fma(d, x, o))
+        fc_n, fe_n = dr.select(left, f, fe), dr.select(left, fc, f)
+        fc = dr.select(first, dr.select(i == 0, f, fc), fc_n)
+        fe = dr.select(first, dr.select(i == 1, f, fe), fe_n)
+        a, b = dr.select(first, a, a_n), dr.select(first, b, b_n)
+        c, e = dr.select(first, c, c_n), dr.select(first, e, e_n)
+        return i + 1, a, b, c, e, fc, fe
+
+    n = dr.width(a)
+    inf = dr.full(Float, dr.inf, n)
+    state = (UInt32(0), Float(a), Float(b), Float(c), Float(e), Float(inf), Float(inf))
+    _, a, b, c, e, fc, fe = dr.while_loop(state, lambda i, *_: active & (i < iterations + 2), body,
+                                          labels=("i", "a", "b", "c", "e", "fc", "fe"), label="sdfcsg.golden")
     t = dr.select(fc < fe, c, e)
-    return t, dr.minimum(fc, fe)
+    return dr.select(active, t, a), dr.select(active, dr.minimum(fc, fe), 0.0)
 
 
 def pixel_width(ray_d, ray_dx, ray_dy):
@@ -280,12 +307,12 @@ def silhouette_weight(sdf, o, d, t_star, s, found, width, eps=1e-4, normal_eps=1
     w = (1.0 - x) * dr.exp(-x)
     dw = dr.select(band, w - dr.detach(w), 0.0)
     with dr.suspend_grad():
-        n = trace.normal(sdf, p_star, normal_eps)
+        n = trace.normal(sdf, p_star, normal_eps, loop=True, active=band)
         p_surf = p_star - n * dr.maximum(dr.detach(s), 0.0)
     return dw, band, p_surf, n
 
 
-def reattach(sdf, o, d, t, h=1e-4, min_cos=0.02, fade_cos=0.05, newton=3, tight=2e-5):
+def reattach(sdf, o, d, t, h=1e-4, min_cos=0.02, fade_cos=0.05, newton=3, tight=2e-5, active=True):
     """Hit distance with AD attached by the implicit step at a refined hit point; same value as ``t``.
 
     Returns ``(t_attached, on_surface)``; ``on_surface`` is False for rays that the tracer counts
@@ -297,7 +324,8 @@ def reattach(sdf, o, d, t, h=1e-4, min_cos=0.02, fade_cos=0.05, newton=3, tight=
     edge rather than the face the ray hits: :func:`sdfcsg.trace.reattach` then differentiates the
     edge, and at silhouette edges (grazing, ``dot(grad f, d)`` clamped to ``-min_cos``) each such
     ray carries a spike of ``1/min_cos`` that dominates the image gradient along every edge.
-    Here ``newton`` detached Newton steps along the ray first move the point onto the surface;
+    Here up to ``newton`` detached Newton steps along the ray first move the point onto the surface
+    (fewer where ``|f| < tight * max(t, 1)`` is reached; lanes outside ``active`` take none);
     the implicit step ``dt/dθ = -∂f/∂θ / dot(grad f, d)`` is taken there, faded smoothly to 0 for
     ``|cos| < fade_cos`` (zero below ``min_cos``) and dropped where the refinement does not reach
     ``|f| < tight * max(t, 1)`` (rays that pass an edge within the hit tolerance but miss the
@@ -308,23 +336,48 @@ def reattach(sdf, o, d, t, h=1e-4, min_cos=0.02, fade_cos=0.05, newton=3, tight=
     t = dr.detach(t)
     od, dd = dr.detach(o), dr.detach(d)
     with dr.suspend_grad():
-        tr = Float(t)
-        for _ in range(newton):
-            p = dr.fma(dd, tr, od)
-            tr = tr - sdf(p) / dr.minimum(dr.dot(trace.gradient(sdf, p, h), dd), -min_cos)
-        p = dr.fma(dd, tr, od)
-        g = trace.gradient(sdf, p, h)
+        p, f, g = _refine(sdf, od, dd, t, h, newton, min_cos, tight * dr.maximum(t, 1.0), active)
         gd = dr.dot(g, dd)
         cos = gd * dr.rsqrt(dr.maximum(dr.squared_norm(g), 1e-20))
         a = dr.clip((-cos - min_cos) / (fade_cos - min_cos), 0.0, 1.0)
         w = a * a * (3.0 - 2.0 * a)
-        on_surface = dr.abs(sdf(p)) < tight * dr.maximum(t, 1.0)
+        on_surface = Bool(active) & (dr.abs(f) < tight * dr.maximum(t, 1.0))
         w = dr.select(on_surface, w, 0.0)
         scale = w / dr.minimum(gd, -min_cos)
         # Stored once: else each kernel of a backward pass re-runs the Newton steps.
         dr.schedule(p, scale, on_surface)
     f = sdf(p)
     return t - (f - dr.detach(f)) * scale, on_surface
+
+
+def _refine(sdf, o, d, t, h, newton, min_cos, tol, active):
+    """``(p, f(p), grad f(p))`` after up to ``newton`` Newton steps along the ray from ``o + t d``,
+    stopping where ``|f| < tol``. One symbolic loop of rounds of five taps (``f`` and the four
+    tetrahedral gradient taps at offset ``h``), so the kernel holds one copy of the SDF, and SIMD
+    packets without active lanes (misses) skip it. Detached."""
+    active = Bool(active)
+
+    def body(i, tr, p, f, g, go):
+        tap = i % 5  # 0: f(p); 1-4: the gradient taps
+        k = trace._tetra(tap - 1)
+        q = dr.select(tap == 0, p, dr.fma(k, h, p))
+        fq = sdf(q)
+        f = dr.select(tap == 0, fq, f)
+        g = dr.select(tap == 0, Array3f(0.0), g + k * (fq * (0.25 / h)))
+        # After a round's last tap: step, unless converged (its gradient is the one wanted there)
+        # or out of steps.
+        last = tap == 4
+        step = last & (dr.abs(f) >= tol) & (i // 5 < newton)
+        tr = dr.select(step, tr - f / dr.minimum(dr.dot(g, d), -min_cos), tr)
+        p = dr.select(step, dr.fma(d, tr, o), p)
+        go = go & ~(last & ~step)
+        return i + 1, tr, p, f, g, go
+
+    p0 = dr.fma(d, t, o)
+    state = (UInt32(0), Float(t), Array3f(p0), Float(0.0), Array3f(0.0), Bool(active))
+    _, _, p, f, g, _ = dr.while_loop(state, lambda i, tr, p, f, g, go: go, body,
+                                     labels=("i", "tr", "p", "f", "g", "go"), label="sdfcsg.refine")
+    return p, f, g
 
 
 def ambient_occlusion_attached(sdf, p, n, samples=5, step=0.05, strength=1.0):
@@ -489,7 +542,8 @@ def _surface_radiance(integrator, scene, sampler, bodies, sdf, sdf_albedo, o, p_
     p_in = p_surf + n_surf * (integrator.eps * dr.maximum(t_star, 1e-3))
     # The interior derivative is that of the shading with pixel-wide normals (pixel_normal):
     # the silhouette's jump is from that image's limit, the blend of the faces at an edge.
-    n = pixel_normal(sdf, p_in, width * (NORMAL_PX * OBLIQUE_MAX / WIDTH_PX), integrator.normal_eps)
+    n = pixel_normal(sdf, p_in, width * (NORMAL_PX * OBLIQUE_MAX / WIDTH_PX), integrator.normal_eps,
+                     active=mi.Bool(active))
     _, albedo = sdf_albedo(p_in)
     point = _Hit(mi.Bool(active), mi.Float(t_star), mi.Point3f(p_in), mi.Vector3f(n), mi.Color3f(albedo),
                  mi.Color3f(0.0))

@@ -12,7 +12,7 @@ import math
 import drjit as dr
 import numpy as np
 import pytest
-from drjit.llvm.ad import Array3f, Float
+from drjit.llvm.ad import Array3f, Bool, Float
 
 import sdfcsg as sc
 from sdfcsg import trace
@@ -335,3 +335,79 @@ def test_ambient_occlusion_attached_value_and_gradient():
     # A tap within the FD step of a kink (floor and wall equally near) sees the mean slope: a few.
     good = np.abs(g - fd) < 0.02 + 0.05 * np.abs(fd).max()
     assert good.mean() >= 0.9, (g, fd)
+
+
+# ---------------------------------------------------------------------------------------------
+# The symbolic loops of the refinement, the golden-section search and the pixel normal
+# ---------------------------------------------------------------------------------------------
+
+def _rays_at(cam, targets):
+    dirs = (targets - cam) / np.linalg.norm(targets - cam, axis=1, keepdims=True)
+    o = Array3f(*[Float(np.full(len(targets), c, np.float32)) for c in cam])
+    d = Array3f(*[Float(dirs[:, i].astype(np.float32)) for i in range(3)])
+    return o, d
+
+
+def test_refine_lands_on_the_surface_with_the_unrolled_newton_steps():
+    body = sc.sphere(1.0) - sc.box(0.8, center=(0.6, 0.6, 0.6))
+    rng = np.random.default_rng(11)
+    cam = np.array([3.0, -2.5, 1.5])
+    o, d = _rays_at(cam, rng.uniform(-0.7, 0.7, (400, 3)))
+    t, hit = trace.sphere_trace(body._eval, o, d, Float(0.0), Float(10.0))
+    active = hit & Bool(np.arange(400) % 3 != 0)  # a third left out
+    tol = 2e-5 * dr.maximum(t, 1.0)
+    p, f, g = vis._refine(body._eval, o, d, t, 1e-4, 3, 0.02, tol, active)
+    # The same Newton steps written out (three, as before the loop), without the early stop.
+    tr = Float(t)
+    for _ in range(3):
+        q = dr.fma(d, tr, o)
+        tr = tr - body._eval(q) / dr.minimum(dr.dot(trace.gradient(body._eval, q, 1e-4), d), -0.02)
+    q = dr.fma(d, tr, o)
+    act, hitn, TOL = np.array(active), np.array(hit), np.array(tol)
+    assert act.sum() > 150
+    P, Q, P0 = np.array(p).T, np.array(q).T, np.array(dr.fma(d, t, o)).T
+    F = np.array(f)
+    # On the surface wherever the unrolled steps got there, near the traced point, on the ray.
+    unrolled_on = np.abs(np.array(body._eval(q))) < TOL
+    assert np.all(np.abs(F[act & unrolled_on]) < TOL[act & unrolled_on] * 1.0001)
+    assert np.mean(np.abs(F[act]) < TOL[act]) > 0.95
+    assert np.max(np.linalg.norm(P[act] - P0[act], axis=1)) < 5e-3
+    np.testing.assert_allclose(np.median(np.linalg.norm(P[act] - Q[act], axis=1)), 0.0, atol=1e-6)
+    D = np.array(d).T
+    np.testing.assert_allclose(np.cross(P[act] - P0[act], D[act]), 0.0, atol=2e-6)
+    # f and g are the values at p.
+    np.testing.assert_allclose(F[act], np.array(body._eval(p))[act], atol=1e-7)
+    G = np.array(trace.gradient(body._eval, p, 1e-4)).T
+    np.testing.assert_allclose(np.array(g).T[act], G[act], atol=1e-4)
+    # Lanes left out keep the traced point.
+    out = hitn & ~act
+    np.testing.assert_array_equal(P[out], np.array(dr.fma(d, t, o)).T[out])
+
+
+def test_golden_min_finds_the_closest_approach():
+    # Rays passing a unit sphere at offsets b: the closest approach is b - 1 at t = 3.
+    b = np.linspace(1.05, 1.5, 16).astype(np.float32)
+    o = Array3f(Float(b), Float(np.full(16, -3.0, np.float32)), Float(np.zeros(16, np.float32)))
+    d = Array3f(0.0, 1.0, 0.0)
+    s = sc.sphere(1.0)
+    active = Bool(np.arange(16) < 12)
+    t, f = vis._golden_min(s._eval, o, d, Float(2.0), Float(4.5), 16, active=active)
+    T, F = np.array(t), np.array(f)
+    np.testing.assert_allclose(T[:12], 3.0, atol=2e-3)
+    np.testing.assert_allclose(F[:12], b[:12] - 1.0, atol=1e-5)
+    np.testing.assert_array_equal(T[12:], 2.0)  # inactive: the interval start, finite
+    np.testing.assert_array_equal(F[12:], 0.0)
+
+
+def test_pixel_normal_loop_equals_the_unrolled_stencil():
+    body = sc.box(1.4) | sc.cylinder(0.3, 2.0, center=(0.5, 0.0, 0.0))
+    rng = np.random.default_rng(5)
+    P = rng.uniform(-0.9, 0.9, (300, 3)).astype(np.float32)
+    p = Array3f(*[Float(P[:, i]) for i in range(3)])
+    h = Float(rng.uniform(0.001, 0.05, 300).astype(np.float32))
+    active = Bool(np.arange(300) % 4 != 0)
+    a = np.array(vis.pixel_normal(body._eval, p, h)).T
+    b = np.array(vis.pixel_normal(body._eval, p, h, active=active)).T
+    m = np.array(active)
+    np.testing.assert_allclose(b[m], a[m], atol=2e-6)
+    np.testing.assert_array_equal(b[~m], 0.0)

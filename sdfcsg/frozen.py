@@ -1,0 +1,166 @@
+"""Frames and differentiable steps of the ``sdfcsg`` integrator replayed through ``dr.freeze``.
+
+Tracing a frame in Python costs more than its kernels (about 15 ms of Python per 20 ms frame at
+64 primitives; a differentiable step's AD graph costs over 100 ms to build). The integrator's
+``prepare_frame`` computes what a frame reads from parameter values (bounds, pruning boxes)
+outside the kernels, so the render itself can be recorded once and replayed with new values:
+
+* :func:`render_frame`: ``mi.render`` of a loaded scene (``sdfcsg.render`` and the CLI use it);
+* :func:`backward_frame`: ``mi.render(scene, params)``, an image loss and its ``dr.backward``,
+  one recorded step of a fitting loop (``sdfcsg.fit`` uses it).
+"""
+
+from __future__ import annotations
+
+import gc
+import weakref
+
+#: Freeze frames and steps of the sdfcsg integrator (set False to trace each one in Python).
+FREEZE = True
+#: Frozen configurations kept per integrator (body structures, spp, AD status); older ones are dropped.
+FREEZE_LIMIT = 4
+_FROZEN: dict = {}  # (kind, id(integrator)) -> frozen function
+_DROPPED: list = []  # frozen functions of dead integrators, freed outside any recording
+
+
+def _drop_frozen(key):
+    # A finalizer may run from the garbage collector in the middle of another recording, where
+    # destroying a frozen function aborts: park it until the next frame starts.
+    f = _FROZEN.pop(key, None)
+    if f is not None:
+        _DROPPED.append(f)
+
+
+def _frozen(kind: str, integ, fn, auto_opaque: bool = True):
+    """The frozen version of ``fn`` for this integrator (one per integrator, so per scene, dropped
+    with it; kept off the integrator's attributes, which dr.freeze traverses with the scene)."""
+    import drjit as dr
+
+    key = (kind, id(integ))
+    f = _FROZEN.get(key)
+    if f is None:
+        f = _FROZEN[key] = dr.freeze(fn, limit=FREEZE_LIMIT, warn_after=10**9, auto_opaque=auto_opaque)
+        weakref.finalize(integ, _drop_frozen, key)
+    return f
+
+
+def _call(f, *args):
+    # No cyclic garbage collection inside the call: freeing some Dr.Jit objects (numpy-mapped
+    # buffers of dead scenes) enqueues host callbacks, which abort a recording.
+    gc_was_on = gc.isenabled()
+    gc.disable()
+    try:
+        return f(*args)
+    finally:
+        if gc_was_on:
+            gc.enable()
+
+
+def _render_frozen(key, scene, state, seed, spp):
+    # ``key`` (hashable: scene, integrator, body structure) and ``state`` (the variables the
+    # frame reads) are inputs only, so that dr.freeze re-traces when they change.
+    from .render import mitsuba
+
+    return mitsuba().render(scene, spp=spp, seed=seed)
+
+
+def render_frame(scene, spp: int = 1, seed: int = 0, params=None):
+    """One frame of a loaded scene as a Dr.Jit tensor, like ``mi.render``, without per-frame Python.
+
+    With the ``sdfcsg`` integrator, values the frame needs from parameters (bounds, pruning boxes)
+    are computed first and the render itself runs through ``dr.freeze``: after the first frame of
+    a scene, calls replay the recorded kernels with the current parameter values (edits through
+    ``set_params`` or ``mi.traverse`` included). Differentiable renders (``params`` given or
+    gradients enabled on a body parameter) and other integrators use ``mi.render`` directly
+    (see :func:`backward_frame` for differentiable steps).
+    """
+    import drjit as dr
+
+    from .render import mitsuba
+
+    mi = mitsuba()
+    integ = scene.integrator()
+    if params is not None or not FREEZE or not hasattr(integ, "prepare_frame"):
+        return mi.render(scene, params=params, spp=spp, seed=seed)
+    _DROPPED.clear()
+    integ.prepare_frame(scene)
+    try:
+        state = integ.frame_state()
+        if any(dr.grad_enabled(v) for v in state):
+            return mi.render(scene, spp=spp, seed=seed)
+        frozen = _frozen("frame", integ, _render_frozen)
+        return _call(frozen, (id(scene), integ.frame_key()), scene, state, mi.UInt32(seed), spp)
+    finally:
+        integ._frame = None
+
+
+def _backward_frozen(key, scene, params, state, seed, spp, loss, args):
+    import drjit as dr
+
+    from .render import mitsuba
+
+    # seed_grad left to mi.render, which derives it from seed without reading it (a recording
+    # cannot read variables).
+    img = mitsuba().render(scene, params=params, spp=spp, seed=seed)
+    value = loss(img, *args)
+    _check_loss_value(value)
+    dr.backward(value)
+    return dr.detach(value)
+
+
+def _check_loss_value(value):
+    import drjit as dr
+
+    if not (dr.is_array_v(value) and dr.is_float_v(value) and dr.width(value) == 1):
+        # (No repr of the value: a recording cannot read it.)
+        what = f"{type(value).__name__} of width {dr.width(value)}" if dr.is_array_v(value) else type(value).__name__
+        raise ValueError(f"loss: must return one Dr.Jit float (e.g. dr.mean(..., axis=None)), got a {what}")
+
+
+def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0):
+    """``value = loss(mi.render(scene, params, spp=spp, seed=seed), *args)``
+    and ``dr.backward(value)``, replayed without per-step Python; returns ``value`` (detached).
+
+    One step of a fitting loop: gradients accumulate on the grad-enabled scene parameters (set
+    through ``params``, a ``mi.traverse`` of ``scene``, and ``params.update()``) exactly as with
+    the plain calls. With the ``sdfcsg`` integrator the step runs through ``dr.freeze``: the first
+    call records it (kernels of the primal render, its AD graph and the backward pass), later
+    calls replay it with the current parameter values, so the step costs kernel time only
+    (N=64, 512^2: about 3x faster, see ``benchmarks/``). It re-records when the body's structure,
+    the integrator settings, ``spp``, which parameters carry gradients, ``loss`` (compared by
+    identity: pass the same function each step) or the types and sizes of ``args`` change.
+
+    ``loss(image, *args)`` must return one Dr.Jit float (e.g. ``dr.mean(..., axis=None)``) and read
+    only the image and ``args`` (Dr.Jit arrays such as the target image: their values may change
+    between steps; Python values captured by ``loss`` are baked into the recording). The
+    differential phase samples with ``mi.render``'s default ``seed_grad``, derived from ``seed``.
+    """
+    from .render import mitsuba
+
+    mi = mitsuba()
+    if not callable(loss):
+        raise TypeError(f"loss: expected a function of the image, got {type(loss).__name__}")
+    args = tuple(args)
+    integ = scene.integrator()
+    if not FREEZE or not hasattr(integ, "prepare_frame"):  # traced in Python, as the plain calls
+        return _backward_frozen(None, scene, params, None, seed, spp, loss, args)
+    _DROPPED.clear()
+    integ.prepare_frame(scene)
+    try:
+        state = integ.frame_state()
+        # All inputs opaque from the first call: the parameter values and refitted boxes change every
+        # step, and each literal found to change would cost another recording (about 1 s).
+        frozen = _frozen("backward", integ, _backward_frozen, auto_opaque=False)
+        try:
+            value = _call(frozen, (id(scene), id(params), integ.frame_key()), scene, params, state,
+                          mi.UInt32(seed), spp, loss, args)
+        except RuntimeError as e:
+            cause = e.__cause__
+            while isinstance(cause, RuntimeError) and cause.__cause__ is not None:
+                cause = cause.__cause__
+            if isinstance(cause, (ValueError, TypeError)):  # our own check, under dr.freeze's wrappers
+                raise cause from None
+            raise
+    finally:
+        integ._frame = None
+    return value

@@ -1,0 +1,153 @@
+"""Frozen frames and differentiable steps (sdfcsg.frozen) against the plain Mitsuba calls."""
+
+import drjit as dr
+import numpy as np
+import pytest
+
+import sdfcsg as sc
+from sdfcsg import frozen
+from sdfcsg.render import mitsuba, param_key, scene_dict
+
+CAM = sc.Camera(origin=(3.0, -2.4, 2.0), fov=40)
+RES = (48, 40)
+
+
+def _body():
+    return (sc.box(1.2, name="cube") - sc.cylinder(0.35, 3.0, center=(0.1, 0.0, 0.0), name="hole")) | sc.sphere(
+        0.4, center=(0.0, 0.0, 0.9), name="ball")
+
+
+def _scene(body, **integrator):
+    mi = mitsuba()
+    return mi.load_dict(scene_dict(body, camera=CAM, resolution=RES, spp=1, integrator=integrator or None))
+
+
+def l2(img, target):
+    return dr.mean(dr.square(img - target), axis=None)
+
+
+def _plain_step(scene, sp, key, value, target, seed):
+    mi = mitsuba()
+    sp[key] = mi.Vector3f(*value)
+    dr.enable_grad(sp[key])
+    sp.update()
+    loss = l2(mi.render(scene, params=sp, spp=1, seed=seed), target)
+    dr.backward(loss)
+    return float(loss.array[0]), np.array(dr.grad(sp[key])).ravel()
+
+
+def _frozen_step(scene, sp, key, value, target, seed):
+    mi = mitsuba()
+    sp[key] = mi.Vector3f(*value)
+    dr.enable_grad(sp[key])
+    sp.update()
+    loss = frozen.backward_frame(scene, sp, l2, (target,), spp=1, seed=seed)
+    return float(loss.array[0]), np.array(dr.grad(sp[key])).ravel()
+
+
+def _recordings(scene):
+    f = frozen._FROZEN.get(("backward", id(scene.integrator())))
+    return 0 if f is None else f.n_recordings
+
+
+def test_backward_frame_equals_the_plain_step_as_values_change(variant_llvm_ad_rgb):
+    mi = mitsuba()
+    target = mi.render(_scene(_body()), spp=1, seed=0)
+    a, b = _scene(_body()), _scene(_body())
+    sa, sb = mi.traverse(a), mi.traverse(b)
+    key = param_key("hole.center")
+    rng = np.random.default_rng(3)
+    counts = []
+    for i in range(6):
+        value = [float(x) for x in (0.1, 0.0, 0.0) + rng.normal(0.0, 0.05, 3)]
+        seed = 1 + i % 2
+        want = _plain_step(a, sa, key, value, target, seed)
+        got = _frozen_step(b, sb, key, value, target, seed)
+        assert got[0] == pytest.approx(want[0], rel=1e-5)
+        np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-7)
+        assert np.any(got[1] != 0)
+        counts.append(_recordings(b))
+    # Replayed: the first calls may record again (Mitsuba objects settle after a first render),
+    # later ones with new values and seeds do not.
+    assert counts[-1] == counts[2] and counts[-1] <= 3
+
+
+def test_backward_frame_re_records_on_structure_change(variant_llvm_ad_rgb):
+    mi = mitsuba()
+    body = _body()
+    scene = _scene(body)
+    sp = mi.traverse(scene)
+    target = mi.render(scene, spp=1, seed=0)
+    key = param_key("ball.center")
+    for _ in range(3):
+        _frozen_step(scene, sp, key, (0.0, 0.1, 0.9), target, 1)
+    before = _recordings(scene)
+    # Gradients on a second parameter: another recording, still the plain step's values.
+    radius = param_key("hole.radius")
+    dr.enable_grad(sp[radius])
+    sp.update()
+    loss = frozen.backward_frame(scene, sp, l2, (target,), spp=1, seed=1)
+    assert _recordings(scene) == before + 1
+    assert np.isfinite(float(loss.array[0])) and float(dr.grad(sp[radius])[0]) != 0.0
+
+
+def test_backward_frame_without_freezing_matches(variant_llvm_ad_rgb, monkeypatch):
+    mi = mitsuba()
+    scene = _scene(_body())
+    sp = mi.traverse(scene)
+    target = mi.render(scene, spp=1, seed=0)
+    key = param_key("hole.center")
+    got = _frozen_step(scene, sp, key, (0.12, 0.0, 0.0), target, 1)
+    monkeypatch.setattr(frozen, "FREEZE", False)
+    plain = _frozen_step(scene, sp, key, (0.12, 0.0, 0.0), target, 1)
+    assert got[0] == pytest.approx(plain[0], rel=1e-5)
+    np.testing.assert_allclose(got[1], plain[1], rtol=1e-4, atol=1e-7)
+
+
+def test_backward_frame_bad_loss(variant_llvm_ad_rgb):
+    mi = mitsuba()
+    scene = _scene(_body())
+    sp = mi.traverse(scene)
+    dr.enable_grad(sp[param_key("hole.radius")])
+    sp.update()
+    with pytest.raises(TypeError, match="loss"):
+        frozen.backward_frame(scene, sp, "l2")
+    with pytest.raises(Exception, match="loss: must return one Dr.Jit float"):
+        frozen.backward_frame(scene, sp, lambda img: img)
+
+
+def test_frames_leave_no_state_on_the_integrator(variant_llvm_ad_rgb):
+    # dr.freeze compares the integrator's attributes between calls: values left over from a frame
+    # would make every second frame record again.
+    mi = mitsuba()
+    scene = _scene(_body())
+    integ = scene.integrator()
+    before = {k: v for k, v in vars(integ).items() if k != "_reach"}
+    mi.render(scene, spp=1, seed=0)
+    sp = mi.traverse(scene)
+    dr.enable_grad(sp[param_key("hole.radius")])
+    sp.update()
+    dr.backward(dr.mean(mi.render(scene, params=sp, spp=1, seed=0), axis=None))
+    after = {k: v for k, v in vars(integ).items() if k != "_reach"}
+    assert after.keys() == before.keys()
+    assert integ._frame is None and integ._pix is None and integ._lanes_tiled is False
+    assert not any(dr.is_array_v(v) for v in after.values())
+
+
+def test_primal_pass_of_an_attached_frame_is_the_detached_image(variant_llvm_ad_rgb):
+    # A frame prepared outside mi.render with gradients enabled (as backward_frame does) renders
+    # its primal image through the detached path: same pixels as without gradients.
+    mi = mitsuba()
+    scene = _scene(_body())
+    want = np.array(mi.render(scene, spp=1, seed=3))
+    sp = mi.traverse(scene)
+    dr.enable_grad(sp[param_key("ball.radius")])
+    sp.update()
+    integ = scene.integrator()
+    integ.prepare_frame(scene)
+    try:
+        assert integ._frame["fast"][0]["grad"]
+        got = np.array(mi.render(scene, spp=1, seed=3))
+    finally:
+        integ._frame = None
+    np.testing.assert_array_equal(got, want)
