@@ -467,9 +467,29 @@ def bench_first(n: int, res: int) -> dict:
 # 6. Differentiable step
 # ---------------------------------------------------------------------------------------------
 
+def _l2(img, target):
+    return dr.mean(dr.square(img - target), axis=None)
+
+
+def _kernels_per_step(step, count=3):
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    counts = []
+    try:
+        for _ in range(count):
+            dr.kernel_history()  # clears
+            step()
+            counts.append(sum(1 for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT))
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    return counts
+
+
 def bench_diff(body, res: int, repeats: int, warmup: int) -> dict:
     """Forward+backward of an image loss w.r.t. one primitive's centre over the forward render,
-    and the number of kernels launched per step."""
+    and the number of kernels launched per step: the frozen step (``sdfcsg.frozen.backward_frame``,
+    what ``sdfcsg.fit`` runs) and the plain ``mi.render`` + ``dr.backward``, each timed
+    alternately with the frozen forward frame."""
+    from sdfcsg.frozen import backward_frame
     from sdfcsg.render import param_key
 
     mi = mitsuba()
@@ -478,38 +498,43 @@ def bench_diff(body, res: int, repeats: int, warmup: int) -> dict:
     key = param_key(f"{primitive_keys(body)[0]}.center")
     target = mi.render(s, spp=1, seed=0)
     _finish(target)
+    x0 = np.array(dr.detach(params[key])).ravel()
 
     def forward():
         _finish(mi.render(s, spp=1, seed=1))
 
-    def step():
-        params[key] = mi.Vector3f(dr.detach(params[key]))  # a fresh leaf each step
+    def attach():
+        params[key] = mi.Vector3f(*[float(v) for v in x0])  # a fresh leaf each step
         dr.enable_grad(params[key])
         params.update()
+
+    def step():
+        attach()
         img = mi.render(s, params, spp=1, seed=1)
-        loss = dr.mean(dr.square(img - target), axis=None)
-        dr.backward(loss)
+        dr.backward(_l2(img, target))
+        g = dr.grad(params[key])
+        _finish(g)
+        return g
+
+    def frozen_step():
+        attach()
+        backward_frame(s, params, _l2, (target,), spp=1, seed=1)
         g = dr.grad(params[key])
         _finish(g)
         return g
 
     t_fwd, _ = timed(forward, repeats, warmup)
-    t_frozen, _ = timed(lambda: sdf_frame(s, seed=1), repeats, warmup)
-    t_step, _ = timed(step, repeats, warmup)
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    counts = []
-    try:
-        for _ in range(3):
-            dr.kernel_history()  # clears
-            step()
-            counts.append(sum(1 for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT))
-    finally:
-        dr.set_flag(dr.JitFlag.KernelHistory, False)
-    g = np.array(step()).ravel()
+    t_frozen, t_fstep = timed_pair(lambda: sdf_frame(s, seed=1), frozen_step, repeats, warmup + 2)
+    fcounts = _kernels_per_step(frozen_step)
+    t_frozen2, t_step = timed_pair(lambda: sdf_frame(s, seed=1), step, repeats, warmup)
+    counts = _kernels_per_step(step)
+    g, gf = np.array(step()).ravel(), np.array(frozen_step()).ravel()
     return {"n": count_primitives(body), "res": res, "forward_s": t_fwd, "forward_frozen_s": t_frozen,
-            "step_s": t_step, "ratio": t_step / t_frozen, "ratio_unfrozen": t_step / t_fwd,
-            "kernels_per_step": counts, "grad": g.tolist(),
-            "grad_finite": bool(np.all(np.isfinite(g)))}
+            "step_s": t_step, "frozen_step_s": t_fstep, "ratio": t_fstep / t_frozen,
+            "ratio_plain": t_step / t_frozen2, "kernels_per_step": fcounts, "kernels_per_plain_step": counts,
+            "grad": gf.tolist(), "grad_plain": g.tolist(),
+            "grad_finite": bool(np.all(np.isfinite(gf)) and np.all(np.isfinite(g))),
+            "grads_agree": bool(np.allclose(g, gf, rtol=1e-3, atol=1e-7))}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -554,7 +579,7 @@ def targets(res: dict) -> list[dict]:
         out.append(_check("warm first image N=64 <= 0.15 s (process start)", fi["sdf_warm_s"], 0.15))
     df = res.get("diff")
     if df:
-        out.append(_check("forward+backward <= 3x forward (the frozen frame)", df["ratio"], 3.0))
+        out.append(_check("forward+backward <= 3x forward (frozen step / frozen frame)", df["ratio"], 3.0))
         k = df["kernels_per_step"]
         out.append({"target": "constant kernel count per step", "value": k, "goal": "constant",
                     "ok": len(set(k)) == 1, "missed_by": None if len(set(k)) == 1 else "varies"})
@@ -623,10 +648,14 @@ def print_report(res: dict) -> None:
         p(f"  python + import sdfcsg, mitsuba alone: {_fmt_t(f['import_only_s'])}")
     if "diff" in res:
         d = res["diff"]
-        p(f"\nDifferentiable step (N={d['n']}, {d['res']}^2, image loss, grad w.r.t. one centre): forward frozen "
-          f"{_fmt_t(d['forward_frozen_s'])} / unfrozen {_fmt_t(d['forward_s'])}, forward+backward "
-          f"{_fmt_t(d['step_s'])}: ratio {d['ratio']:.2f} (vs unfrozen {d['ratio_unfrozen']:.2f}); "
-          f"JIT kernels per step {d['kernels_per_step']}")
+        p(f"\nDifferentiable step (N={d['n']}, {d['res']}^2, image loss, grad w.r.t. one centre); each step timed "
+          f"alternately with the frozen forward frame ({_fmt_t(d['forward_frozen_s'])}; unfrozen "
+          f"{_fmt_t(d['forward_s'])})")
+        p(f"  frozen step (sdfcsg.frozen.backward_frame, as sdfcsg.fit): {_fmt_t(d['frozen_step_s'])}  ratio "
+          f"{d['ratio']:.2f}  JIT kernels per step {d['kernels_per_step']}")
+        p(f"  mi.render + dr.backward:                                {_fmt_t(d['step_s'])}  ratio "
+          f"{d['ratio_plain']:.2f}  JIT kernels per step {d['kernels_per_plain_step']}")
+        p(f"  same gradient both ways: {d['grads_agree']}")
     if res.get("targets"):
         p("\nTargets")
         for t in res["targets"]:

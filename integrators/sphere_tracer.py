@@ -397,7 +397,9 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 # Refined, faded implicit step (sdfcsg.visibility.reattach); rays that only graze
                 # an edge within the hit tolerance shade detached (the silhouette term moves them).
                 sdf_a = self._storing(fast["sdf"])  # every attached tap's value stored once
-                ti, on = visibility.reattach(sdf_a, o, d, t, active=sel)
+                # Other lanes evaluate at the ray origin, finite and (for a camera outside the
+                # body) pruned at the root: 70% of the lanes at N=64, whose results are dropped.
+                ti, on = visibility.reattach(sdf_a, o, d, dr.select(sel, t, 0.0), active=sel)
                 p = dr.fma(d, ti, o)
                 if self._pix is not None and "normal" not in self.aovs:
                     # The shading's derivative goes through the pixel-wide normal: no attached taps.
@@ -472,7 +474,10 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         hit, t, which, grad, hit_albedo = self._trace_bodies(bodies, o, d, dr.minimum(maxt, native.t), active)
         hit &= t < native.t
         t_c, p_c, n_c, a_c, smooth, n_grad = self._csg_surface(bodies, o, d, t, which, hit, grad, hit_albedo)
-        out = _Hit(hit | native.valid, dr.select(hit, t_c, native.t), dr.select(hit, p_c, native.p),
+        # Lanes without a hit get the ray origin: attached evaluations there (shadow and AO
+        # derivatives, masked out) are finite and cheap.
+        out = _Hit(hit | native.valid, dr.select(hit, t_c, native.t),
+                   dr.select(hit, p_c, dr.select(native.valid, native.p, o)),
                    dr.select(hit, n_c, native.n), dr.select(hit, a_c, native.albedo),
                    dr.select(hit, 0.0, native.emitted), csg=hit)
         out.smooth = hit & smooth

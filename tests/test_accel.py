@@ -193,7 +193,7 @@ def test_benchmark_functions_run_at_toy_size():
     assert res["render"][4]["triangles"] > 0 and res["render"][4]["depth_ratio"] > 0
     assert res["edit"]["sdf_full_s"] > 0 and res["edit"]["mesh_depth_s"] > 0
     assert res["growth"]["per_n"][4]["steps_per_ray"] > 0
-    assert res["diff"]["grad_finite"] and len(res["diff"]["kernels_per_step"]) == 3
+    assert res["diff"]["grad_finite"] and res["diff"]["grads_agree"] and len(res["diff"]["kernels_per_step"]) == 3
     assert all("ok" in t for t in res["targets"])
     B.print_report(res)
 
