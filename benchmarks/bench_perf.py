@@ -164,6 +164,25 @@ def timed_pair(fa, fb, repeats: int, warmup: int) -> tuple[float, float]:
     return float(np.median(ta)), float(np.median(tb))
 
 
+def timed_blocks(fa, fb, repeats: int, warmup: int, rounds: int = 3) -> tuple[float, float]:
+    """Medians of ``fa()`` and ``fb()``, each timed in blocks of back-to-back calls (``rounds``
+    blocks of each, alternating), for work whose memory traffic would slow down the other one
+    right after it (a differentiable step before a frame); the first call of a block is not timed."""
+    for _ in range(warmup):
+        fa()
+        fb()
+    per = max(1, -(-repeats // rounds))
+    ta, tb = [], []
+    for _ in range(rounds):
+        for f, out in ((fa, ta), (fb, tb)):
+            f()
+            for _ in range(per):
+                t0 = time.perf_counter()
+                f()
+                out.append(time.perf_counter() - t0)
+    return float(np.median(ta)), float(np.median(tb))
+
+
 def _finish(*xs):
     dr.eval(*xs)
     dr.sync_thread()
@@ -487,8 +506,8 @@ def _kernels_per_step(step, count=3):
 def bench_diff(body, res: int, repeats: int, warmup: int) -> dict:
     """Forward+backward of an image loss w.r.t. one primitive's centre over the forward render,
     and the number of kernels launched per step: the frozen step (``sdfcsg.frozen.backward_frame``,
-    what ``sdfcsg.fit`` runs) and the plain ``mi.render`` + ``dr.backward``, each timed
-    alternately with the frozen forward frame."""
+    what ``sdfcsg.fit`` runs) and the plain ``mi.render`` + ``dr.backward``, each timed in blocks
+    alternating with blocks of the frozen forward frame."""
     from sdfcsg.frozen import backward_frame
     from sdfcsg.render import param_key
 
@@ -500,8 +519,18 @@ def bench_diff(body, res: int, repeats: int, warmup: int) -> dict:
     _finish(target)
     x0 = np.array(dr.detach(params[key])).ravel()
 
+    def detach():
+        if dr.grad_enabled(params[key]):
+            dr.disable_grad(params[key])
+            params.update()
+
     def forward():
+        detach()
         _finish(mi.render(s, spp=1, seed=1))
+
+    def frame():  # frozen (a body parameter with gradients enabled would make it a plain render)
+        detach()
+        sdf_frame(s, seed=1)
 
     def attach():
         params[key] = mi.Vector3f(*[float(v) for v in x0])  # a fresh leaf each step
@@ -524,9 +553,9 @@ def bench_diff(body, res: int, repeats: int, warmup: int) -> dict:
         return g
 
     t_fwd, _ = timed(forward, repeats, warmup)
-    t_frozen, t_fstep = timed_pair(lambda: sdf_frame(s, seed=1), frozen_step, repeats, warmup + 2)
+    t_frozen, t_fstep = timed_blocks(frame, frozen_step, repeats, warmup + 2)
     fcounts = _kernels_per_step(frozen_step)
-    t_frozen2, t_step = timed_pair(lambda: sdf_frame(s, seed=1), step, repeats, warmup)
+    t_frozen2, t_step = timed_blocks(frame, step, repeats, warmup)
     counts = _kernels_per_step(step)
     g, gf = np.array(step()).ravel(), np.array(frozen_step()).ravel()
     return {"n": count_primitives(body), "res": res, "forward_s": t_fwd, "forward_frozen_s": t_frozen,
@@ -648,8 +677,8 @@ def print_report(res: dict) -> None:
         p(f"  python + import sdfcsg, mitsuba alone: {_fmt_t(f['import_only_s'])}")
     if "diff" in res:
         d = res["diff"]
-        p(f"\nDifferentiable step (N={d['n']}, {d['res']}^2, image loss, grad w.r.t. one centre); each step timed "
-          f"alternately with the frozen forward frame ({_fmt_t(d['forward_frozen_s'])}; unfrozen "
+        p(f"\nDifferentiable step (N={d['n']}, {d['res']}^2, image loss, grad w.r.t. one centre); steps timed in "
+          f"blocks alternating with the frozen forward frame ({_fmt_t(d['forward_frozen_s'])}; unfrozen "
           f"{_fmt_t(d['forward_s'])})")
         p(f"  frozen step (sdfcsg.frozen.backward_frame, as sdfcsg.fit): {_fmt_t(d['frozen_step_s'])}  ratio "
           f"{d['ratio']:.2f}  JIT kernels per step {d['kernels_per_step']}")

@@ -186,8 +186,25 @@ class _Hit:
         self.csg = csg  # mask: the hit is on a CSG body
 
 
+#: id(integrator) -> its prepared frame (see SphereTracer.prepare_frame). Kept off the integrator's
+#: attributes: dr.freeze traverses those on every call of a frozen frame, and the frame's inputs
+#: are passed to it explicitly (SphereTracer.frame_state).
+_FRAMES: dict = {}
+
+
 class SphereTracer(mi.ad.integrators.common.ADIntegrator):
     __doc__ = __doc__
+
+    @property
+    def _frame(self):
+        return _FRAMES.get(id(self))
+
+    @_frame.setter
+    def _frame(self, value):
+        if value is None:
+            _FRAMES.pop(id(self), None)
+        else:
+            _FRAMES[id(self)] = value
 
     def __init__(self, props):
         super().__init__(props)

@@ -44,6 +44,23 @@ def _frozen(kind: str, integ, fn, auto_opaque: bool = True):
     return f
 
 
+_KEYS: dict = {}  # frame key -> int (see _key)
+_KEY_COUNT = [0]
+
+
+def _key(key) -> int:
+    """An int standing for the hashable ``key`` (the frame's structure: hundreds of Python values,
+    which dr.freeze would otherwise traverse and compare on every call). Never reused for another
+    key: when the table is cleared, keys seen again get new ints (and record once more)."""
+    k = _KEYS.get(key)
+    if k is None:
+        if len(_KEYS) >= 4096:
+            _KEYS.clear()
+        k = _KEYS[key] = _KEY_COUNT[0]
+        _KEY_COUNT[0] += 1
+    return k
+
+
 def _call(f, *args):
     # No cyclic garbage collection inside the call: freeing some Dr.Jit objects (numpy-mapped
     # buffers of dead scenes) enqueues host callbacks, which abort a recording.
@@ -89,7 +106,7 @@ def render_frame(scene, spp: int = 1, seed: int = 0, params=None):
         if any(dr.grad_enabled(v) for v in state):
             return mi.render(scene, spp=spp, seed=seed)
         frozen = _frozen("frame", integ, _render_frozen)
-        return _call(frozen, (id(scene), integ.frame_key()), scene, state, mi.UInt32(seed), spp)
+        return _call(frozen, _key((id(scene), integ.frame_key())), scene, state, mi.UInt32(seed), spp)
     finally:
         integ._frame = None
 
@@ -152,7 +169,7 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0):
         # step, and each literal found to change would cost another recording (about 1 s).
         frozen = _frozen("backward", integ, _backward_frozen, auto_opaque=False)
         try:
-            value = _call(frozen, (id(scene), id(params), integ.frame_key()), scene, params, state,
+            value = _call(frozen, _key((id(scene), id(params), integ.frame_key())), scene, params, state,
                           mi.UInt32(seed), spp, loss, args)
         except RuntimeError as e:
             cause = e.__cause__

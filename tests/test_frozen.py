@@ -151,3 +151,13 @@ def test_primal_pass_of_an_attached_frame_is_the_detached_image(variant_llvm_ad_
     finally:
         integ._frame = None
     np.testing.assert_array_equal(got, want)
+
+
+def test_frame_keys_stand_for_their_structure_and_are_never_reused(monkeypatch):
+    monkeypatch.setattr(frozen, "_KEYS", {})
+    a, b = frozen._key(("scene", 1, ("union", 2))), frozen._key(("scene", 2))
+    assert a != b and frozen._key(("scene", 1, ("union", 2))) == a
+    for i in range(4100):  # the table is cleared when full: later keys still get new ints
+        frozen._key(("filler", i))
+    c = frozen._key(("scene", 1, ("union", 2)))
+    assert c not in (a, b) and frozen._key(("scene", 1, ("union", 2))) == c
