@@ -161,3 +161,25 @@ def test_frame_keys_stand_for_their_structure_and_are_never_reused(monkeypatch):
         frozen._key(("filler", i))
     c = frozen._key(("scene", 1, ("union", 2)))
     assert c not in (a, b) and frozen._key(("scene", 1, ("union", 2))) == c
+
+
+def test_readme_loop_with_a_mitsuba_optimizer(variant_llvm_ad_rgb):
+    # The README's own-loop example: mi.ad.Adam over mi.traverse parameters, frozen steps.
+    mi = mitsuba()
+    target = mi.render(_scene(_body()), spp=1, seed=0)
+    body = _body()
+    body.set_params({"hole.radius": 0.25})
+    scene = _scene(body)
+    params = mi.traverse(scene)
+    key = param_key("hole.radius")
+    opt = mi.ad.Adam(lr=0.01)
+    opt[key] = params[key]
+    params.update(opt)
+    history = []
+    for _ in range(40):
+        params.update(opt)
+        value = frozen.backward_frame(scene, params, l2, (target,), spp=1)
+        opt.step()
+        history.append(float(value.array[0]))
+    assert min(history) < 0.3 * history[0]
+    assert abs(float(opt[key][0]) - 0.35) < 0.03  # from 0.25 (Adam overshoots, then comes back)
