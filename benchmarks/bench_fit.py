@@ -8,6 +8,7 @@ For each resolution, on a box-minus-cylinder body seen by one camera, it measure
 * a forward render (``mi.render`` without gradients),
 * a forward + backward step (``mi.render`` with the fitted parameters attached, L2 loss,
   ``dr.backward``), and the ratio of the two,
+* the same step recorded and replayed (``sdfcsg.frozen.backward_frame``, what ``sdfcsg.fit`` runs),
 * a whole ``sdfcsg.fit`` run of ``--iterations`` steps (iterations per second).
 """
 
@@ -21,6 +22,7 @@ import drjit as dr
 import numpy as np
 
 import sdfcsg as sc
+from sdfcsg.frozen import backward_frame
 from sdfcsg.render import mitsuba, param_key, scene_dict
 
 KEYS = ("hole.radius", "hole.center")
@@ -66,9 +68,25 @@ def bench(res: int, iterations: int, spp: int, repeats: int) -> dict:
             dr.disable_grad(sp[param_key(k)])
         sp.update()
 
-    forward(), step()  # compile
+    def l2(img, target):
+        return dr.mean(dr.square(img - target), axis=None)
+
+    def frozen_step():
+        for k in KEYS:
+            dr.enable_grad(sp[param_key(k)])
+        sp.update()
+        backward_frame(scene, sp, l2, (T,), spp=spp, seed=0)
+        grads = [dr.grad(sp[param_key(k)]) for k in KEYS]
+        dr.eval(grads)
+        dr.sync_thread()
+        for k in KEYS:
+            dr.disable_grad(sp[param_key(k)])
+        sp.update()
+
+    forward(), step(), frozen_step(), frozen_step(), frozen_step()  # compile, record
     t_fwd = _median(forward, repeats)
     t_step = _median(step, repeats)
+    t_frozen = _median(frozen_step, repeats)
 
     def run_fit():
         sc.fit(body, [(cam, target)], list(KEYS), iterations=iterations, lr=0.01, spp=spp, tol=0.0, progress=False)
@@ -76,7 +94,7 @@ def bench(res: int, iterations: int, spp: int, repeats: int) -> dict:
     run_fit()  # compile the fit's kernels
     t_fit = _median(run_fit, max(1, repeats // 2))
     return {"res": res, "forward_s": t_fwd, "step_s": t_step, "ratio": t_step / t_fwd,
-            "fit_it_per_s": iterations / t_fit}
+            "frozen_step_s": t_frozen, "fit_it_per_s": iterations / t_fit}
 
 
 def main(argv=None):
@@ -86,13 +104,13 @@ def main(argv=None):
     ap.add_argument("--spp", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=5)
     a = ap.parse_args(argv)
-    print(f"{'res':>5} {'forward ms':>11} {'fwd+bwd ms':>11} {'ratio':>6} {'fit it/s':>9}")
+    print(f"{'res':>5} {'forward ms':>11} {'fwd+bwd ms':>11} {'ratio':>6} {'frozen ms':>10} {'fit it/s':>9}")
     rows = []
     for r in a.res:
         row = bench(r, a.iterations, a.spp, a.repeats)
         rows.append(row)
         print(f"{r:>5} {1e3 * row['forward_s']:>11.1f} {1e3 * row['step_s']:>11.1f} {row['ratio']:>6.2f} "
-              f"{row['fit_it_per_s']:>9.2f}", flush=True)
+              f"{1e3 * row['frozen_step_s']:>10.1f} {row['fit_it_per_s']:>9.2f}", flush=True)
     return rows
 
 
