@@ -152,6 +152,8 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0):
     between steps; Python values captured by ``loss`` are baked into the recording). The
     differential phase samples with ``mi.render``'s default ``seed_grad``, derived from ``seed``.
     """
+    import drjit as dr
+
     from .render import mitsuba
 
     mi = mitsuba()
@@ -165,6 +167,9 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0):
     integ.prepare_frame(scene)
     try:
         state = integ.frame_state()
+        if not any(dr.grad_enabled(v) for v in state):
+            raise ValueError("params: no body parameter has gradients enabled (dr.enable_grad(params[key]) and "
+                             "params.update() before the step)")
         # All inputs opaque from the first call: the parameter values and refitted boxes change every
         # step, and each literal found to change would cost another recording (about 1 s).
         frozen = _frozen("backward", integ, _backward_frozen, auto_opaque=False)
@@ -177,7 +182,7 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0):
                 cause = cause.__cause__
             if isinstance(cause, (ValueError, TypeError)):  # our own check, under dr.freeze's wrappers
                 raise cause from None
-            raise
+            raise RuntimeError(f"backward_frame(): {cause}") from e
     finally:
         integ._frame = None
     return value

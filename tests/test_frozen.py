@@ -183,3 +183,32 @@ def test_readme_loop_with_a_mitsuba_optimizer(variant_llvm_ad_rgb):
         history.append(float(value.array[0]))
     assert min(history) < 0.3 * history[0]
     assert abs(float(opt[key][0]) - 0.35) < 0.03  # from 0.25 (Adam overshoots, then comes back)
+
+
+def test_backward_frame_without_gradients_says_so(variant_llvm_ad_rgb):
+    mi = mitsuba()
+    scene = _scene(_body())
+    sp = mi.traverse(scene)
+    target = mi.render(scene, spp=1, seed=0)
+    with pytest.raises(ValueError, match="params: no body parameter has gradients enabled"):
+        frozen.backward_frame(scene, sp, l2, (target,))
+
+
+def test_backward_frame_with_a_native_integrator_is_the_plain_step(variant_llvm_ad_rgb):
+    mi = mitsuba()
+    scene = mi.load_dict({"type": "scene", "integrator": {"type": "direct"},
+                          "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 16, "height": 16}},
+                          "ball": {"type": "sphere", "bsdf": {"type": "diffuse"}},
+                          "light": {"type": "constant"}})
+    sp = mi.traverse(scene)
+    key = "ball.bsdf.reflectance.value"
+    target = mi.render(scene, spp=2, seed=0) * 0.5
+    dr.enable_grad(sp[key])
+    sp.update()
+    value = frozen.backward_frame(scene, sp, l2, (target,), spp=2, seed=1)
+    got = np.array(dr.grad(sp[key])).ravel()
+    dr.set_grad(sp[key], 0.0)
+    want_loss = l2(mi.render(scene, params=sp, spp=2, seed=1), target)
+    dr.backward(want_loss)
+    np.testing.assert_allclose(got, np.array(dr.grad(sp[key])).ravel(), rtol=1e-5)
+    assert float(value.array[0]) == pytest.approx(float(want_loss.array[0]), rel=1e-6)
