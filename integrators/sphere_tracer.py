@@ -358,6 +358,63 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         # A box filter splats at the pixel itself (as Mitsuba does: no random offset).
         return ray, weight, (mi.Vector2f(pos) if film.rfilter().is_box_filter() else pos_f)
 
+    # -- primal frames ---------------------------------------------------------------------------
+    def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
+        """Mitsuba's ``ADIntegrator.render``; one sample per pixel of a box-filtered ``hdrfilm`` on
+        tiled lanes (the usual case here) is written into the image block directly (one plain
+        scatter per channel, every pixel exactly once) instead of ``ImageBlock.put``'s filter
+        weights and atomic adds: the same values, -0.5 to -0.7 ms per 512^2 frame. Other films,
+        filters and sample counts go through ``ImageBlock.put``."""
+        if not develop:
+            raise ValueError("develop: must be true for this integrator (an AD integrator)")
+        if isinstance(sensor, int):
+            sensor = scene.sensors()[sensor]
+        film = sensor.film()
+        with dr.suspend_grad():
+            sampler, spp = self.prepare(sensor=sensor, seed=seed, spp=spp, aovs=self.aov_names())
+            ray, weight, pos = self.sample_rays(scene, sensor, sampler)
+            direct = self._lanes_tiled and spp == 1 and self._direct_film(film)
+            L, valid, aovs, _ = self.sample(dr.ADMode.Primal, scene, sampler, ray, active=mi.Bool(True))
+            alpha = dr.select(valid, mi.Float(1), mi.Float(0))
+            if direct:
+                block = self._direct_block(film, pos, L * weight, alpha, aovs)
+            else:
+                block = film.create_block()
+                block.set_coalesce(block.coalesce() and spp >= 4)
+                mi.ad.integrators.common.ADIntegrator._splat_to_block(
+                    block, film, pos, value=L * weight, weight=1.0, alpha=alpha, aovs=aovs,
+                    wavelengths=ray.wavelengths)
+            del sampler, ray, weight, pos, L, valid
+            film.put_block(block)
+            return film.develop()
+
+    @staticmethod
+    def _direct_film(film) -> bool:
+        # An RGB hdrfilm with a box filter and no border: a sample at integer pixel coordinates
+        # lands on its pixel with weight 1 (channels R, G, B, [A], W, AOVs).
+        return (mi.is_rgb and not mi.is_polarized and str(film).startswith("HDRFilm[")
+                and not mi.has_flag(film.flags(), mi.FilmFlags.Special) and film.rfilter().is_box_filter()
+                and not film.sample_border())
+
+    def _direct_block(self, film, pos, value, alpha, aovs):
+        """The image block of one sample per pixel: ``ImageBlock.put`` of a box filter without its
+        weights and atomics. Every pixel of the crop gets exactly one lane (tiled lanes, spp=1),
+        so the storage needs no clearing."""
+        w, h = (int(v) for v in film.crop_size())
+        off = mi.ScalarPoint2i(film.crop_offset())
+        chans = [value[0], value[1], value[2]]
+        if mi.has_flag(film.flags(), mi.FilmFlags.Alpha):
+            chans.append(alpha)
+        chans += [mi.Float(1.0)] + list(aovs)
+        c = len(chans)
+        p = mi.Vector2i(pos) - mi.Vector2i(off)
+        data = dr.empty(mi.Float, w * h * c)
+        # One scatter of all channels (interleaved, as the block stores them): separate scatters
+        # into one target would each end the kernel.
+        dr.scatter(data, dr.llvm.ad.ArrayXf(*chans), mi.UInt32(p.y * w + p.x))
+        return mi.ImageBlock(mi.TensorXf(data, (h, w, c)), offset=off, rfilter=film.rfilter(), border=False,
+                             normalize=False, coalesce=False)
+
     # -- tracing ---------------------------------------------------------------------------------
     @staticmethod
     def _body_box(body):

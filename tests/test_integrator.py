@@ -95,6 +95,35 @@ def test_primary_rays_are_generated_in_4x4_pixel_tiles(res, spp, crop, tiled):
             assert np.ptp(px[k:k + 16 * spp, 0]) == 3 and np.ptp(px[k:k + 16 * spp, 1]) == 3
 
 
+@pytest.mark.parametrize("aov, pixel_format, crop, spp", [
+    (None, "rgb", None, 1), ("depth,normal,mask", "rgb", None, 1), ("albedo,ao", "rgba", None, 1),
+    ("mask", "rgb", (4, 2, 8, 8), 1), (None, "rgba", None, 2), ("depth", "rgb", (0, 0, 12, 8), 1)])
+def test_frames_written_directly_equal_imageblock_splats(aov, pixel_format, crop, spp, monkeypatch):
+    # One sample per pixel skips ImageBlock.put (SphereTracer._direct_block): the image must be
+    # the one Mitsuba's splatting gives, bit for bit.
+    from sdfcsg.integrators.sphere_tracer import SphereTracer
+
+    body = sc.box(0.9) - sc.sphere(0.5, center=(0.3, -0.4, 0.2))
+    d = scene_dict(body, camera=sc.Camera(origin=(2.5, -3.0, 1.8)), resolution=(16, 12), spp=spp)
+    d["integrator"]["aovs"] = aov or ""
+    d["sensor"]["film"].update(rfilter={"type": "box"}, pixel_format=pixel_format)
+    if crop is not None:
+        d["sensor"]["film"].update(crop_offset_x=crop[0], crop_offset_y=crop[1], crop_width=crop[2],
+                                   crop_height=crop[3])
+    scene = mi.load_dict(d)
+    got = np.array(mi.render(scene, spp=spp, seed=3))
+    calls = []
+    orig = SphereTracer._direct_block
+    monkeypatch.setattr(SphereTracer, "_direct_block", lambda *a: calls.append(1) or orig(*a))
+    again = np.array(mi.render(scene, spp=spp, seed=3))
+    monkeypatch.setattr(SphereTracer, "_direct_film", staticmethod(lambda film: False))
+    want = np.array(mi.render(scene, spp=spp, seed=3))
+    assert got.shape == want.shape and np.isfinite(got).all()
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(again, want)
+    assert bool(calls) == (spp == 1)  # the direct path is taken for one sample per pixel
+
+
 def test_traverse_exposes_body_parameters_and_update_changes_render():
     ball = sc.sphere(0.8, name="ball")
     body = ball.translate((0.1, 0, 0), name="move")
