@@ -55,34 +55,31 @@ def bench(res: int, iterations: int, spp: int, repeats: int) -> dict:
         dr.eval(img)
         dr.sync_thread()  # kernels run asynchronously: wait for them
 
-    def step():
-        for k in KEYS:
-            dr.enable_grad(sp[param_key(k)])
-        sp.update()
-        img = mi.render(scene, params=sp, spp=spp, seed=0, seed_grad=1)
-        dr.backward(dr.mean(dr.square(img - T), axis=None))
-        grads = [dr.grad(sp[param_key(k)]) for k in KEYS]
-        dr.eval(grads)
-        dr.sync_thread()
-        for k in KEYS:
-            dr.disable_grad(sp[param_key(k)])
-        sp.update()
-
     def l2(img, target):
         return dr.mean(dr.square(img - target), axis=None)
 
-    def frozen_step():
-        for k in KEYS:
-            dr.enable_grad(sp[param_key(k)])
-        sp.update()
-        backward_frame(scene, sp, l2, (T,), spp=spp, seed=0)
-        grads = [dr.grad(sp[param_key(k)]) for k in KEYS]
-        dr.eval(grads)
-        dr.sync_thread()
-        for k in KEYS:
-            dr.disable_grad(sp[param_key(k)])
-        sp.update()
+    def plain():
+        dr.backward(l2(mi.render(scene, params=sp, spp=spp, seed=0, seed_grad=1), T))
 
+    def frozen():
+        backward_frame(scene, sp, l2, (T,), spp=spp, seed=0)
+
+    def timed_step(how):
+        """One forward+backward step with the fitted parameters attached, ``how``: plain or frozen."""
+        def run():
+            for k in KEYS:
+                dr.enable_grad(sp[param_key(k)])
+            sp.update()
+            how()
+            grads = [dr.grad(sp[param_key(k)]) for k in KEYS]
+            dr.eval(grads)
+            dr.sync_thread()
+            for k in KEYS:
+                dr.disable_grad(sp[param_key(k)])
+            sp.update()
+        return run
+
+    step, frozen_step = timed_step(plain), timed_step(frozen)
     forward(), step(), frozen_step(), frozen_step(), frozen_step()  # compile, record
     t_fwd = _median(forward, repeats)
     t_step = _median(step, repeats)
