@@ -345,3 +345,32 @@ def test_radiance_gradient_is_finite_and_nonzero():
     for k in keys:
         g = np.array(dr.grad(params[k])).ravel()
         assert np.all(np.isfinite(g)) and np.abs(g).max() > 1e-5, k
+
+
+def test_unchanged_body_keeps_its_prepared_frame_values():
+    body = sc.sphere(0.6, name="ball") | sc.box(0.5, center=(0.6, 0.0, 0.0), name="cube")
+    scene = _load(body)
+    integ = scene.integrator()
+
+    def prepared():
+        try:
+            return integ.prepare_frame(scene)["fast"][0]
+        finally:
+            integ._frame = None
+
+    a, b = prepared(), prepared()
+    assert a is b  # same parameter variables: boxes and evaluators reused
+    body.set_params({"cube.center": (0.7, 0.0, 0.0)})
+    c = prepared()
+    assert c is not a and c["bounds"][1][0] > a["bounds"][1][0]
+    sp = mi.traverse(scene)
+    dr.enable_grad(sp[param_key("ball.radius")])
+    sp.update()
+    d = prepared()
+    assert d is not c and d["grad"] and not c["grad"]
+    # Frames still follow edits made in place through mi.traverse.
+    sp[param_key("cube.center")] = mi.Vector3f(0.0, 0.0, 0.0)
+    dr.disable_grad(sp[param_key("ball.radius")])
+    sp.update()
+    e = prepared()
+    assert e is not d and e["bounds"][1][0] < c["bounds"][1][0]
