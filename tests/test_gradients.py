@@ -13,16 +13,17 @@ Stated tolerances (48x48, 64 spp, FD step 0.03 or 0.5 degree; angles compared pe
 * 18 scenes (spheres, boxes, cylinders, tori, capsule, ellipsoid, cone, union, intersection,
   the hole's radius, smooth union, translate, scale, round): for each scene
   ``|g - fd| <= 0.25 |fd| + 5e-4`` (norms over the components and both losses) and the
-  dominant FD component has the same sign in ``g``; measured 0.8-20% (cone 8%, smooth union 7%,
-  box centre 13%, intersection 11%, the hole's radius 20%). Two fixes made them so: the cone
+  dominant FD component has the same sign in ``g``; measured 0.7-29% (re-measured 2026-12-12:
+  cone 4%, smooth union 5%, box centre 10%, intersection 16%, translation 23%, the hole's radius
+  29%, which passes through the absolute term). Two fixes made them so: the cone
   was 34% low until its SDF got a defined derivative on the surface
   (``tests/test_primitives.py::test_parameter_derivatives_on_the_surface``), the smooth union 62%
   high until AO got its derivative (concave blends darken as they fill);
-* a box's rotation angle (37% low in this metric; the interior shading's derivative is 21% /
+* a box's rotation angle (34% low in this metric; the interior shading's derivative is 21% /
   9% / 5% low at 32 / 64 / 128 pixels: the pixel-wide crease bands) and the hole's centre seen
   at 17 degrees through a 4-pixel-tall ellipse (an occlusion contour over the inner wall; AD
   0.39x / 0.56x of FD at 64 / 128 pixels) are checked for the sign of the dominant component
-  and the norm within a factor 3 (measured 0.71x and 0.67x).
+  and the norm within a factor 3 (measured 0.66x and 0.79x).
 
 Not in the set: views from below the horizon; one measured torus view from below has its major
 radius 65% high (a torus seen edge-on is within 5%).
