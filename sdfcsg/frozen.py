@@ -74,8 +74,8 @@ def _call(f, *args):
 
 
 def _render_frozen(key, scene, state, seed, spp):
-    # ``key`` (hashable: scene, integrator, body structure) and ``state`` (the variables the
-    # frame reads) are inputs only, so that dr.freeze re-traces when they change.
+    # ``key`` (an int standing for the scene and the frame's structure, see _key) and ``state``
+    # (the variables the frame reads) are inputs only, so that dr.freeze re-traces when they change.
     from .render import mitsuba
 
     return mitsuba().render(scene, spp=spp, seed=seed)
@@ -143,9 +143,10 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0):
     the plain calls. With the ``sdfcsg`` integrator the step runs through ``dr.freeze``: the first
     call records it (kernels of the primal render, its AD graph and the backward pass), later
     calls replay it with the current parameter values, so the step costs kernel time only
-    (N=64, 512^2: about 3x faster, see ``benchmarks/``). It re-records when the body's structure,
-    the integrator settings, ``spp``, which parameters carry gradients, ``loss`` (compared by
-    identity: pass the same function each step) or the types and sizes of ``args`` change.
+    (N=64, 512^2: 123 against 223 ms for the plain calls, see ``benchmarks/``; the first two or
+    three calls record). It re-records when the body's structure, the integrator settings,
+    ``spp``, which parameters carry gradients, ``params`` or ``loss`` (compared by identity: pass
+    the same objects each step) or the types and sizes of ``args`` change.
 
     ``loss(image, *args)`` must return one Dr.Jit float (e.g. ``dr.mean(..., axis=None)``) and read
     only the image and ``args`` (Dr.Jit arrays such as the target image: their values may change
