@@ -74,14 +74,12 @@ through its taps.
 from __future__ import annotations
 
 import math
-import weakref
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
 from sdfcsg import trace, visibility
-from sdfcsg.nodes import cached
 
 from .csg_shape import BOUNDS_PAD, lookup_body, proxies_in, shape_index
 
@@ -192,9 +190,6 @@ class _Hit:
 #: attributes: dr.freeze traverses those on every call of a frozen frame, and the frame's inputs
 #: are passed to it explicitly (SphereTracer.frame_state).
 _FRAMES: dict = {}
-#: id(integrator) -> {id(body): per-body frame values} (see SphereTracer._fast_body), reused while
-#: the body's parameters are the same variables; off the attributes for the same reason.
-_FAST: dict = {}
 
 
 class SphereTracer(mi.ad.integrators.common.ADIntegrator):
@@ -231,8 +226,6 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         self.shading = _bool_prop(props, "shading", True)
         self.cast = _bool_prop(props, "cast", True)
         self._frame = None  # per-frame values (boxes, evaluators), see prepare_frame()
-        _FAST.pop(id(self), None)  # (a dead integrator's entries under a recycled id)
-        weakref.finalize(self, _FAST.pop, id(self), None)
         self._reach = {}  # id(PrunedSDF) -> cutoff of the AO/shadow evaluations
         self._pix = None  # during a differentiable sample(): normal stencil width / distance
         self._lanes_tiled = False  # whether sample_rays generated the lanes in 4x4 tiles
@@ -281,10 +274,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         kernels, so that a frozen render (``sdfcsg.render.render_frame``) replays without Python."""
         self._frame = None
         bodies = self._bind(scene)
-        cache = _FAST.setdefault(id(self), {})
-        # An unchanged body (same parameter variables: camera moves, new seeds) keeps its boxes.
-        fast = [cached(cache, id(body), body.param_values(), lambda body=body: self._fast_body(body))
-                for body, _ in bodies]
+        fast = [self._fast_body(body) for body, _ in bodies]
         union_box = None
         if bodies:
             los, his = zip(*[q["bounds"] for q in fast])
@@ -312,11 +302,12 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         return settings + tuple((id(body), _structure(body)) for body, _ in self._frame["bodies"])
 
     def _fast_body(self, body):
-        bounds = body.bounds()
+        # Bounds and their box are kept with the body while its parameters are the same variables
+        # (camera moves, new seeds, re-renders skip the tree walk; edits recompute them).
+        bounds = body.subtree_memo("bounds", body.bounds)
         lo, hi = np.asarray(bounds[0]), np.asarray(bounds[1])
-        q = {"bounds": (lo, hi), "box": trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD),
-             "nonempty": bool(np.all(lo <= hi)),
-             "grad": body.grad_enabled()}
+        box = body.subtree_memo("frame_box", lambda: trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD))
+        q = {"bounds": (lo, hi), "box": box, "nonempty": bool(np.all(lo <= hi)), "grad": body.grad_enabled()}
         q["attached"] = q["grad"]  # per sample() call: only where derivatives are wanted
         if not self.prune:
             q.update(sdf=body._eval, reach=body._eval, albedo=body.sdf_albedo, vars=[])

@@ -515,5 +515,8 @@ def tracing_sdf(body: Node, refresh: bool = True, bounds=None) -> PrunedSDF:
         return pr
     pr = entry[1]
     if refresh:
-        pr.refresh()  # the cutoff stays: it is a kernel literal, and any value > 0 is correct
+        # Refitted only when a parameter changed: the boxes are kernel inputs shared by every
+        # frame (and integrator) that traces this body, and unchanged values keep their variables.
+        # The cutoff stays: it is a kernel literal, and any value > 0 is correct.
+        body.subtree_memo("tracing_refresh", pr.refresh)
     return pr

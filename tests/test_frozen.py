@@ -212,3 +212,18 @@ def test_backward_frame_with_a_native_integrator_is_the_plain_step(variant_llvm_
     dr.backward(want_loss)
     np.testing.assert_allclose(got, np.array(dr.grad(sp[key])).ravel(), rtol=1e-5)
     assert float(value.array[0]) == pytest.approx(float(want_loss.array[0]), rel=1e-6)
+
+
+def test_frozen_frames_of_two_scenes_sharing_a_body(variant_llvm_ad_rgb):
+    # Two integrators trace one body (its pruning boxes are shared): frames alternate between them
+    # and follow edits, each equal to a plain render (a regression: stale box variables once made
+    # a recording read a variable that was not among its inputs).
+    mi = mitsuba()
+    body = _body()
+    scenes = [_scene(body), _scene(body, cast=False)]
+    for i in range(6):
+        if i % 3 == 2:
+            body.set_params({"ball.center": (0.0, 0.05 * i, 0.9)})
+        for s in scenes:
+            got = np.array(frozen.render_frame(s, spp=1, seed=i))
+            np.testing.assert_array_equal(got, np.array(mi.render(s, spp=1, seed=i)))

@@ -348,29 +348,40 @@ def test_radiance_gradient_is_finite_and_nonzero():
 
 
 def test_unchanged_body_keeps_its_prepared_frame_values():
+    import drjit as dr_
+
     body = sc.sphere(0.6, name="ball") | sc.box(0.5, center=(0.6, 0.0, 0.0), name="cube")
     scene = _load(body)
-    integ = scene.integrator()
+    other = _load(body, integrator={"cast": False})  # a second integrator tracing the same body
+    integ, integ2 = scene.integrator(), other.integrator()
 
-    def prepared():
+    def prepared(i=integ, s=scene):
         try:
-            return integ.prepare_frame(scene)["fast"][0]
+            q = i.prepare_frame(s)["fast"][0]
+            return q, dr_.detail.collect_indices(list(q["box"]) + q["vars"])
         finally:
-            integ._frame = None
+            i._frame = None
 
-    a, b = prepared(), prepared()
-    assert a is b  # same parameter variables: boxes and evaluators reused
+    (a, ia), (b, ib) = prepared(), prepared()
+    assert ia == ib and b["box"] is a["box"]  # same parameter variables: the same box variables
+    _, i2 = prepared(integ2, other)
+    assert i2 == ia  # shared with the other integrator, which must see the current ones
     body.set_params({"cube.center": (0.7, 0.0, 0.0)})
-    c = prepared()
-    assert c is not a and c["bounds"][1][0] > a["bounds"][1][0]
+    c, ic = prepared()
+    assert ic != ia and c["bounds"][1][0] > a["bounds"][1][0]
+    _, i2 = prepared(integ2, other)
+    assert i2 == ic
     sp = mi.traverse(scene)
     dr.enable_grad(sp[param_key("ball.radius")])
     sp.update()
-    d = prepared()
-    assert d is not c and d["grad"] and not c["grad"]
-    # Frames still follow edits made in place through mi.traverse.
+    d, _ = prepared()
+    assert d["grad"] and not c["grad"]
+    # Edits made in place through mi.traverse are seen too.
     sp[param_key("cube.center")] = mi.Vector3f(0.0, 0.0, 0.0)
     dr.disable_grad(sp[param_key("ball.radius")])
     sp.update()
-    e = prepared()
-    assert e is not d and e["bounds"][1][0] < c["bounds"][1][0]
+    e, _ = prepared()
+    assert e["bounds"][1][0] < c["bounds"][1][0]
+    # Frames of both integrators after the edits are those of a fresh scene.
+    fresh = render_loaded(_load(body), spp=1, aov="depth")
+    np.testing.assert_array_equal(render_loaded(scene, spp=1, aov="depth"), fresh)
