@@ -254,7 +254,7 @@ def sdf_scene(body, res: int, aov: str | None, prune: bool = True, cast: bool = 
 
 
 def sdf_frame(scene, seed: int = 0):
-    """One evaluated frame through ``sdfcsg.render.render_frame`` (frozen after the first)."""
+    """One evaluated frame through ``sdfcsg.frozen.render_frame`` (frozen after the first)."""
     from sdfcsg.render import render_frame
 
     img = render_frame(scene, spp=1, seed=seed)

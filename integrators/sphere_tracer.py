@@ -271,7 +271,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
     # -- per-frame state ---------------------------------------------------------------------------
     def prepare_frame(self, scene):
         """Compute what a frame reads from parameter values (bounds, pruning boxes) outside the
-        kernels, so that a frozen render (``sdfcsg.render.render_frame``) replays without Python."""
+        kernels, so that a frozen render (``sdfcsg.frozen.render_frame``) replays without Python."""
         self._frame = None
         bodies = self._bind(scene)
         fast = [self._fast_body(body) for body, _ in bodies]
@@ -362,10 +362,10 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
     # -- primal frames ---------------------------------------------------------------------------
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
         """Mitsuba's ``ADIntegrator.render``; one sample per pixel of a box-filtered ``hdrfilm`` on
-        tiled lanes (the usual case here) is written into the image block directly (one plain
-        scatter per channel, every pixel exactly once) instead of ``ImageBlock.put``'s filter
-        weights and atomic adds: the same values, -0.5 to -0.7 ms per 512^2 frame. Other films,
-        filters and sample counts go through ``ImageBlock.put``."""
+        tiled lanes (the usual case here) is written into the image block directly (one scatter
+        of all channels, every pixel exactly once) instead of ``ImageBlock.put``'s filter weights
+        and atomic adds: the same values, about 1 ms less per 512^2 frame. Other films, filters
+        and sample counts go through ``ImageBlock.put``."""
         if not develop:
             raise ValueError("develop: must be true for this integrator (an AD integrator)")
         if isinstance(sensor, int):
@@ -712,7 +712,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         return L, ao
 
     def sample(self, mode, scene, sampler, ray, δL=None, state_in=None, active=True, **kwargs):
-        prepared_here = self._frame is None  # not prepared by sdfcsg.render.render_frame: do it here
+        prepared_here = self._frame is None  # not prepared by sdfcsg.frozen.render_frame: do it here
         if prepared_here:
             self.prepare_frame(scene)
         try:

@@ -65,8 +65,8 @@ Measured (48x48, 64 spp, two smooth weight images, against central FD;
 ``tests/test_gradients.py``, re-measured 2026-12-12): 18 of 20 scenes within 0.7-29% (a cone's
 radius 4%, a smooth union's blend radius 5%, a hole's radius 29%); a box's rotation 34% low and
 a hole's centre seen at a grazing angle through its rim 21% low, both shrinking with resolution.
-The implicit step differentiates ``f`` *on* the surface, so every SDF needs a defined parameter derivative there
-(``tests/test_primitives.py``). The kernels spread derivatives over about a pixel: at 32x32 the
+The implicit step differentiates ``f`` *on* the surface, so every SDF needs a defined parameter
+derivative there (``tests/test_primitives.py``). The kernels spread derivatives over about a pixel: at 32x32 the
 sphere-centre fit still carries a 1% bias; at 64x64 fits recover 9 of 10 test scenes within
 0.21%. A warp-field reparameterization (Vicini et al. 2022) is not implemented.
 """
