@@ -304,10 +304,12 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
     def _fast_body(self, body):
         # Bounds and their box are kept with the body while its parameters are the same variables
         # (camera moves, new seeds, re-renders skip the tree walk; edits recompute them).
-        bounds = body.subtree_memo("bounds", body.bounds)
+        values = body.param_values()
+        bounds = body.subtree_memo("bounds", body.bounds, values)
         lo, hi = np.asarray(bounds[0]), np.asarray(bounds[1])
-        box = body.subtree_memo("frame_box", lambda: trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD))
-        q = {"bounds": (lo, hi), "box": box, "nonempty": bool(np.all(lo <= hi)), "grad": body.grad_enabled()}
+        box = body.subtree_memo("frame_box", lambda: trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD), values)
+        q = {"bounds": (lo, hi), "box": box, "nonempty": bool(np.all(lo <= hi)),
+             "grad": any(dr.grad_enabled(v) for v in values)}
         q["attached"] = q["grad"]  # per sample() call: only where derivatives are wanted
         if not self.prune:
             q.update(sdf=body._eval, reach=body._eval, albedo=body.sdf_albedo, vars=[])

@@ -234,11 +234,13 @@ class Node:
         from parameters that every frame needs, such as primitive boxes; see :func:`cached`)."""
         return cached(self._memo, name, tuple(self._params.values()), compute)
 
-    def subtree_memo(self, name: str, compute):
+    def subtree_memo(self, name: str, compute, values=None):
         """``compute()``, kept until a parameter of this node or below changes (values a frame
-        derives from the whole subtree: its bounds, its pruning boxes; see :func:`cached`)."""
+        derives from the whole subtree: its bounds, its pruning boxes; see :func:`cached`).
+        ``values``: ``self.param_values()`` where the caller already has it."""
         # id(self) in the key: shallow copies of a node share its memo dict (sdfcsg.compare).
-        return cached(self._memo, ("subtree", name, id(self)), self.param_values(), compute)
+        values = self.param_values() if values is None else values
+        return cached(self._memo, ("subtree", name, id(self)), values, compute)
 
     def param_values(self) -> list:
         """The parameter arrays of this subtree, in the order of ``params()`` (without building
