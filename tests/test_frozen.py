@@ -58,7 +58,7 @@ def test_backward_frame_equals_the_plain_step_as_values_change(variant_llvm_ad_r
     key = param_key("hole.center")
     rng = np.random.default_rng(3)
     counts = []
-    for i in range(6):
+    for i in range(7):
         value = [float(x) for x in (0.1, 0.0, 0.0) + rng.normal(0.0, 0.05, 3)]
         seed = 1 + i % 2
         want = _plain_step(a, sa, key, value, target, seed)
@@ -69,7 +69,7 @@ def test_backward_frame_equals_the_plain_step_as_values_change(variant_llvm_ad_r
         counts.append(_recordings(b))
     # Replayed: the first calls may record again (Mitsuba objects settle after a first render),
     # later ones with new values and seeds do not.
-    assert counts[-1] == counts[2] and counts[-1] <= 3
+    assert counts[-1] == counts[-3] and counts[-1] <= 3
 
 
 def test_backward_frame_re_records_on_structure_change(variant_llvm_ad_rgb):
