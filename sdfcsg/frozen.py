@@ -31,15 +31,19 @@ def _drop_frozen(key):
         _DROPPED.append(f)
 
 
-def _frozen(kind: str, integ, fn, auto_opaque: bool = True):
+def _frozen(kind: str, integ, fn):
     """The frozen version of ``fn`` for this integrator (one per integrator, so per scene, dropped
-    with it; kept off the integrator's attributes, which dr.freeze traverses with the scene)."""
+    with it; kept off the integrator's attributes, which dr.freeze traverses with the scene).
+
+    All inputs are opaque from the first call: parameter values, refitted boxes and seeds change
+    between calls, and each literal found to change would cost another recording (0.1-1 s; frame
+    times measured the same either way)."""
     import drjit as dr
 
     key = (kind, id(integ))
     f = _FROZEN.get(key)
     if f is None:
-        f = _FROZEN[key] = dr.freeze(fn, limit=FREEZE_LIMIT, warn_after=10**9, auto_opaque=auto_opaque)
+        f = _FROZEN[key] = dr.freeze(fn, limit=FREEZE_LIMIT, warn_after=10**9, auto_opaque=False)
         weakref.finalize(integ, _drop_frozen, key)
     return f
 
@@ -171,9 +175,7 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0):
         if not any(dr.grad_enabled(v) for v in state):
             raise ValueError("params: no body parameter has gradients enabled (dr.enable_grad(params[key]) and "
                              "params.update() before the step)")
-        # All inputs opaque from the first call: the parameter values and refitted boxes change every
-        # step, and each literal found to change would cost another recording (about 1 s).
-        frozen = _frozen("backward", integ, _backward_frozen, auto_opaque=False)
+        frozen = _frozen("backward", integ, _backward_frozen)
         try:
             value = _call(frozen, _key((id(scene), id(params), integ.frame_key())), scene, params, state,
                           mi.UInt32(seed), spp, loss, args)

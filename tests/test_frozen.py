@@ -227,3 +227,15 @@ def test_frozen_frames_of_two_scenes_sharing_a_body(variant_llvm_ad_rgb):
         for s in scenes:
             got = np.array(frozen.render_frame(s, spp=1, seed=i))
             np.testing.assert_array_equal(got, np.array(mi.render(s, spp=1, seed=i)))
+
+
+def test_frozen_frames_replay_over_new_seeds_and_edits(variant_llvm_ad_rgb):
+    body = _body()
+    scene = _scene(body)
+    counts = []
+    for i in range(7):
+        body.set_params({"ball.radius": 0.4 + 0.01 * i})
+        frozen.render_frame(scene, spp=1, seed=i)
+        counts.append(frozen._FROZEN[("frame", id(scene.integrator()))].n_recordings)
+    # Seeds and parameter values are opaque inputs from the first call: no recording for them.
+    assert counts[-1] == counts[-3] and counts[-1] <= 2
