@@ -308,8 +308,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         bounds = body.subtree_memo("bounds", body.bounds, values)
         lo, hi = np.asarray(bounds[0]), np.asarray(bounds[1])
         box = body.subtree_memo("frame_box", lambda: trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD), values)
-        q = {"bounds": (lo, hi), "box": box, "nonempty": bool(np.all(lo <= hi)),
-             "grad": any(dr.grad_enabled(v) for v in values)}
+        q = {"bounds": (lo, hi), "box": box, "nonempty": bool(np.all(lo <= hi)), "grad": body.grad_enabled(values)}
         q["attached"] = q["grad"]  # per sample() call: only where derivatives are wanted
         if not self.prune:
             q.update(sdf=body._eval, reach=body._eval, albedo=body.sdf_albedo, vars=[])

@@ -12,6 +12,7 @@ outside the kernels, so the render itself can be recorded once and replayed with
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import weakref
 
@@ -65,6 +66,22 @@ def _key(key) -> int:
     return k
 
 
+@contextlib.contextmanager
+def _prepared(integ, scene):
+    """The integrator's prepared frame (``prepare_frame``), cleared again afterwards."""
+    _DROPPED.clear()
+    frame = integ.prepare_frame(scene)
+    try:
+        yield frame
+    finally:
+        integ._frame = None
+
+
+def _attached(frame) -> bool:
+    """Whether a body of the prepared frame has a parameter with gradients enabled."""
+    return any(q["grad"] for q in frame["fast"])
+
+
 def _call(f, *args):
     # No cyclic garbage collection inside the call: freeing some Dr.Jit objects (numpy-mapped
     # buffers of dead scenes) enqueues host callbacks, which abort a recording.
@@ -95,24 +112,18 @@ def render_frame(scene, spp: int = 1, seed: int = 0, params=None):
     gradients enabled on a body parameter) and other integrators use ``mi.render`` directly
     (see :func:`backward_frame` for differentiable steps).
     """
-    import drjit as dr
-
     from .render import mitsuba
 
     mi = mitsuba()
     integ = scene.integrator()
     if params is not None or not FREEZE or not hasattr(integ, "prepare_frame"):
         return mi.render(scene, params=params, spp=spp, seed=seed)
-    _DROPPED.clear()
-    integ.prepare_frame(scene)
-    try:
-        state = integ.frame_state()
-        if any(dr.grad_enabled(v) for v in state):
+    with _prepared(integ, scene) as frame:
+        if _attached(frame):
             return mi.render(scene, spp=spp, seed=seed)
         frozen = _frozen("frame", integ, _render_frozen)
-        return _call(frozen, _key((id(scene), integ.frame_key())), scene, state, mi.UInt32(seed), spp)
-    finally:
-        integ._frame = None
+        return _call(frozen, _key((id(scene), integ.frame_key())), scene, integ.frame_state(), mi.UInt32(seed),
+                     spp)
 
 
 def _backward_frozen(key, scene, params, state, seed, spp, loss, args):
@@ -157,8 +168,6 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0):
     between steps; Python values captured by ``loss`` are baked into the recording). The
     differential phase samples with ``mi.render``'s default ``seed_grad``, derived from ``seed``.
     """
-    import drjit as dr
-
     from .render import mitsuba
 
     mi = mitsuba()
@@ -168,17 +177,14 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0):
     integ = scene.integrator()
     if not FREEZE or not hasattr(integ, "prepare_frame"):  # traced in Python, as the plain calls
         return _backward_frozen(None, scene, params, None, seed, spp, loss, args)
-    _DROPPED.clear()
-    integ.prepare_frame(scene)
-    try:
-        state = integ.frame_state()
-        if not any(dr.grad_enabled(v) for v in state):
+    with _prepared(integ, scene) as frame:
+        if not _attached(frame):
             raise ValueError("params: no body parameter has gradients enabled (dr.enable_grad(params[key]) and "
                              "params.update() before the step)")
         frozen = _frozen("backward", integ, _backward_frozen)
         try:
-            value = _call(frozen, _key((id(scene), id(params), integ.frame_key())), scene, params, state,
-                          mi.UInt32(seed), spp, loss, args)
+            value = _call(frozen, _key((id(scene), id(params), integ.frame_key())), scene, params,
+                          integ.frame_state(), mi.UInt32(seed), spp, loss, args)
         except RuntimeError as e:
             cause = e.__cause__
             while isinstance(cause, RuntimeError) and cause.__cause__ is not None:
@@ -186,6 +192,4 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0):
             if isinstance(cause, (ValueError, TypeError)):  # our own check, under dr.freeze's wrappers
                 raise cause from None
             raise RuntimeError(f"backward_frame(): {cause}") from e
-    finally:
-        integ._frame = None
     return value

@@ -247,9 +247,10 @@ class Node:
         the keys: per-frame code needs only the variables)."""
         return [v for n in self.walk() for v in n._params.values()]
 
-    def grad_enabled(self) -> bool:
-        """Whether a parameter of this node or below has gradients enabled."""
-        return any(dr.grad_enabled(v) for v in self.param_values())
+    def grad_enabled(self, values=None) -> bool:
+        """Whether a parameter of this node or below has gradients enabled (``values``:
+        ``self.param_values()`` where the caller already has it)."""
+        return any(dr.grad_enabled(v) for v in (self.param_values() if values is None else values))
 
     # -- evaluation ---------------------------------------------------------------------------
     def sdf(self, points):
