@@ -26,22 +26,17 @@ def l2(img, target):
     return dr.mean(dr.square(img - target), axis=None)
 
 
-def _plain_step(scene, sp, key, value, target, seed):
+def _step(scene, sp, key, value, target, seed, plain=False):
+    """(loss, gradient) of one step at ``value``: backward_frame, or the plain calls."""
     mi = mitsuba()
     sp[key] = mi.Vector3f(*value)
     dr.enable_grad(sp[key])
     sp.update()
-    loss = l2(mi.render(scene, params=sp, spp=1, seed=seed), target)
-    dr.backward(loss)
-    return float(loss.array[0]), np.array(dr.grad(sp[key])).ravel()
-
-
-def _frozen_step(scene, sp, key, value, target, seed):
-    mi = mitsuba()
-    sp[key] = mi.Vector3f(*value)
-    dr.enable_grad(sp[key])
-    sp.update()
-    loss = frozen.backward_frame(scene, sp, l2, (target,), spp=1, seed=seed)
+    if plain:
+        loss = l2(mi.render(scene, params=sp, spp=1, seed=seed), target)
+        dr.backward(loss)
+    else:
+        loss = frozen.backward_frame(scene, sp, l2, (target,), spp=1, seed=seed)
     return float(loss.array[0]), np.array(dr.grad(sp[key])).ravel()
 
 
@@ -61,8 +56,8 @@ def test_backward_frame_equals_the_plain_step_as_values_change(variant_llvm_ad_r
     for i in range(7):
         value = [float(x) for x in (0.1, 0.0, 0.0) + rng.normal(0.0, 0.05, 3)]
         seed = 1 + i % 2
-        want = _plain_step(a, sa, key, value, target, seed)
-        got = _frozen_step(b, sb, key, value, target, seed)
+        want = _step(a, sa, key, value, target, seed, plain=True)
+        got = _step(b, sb, key, value, target, seed)
         assert got[0] == pytest.approx(want[0], rel=1e-5)
         np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-7)
         assert np.any(got[1] != 0)
@@ -80,7 +75,7 @@ def test_backward_frame_re_records_on_structure_change(variant_llvm_ad_rgb):
     target = mi.render(scene, spp=1, seed=0)
     key = param_key("ball.center")
     for _ in range(3):
-        _frozen_step(scene, sp, key, (0.0, 0.1, 0.9), target, 1)
+        _step(scene, sp, key, (0.0, 0.1, 0.9), target, 1)
     before = _recordings(scene)
     # Gradients on a second parameter: another recording, still the plain step's values.
     radius = param_key("hole.radius")
@@ -97,9 +92,9 @@ def test_backward_frame_without_freezing_matches(variant_llvm_ad_rgb, monkeypatc
     sp = mi.traverse(scene)
     target = mi.render(scene, spp=1, seed=0)
     key = param_key("hole.center")
-    got = _frozen_step(scene, sp, key, (0.12, 0.0, 0.0), target, 1)
+    got = _step(scene, sp, key, (0.12, 0.0, 0.0), target, 1)
     monkeypatch.setattr(frozen, "FREEZE", False)
-    plain = _frozen_step(scene, sp, key, (0.12, 0.0, 0.0), target, 1)
+    plain = _step(scene, sp, key, (0.12, 0.0, 0.0), target, 1)
     assert got[0] == pytest.approx(plain[0], rel=1e-5)
     np.testing.assert_allclose(got[1], plain[1], rtol=1e-4, atol=1e-7)
 
