@@ -462,7 +462,10 @@ def bench_first(n: int, res: int) -> dict:
     to a new temp dir), warm = a second process on that now filled cache."""
     out = {"n": n, "res": res}
     with tempfile.TemporaryDirectory() as cache:
-        env = {**os.environ, "DRJIT_CACHE_DIR": cache}
+        # Bytecode caches as on a user's machine (pip writes them for installed packages; Python
+        # for an editable checkout's modules): some sandboxes set PYTHONDONTWRITEBYTECODE.
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+        env["DRJIT_CACHE_DIR"] = cache
         for path in ("sdf", "mesh"):
             for kind in ("cold", "warm"):
                 if kind == "cold":

@@ -11,7 +11,6 @@ from __future__ import annotations
 import glob
 import os
 import re
-import subprocess
 import sys
 
 MIN_VERSION = 17
@@ -40,28 +39,36 @@ def llvm_version(path: str) -> int | None:
     return int(m.group(1)) if m else None
 
 
-def candidates() -> list[str]:
-    """All libLLVM shared libraries found on this system."""
+def candidates(ldconfig: bool = True) -> list[str]:
+    """All libLLVM shared libraries found on this system (``ldconfig=False``: the usual folders only)."""
     found = set()
     for d in _SEARCH_DIRS + sorted(glob.glob("/usr/lib/llvm-*/lib")):
         found.update(glob.glob(os.path.join(d, "libLLVM*.so*")))
         found.update(glob.glob(os.path.join(d, "libLLVM*.dylib")))
-    try:
-        out = subprocess.run(["ldconfig", "-p"], capture_output=True, text=True, timeout=5).stdout
-        found.update(re.findall(r"=>\s*(\S*libLLVM\S*)", out))
-    except (OSError, subprocess.SubprocessError):
-        pass
+    if ldconfig:
+        import subprocess  # only here: it costs a few ms of every import
+
+        try:
+            out = subprocess.run(["ldconfig", "-p"], capture_output=True, text=True, timeout=5).stdout
+            found.update(re.findall(r"=>\s*(\S*libLLVM\S*)", out))
+        except (OSError, subprocess.SubprocessError):
+            pass
     return sorted(p for p in found if os.path.exists(p))
 
 
-def best_candidate() -> str | None:
-    good = [(p, llvm_version(p)) for p in candidates()]
+def _best(paths: list[str]) -> str | None:
+    good = [(p, llvm_version(p)) for p in paths]
     good = [(p, v) for p, v in good if v is not None and v >= MIN_VERSION]
     if not good:
         return None
     # Prefer the measured-good version, then the newest.
     good.sort(key=lambda pv: (pv[1] != PREFERRED, -pv[1], len(pv[0])))
     return good[0][0]
+
+
+def best_candidate() -> str | None:
+    # The usual folders first: asking ldconfig costs a process (about 10 ms of every import).
+    return _best(candidates(ldconfig=False)) or _best(candidates())
 
 
 def loaded_llvm() -> str | None:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import copy
 import math
 import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -433,6 +432,8 @@ def write_sheet(path, sdf_imgs, mesh_imgs, title: str) -> str:
                 fig.colorbar(im, ax=ax, fraction=0.046)
     fig.suptitle(title)
     fig.tight_layout()
+    import tempfile  # here: a few ms of every import of sdfcsg
+
     folder = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(prefix=".sdfcsg-", suffix=".png", dir=folder)
     os.close(fd)

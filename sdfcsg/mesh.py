@@ -11,10 +11,7 @@ import io
 import math
 import os
 import sys
-import tempfile
-import zipfile
 from dataclasses import dataclass
-from xml.sax.saxutils import quoteattr
 
 import drjit as dr
 import numpy as np
@@ -221,6 +218,8 @@ def write_mesh(mesh, path, fmt: str | None = None) -> None:
     data = export_3mf(mesh) if fmt == "3mf" else mesh.export(file_type=fmt)
     if isinstance(data, str):
         data = data.encode("utf-8")
+    import tempfile  # here, as zipfile and saxutils below: they add 30 ms to every import of sdfcsg
+
     folder = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(prefix=".sdfcsg-", suffix="." + fmt, dir=folder)
     try:
@@ -238,6 +237,9 @@ def export_3mf(mesh, unit: str = "millimeter") -> bytes:
 
     trimesh's own 3MF writer needs lxml, which sdfcsg does not depend on.
     """
+    import zipfile
+    from xml.sax.saxutils import quoteattr
+
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.faces, dtype=np.int64)
     verts = "".join(f'<vertex x="{x:.9g}" y="{y:.9g}" z="{z:.9g}"/>' for x, y, z in v)

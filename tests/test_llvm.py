@@ -22,11 +22,24 @@ def test_version_from_file_name(path, version):
 
 
 def test_best_candidate_prefers_19_and_rejects_old(monkeypatch):
-    monkeypatch.setattr(_llvm, "candidates", lambda: ["/x/libLLVM-15.so", "/x/libLLVM-14.so", "/x/libLLVM-20.so",
-                                                      "/x/libLLVM-19.so"])
+    monkeypatch.setattr(_llvm, "candidates", lambda ldconfig=True: ["/x/libLLVM-15.so", "/x/libLLVM-14.so",
+                                                                    "/x/libLLVM-20.so", "/x/libLLVM-19.so"])
     assert _llvm.best_candidate() == "/x/libLLVM-19.so"
-    monkeypatch.setattr(_llvm, "candidates", lambda: ["/x/libLLVM-15.so", "/x/libLLVM-16.so"])
+    monkeypatch.setattr(_llvm, "candidates", lambda ldconfig=True: ["/x/libLLVM-15.so", "/x/libLLVM-16.so"])
     assert _llvm.best_candidate() is None
+
+
+def test_ldconfig_only_when_the_usual_folders_have_none(monkeypatch):
+    asked = []
+
+    def found(ldconfig=True):
+        asked.append(ldconfig)
+        return ["/x/libLLVM-15.so"] + (["/y/libLLVM-19.so"] if ldconfig else [])
+    monkeypatch.setattr(_llvm, "candidates", found)
+    assert _llvm.best_candidate() == "/y/libLLVM-19.so" and asked == [False, True]
+    asked.clear()
+    monkeypatch.setattr(_llvm, "candidates", lambda ldconfig=True: asked.append(ldconfig) or ["/x/libLLVM-19.so"])
+    assert _llvm.best_candidate() == "/x/libLLVM-19.so" and asked == [False]
 
 
 def test_process_uses_a_good_llvm():
@@ -57,6 +70,6 @@ def test_missing_llvm_path_gives_clear_error(tmp_path):
 
 def test_no_llvm_found(monkeypatch):
     monkeypatch.delenv("DRJIT_LIBLLVM_PATH", raising=False)
-    monkeypatch.setattr(_llvm, "candidates", lambda: ["/x/libLLVM-15.so"])
+    monkeypatch.setattr(_llvm, "candidates", lambda ldconfig=True: ["/x/libLLVM-15.so"])
     with pytest.raises(_llvm.LLVMError, match="apt-get install -y libllvm19"):
         _llvm.ensure_llvm(drjit_loaded=False)
