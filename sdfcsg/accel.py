@@ -163,11 +163,12 @@ def _union_items(node: Union) -> list[Node]:
 
 
 class _BVHNode:
-    __slots__ = ("items", "kids", "lo", "hi", "alpha", "beta", "vars")
+    __slots__ = ("items", "kids", "lo", "hi", "alpha", "beta", "vars", "values")
 
     def __init__(self, items, kids):
         self.items, self.kids = items, kids  # item indices (leaf) or two _BVHNode
         self.vars = None
+        self.values = None  # what ``vars`` hold (refits that leave a box as it was keep them)
 
 
 def _build(idx: list[int], boxes, leaf_size: int) -> _BVHNode:
@@ -247,22 +248,32 @@ class _UnionPlan:
             if len(nxt) > MAX_ANCHORS or nxt == level:
                 break
             level = nxt
-        self.anchors = []
+        old = getattr(self, "_anchor_vars", {})
+        self.anchors, self._anchor_vars = [], {}
         for b in level:
             cands = [interior_point(self.items[i]) for i in self._boxed(b)]
             cands = [a for a in cands if a is not None]
             if cands:
                 a, fa = min(cands, key=lambda x: x[1])
-                # Slack for float32 rounding of f and of the distance.
-                pa = Array3f(*[float(x) for x in a])
-                dr.make_opaque(pa)
-                self.anchors.append((pa, dr.opaque(Float, float(fa) + 1e-5)))
+                key = (tuple(float(x) for x in a), float(fa))
+                v = old.get(key)
+                if v is None:
+                    # Slack for float32 rounding of f and of the distance.
+                    pa = Array3f(*key[0])
+                    dr.make_opaque(pa)
+                    v = (pa, dr.opaque(Float, key[1] + 1e-5))
+                self._anchor_vars[key] = v
+                self.anchors.append(v)
 
     def _boxed(self, b):
         return b.items if not b.kids else [i for k in b.kids for i in self._boxed(k)]
 
     def _make_vars(self, b):
-        b.vars = _box_vars(b)
+        # An edit moves the boxes on one path to the root: the others keep their variables (new
+        # opaque variables cost a memset each, and a frozen frame's inputs stay the same).
+        values = (b.lo.tobytes(), b.hi.tobytes(), b.alpha, b.beta)
+        if values != b.values:
+            b.vars, b.values = _box_vars(b), values
         for k in b.kids:
             self._make_vars(k)
 

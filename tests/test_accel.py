@@ -1,5 +1,6 @@
 """Pruned CSG evaluation (sdfcsg.accel): same values where they matter, lower bounds elsewhere."""
 
+import drjit as dr
 import numpy as np
 import pytest
 from csg_random import random_tree
@@ -72,6 +73,24 @@ def test_refresh_follows_parameter_changes(rng):
     body.set_params({"b0.center": (3.0, 0.0, 0.0), "b3.center": (0.0, 2.0, 0.0)})
     pr.refresh()
     np.testing.assert_allclose(_eval(pr, pts), [-0.2, -0.2], atol=1e-6)
+
+
+def test_refresh_keeps_the_variables_of_unchanged_boxes(rng):
+    balls = [sc.sphere(0.2, center=(x, 0, 0), name=f"b{i}") for i, x in enumerate(np.linspace(-2, 2, 16))]
+    body = sc.union(*balls)
+    pr = accel.PrunedSDF(body, cutoff=0.1, leaf_size=2)
+    def indices():  # (the last variable: the item buffer, re-uploaded by every refit)
+        return [tuple(dr.detail.collect_indices(v)) for v in pr.box_variables()[:-1]]
+    before = indices()
+    body.set_params({"b0.radius": 0.25})
+    pr.refresh()
+    after = indices()
+    assert len(after) == len(before)
+    changed = sum(a != b for a, b in zip(before, after))
+    # The boxes on b0's path to the root (and the anchor of its subtree) are new; the rest stay.
+    assert 0 < changed < len(before) // 3
+    pts = _points(body, rng, 2000)
+    np.testing.assert_allclose(np.minimum(_eval(pr, pts), 0.1), np.minimum(body.sdf(pts), 0.1), atol=1e-5)
 
 
 def test_unbounded_and_unknown_nodes_are_evaluated_not_pruned(rng):
