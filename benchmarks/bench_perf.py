@@ -149,19 +149,21 @@ def timed(fn, repeats: int, warmup: int) -> tuple[float, list[float]]:
 
 def timed_pair(fa, fb, repeats: int, warmup: int) -> tuple[float, float]:
     """Medians of ``fa()`` and ``fb()`` timed alternately (a shared, noisy machine loads both alike)."""
+    return tuple(timed_turns((fa, fb), repeats, warmup))
+
+
+def timed_turns(fns, repeats: int, warmup: int) -> list[float]:
+    """Medians of the calls ``fns`` timed in turns, as :func:`timed_pair`."""
     for _ in range(warmup):
-        fa()
-        fb()
-    ta, tb = [], []
+        for f in fns:
+            f()
+    ts = [[] for _ in fns]
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fa()
-        t1 = time.perf_counter()
-        fb()
-        t2 = time.perf_counter()
-        ta.append(t1 - t0)
-        tb.append(t2 - t1)
-    return float(np.median(ta)), float(np.median(tb))
+        for f, t in zip(fns, ts):
+            t0 = time.perf_counter()
+            f()
+            t.append(time.perf_counter() - t0)
+    return [float(np.median(t)) for t in ts]
 
 
 def timed_blocks(fa, fb, repeats: int, warmup: int, rounds: int = 3) -> tuple[float, float]:
@@ -337,18 +339,27 @@ def bench_edit(body, res: int, repeats: int, warmup: int) -> dict:
 
     for key, aov, integ in (("full", None, "full"), ("depth", "depth", "depth")):
         s = sdf_scene(body, res, aov)
+        view = sc.EditView(sdf_scene(body, res, aov))
 
         def sdf_edit(s=s):
             edit()
             return np.array(sdf_frame(s))
+
+        def view_edit(view=view):
+            edit()
+            return np.array(view.render())
 
         def mesh_edit(integ=integ):
             edit()
             V, F = mesh_arrays(body)
             return np.array(mesh_frame(mesh_scene(V, F, res, integ)))
 
-        out[f"sdf_{key}_s"], out[f"mesh_{key}_s"] = timed_pair(sdf_edit, mesh_edit, repeats, warmup)
+        out[f"sdf_{key}_s"], out[f"view_{key}_s"], out[f"mesh_{key}_s"] = timed_turns(
+            (sdf_edit, view_edit, mesh_edit), repeats, warmup)
         out[f"{key}_ratio"] = out[f"sdf_{key}_s"] / out[f"mesh_{key}_s"]
+        out[f"view_{key}_ratio"] = out[f"view_{key}_s"] / out[f"mesh_{key}_s"]
+        out[f"view_{key}_fraction"] = view.fraction  # share of the pixels its last frame traced
+        out[f"view_{key}_incremental"] = bool(view.incremental)
     # The pieces of the SDF edit: parameter write + box refit (Python) vs the frame's kernels.
     s = sdf_scene(body, res, None)
     integ = s.integrator()
@@ -601,10 +612,12 @@ def targets(res: dict) -> list[dict]:
                           3.0))
     ed = res.get("edit")
     if ed and ed["n"] >= 64:
-        out.append(_check("edit loop N=64 <= 1/10 of the mesh path (full image)", ed["full_ratio"], 0.1))
-        out.append(_check("edit loop N=64 <= 16 ms (full image)", ed["sdf_full_s"] * 1e3, 16.0))
-        out.append(_check("edit loop N=64 <= 1/10 of the mesh path (depth image)", ed["depth_ratio"], 0.1))
-        out.append(_check("edit loop N=64 <= 16 ms (depth image)", ed["sdf_depth_s"] * 1e3, 16.0))
+        for key in ("full", "depth"):
+            for path, name in (("view", "EditView"), ("sdf", "every pixel re-traced")):
+                ratio = ed[f"view_{key}_ratio"] if path == "view" else ed[f"{key}_ratio"]
+                out.append(_check(f"edit loop N=64 <= 1/10 of the mesh path ({key} image, {name})", ratio, 0.1))
+                out.append(_check(f"edit loop N=64 <= 16 ms ({key} image, {name})", ed[f"{path}_{key}_s"] * 1e3,
+                                  16.0))
     fi = res.get("first")
     if fi and fi["n"] >= 64:
         out.append(_check("cold first image N=64 <= 0.5 s (process start)", fi["sdf_cold_s"], 0.5))
@@ -654,8 +667,10 @@ def print_report(res: dict) -> None:
         p(f"\nEdit loop (N={e['n']}, {e['res']}^2, set_params -> finished image in numpy; mesh path: "
           f"to_manifold booleans + Mitsuba scene + render)")
         for key in ("full", "depth"):
-            p(f"  {key:>5}: sdf {_fmt_t(e[f'sdf_{key}_s'])}  mesh {_fmt_t(e[f'mesh_{key}_s'])}  "
-              f"ratio {e[f'{key}_ratio']:.3f}")
+            p(f"  {key:>5}: sdf {_fmt_t(e[f'sdf_{key}_s'])}  EditView {_fmt_t(e[f'view_{key}_s'])}  "
+              f"mesh {_fmt_t(e[f'mesh_{key}_s'])}  ratios {e[f'{key}_ratio']:.3f} / {e[f'view_{key}_ratio']:.3f}"
+              f"  (EditView traced {100 * e[f'view_{key}_fraction']:.1f}% of the pixels)")
+        p("  sdf: render_frame re-traces every pixel; EditView (sdfcsg.incremental) only those the edit can change")
         p(f"  of which set_params + box refit (Python, per edit): {_fmt_t(e['sdf_prepare_s'])}")
     if "growth" in res:
         g = res["growth"]

@@ -376,10 +376,15 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             sampler, spp = self.prepare(sensor=sensor, seed=seed, spp=spp, aovs=self.aov_names())
             ray, weight, pos = self.sample_rays(scene, sensor, sampler)
             direct = self._lanes_tiled and spp == 1 and self._direct_film(film)
-            L, valid, aovs, _ = self.sample(dr.ADMode.Primal, scene, sampler, ray, active=mi.Bool(True))
+            keep = self._frame.get("keep") if self._frame is not None else None
+            if keep is not None and not direct:
+                raise ValueError("incremental frame: needs one sample per pixel of a box-filtered hdrfilm "
+                                 "without border (sdfcsg.EditView checks this first)")
+            active = mi.Bool(True) if keep is None else self._affected(scene, ray, keep)
+            L, valid, aovs, _ = self.sample(dr.ADMode.Primal, scene, sampler, ray, active=active)
             alpha = dr.select(valid, mi.Float(1), mi.Float(0))
             if direct:
-                block = self._direct_block(film, pos, L * weight, alpha, aovs)
+                block = self._direct_block(film, pos, L * weight, alpha, aovs, keep, active)
             else:
                 block = film.create_block()
                 block.set_coalesce(block.coalesce() and spp >= 4)
@@ -398,10 +403,11 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 and not mi.has_flag(film.flags(), mi.FilmFlags.Special) and film.rfilter().is_box_filter()
                 and not film.sample_border())
 
-    def _direct_block(self, film, pos, value, alpha, aovs):
+    def _direct_block(self, film, pos, value, alpha, aovs, keep=None, active=True):
         """The image block of one sample per pixel: ``ImageBlock.put`` of a box filter without its
         weights and atomics. Every pixel of the crop gets exactly one lane (tiled lanes, spp=1),
-        so the storage needs no clearing."""
+        so the storage needs no clearing. ``keep``: an incremental frame (see :meth:`_affected`):
+        only the ``active`` lanes are written, into a copy of the previous frame's block."""
         w, h = (int(v) for v in film.crop_size())
         off = mi.ScalarPoint2i(film.crop_offset())
         chans = [value[0], value[1], value[2]]
@@ -409,13 +415,70 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             chans.append(alpha)
         chans += [mi.Float(1.0)] + list(aovs)
         c = len(chans)
+        assert c == self.direct_channels(film)
         p = mi.Vector2i(pos) - mi.Vector2i(off)
-        data = dr.empty(mi.Float, w * h * c)
+        data = dr.empty(mi.Float, w * h * c) if keep is None else mi.Float(keep["data"])  # (copied on write)
         # One scatter of all channels (interleaved, as the block stores them): separate scatters
         # into one target would each end the kernel.
-        dr.scatter(data, dr.llvm.ad.ArrayXf(*chans), mi.UInt32(p.y * w + p.x))
+        dr.scatter(data, dr.llvm.ad.ArrayXf(*chans), mi.UInt32(p.y * w + p.x), active)
+        if keep is not None:
+            out = self._frame["keep_out"] = {"data": data, "mask": mi.Bool(active),
+                                             "t": dr.select(active, self._frame.pop("lane_t"), keep["t"])}
+            dr.schedule(out["t"], out["mask"])  # with the block's scatter (not a second trace)
         return mi.ImageBlock(mi.TensorXf(data, (h, w, c)), offset=off, rfilter=film.rfilter(), border=False,
                              normalize=False, coalesce=False)
+
+    def direct_channels(self, film) -> int:
+        """Channels of a directly written block (:meth:`_direct_block`): R, G, B, [A], W, AOVs."""
+        return 4 + int(mi.has_flag(film.flags(), mi.FilmFlags.Alpha)) + len(self.aov_names())
+
+    def _affected(self, scene, ray, keep):
+        """Lanes of an incremental frame that a change inside ``keep["boxes"]`` can reach.
+
+        ``keep["boxes"]``: ``[(lo, hi)]`` holding everything an edit changed (the old and new boxes
+        of the changed parts, grown by :meth:`edit_margin`); ``keep["t"]``: each lane's hit distance
+        in the previous frame (inf: a miss). A lane is affected when its primary ray enters a box
+        before that hit, or when the shadow ray of that hit toward a delta emitter passes one
+        (environment light only reaches through AO, which the margin covers). Other lanes see the
+        same solid along their rays as before, and keep their values."""
+        with dr.suspend_grad():
+            o, d = mi.Point3f(dr.detach(ray.o)), mi.Vector3f(dr.detach(ray.d))
+            t_prev = mi.Float(keep["t"])
+            out = mi.Bool(False)
+            # Unused slots are empty boxes (lo > hi), which the slab test alone would not see.
+            used = [(lo.x <= hi.x) & (lo.y <= hi.y) & (lo.z <= hi.z) for lo, hi in keep["boxes"]]
+            for (lo, hi), ok in zip(keep["boxes"], used):
+                tn, tf = trace.ray_box(o, d, lo, hi)
+                out |= ok & (tn <= tf) & (tf >= 0.0) & (tn <= t_prev)
+            if not (self.shading and self.shadow_softness > 0):
+                return out
+            was_hit = dr.isfinite(t_prev)
+            it = dr.zeros(mi.Interaction3f, dr.width(o))
+            it.p = dr.fma(d, dr.select(was_hit, t_prev, 0.0), o)
+            for em in scene.emitters():
+                if _is_environment(em):
+                    continue
+                ds, _ = em.sample_direction(it, mi.Point2f(0.5), was_hit)
+                for (lo, hi), ok in zip(keep["boxes"], used):
+                    tn, tf = trace.ray_box(it.p, ds.d, lo, hi)
+                    out |= ok & was_hit & (ds.pdf > 0) & (tn <= tf) & (tf >= 0.0) & (tn <= ds.dist)
+            return out
+
+    def edit_margin(self) -> float:
+        """How far outside a changed region pixels of a prepared frame can change: the AO taps,
+        the soft shadows' reach (``t / k`` up to the bodies' diagonal), the normal stencil and the
+        hit tolerance (for :meth:`_affected`)."""
+        r = 4.0 * self.normal_eps + 2e-3
+        if self.shading:
+            reach = self.ao_samples * self.ao_step
+            fast = [q for q in self._frame["fast"] if q["nonempty"]]
+            if self.shadow_softness > 0 and fast:
+                lo = np.min([q["bounds"][0] for q in fast], axis=0)
+                hi = np.max([q["bounds"][1] for q in fast], axis=0)
+                diag = float(np.linalg.norm(np.clip(hi - lo, 0.0, trace.BIG)))
+                reach = max(reach, diag / self.shadow_softness)
+            r += reach
+        return r
 
     # -- tracing ---------------------------------------------------------------------------------
     @staticmethod
@@ -740,6 +803,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 dr.detach(d), mi.Vector3f(dr.detach(ray.d_x)), mi.Vector3f(dr.detach(ray.d_y)))
         hit = self.first_hit(scene, bodies, o, d, mi.Float(ray.maxt), active)
         self._pix = None
+        if self._frame.get("keep") is not None:  # an incremental frame keeps the hit distances
+            self._frame["lane_t"] = dr.select(hit.valid, dr.detach(hit.t), dr.inf)
         L, ao = self.shade(scene, sampler, bodies, hit, active)
         if self.background is not None:
             miss = mi.Color3f(*self.background)

@@ -1,0 +1,232 @@
+"""Edit loops that re-trace only the pixels an edit can change (:class:`EditView`).
+
+Editing one part of a solid changes the solid only inside that part's old and new bounds: the
+union of the other parts is the same. A frame after such an edit only needs the pixels whose
+rays (or their shadow rays, or AO taps) come near those boxes; the others see the same solid
+along their rays and keep their values. With a 4x4-tiled wavefront most SIMD packets then have
+no active lane at all and skip every march.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import frozen
+from .nodes import value_key
+
+#: Boxes per incremental frame; more changed parts are merged into one box.
+SLOTS = 1
+
+
+class EditView:
+    """Frames of a loaded ``sdfcsg`` scene for an edit loop: after the first, each frame re-traces
+    only the pixels that the body parameter changes since the previous frame can reach.
+
+    >>> view = sc.EditView(scene)
+    >>> img = view.render()                       # a full frame
+    >>> body.set_params({"ball.radius": 0.6})
+    >>> img = view.render()                       # the pixels near the ball and its shadow
+
+    Changes are located by the parts of each body's top-level hard union (``a | b | c``, nested
+    hard unions flattened; a body of another kind is one part): the old and new bounds of every
+    changed part, grown by the reach of AO, soft shadows and the normal stencil
+    (``SphereTracer.edit_margin``). A pixel is re-traced when its camera ray enters such a box
+    before its previous hit, or when the shadow ray of that hit toward a delta emitter passes
+    one. Kept pixels may differ from a fresh render within the march's tolerance (step lengths
+    depend on the whole distance field), not more; re-traced ones are the fresh render's.
+
+    Full frames: the first one, after :meth:`reset`, after any change of the sensors, emitters,
+    native shapes, integrator settings, film, body structure (checked every frame), and for
+    set-ups this does not cover (a film other than a box-filtered ``hdrfilm`` whose size is a
+    multiple of 4, area emitters, gradients enabled on a body parameter), which render through
+    :func:`sdfcsg.frozen.render_frame`. One sample per pixel, ``seed`` fixed.
+    """
+
+    def __init__(self, scene, seed: int = 0):
+        integ = scene.integrator()
+        if not hasattr(integ, "prepare_frame"):
+            raise TypeError(f"scene: EditView needs the sdfcsg integrator, got {type(integ).__name__}")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed: expected an integer >= 0, got {seed!r}")
+        self.scene = scene
+        self.seed = int(seed)
+        self._state = None
+        self._mask = None
+        #: Whether the last frame was incremental (False: a full frame), None before the first.
+        self.incremental = None
+
+    def reset(self) -> None:
+        """Make the next frame a full one."""
+        self._state = None
+
+    @property
+    def fraction(self) -> float:
+        """Share of the pixels the last frame traced (1 for full frames)."""
+        if self._mask is None:
+            return 1.0
+        import drjit as dr
+
+        return float(dr.count(self._mask)[0]) / max(dr.width(self._mask), 1)
+
+    def render(self):
+        """The next frame, as a Dr.Jit tensor like ``mi.render``'s."""
+        scene, integ = self.scene, self.scene.integrator()
+        with frozen._prepared(integ, scene) as frame:
+            if self._supported(integ, frame):
+                return self._render(integ, frame)
+        self._state = self._mask = None
+        self.incremental = False
+        return frozen.render_frame(scene, spp=1, seed=self.seed)
+
+    # -- internals -------------------------------------------------------------------------------
+    def _supported(self, integ, frame) -> bool:
+        from .render import mitsuba
+        from .trace import TILE
+
+        mi = mitsuba()
+        film = self.scene.sensors()[0].film()
+        w, h = (int(v) for v in film.crop_size())
+        from .integrators.sphere_tracer import _is_environment
+
+        ok_emitters = all(mi.has_flag(em.flags(), mi.EmitterFlags.Delta) or _is_environment(em)
+                          for em in self.scene.emitters())
+        return (not frozen._attached(frame) and integ._direct_film(film) and w % TILE == 0 and h % TILE == 0
+                and ok_emitters)
+
+    def _render(self, integ, frame):
+        from .render import mitsuba
+
+        mi = mitsuba()
+        scene = self.scene
+        key = frozen._key((id(scene), integ.frame_key()))
+        outside, outside_kept = _outside_key(mi, scene, frame)
+        bodies = [body for body, _ in frame["bodies"]]
+        parts = [_parts(body) for body in bodies]
+        kept, keys = [], []
+        for body, (_, sizes) in zip(bodies, parts):
+            k, idx = value_key(body.param_values())
+            kept.append(k)
+            keys.append(_split(idx, sizes))
+        st = self._state
+        boxes = None
+        if st is not None and st["key"] == key and st["outside"] == outside:
+            part_boxes = st["part_boxes"]
+            boxes = []
+            for b, (items, _) in enumerate(parts):
+                for i, item in enumerate(items):
+                    if keys[b][i] != st["keys"][b][i]:
+                        boxes.append(part_boxes[b][i])
+                        part_boxes[b][i] = _bounds(item)
+                        boxes.append(part_boxes[b][i])
+            margin = integ.edit_margin()
+            slots = _slots([(lo - margin, hi + margin) for lo, hi in boxes])
+            data, t = st["data"], st["t"]
+        if boxes is None:  # a full frame: one box around everything, nothing to keep
+            part_boxes = [[_bounds(item) for item in items] for items, _ in parts]
+            big = np.full(3, 1e5)
+            slots = _slots([(-big, big)])
+            film = scene.sensors()[0].film()
+            w, h = (int(v) for v in film.crop_size())
+            import drjit as dr
+
+            data = dr.zeros(mi.Float, w * h * integ.direct_channels(film))
+            t = dr.full(mi.Float, dr.inf, w * h)
+        f = frozen._frozen("edit", integ, _edit_frozen) if frozen.FREEZE else _edit_frozen
+        img, data, t, mask = frozen._call(f, key, scene, integ.frame_state(), data, t, slots, mi.UInt32(self.seed))
+        self._state = {"key": key, "outside": outside, "keys": keys, "kept": (kept, outside_kept),
+                       "part_boxes": part_boxes, "data": data, "t": t}
+        self._mask = mask
+        self.incremental = boxes is not None
+        return img
+
+
+def _edit_frozen(key, scene, state, data, t, boxes, seed):
+    # ``key`` and ``state`` as in sdfcsg.frozen._render_frozen: inputs only, so that a new
+    # structure or new variables re-trace.
+    from .render import mitsuba
+
+    integ = scene.integrator()
+    integ._frame["keep"] = {"data": data, "t": t, "boxes": boxes}
+    try:
+        img = mitsuba().render(scene, spp=1, seed=seed)
+        out = integ._frame.pop("keep_out")
+    finally:
+        integ._frame.pop("keep", None)
+    return img, out["data"], out["t"], out["mask"]
+
+
+def _parts(body):
+    """(parts, number of JIT indices of each part's parameters): the items of the top-level hard
+    union, or the whole body; kept with the body while its structure is the same."""
+    import drjit as dr
+
+    from .accel import _union_items
+    from .ops import Union
+
+    def compute():
+        items = _union_items(body) if isinstance(body, Union) and not body.smooth else [body]
+        sizes = [len(dr.detail.collect_indices(item.param_values())) for item in items]
+        # Parameters shared between parts (a node used twice) break the split: one part then.
+        if sum(sizes) != len(dr.detail.collect_indices(body.param_values())):
+            items, sizes = [body], [sum(sizes)]
+        return items, sizes
+    memo = body._memo
+    hit = memo.get(("edit_parts", id(body)))
+    if hit is None:
+        hit = memo[("edit_parts", id(body))] = compute()
+    return hit
+
+
+def _split(idx, sizes) -> list[tuple]:
+    out, i = [], 0
+    for n in sizes:
+        out.append(tuple(idx[i:i + n]))
+        i += n
+    return out
+
+
+def _bounds(node):
+    lo, hi = node.bounds()
+    return np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+
+
+def _slots(boxes):
+    """:data:`SLOTS` opaque ``(lo, hi)`` pairs holding ``boxes``; unused slots are empty (lo > hi)."""
+    from .accel import padded_f32
+    from .trace import box_param
+
+    boxes = [(lo, hi) for lo, hi in boxes if np.all(lo <= hi)]
+    if len(boxes) > SLOTS:
+        boxes = [(np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0))]
+    out = []
+    for i in range(SLOTS):
+        if i < len(boxes):
+            lo, hi = padded_f32(*boxes[i], pad=0.0)
+        else:
+            lo, hi = np.ones(3), -np.ones(3)
+        out.append(box_param(lo, hi))
+    return out
+
+
+def _outside_key(mi, scene, frame) -> tuple:
+    """What an incremental frame assumes unchanged besides the bodies: the sensors', emitters'
+    and native shapes' parameters (variables by JIT index, other values by value), and the
+    variables to hold while the key is kept."""
+    import drjit as dr
+
+    proxies = {pid for _, pid in frame["bodies"]}
+    from .integrators.csg_shape import shape_index
+
+    objs = list(scene.sensors()) + list(scene.emitters())
+    objs += [s for s in scene.shapes() if shape_index(s) not in proxies]
+    out, kept = [], []
+    for obj in objs:
+        params = mi.traverse(obj)
+        for k in params.keys():
+            v = params[k]
+            if dr.is_array_v(v):
+                kept.append(v)  # held, so an in-place write copies to a new index
+                out.append((k, tuple(dr.detail.collect_indices(v))))
+            else:
+                out.append((k, repr(v)))
+    return tuple(out), kept

@@ -1,0 +1,187 @@
+"""EditView (sdfcsg.incremental): incremental frames against fresh renders of the same state."""
+
+import drjit as dr
+import numpy as np
+import pytest
+
+import sdfcsg as sc
+from sdfcsg import frozen
+from sdfcsg.incremental import EditView
+from sdfcsg.render import mitsuba, render_frame, scene_dict
+
+CAM = sc.Camera(origin=(3.2, -2.6, 2.4), target=(0.0, 0.0, -0.2), fov=45)
+RES = (64, 48)
+SUN = {"type": "directional", "direction": [-0.2, 0.1, -1.0], "irradiance": {"type": "rgb", "value": [2.0, 2.0, 2.0]}}
+SKY = {"type": "constant", "radiance": {"type": "rgb", "value": [0.2, 0.2, 0.25]}}
+
+
+def _body():
+    """A table with a hole, a post, and a ball high above the table (its shadow falls on it)."""
+    table = sc.box((2.4, 2.4, 0.2), center=(0.0, 0.0, -0.6), name="table") - sc.cylinder(
+        0.3, 1.0, center=(-0.6, 0.5, -0.6), name="hole")
+    return table | sc.box((0.3, 0.3, 0.8), center=(0.7, -0.6, -0.1), name="post") | sc.sphere(
+        0.25, center=(0.2, 0.3, 0.9), name="ball")
+
+
+def _scene(body, lights=(SUN, SKY), aov=None, **film):
+    mi = mitsuba()
+    d = scene_dict(body, camera=CAM, resolution=RES, spp=1, aov=aov, lights=[dict(x) for x in lights])
+    d["sensor"]["film"].update(film)
+    return mi.load_dict(d)
+
+
+def _check(view, scene, *, incremental, max_fraction=1.0):
+    """The view's next frame against a fresh render of the same state."""
+    got = np.array(view.render())
+    want = np.array(render_frame(scene, spp=1, seed=view.seed))
+    assert view.incremental is incremental
+    if incremental:
+        assert 0.0 <= view.fraction <= max_fraction
+    # Kept pixels may differ within the march's tolerance (a hit within eps * t, a normal there);
+    # a pixel the view fails to re-trace differs by whole shades.
+    np.testing.assert_allclose(got, want, rtol=1e-3, atol=1e-3)
+    assert np.mean(np.abs(got - want) > 1e-5) < 0.01
+    return got
+
+
+def test_first_frame_is_a_full_render(variant_llvm_ad_rgb):
+    scene = _scene(_body())
+    view = EditView(scene)
+    assert view.incremental is None
+    got = np.array(view.render())
+    assert view.incremental is False and view.fraction == 1.0
+    assert np.array_equal(got, np.array(render_frame(scene, spp=1, seed=0)))
+
+
+@pytest.mark.parametrize("aov", [None, "depth", "normal", "ao"])
+def test_edits_match_fresh_renders(variant_llvm_ad_rgb, aov):
+    body = _body()
+    scene = _scene(body, aov=aov)
+    view = EditView(scene)
+    view.render()
+    rng = np.random.default_rng(7)
+    for i in range(4):
+        c = np.array([0.2, 0.3, 0.9]) + rng.normal(0.0, 0.08, 3)
+        body.set_params({"ball.center": c.tolist(), **({"post.size": [0.3, 0.3, 0.8 + 0.05 * i]} if i == 2 else {})})
+        _check(view, scene, incremental=True, max_fraction=0.6)
+
+
+def test_a_moving_shadow_is_re_traced(variant_llvm_ad_rgb):
+    # Table pixels in the ball's old and new shadow change although their rays pass far from the
+    # ball: only the shadow-ray test finds them.
+    body = _body()
+    scene = _scene(body, lights=(SUN,))
+    view = EditView(scene)
+    before = np.array(view.render())
+    body.set_params({"ball.center": [-0.3, -0.2, 0.9]})
+    after = _check(view, scene, incremental=True, max_fraction=0.5)
+    changed = np.any(np.abs(after - before) > 1e-3, axis=-1)
+    assert changed.sum() > 20
+    # The ball's shadow region moved on the table: pixels below the ball's image changed.
+    rows = np.nonzero(changed.any(axis=1))[0]
+    assert rows.max() > RES[1] // 2
+
+
+def test_nothing_changed_traces_nothing(variant_llvm_ad_rgb):
+    scene = _scene(_body())
+    view = EditView(scene)
+    first = np.array(view.render())
+    again = np.array(view.render())
+    assert view.incremental and view.fraction == 0.0
+    assert np.array_equal(first, again)
+
+
+def test_several_parts_and_a_body_without_top_union(variant_llvm_ad_rgb):
+    body = _body()
+    scene = _scene(body)
+    view = EditView(scene)
+    view.render()
+    body.set_params({"ball.radius": 0.3, "post.center": [0.6, -0.6, -0.1], "hole.radius": 0.35})
+    _check(view, scene, incremental=True)
+    # A difference at the top: the whole body is one part.
+    body2 = sc.box(1.5, name="cube") - sc.sphere(0.9, name="ball")
+    scene2 = _scene(body2)
+    view2 = EditView(scene2)
+    view2.render()
+    body2.set_params({"ball.radius": 0.95})
+    _check(view2, scene2, incremental=True)
+
+
+def test_camera_change_and_reset_give_full_frames(variant_llvm_ad_rgb):
+    mi = mitsuba()
+    body = _body()
+    scene = _scene(body)
+    view = EditView(scene)
+    view.render()
+    params = mi.traverse(scene)
+    params["sensor.to_world"] = mi.ScalarTransform4f().look_at(origin=[3.0, -2.8, 2.2], target=[0, 0, -0.2],
+                                                               up=[0, 0, 1])
+    params.update()
+    _check(view, scene, incremental=False)
+    body.set_params({"ball.radius": 0.2})
+    _check(view, scene, incremental=True)
+    view.reset()
+    _check(view, scene, incremental=False)
+
+
+def test_light_change_gives_a_full_frame(variant_llvm_ad_rgb):
+    mi = mitsuba()
+    scene = _scene(_body())
+    view = EditView(scene)
+    view.render()
+    params = mi.traverse(scene)
+    key = next(k for k in params.keys() if k.endswith("irradiance.value"))
+    params[key] = mi.Color3f(1.0, 0.5, 0.5)
+    params.update()
+    _check(view, scene, incremental=False)
+
+
+def test_rgba_film_and_unfrozen_frames(variant_llvm_ad_rgb, monkeypatch):
+    monkeypatch.setattr(frozen, "FREEZE", False)
+    body = _body()
+    scene = _scene(body, pixel_format="rgba")
+    view = EditView(scene, seed=3)
+    view.render()
+    body.set_params({"ball.center": [0.0, 0.0, 0.8]})
+    got = _check(view, scene, incremental=True, max_fraction=0.6)
+    assert got.shape[-1] == 4
+
+
+def test_unsupported_set_ups_render_full_frames(variant_llvm_ad_rgb):
+    area = {"type": "rectangle", "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [3.0, 3.0, 3.0]}}}
+    mi = mitsuba()
+    body = _body()
+    d = scene_dict(body, camera=CAM, resolution=RES, spp=1, lights=[SUN])
+    d["panel"] = {**area, "to_world": mi.ScalarTransform4f().translate([0, 0, 3]).scale(0.5)}
+    scene = mi.load_dict(d)
+    view = EditView(scene)
+    view.render()
+    body.set_params({"ball.radius": 0.3})
+    _check(view, scene, incremental=False)
+    # A film size that is not a multiple of the 4x4 tiles.
+    odd = _scene(_body(), width=30)
+    view = EditView(odd)
+    _check(view, odd, incremental=False)
+
+
+def test_bad_arguments(variant_llvm_ad_rgb):
+    mi = mitsuba()
+    native = mi.load_dict({"type": "scene", "integrator": {"type": "path"}, "s": {"type": "sphere"}})
+    with pytest.raises(TypeError, match="scene: EditView needs the sdfcsg integrator"):
+        EditView(native)
+    for seed in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="seed"):
+            EditView(_scene(_body()), seed=seed)
+
+
+def test_gradients_enabled_give_plain_frames(variant_llvm_ad_rgb):
+    body = _body()
+    scene = _scene(body)
+    view = EditView(scene)
+    view.render()
+    r = dr.opaque(dr.llvm.ad.Float, 0.25)
+    dr.enable_grad(r)
+    body.set_params({"ball.radius": r})
+    got = np.array(view.render())
+    assert view.incremental is False
+    assert got.shape == (RES[1], RES[0], 3)
