@@ -437,10 +437,11 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
 
         ``keep["boxes"]``: ``[(lo, hi)]`` holding everything an edit changed (the old and new boxes
         of the changed parts, grown by :meth:`edit_margin`); ``keep["t"]``: each lane's hit distance
-        in the previous frame (inf: a miss). A lane is affected when its primary ray enters a box
-        before that hit, or when the shadow ray of that hit toward a delta emitter passes one
-        (environment light only reaches through AO, which the margin covers). Other lanes see the
-        same solid along their rays as before, and keep their values."""
+        in the previous frame (inf: a miss); ``keep["union"]``: the previous frame's union box.
+        A lane is affected when its primary ray enters a box before that hit, or when the shadow
+        ray of that hit toward a delta emitter passes one or leaves the union box elsewhere than
+        before (environment light only reaches through AO, which the margin covers). Other lanes
+        see the same solid along their rays as before, and keep their values."""
         with dr.suspend_grad():
             o, d = mi.Point3f(dr.detach(ray.o)), mi.Vector3f(dr.detach(ray.d))
             t_prev = mi.Float(keep["t"])
@@ -455,6 +456,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             was_hit = dr.isfinite(t_prev)
             it = dr.zeros(mi.Interaction3f, dr.width(o))
             it.p = dr.fma(d, dr.select(was_hit, t_prev, 0.0), o)
+            union = keep.get("union"), self._frame["union_box"]
             for em in scene.emitters():
                 if _is_environment(em):
                     continue
@@ -462,6 +464,11 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 for (lo, hi), ok in zip(keep["boxes"], used):
                     tn, tf = trace.ray_box(it.p, ds.d, lo, hi)
                     out |= ok & was_hit & (ds.pdf > 0) & (tn <= tf) & (tf >= 0.0) & (tn <= ds.dist)
+                if None not in union:
+                    # The soft-shadow march ends where its ray leaves the bodies' union box: where
+                    # an edit moved that exit, the shadow's minimum may come out different.
+                    (_, tf_old), (_, tf_new) = (trace.ray_box(it.p, ds.d, lo, hi) for lo, hi in union)
+                    out |= was_hit & (ds.pdf > 0) & (tf_old != tf_new)
             return out
 
     def edit_margin(self) -> float:

@@ -120,7 +120,7 @@ class EditView:
                         boxes.append(part_boxes[b][i])
             margin = integ.edit_margin()
             slots = _slots([(lo - margin, hi + margin) for lo, hi in boxes])
-            data, t = st["data"], st["t"]
+            data, t, union = st["data"], st["t"], st["union"]
         if boxes is None:  # a full frame: one box around everything, nothing to keep
             part_boxes = [[_bounds(item) for item in items] for items, _ in parts]
             big = np.full(3, 1e5)
@@ -131,22 +131,24 @@ class EditView:
 
             data = dr.zeros(mi.Float, w * h * integ.direct_channels(film))
             t = dr.full(mi.Float, dr.inf, w * h)
+            union = frame["union_box"]
         f = frozen._frozen("edit", integ, _edit_frozen) if frozen.FREEZE else _edit_frozen
-        img, data, t, mask = frozen._call(f, key, scene, integ.frame_state(), data, t, slots, mi.UInt32(self.seed))
+        img, data, t, mask = frozen._call(f, key, scene, integ.frame_state(), data, t, slots, union,
+                                          mi.UInt32(self.seed))
         self._state = {"key": key, "outside": outside, "keys": keys, "kept": (kept, outside_kept),
-                       "part_boxes": part_boxes, "data": data, "t": t}
+                       "part_boxes": part_boxes, "data": data, "t": t, "union": frame["union_box"]}
         self._mask = mask
         self.incremental = boxes is not None
         return img
 
 
-def _edit_frozen(key, scene, state, data, t, boxes, seed):
+def _edit_frozen(key, scene, state, data, t, boxes, union, seed):
     # ``key`` and ``state`` as in sdfcsg.frozen._render_frozen: inputs only, so that a new
     # structure or new variables re-trace.
     from .render import mitsuba
 
     integ = scene.integrator()
-    integ._frame["keep"] = {"data": data, "t": t, "boxes": boxes}
+    integ._frame["keep"] = {"data": data, "t": t, "boxes": boxes, "union": union}
     try:
         img = mitsuba().render(scene, spp=1, seed=seed)
         out = integ._frame.pop("keep_out")

@@ -82,6 +82,21 @@ def test_a_moving_shadow_is_re_traced(variant_llvm_ad_rgb):
     assert rows.max() > RES[1] // 2
 
 
+def test_a_moved_union_box_re_traces_the_shadows_it_ends(variant_llvm_ad_rgb):
+    # Soft-shadow marches end at the bodies' union box; raising the top ball raises its top face,
+    # so grazing shadow rays over the other ball now sample further: their penumbra changes.
+    sun = {**SUN, "direction": [-0.6, 0.2, -1.0]}
+    body = sc.box((2.4, 2.4, 0.2), center=(0.0, 0.0, -0.6), name="table") | sc.sphere(
+        0.3, center=(0.3, -0.3, 0.0), name="b") | sc.sphere(0.3, center=(-0.5, 0.5, 0.0), name="a")
+    mi = mitsuba()
+    scene = mi.load_dict(scene_dict(body, camera=CAM, resolution=(128, 96), spp=1, lights=[sun]))
+    view = EditView(scene)
+    view.render()
+    for z in (0.5, 1.0, 0.0):
+        body.set_params({"a.center": [-0.5, 0.5, z]})
+        _check(view, scene, incremental=True, max_fraction=0.6)
+
+
 def test_nothing_changed_traces_nothing(variant_llvm_ad_rgb):
     scene = _scene(_body())
     view = EditView(scene)
