@@ -12,7 +12,6 @@ from __future__ import annotations
 import numpy as np
 
 from . import frozen
-from .nodes import value_key
 
 #: Boxes per incremental frame; more changed parts are merged into one box.
 SLOTS = 1
@@ -104,7 +103,7 @@ class EditView:
         parts = [_parts(body) for body in bodies]
         kept, keys = [], []
         for body, (_, sizes) in zip(bodies, parts):
-            k, idx = value_key(body.param_values())
+            k, idx = body.values_key()
             kept.append(k)
             keys.append(_split(idx, sizes))
         st = self._state

@@ -127,13 +127,15 @@ _READS: dict = {}
 _READS_MAX = 1 << 14
 
 
-def cached(store: dict, key, arrays, compute):
+def cached(store: dict, key, arrays, compute, current=None):
     """``compute()`` kept in ``store[key]`` until one of the Dr.Jit ``arrays`` it derives from
-    changes (see :func:`value_key`)."""
+    changes (see :func:`value_key`). ``current``: ``value_key(arrays)`` where the caller keeps
+    one for these arrays (it is then only made once for several memos of the same values)."""
     hit = store.get(key)
-    if hit is not None and hit[1] == _current_indices(arrays):
+    idx = _current_indices(arrays) if current is None else current[1]
+    if hit is not None and hit[1] == idx:
         return hit[2]
-    kept, idx = value_key(arrays)
+    kept, idx = value_key(arrays) if current is None else current
     value = compute()
     store[key] = (kept, idx, value)
     return value
@@ -240,7 +242,17 @@ class Node:
         ``values``: ``self.param_values()`` where the caller already has it."""
         # id(self) in the key: shallow copies of a node share its memo dict (sdfcsg.compare).
         values = self.param_values() if values is None else values
-        return cached(self._memo, ("subtree", name, id(self)), values, compute)
+        return cached(self._memo, ("subtree", name, id(self)), values, compute, self.values_key(values))
+
+    def values_key(self, values=None) -> tuple[list, list]:
+        """:func:`value_key` of ``self.param_values()`` (or ``values``, the same list), made once
+        per state of the subtree's parameters and shared by its memos."""
+        values = self.param_values() if values is None else values
+        k = ("values_key", id(self))
+        hit = self._memo.get(k)
+        if hit is None or hit[1] != _current_indices(values):
+            hit = self._memo[k] = value_key(values)
+        return hit
 
     def param_values(self) -> list:
         """The parameter arrays of this subtree, in the order of ``params()`` (without building
