@@ -383,8 +383,9 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             active = mi.Bool(True) if keep is None else self._affected(scene, ray, keep)
             L, valid, aovs, _ = self.sample(dr.ADMode.Primal, scene, sampler, ray, active=active)
             alpha = dr.select(valid, mi.Float(1), mi.Float(0))
+            image = None
             if direct:
-                block = self._direct_block(film, pos, L * weight, alpha, aovs, keep, active)
+                block, image = self._direct_block(film, pos, L * weight, alpha, aovs, keep, active)
             else:
                 block = film.create_block()
                 block.set_coalesce(block.coalesce() and spp >= 4)
@@ -392,8 +393,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                     block, film, pos, value=L * weight, weight=1.0, alpha=alpha, aovs=aovs,
                     wavelengths=ray.wavelengths)
             del sampler, ray, weight, pos, L, valid
-            film.put_block(block)
-            return film.develop()
+            film.put_block(block)  # (the film holds the frame too, as after Mitsuba's render)
+            return film.develop() if image is None else image
 
     @staticmethod
     def _direct_film(film) -> bool:
@@ -407,7 +408,11 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         """The image block of one sample per pixel: ``ImageBlock.put`` of a box filter without its
         weights and atomics. Every pixel of the crop gets exactly one lane (tiled lanes, spp=1),
         so the storage needs no clearing. ``keep``: an incremental frame (see :meth:`_affected`):
-        only the ``active`` lanes are written, into a copy of the previous frame's block."""
+        only the ``active`` lanes are written, into a copy of the previous frame's block.
+
+        Returns the block and, for an RGB(A) film outside incremental frames, the developed
+        image too, written by the same kernel: ``film.develop()`` would divide by the weights
+        (all 1) in a pass of its own (0.4-0.5 ms at 512^2)."""
         w, h = (int(v) for v in film.crop_size())
         off = mi.ScalarPoint2i(film.crop_offset())
         chans = [value[0], value[1], value[2]]
@@ -421,12 +426,19 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         # One scatter of all channels (interleaved, as the block stores them): separate scatters
         # into one target would each end the kernel.
         dr.scatter(data, dr.llvm.ad.ArrayXf(*chans), mi.UInt32(p.y * w + p.x), active)
+        image = None
         if keep is not None:
             out = self._frame["keep_out"] = {"data": data, "mask": mi.Bool(active),
                                              "t": dr.select(active, self._frame.pop("lane_t"), keep["t"])}
             dr.schedule(out["t"], out["mask"])  # with the block's scatter (not a second trace)
-        return mi.ImageBlock(mi.TensorXf(data, (h, w, c)), offset=off, rfilter=film.rfilter(), border=False,
-                             normalize=False, coalesce=False)
+        elif any(f"pixel_format = {pf}," in str(film) for pf in ("rgb", "rgba")):  # develop converts others
+            shown = chans[:c - 1 - len(aovs)] + list(aovs)  # all but the weight
+            image = dr.empty(mi.Float, w * h * len(shown))
+            dr.scatter(image, dr.llvm.ad.ArrayXf(*shown), mi.UInt32(p.y * w + p.x))
+            image = mi.TensorXf(image, (h, w, len(shown)))
+        block = mi.ImageBlock(mi.TensorXf(data, (h, w, c)), offset=off, rfilter=film.rfilter(), border=False,
+                              normalize=False, coalesce=False)
+        return block, image
 
     def direct_channels(self, film) -> int:
         """Channels of a directly written block (:meth:`_direct_block`): R, G, B, [A], W, AOVs."""

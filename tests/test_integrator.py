@@ -97,7 +97,8 @@ def test_primary_rays_are_generated_in_4x4_pixel_tiles(res, spp, crop, tiled):
 
 @pytest.mark.parametrize("aov, pixel_format, crop, spp", [
     (None, "rgb", None, 1), ("depth,normal,mask", "rgb", None, 1), ("albedo,ao", "rgba", None, 1),
-    ("mask", "rgb", (4, 2, 8, 8), 1), (None, "rgba", None, 2), ("depth", "rgb", (0, 0, 12, 8), 1)])
+    ("mask", "rgb", (4, 2, 8, 8), 1), (None, "rgba", None, 2), ("depth", "rgb", (0, 0, 12, 8), 1),
+    ("depth", "luminance", None, 1), (None, "xyz", None, 1)])
 def test_frames_written_directly_equal_imageblock_splats(aov, pixel_format, crop, spp, monkeypatch):
     # One sample per pixel skips ImageBlock.put (SphereTracer._direct_block): the image must be
     # the one Mitsuba's splatting gives, bit for bit.
@@ -112,6 +113,7 @@ def test_frames_written_directly_equal_imageblock_splats(aov, pixel_format, crop
                                    crop_height=crop[3])
     scene = mi.load_dict(d)
     got = np.array(mi.render(scene, spp=spp, seed=3))
+    held = np.array(scene.sensors()[0].film().develop())  # the film holds the same frame
     calls = []
     orig = SphereTracer._direct_block
     monkeypatch.setattr(SphereTracer, "_direct_block", lambda *a: calls.append(1) or orig(*a))
@@ -121,7 +123,27 @@ def test_frames_written_directly_equal_imageblock_splats(aov, pixel_format, crop
     assert got.shape == want.shape and np.isfinite(got).all()
     np.testing.assert_array_equal(got, want)
     np.testing.assert_array_equal(again, want)
+    np.testing.assert_array_equal(held, want)
     assert bool(calls) == (spp == 1)  # the direct path is taken for one sample per pixel
+
+
+@pytest.mark.parametrize("pixel_format, develops", [("rgb", False), ("rgba", False), ("luminance", True)])
+def test_direct_frames_need_no_develop_pass(pixel_format, develops):
+    # RGB(A) images come out of the frame's kernel; other pixel formats are converted by develop().
+    body = sc.sphere(0.8)
+    d = scene_dict(body, camera=sc.Camera(origin=(2.5, -3.0, 1.8)), resolution=(16, 12), spp=1)
+    d["integrator"]["aovs"] = "depth"
+    d["sensor"]["film"].update(pixel_format=pixel_format)
+    scene = mi.load_dict(d)
+    dr.eval(mi.render(scene, spp=1))
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.eval(mi.render(scene, spp=1, seed=1))
+        sizes = [k["size"] for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert 16 * 12 in sizes  # the frame
+    assert any(s > 16 * 12 for s in sizes) == develops
 
 
 def test_traverse_exposes_body_parameters_and_update_changes_render():
