@@ -427,18 +427,25 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         # into one target would each end the kernel.
         dr.scatter(data, dr.llvm.ad.ArrayXf(*chans), mi.UInt32(p.y * w + p.x), active)
         image = None
+        if self.develops_directly(film):
+            shown = chans[:c - 1 - len(aovs)] + list(aovs)  # all but the weight
+            image = dr.empty(mi.Float, w * h * len(shown)) if keep is None else mi.Float(keep["image"])
+            dr.scatter(image, dr.llvm.ad.ArrayXf(*shown), mi.UInt32(p.y * w + p.x), active)
         if keep is not None:
-            out = self._frame["keep_out"] = {"data": data, "mask": mi.Bool(active),
+            out = self._frame["keep_out"] = {"data": data, "image": image, "mask": mi.Bool(active),
                                              "t": dr.select(active, self._frame.pop("lane_t"), keep["t"])}
             dr.schedule(out["t"], out["mask"])  # with the block's scatter (not a second trace)
-        elif any(f"pixel_format = {pf}," in str(film) for pf in ("rgb", "rgba")):  # develop converts others
-            shown = chans[:c - 1 - len(aovs)] + list(aovs)  # all but the weight
-            image = dr.empty(mi.Float, w * h * len(shown))
-            dr.scatter(image, dr.llvm.ad.ArrayXf(*shown), mi.UInt32(p.y * w + p.x))
+        if image is not None:
             image = mi.TensorXf(image, (h, w, len(shown)))
         block = mi.ImageBlock(mi.TensorXf(data, (h, w, c)), offset=off, rfilter=film.rfilter(), border=False,
                               normalize=False, coalesce=False)
         return block, image
+
+    @staticmethod
+    def develops_directly(film) -> bool:
+        """Whether a direct frame's kernel also writes the developed image (an RGB(A) film:
+        ``develop()`` only divides by the weights, all 1; other pixel formats convert colours)."""
+        return any(f"pixel_format = {pf}," in str(film) for pf in ("rgb", "rgba"))
 
     def direct_channels(self, film) -> int:
         """Channels of a directly written block (:meth:`_direct_block`): R, G, B, [A], W, AOVs."""

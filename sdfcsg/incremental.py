@@ -119,7 +119,7 @@ class EditView:
                         boxes.append(part_boxes[b][i])
             margin = integ.edit_margin()
             slots = _slots([(lo - margin, hi + margin) for lo, hi in boxes])
-            data, t, union = st["data"], st["t"], st["union"]
+            data, image, t, union = st["data"], st["image"], st["t"], st["union"]
         if boxes is None:  # a full frame: one box around everything, nothing to keep
             part_boxes = [[_bounds(item) for item in items] for items, _ in parts]
             big = np.full(3, 1e5)
@@ -128,32 +128,34 @@ class EditView:
             w, h = (int(v) for v in film.crop_size())
             import drjit as dr
 
-            data = dr.zeros(mi.Float, w * h * integ.direct_channels(film))
+            c = integ.direct_channels(film)
+            data = dr.zeros(mi.Float, w * h * c)
+            image = dr.zeros(mi.Float, w * h * (c - 1)) if integ.develops_directly(film) else None
             t = dr.full(mi.Float, dr.inf, w * h)
             union = frame["union_box"]
         f = frozen._frozen("edit", integ, _edit_frozen) if frozen.FREEZE else _edit_frozen
-        img, data, t, mask = frozen._call(f, key, scene, integ.frame_state(), data, t, slots, union,
-                                          mi.UInt32(self.seed))
+        img, data, image, t, mask = frozen._call(f, key, scene, integ.frame_state(), data, image, t, slots, union,
+                                                 mi.UInt32(self.seed))
         self._state = {"key": key, "outside": outside, "keys": keys, "kept": (kept, outside_kept),
-                       "part_boxes": part_boxes, "data": data, "t": t, "union": frame["union_box"]}
+                       "part_boxes": part_boxes, "data": data, "image": image, "t": t, "union": frame["union_box"]}
         self._mask = mask
         self.incremental = boxes is not None
         return img
 
 
-def _edit_frozen(key, scene, state, data, t, boxes, union, seed):
+def _edit_frozen(key, scene, state, data, image, t, boxes, union, seed):
     # ``key`` and ``state`` as in sdfcsg.frozen._render_frozen: inputs only, so that a new
     # structure or new variables re-trace.
     from .render import mitsuba
 
     integ = scene.integrator()
-    integ._frame["keep"] = {"data": data, "t": t, "boxes": boxes, "union": union}
+    integ._frame["keep"] = {"data": data, "image": image, "t": t, "boxes": boxes, "union": union}
     try:
         img = mitsuba().render(scene, spp=1, seed=seed)
         out = integ._frame.pop("keep_out")
     finally:
         integ._frame.pop("keep", None)
-    return img, out["data"], out["t"], out["mask"]
+    return img, out["data"], out["image"], out["t"], out["mask"]
 
 
 def _parts(body):
