@@ -275,13 +275,15 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         self._frame = None
         bodies = self._bind(scene)
         fast = [self._fast_body(body) for body, _ in bodies]
-        union_box = None
+        union_box = union_bounds = None
         if bodies:
             los, his = zip(*[q["bounds"] for q in fast])
-            union_box = trace.box_param(np.min(los, axis=0) - BOUNDS_PAD, np.max(his, axis=0) + BOUNDS_PAD)
+            union_bounds = (np.min(los, axis=0) - BOUNDS_PAD, np.max(his, axis=0) + BOUNDS_PAD)
+            union_box = trace.box_param(*union_bounds)
         ids = {pid for _, pid in bodies}
         only_proxies = all(shape_index(sh) in ids for sh in scene.shapes())
-        self._frame = {"bodies": bodies, "fast": fast, "union_box": union_box, "only_proxies": only_proxies,
+        self._frame = {"bodies": bodies, "fast": fast, "union_box": union_box, "union_bounds": union_bounds,
+                       "only_proxies": only_proxies,
                        "image": _wavefront_size(scene)}
         return self._frame
 
@@ -456,7 +458,9 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
 
         ``keep["boxes"]``: ``[(lo, hi)]`` holding everything an edit changed (the old and new boxes
         of the changed parts, grown by :meth:`edit_margin`); ``keep["t"]``: each lane's hit distance
-        in the previous frame (inf: a miss); ``keep["union"]``: the previous frame's union box.
+        in the previous frame (inf: a miss); ``keep["union"]``: the previous frame's union box,
+        ``keep["union_grown"]`` it and this frame's grown by the margin, ``keep["reach_t"]``:
+        ``shadow_softness`` times the margin.
         A lane is affected when its primary ray enters a box before that hit, or when the shadow
         ray of that hit toward a delta emitter passes one or leaves the union box elsewhere than
         before (environment light only reaches through AO, which the margin covers). Other lanes
@@ -485,9 +489,16 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                     out |= ok & was_hit & (ds.pdf > 0) & (tn <= tf) & (tf >= 0.0) & (tn <= ds.dist)
                 if None not in union:
                     # The soft-shadow march ends where its ray leaves the bodies' union box: where
-                    # an edit moved that exit, the shadow's minimum may come out different.
+                    # an edit moved that exit, the shadow's minimum may come out different, unless
+                    # the ray passes no box grown by the margin (then f >= margin on all of it)
+                    # and ends before t = k margin in both frames (then k f / t >= 1 throughout).
                     (_, tf_old), (_, tf_new) = (trace.ray_box(it.p, ds.d, lo, hi) for lo, hi in union)
-                    out |= was_hit & (ds.pdf > 0) & (tf_old != tf_new)
+                    near = mi.Bool(False)
+                    for lo, hi in keep["union_grown"]:
+                        tn, tf = trace.ray_box(it.p, ds.d, lo, hi)
+                        near |= (tn <= tf) & (tf >= 0.0)
+                    short = dr.maximum(dr.minimum(tf_old, ds.dist), dr.minimum(tf_new, ds.dist)) <= keep["reach_t"]
+                    out |= was_hit & (ds.pdf > 0) & (tf_old != tf_new) & (near | ~short)
             return out
 
     def edit_margin(self) -> float:

@@ -9,6 +9,7 @@ no active lane at all and skip every march.
 
 from __future__ import annotations
 
+import drjit as dr
 import numpy as np
 
 from . import frozen
@@ -63,8 +64,6 @@ class EditView:
         """Share of the pixels the last frame traced (1 for full frames)."""
         if self._mask is None:
             return 1.0
-        import drjit as dr
-
         return float(dr.count(self._mask)[0]) / max(dr.width(self._mask), 1)
 
     def render(self):
@@ -108,6 +107,7 @@ class EditView:
             keys.append(_split(idx, sizes))
         st = self._state
         boxes = None
+        margin = integ.edit_margin()
         if st is not None and st["key"] == key and st["outside"] == outside:
             part_boxes = st["part_boxes"]
             boxes = []
@@ -117,39 +117,49 @@ class EditView:
                         boxes.append(part_boxes[b][i])
                         part_boxes[b][i] = _bounds(item)
                         boxes.append(part_boxes[b][i])
-            margin = integ.edit_margin()
             slots = _slots([(lo - margin, hi + margin) for lo, hi in boxes])
             data, image, t, union = st["data"], st["image"], st["t"], st["union"]
+            grown = [st["union_bounds"], frame["union_bounds"]]
         if boxes is None:  # a full frame: one box around everything, nothing to keep
             part_boxes = [[_bounds(item) for item in items] for items, _ in parts]
             big = np.full(3, 1e5)
             slots = _slots([(-big, big)])
             film = scene.sensors()[0].film()
             w, h = (int(v) for v in film.crop_size())
-            import drjit as dr
-
             c = integ.direct_channels(film)
             data = dr.zeros(mi.Float, w * h * c)
             image = dr.zeros(mi.Float, w * h * (c - 1)) if integ.develops_directly(film) else None
             t = dr.full(mi.Float, dr.inf, w * h)
             union = frame["union_box"]
+            grown = [frame["union_bounds"]] * 2
+        if frame["union_bounds"] is not None:
+            from .trace import box_param
+
+            grown = [box_param(lo - margin, hi + margin) for lo, hi in grown]
+        else:
+            grown = None
+        reach_t = mi.Float(max(integ.shadow_softness, 1.0) * margin)
+        dr.make_opaque(reach_t)
         f = frozen._frozen("edit", integ, _edit_frozen) if frozen.FREEZE else _edit_frozen
-        img, data, image, t, mask = frozen._call(f, key, scene, integ.frame_state(), data, image, t, slots, union,
-                                                 mi.UInt32(self.seed))
+        img, data, image, t, mask = frozen._call(
+            f, key, scene, integ.frame_state(), data, image, t, slots,
+            {"union": union, "union_grown": grown, "reach_t": reach_t}, mi.UInt32(self.seed))
         self._state = {"key": key, "outside": outside, "keys": keys, "kept": (kept, outside_kept),
-                       "part_boxes": part_boxes, "data": data, "image": image, "t": t, "union": frame["union_box"]}
+                       "part_boxes": part_boxes, "data": data, "image": image, "t": t, "union": frame["union_box"],
+                       "union_bounds": frame["union_bounds"]}
         self._mask = mask
         self.incremental = boxes is not None
         return img
 
 
 def _edit_frozen(key, scene, state, data, image, t, boxes, union, seed):
+    # ``union``: the previous union box and what _affected needs with it (see SphereTracer._affected).
     # ``key`` and ``state`` as in sdfcsg.frozen._render_frozen: inputs only, so that a new
     # structure or new variables re-trace.
     from .render import mitsuba
 
     integ = scene.integrator()
-    integ._frame["keep"] = {"data": data, "image": image, "t": t, "boxes": boxes, "union": union}
+    integ._frame["keep"] = {"data": data, "image": image, "t": t, "boxes": boxes, **union}
     try:
         img = mitsuba().render(scene, spp=1, seed=seed)
         out = integ._frame.pop("keep_out")
@@ -161,8 +171,6 @@ def _edit_frozen(key, scene, state, data, image, t, boxes, union, seed):
 def _parts(body):
     """(parts, number of JIT indices of each part's parameters): the items of the top-level hard
     union, or the whole body; kept with the body while its structure is the same."""
-    import drjit as dr
-
     from .accel import _union_items
     from .ops import Union
 
@@ -215,8 +223,6 @@ def _outside_key(mi, scene, frame) -> tuple:
     """What an incremental frame assumes unchanged besides the bodies: the sensors', emitters'
     and native shapes' parameters (variables by JIT index, other values by value), and the
     variables to hold while the key is kept."""
-    import drjit as dr
-
     proxies = {pid for _, pid in frame["bodies"]}
     from .integrators.csg_shape import shape_index
 

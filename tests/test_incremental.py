@@ -97,6 +97,25 @@ def test_a_moved_union_box_re_traces_the_shadows_it_ends(variant_llvm_ad_rgb):
         _check(view, scene, incremental=True, max_fraction=0.6)
 
 
+def test_shadows_on_a_native_floor_and_two_bodies(variant_llvm_ad_rgb):
+    # The floor is a Mitsuba rectangle: its pixels in the ball's old and new shadow are re-traced
+    # from their (native) hit points; a second body edited in the same frame.
+    mi = mitsuba()
+    ball = sc.sphere(0.35, center=(0.0, 0.0, 0.2), name="ball")
+    post = sc.box((0.3, 0.3, 1.0), center=(0.9, 0.6, -0.5), name="post")
+    d = scene_dict(ball, camera=CAM, resolution=RES, spp=1, lights=[SUN, SKY])
+    d["floor"] = {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, -1]).scale(3)}
+    d["post"] = sc.csg_shape(post)
+    d["integrator"]["bodies"] += f",post={d['post']['body']}"
+    scene = mi.load_dict(d)
+    view = EditView(scene)
+    before = np.array(view.render())
+    ball.set_params({"ball.center": [-0.4, 0.3, 0.2]})
+    post.set_params({"post.size": [0.3, 0.3, 1.3]})  # (raises the union box's top: many shadow rays)
+    after = _check(view, scene, incremental=True)
+    assert np.sum(np.any(np.abs(after - before) > 1e-3, axis=-1)) > 20
+
+
 def test_nothing_changed_traces_nothing(variant_llvm_ad_rgb):
     scene = _scene(_body())
     view = EditView(scene)
