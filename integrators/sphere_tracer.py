@@ -508,11 +508,9 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         r = 4.0 * self.normal_eps + 2e-3
         if self.shading:
             reach = self.ao_samples * self.ao_step
-            fast = [q for q in self._frame["fast"] if q["nonempty"]]
-            if self.shadow_softness > 0 and fast:
-                lo = np.min([q["bounds"][0] for q in fast], axis=0)
-                hi = np.max([q["bounds"][1] for q in fast], axis=0)
-                diag = float(np.linalg.norm(np.clip(hi - lo, 0.0, trace.BIG)))
+            bounds = self._frame["union_bounds"]
+            if self.shadow_softness > 0 and bounds is not None:
+                diag = float(np.linalg.norm(np.clip(bounds[1] - bounds[0], 0.0, trace.BIG)))
                 reach = max(reach, diag / self.shadow_softness)
             r += reach
         return r

@@ -32,14 +32,16 @@ class EditView:
     changed part, grown by the reach of AO, soft shadows and the normal stencil
     (``SphereTracer.edit_margin``). A pixel is re-traced when its camera ray enters such a box
     before its previous hit, or when the shadow ray of that hit toward a delta emitter passes
-    one. Kept pixels may differ from a fresh render within the march's tolerance (step lengths
-    depend on the whole distance field), not more; re-traced ones are the fresh render's.
+    one or leaves the bodies' union box elsewhere than before (``SphereTracer._affected``). Kept
+    pixels may differ from a fresh render within the march's tolerance (a march starts at its
+    body's box, which an edit may move), not more; re-traced ones are the fresh render's.
 
-    Full frames: the first one, after :meth:`reset`, after any change of the sensors, emitters,
-    native shapes, integrator settings, film, body structure (checked every frame), and for
+    Frames are those of the scene's first sensor, one sample per pixel, ``seed`` fixed. Full
+    frames: the first one, after :meth:`reset`, after any change of the sensors, emitters,
+    native shapes, integrator settings, film or body structure (checked every frame), and for
     set-ups this does not cover (a film other than a box-filtered ``hdrfilm`` whose size is a
     multiple of 4, area emitters, gradients enabled on a body parameter), which render through
-    :func:`sdfcsg.frozen.render_frame`. One sample per pixel, ``seed`` fixed.
+    :func:`sdfcsg.frozen.render_frame`.
     """
 
     def __init__(self, scene, seed: int = 0):
@@ -78,14 +80,13 @@ class EditView:
 
     # -- internals -------------------------------------------------------------------------------
     def _supported(self, integ, frame) -> bool:
+        from .integrators.sphere_tracer import _is_environment
         from .render import mitsuba
         from .trace import TILE
 
         mi = mitsuba()
         film = self.scene.sensors()[0].film()
         w, h = (int(v) for v in film.crop_size())
-        from .integrators.sphere_tracer import _is_environment
-
         ok_emitters = all(mi.has_flag(em.flags(), mi.EmitterFlags.Delta) or _is_environment(em)
                           for em in self.scene.emitters())
         return (not frozen._attached(frame) and integ._direct_film(film) and w % TILE == 0 and h % TILE == 0
@@ -107,9 +108,11 @@ class EditView:
             keys.append(_split(idx, sizes))
         st = self._state
         boxes = None
-        margin = integ.edit_margin()
+        margin = new_margin = integ.edit_margin()
         if st is not None and st["key"] == key and st["outside"] == outside:
-            part_boxes = st["part_boxes"]
+            # The reach of both frames: the old pixels saw the old solid, the new ones the new.
+            margin = max(margin, st["margin"])
+            part_boxes = [list(b) for b in st["part_boxes"]]  # (the state changes only on success)
             boxes = []
             for b, (items, _) in enumerate(parts):
                 for i, item in enumerate(items):
@@ -146,7 +149,7 @@ class EditView:
             {"union": union, "union_grown": grown, "reach_t": reach_t}, mi.UInt32(self.seed))
         self._state = {"key": key, "outside": outside, "keys": keys, "kept": (kept, outside_kept),
                        "part_boxes": part_boxes, "data": data, "image": image, "t": t, "union": frame["union_box"],
-                       "union_bounds": frame["union_bounds"]}
+                       "union_bounds": frame["union_bounds"], "margin": new_margin}
         self._mask = mask
         self.incremental = boxes is not None
         return img
