@@ -190,6 +190,8 @@ class _Hit:
 #: attributes: dr.freeze traverses those on every call of a frozen frame, and the frame's inputs
 #: are passed to it explicitly (SphereTracer.frame_state).
 _FRAMES: dict = {}
+#: id(integrator) -> (bounds key, opaque box) of the bodies' union box in its last prepared frame.
+_UNION_BOXES: dict = {}
 
 
 class SphereTracer(mi.ad.integrators.common.ADIntegrator):
@@ -279,7 +281,13 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         if bodies:
             los, his = zip(*[q["bounds"] for q in fast])
             union_bounds = (np.min(los, axis=0) - BOUNDS_PAD, np.max(his, axis=0) + BOUNDS_PAD)
-            union_box = trace.box_param(*union_bounds)
+            # The same variables while the box is the same (an unchanged body, camera moves).
+            # (Kept off the integrator's attributes, which dr.freeze traverses, as _FRAMES.)
+            key = (union_bounds[0].tobytes(), union_bounds[1].tobytes())
+            held = _UNION_BOXES.get(id(self))
+            if held is None or held[0] != key:
+                held = _UNION_BOXES[id(self)] = (key, trace.box_param(*union_bounds))
+            union_box = held[1]
         ids = {pid for _, pid in bodies}
         only_proxies = all(shape_index(sh) in ids for sh in scene.shapes())
         self._frame = {"bodies": bodies, "fast": fast, "union_box": union_box, "union_bounds": union_bounds,

@@ -379,8 +379,9 @@ def test_unchanged_body_keeps_its_prepared_frame_values():
 
     def prepared(i=integ, s=scene):
         try:
-            q = i.prepare_frame(s)["fast"][0]
-            return q, dr_.detail.collect_indices(list(q["box"]) + q["vars"])
+            frame = i.prepare_frame(s)
+            q = frame["fast"][0]
+            return q, dr_.detail.collect_indices(list(q["box"]) + q["vars"] + list(frame["union_box"]))
         finally:
             i._frame = None
 
