@@ -381,17 +381,19 @@ def test_unchanged_body_keeps_its_prepared_frame_values():
         try:
             frame = i.prepare_frame(s)
             q = frame["fast"][0]
-            return q, dr_.detail.collect_indices(list(q["box"]) + q["vars"] + list(frame["union_box"]))
+            q["union"] = dr_.detail.collect_indices(list(frame["union_box"]))
+            return q, dr_.detail.collect_indices(list(q["box"]) + q["vars"])
         finally:
             i._frame = None
 
     (a, ia), (b, ib) = prepared(), prepared()
     assert ia == ib and b["box"] is a["box"]  # same parameter variables: the same box variables
+    assert b["union"] == a["union"]  # and the same union box (per integrator)
     _, i2 = prepared(integ2, other)
     assert i2 == ia  # shared with the other integrator, which must see the current ones
     body.set_params({"cube.center": (0.7, 0.0, 0.0)})
     c, ic = prepared()
-    assert ic != ia and c["bounds"][1][0] > a["bounds"][1][0]
+    assert ic != ia and c["bounds"][1][0] > a["bounds"][1][0] and c["union"] != a["union"]
     _, i2 = prepared(integ2, other)
     assert i2 == ic
     sp = mi.traverse(scene)
