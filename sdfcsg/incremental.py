@@ -236,9 +236,34 @@ def _outside_key(mi, scene, frame) -> tuple:
         params = mi.traverse(obj)
         for k in params.keys():
             v = params[k]
-            if dr.is_array_v(v):
+            m = getattr(v, "matrix", None)
+            if dr.is_array_v(v) and dr.is_jit_v(v):
                 kept.append(v)  # held, so an in-place write copies to a new index
                 out.append((k, tuple(dr.detail.collect_indices(v))))
+            elif dr.is_array_v(m) and dr.is_jit_v(m):
+                out.append((k, _Transform(m)))
             else:
                 out.append((k, repr(v)))
     return tuple(out), kept
+
+
+class _Transform:
+    """A transform in the key: equal to another with the same matrix variables, or (read back
+    only then: 16 scalars from the device) the same values; some objects make a new matrix
+    every time they are traversed. Holds a copy of the matrix: the traversed transform is a
+    view that later updates of the object write into."""
+    __slots__ = ("matrix", "idx", "_text")
+
+    def __init__(self, matrix):
+        self.matrix = type(matrix)(matrix)
+        self.idx, self._text = tuple(dr.detail.collect_indices(self.matrix)), None
+
+    def text(self) -> str:
+        if self._text is None:
+            self._text = repr(self.matrix)
+        return self._text
+
+    def __eq__(self, other):
+        return isinstance(other, _Transform) and (self.idx == other.idx or self.text() == other.text())
+
+    __hash__ = None

@@ -114,6 +114,11 @@ def test_shadows_on_a_native_floor_and_two_bodies(variant_llvm_ad_rgb):
     post.set_params({"post.size": [0.3, 0.3, 1.3]})  # (raises the union box's top: many shadow rays)
     after = _check(view, scene, incremental=True)
     assert np.sum(np.any(np.abs(after - before) > 1e-3, axis=-1)) > 20
+    params = mi.traverse(scene)
+    params["floor.to_world"] = mi.ScalarTransform4f().translate([0, 0, -0.9]).scale(3)  # a native shape moves
+    params.update()
+    _check(view, scene, incremental=False)
+    _check(view, scene, incremental=True, max_fraction=0.0)
 
 
 def test_nothing_changed_traces_nothing(variant_llvm_ad_rgb):
