@@ -382,11 +382,14 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         if isinstance(sensor, int):
             sensor = scene.sensors()[sensor]
         film = sensor.film()
+        keep = self._frame.get("keep") if self._frame is not None else None
         with dr.suspend_grad():
-            sampler, spp = self.prepare(sensor=sensor, seed=seed, spp=spp, aovs=self.aov_names())
+            if keep is not None and keep["data"] is None:  # the film is left as it was (_direct_block)
+                sampler, spp = self._sampler(sensor, seed, spp)
+            else:
+                sampler, spp = self.prepare(sensor=sensor, seed=seed, spp=spp, aovs=self.aov_names())
             ray, weight, pos = self.sample_rays(scene, sensor, sampler)
             direct = self._lanes_tiled and spp == 1 and self._direct_film(film)
-            keep = self._frame.get("keep") if self._frame is not None else None
             if keep is not None and not direct:
                 raise ValueError("incremental frame: needs one sample per pixel of a box-filtered hdrfilm "
                                  "without border (sdfcsg.EditView checks this first)")
@@ -403,8 +406,27 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                     block, film, pos, value=L * weight, weight=1.0, alpha=alpha, aovs=aovs,
                     wavelengths=ray.wavelengths)
             del sampler, ray, weight, pos, L, valid
+            if block is None:  # an incremental frame that only keeps its image (see _direct_block)
+                return image
             film.put_block(block)  # (the film holds the frame too, as after Mitsuba's render)
             return film.develop() if image is None else image
+
+    @staticmethod
+    def _sampler(sensor, seed, spp):
+        """``ADIntegrator.prepare`` without ``film.prepare``: the same seeded sampler (the same
+        samples per lane), the film untouched (clearing it costs a memset per channel group when
+        a frozen frame records the film's state)."""
+        sampler = sensor.sampler().clone()
+        if spp != 0:
+            sampler.set_sample_count(spp)
+        spp = sampler.sample_count()
+        sampler.set_samples_per_wavefront(spp)
+        film = sensor.film()
+        size = film.crop_size()
+        if film.sample_border():
+            size += 2 * film.rfilter().border_size()
+        sampler.seed(seed, dr.prod(size) * spp)
+        return sampler, spp
 
     @staticmethod
     def _direct_film(film) -> bool:
@@ -418,7 +440,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         """The image block of one sample per pixel: ``ImageBlock.put`` of a box filter without its
         weights and atomics. Every pixel of the crop gets exactly one lane (tiled lanes, spp=1),
         so the storage needs no clearing. ``keep``: an incremental frame (see :meth:`_affected`):
-        only the ``active`` lanes are written, into a copy of the previous frame's block.
+        only the ``active`` lanes are written, into copies of the previous frame's block and image;
+        with ``keep["data"]`` None it keeps only the image (no block: the film is left as it was).
 
         Returns the block and, for an RGB(A) film outside incremental frames, the developed
         image too, written by the same kernel: ``film.develop()`` would divide by the weights
@@ -432,10 +455,12 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         c = len(chans)
         assert c == self.direct_channels(film)
         p = mi.Vector2i(pos) - mi.Vector2i(off)
-        data = dr.empty(mi.Float, w * h * c) if keep is None else mi.Float(keep["data"])  # (copied on write)
-        # One scatter of all channels (interleaved, as the block stores them): separate scatters
-        # into one target would each end the kernel.
-        dr.scatter(data, dr.llvm.ad.ArrayXf(*chans), mi.UInt32(p.y * w + p.x), active)
+        data = None
+        if keep is None or keep["data"] is not None:
+            data = dr.empty(mi.Float, w * h * c) if keep is None else mi.Float(keep["data"])  # (copied on write)
+            # One scatter of all channels (interleaved, as the block stores them): separate scatters
+            # into one target would each end the kernel.
+            dr.scatter(data, dr.llvm.ad.ArrayXf(*chans), mi.UInt32(p.y * w + p.x), active)
         image = None
         if self.develops_directly(film):
             shown = chans[:c - 1 - len(aovs)] + list(aovs)  # all but the weight
@@ -447,6 +472,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             dr.schedule(out["t"], out["mask"])  # with the block's scatter (not a second trace)
         if image is not None:
             image = mi.TensorXf(image, (h, w, len(shown)))
+        if data is None:
+            return None, image
         block = mi.ImageBlock(mi.TensorXf(data, (h, w, c)), offset=off, rfilter=film.rfilter(), border=False,
                               normalize=False, coalesce=False)
         return block, image

@@ -41,7 +41,8 @@ class EditView:
     native shapes, integrator settings, film or body structure (checked every frame), and for
     set-ups this does not cover (a film other than a box-filtered ``hdrfilm`` whose size is a
     multiple of 4, area emitters, gradients enabled on a body parameter), which render through
-    :func:`sdfcsg.frozen.render_frame`.
+    :func:`sdfcsg.frozen.render_frame`. With an RGB(A) film its frames leave the scene's film as
+    it was (the image is what :meth:`render` returns).
     """
 
     def __init__(self, scene, seed: int = 0):
@@ -130,8 +131,11 @@ class EditView:
             film = scene.sensors()[0].film()
             w, h = (int(v) for v in film.crop_size())
             c = integ.direct_channels(film)
-            data = dr.zeros(mi.Float, w * h * c)
-            image = dr.zeros(mi.Float, w * h * (c - 1)) if integ.develops_directly(film) else None
+            # An RGB(A) film's image comes out of the kernel: only it is kept (the block, for the
+            # film, would cost another copy of the image per frame, ~0.7 ms at 512^2).
+            direct = integ.develops_directly(film)
+            data = None if direct else dr.zeros(mi.Float, w * h * c)
+            image = dr.zeros(mi.Float, w * h * (c - 1)) if direct else None
             t = dr.full(mi.Float, dr.inf, w * h)
             union = frame["union_box"]
             grown = [frame["union_bounds"]] * 2
