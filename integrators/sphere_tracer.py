@@ -393,8 +393,12 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             if keep is not None and not direct:
                 raise ValueError("incremental frame: needs one sample per pixel of a box-filtered hdrfilm "
                                  "without border (sdfcsg.EditView checks this first)")
-            active = mi.Bool(True) if keep is None else self._affected(scene, ray, keep)
-            L, valid, aovs, _ = self.sample(dr.ADMode.Primal, scene, sampler, ray, active=active)
+            if keep is None:
+                active = mi.Bool(True)
+                L, valid, aovs, _ = self.sample(dr.ADMode.Primal, scene, sampler, ray, active=active)
+            else:
+                active = self._affected(scene, ray, keep)
+                L, valid, aovs = self._sample_affected(scene, sampler, ray, active)
             alpha = dr.select(valid, mi.Float(1), mi.Float(0))
             image = None
             if direct:
@@ -410,6 +414,24 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 return image
             film.put_block(block)  # (the film holds the frame too, as after Mitsuba's render)
             return film.develop() if image is None else image
+
+    def _sample_affected(self, scene, sampler, ray, active):
+        """``sample()`` of an incremental frame's lanes inside a symbolic branch, so that SIMD
+        packets without an affected lane skip the straight-line shading code too (~0.6 ms of
+        the 512^2 frame at N=64), not only the marches."""
+        n_aov = len(self.aov_names())
+
+        def traced():
+            L, valid, aovs, _ = self.sample(dr.ADMode.Primal, scene, sampler, ray, active=active)
+            return L, valid, list(aovs), self._frame.pop("lane_t")
+
+        def idle():
+            return (mi.Color3f(0.0), mi.Bool(False), [mi.Float(0.0) for _ in range(n_aov)],
+                    dr.full(mi.Float, dr.inf, dr.width(active)))
+
+        L, valid, aovs, lane_t = dr.if_stmt((), active, traced, idle, label="sdfcsg.affected")
+        self._frame["lane_t"] = lane_t
+        return L, valid, aovs
 
     @staticmethod
     def _sampler(sensor, seed, spp):
