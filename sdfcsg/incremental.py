@@ -121,7 +121,7 @@ class EditView:
                         boxes.append(part_boxes[b][i])
                         part_boxes[b][i] = _bounds(item)
                         boxes.append(part_boxes[b][i])
-            slots = _slots([(lo - margin, hi + margin) for lo, hi in boxes])
+            slots = _slots([_grown(box, margin) for box in boxes])
             data, image, t, union = st["data"], st["image"], st["t"], st["union"]
             grown = [st["union_bounds"], frame["union_bounds"]]
         if boxes is None:  # a full frame: one box around everything, nothing to keep
@@ -204,8 +204,23 @@ def _split(idx, sizes) -> list[tuple]:
 
 
 def _bounds(node):
-    lo, hi = node.bounds()
-    return np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    """``(lo, hi, alpha, beta)`` with ``f >= alpha dist(p, [lo, hi]) - beta`` outside the box
+    (``sdfcsg.accel.bound_box``: a part whose SDF is only a bound, an ellipsoid or a smooth
+    blend, reaches further than its bounds); everywhere for a part that gives no such bound."""
+    from .accel import bound_box
+
+    b = bound_box(node)
+    if b is None:
+        return -np.full(3, 1e5), np.full(3, 1e5), 1.0, 0.0
+    lo, hi, alpha, beta = b
+    return np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64), float(alpha), float(beta)
+
+
+def _grown(box, margin: float):
+    """The part's box grown to where its SDF can be below ``margin``: ``(margin + beta) / alpha``."""
+    lo, hi, alpha, beta = box
+    g = (margin + beta) / alpha
+    return lo - g, hi + g
 
 
 def _slots(boxes):

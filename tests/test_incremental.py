@@ -121,6 +121,29 @@ def test_shadows_on_a_native_floor_and_two_bodies(variant_llvm_ad_rgb):
     _check(view, scene, incremental=True, max_fraction=0.0)
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_random_bodies_and_edits_match_fresh_renders(variant_llvm_ad_rgb, seed):
+    # Parts of every kind (smooth blends, rounds, shells, ellipsoids, transforms: SDFs that are
+    # only bounds reach past their boxes) on a slab that catches their shadows.
+    from csg_random import random_tree
+
+    rng = np.random.default_rng(seed)
+    parts = [random_tree(rng, int(rng.integers(1, 4)), hard_only=False).translate(
+        tuple(rng.uniform(-1.2, 1.2, 3) * [1, 1, 0.5])) for _ in range(4)]
+    body = sc.union(sc.box((5.0, 5.0, 0.2), center=(0, 0, -1.4), name="slab"), *parts)
+    cam = sc.Camera(origin=(4.5, -3.8, 3.2), target=(0.0, 0.0, -0.3), fov=50)
+    mi = mitsuba()
+    scene = mi.load_dict(scene_dict(body, camera=cam, resolution=RES, spp=1, lights=[SUN, SKY]))
+    view = EditView(scene)
+    view.render()
+    keys = [k for k in body.params() if k.endswith(".center") and not k.startswith("slab")]
+    for _ in range(3):
+        key = keys[int(rng.integers(len(keys)))]
+        c = np.array(sc.nodes.to_numpy(body.params()[key])) + rng.normal(0.0, 0.08, 3)
+        body.set_params({key: c.tolist()})
+        _check(view, scene, incremental=True)
+
+
 def test_nothing_changed_traces_nothing(variant_llvm_ad_rgb):
     scene = _scene(_body())
     view = EditView(scene)
