@@ -100,73 +100,79 @@ class EditView:
         scene = self.scene
         key = frozen._key((id(scene), integ.frame_key()))
         outside, outside_kept = _outside_key(mi, scene, frame)
-        bodies = [body for body, _ in frame["bodies"]]
-        parts = [_parts(body) for body in bodies]
+        parts = [_parts(body) for body, _ in frame["bodies"]]
         kept, keys = [], []
-        for body, (_, sizes) in zip(bodies, parts):
+        for (body, _), (_, sizes) in zip(frame["bodies"], parts):
             k, idx = body.values_key()
             kept.append(k)
             keys.append(_split(idx, sizes))
         st = self._state
-        boxes = None
         margin = new_margin = integ.edit_margin()
-        if st is not None and st["key"] == key and st["outside"] == outside:
+        incremental = st is not None and st["key"] == key and st["outside"] == outside
+        if incremental:
             # The reach of both frames: the old pixels saw the old solid, the new ones the new.
             margin = max(margin, st["margin"])
-            part_boxes = [list(b) for b in st["part_boxes"]]  # (the state changes only on success)
-            boxes = []
-            for b, (items, _) in enumerate(parts):
-                for i, item in enumerate(items):
-                    if keys[b][i] != st["keys"][b][i]:
-                        boxes.append(part_boxes[b][i])
-                        part_boxes[b][i] = _bounds(item)
-                        boxes.append(part_boxes[b][i])
+            boxes, part_boxes = _changed_boxes(parts, keys, st)
             slots = _slots([_grown(box, margin) for box in boxes])
             data, image, t, union = st["data"], st["image"], st["t"], st["union"]
             grown = [st["union_bounds"], frame["union_bounds"]]
-        if boxes is None:  # a full frame: one box around everything, nothing to keep
+        else:  # a full frame: one box around everything, nothing to keep
             part_boxes = [[_bounds(item) for item in items] for items, _ in parts]
-            big = np.full(3, 1e5)
-            slots = _slots([(-big, big)])
-            film = scene.sensors()[0].film()
-            w, h = (int(v) for v in film.crop_size())
-            c = integ.direct_channels(film)
-            # An RGB(A) film's image comes out of the kernel: only it is kept (the block, for the
-            # film, would cost another copy of the image per frame, ~0.7 ms at 512^2).
-            direct = integ.develops_directly(film)
-            data = None if direct else dr.zeros(mi.Float, w * h * c)
-            image = dr.zeros(mi.Float, w * h * (c - 1)) if direct else None
-            t = dr.full(mi.Float, dr.inf, w * h)
+            slots = _slots([(-np.full(3, 1e5), np.full(3, 1e5))])
+            data, image, t = _blank(mi, integ, scene.sensors()[0].film())
             union = frame["union_box"]
             grown = [frame["union_bounds"]] * 2
+        shadow = {"union": union, "union_grown": None, "reach_t": mi.Float(max(integ.shadow_softness, 1.0) * margin)}
+        dr.make_opaque(shadow["reach_t"])
         if frame["union_bounds"] is not None:
             from .trace import box_param
 
-            grown = [box_param(lo - margin, hi + margin) for lo, hi in grown]
-        else:
-            grown = None
-        reach_t = mi.Float(max(integ.shadow_softness, 1.0) * margin)
-        dr.make_opaque(reach_t)
+            shadow["union_grown"] = [box_param(lo - margin, hi + margin) for lo, hi in grown]
         f = frozen._frozen("edit", integ, _edit_frozen) if frozen.FREEZE else _edit_frozen
-        img, data, image, t, mask = frozen._call(
-            f, key, scene, integ.frame_state(), data, image, t, slots,
-            {"union": union, "union_grown": grown, "reach_t": reach_t}, mi.UInt32(self.seed))
+        img, data, image, t, mask = frozen._call(f, key, scene, integ.frame_state(), data, image, t, slots, shadow,
+                                                 mi.UInt32(self.seed))
         self._state = {"key": key, "outside": outside, "keys": keys, "kept": (kept, outside_kept),
                        "part_boxes": part_boxes, "data": data, "image": image, "t": t, "union": frame["union_box"],
                        "union_bounds": frame["union_bounds"], "margin": new_margin}
         self._mask = mask
-        self.incremental = boxes is not None
+        self.incremental = incremental
         return img
 
 
-def _edit_frozen(key, scene, state, data, image, t, boxes, union, seed):
-    # ``union``: the previous union box and what _affected needs with it (see SphereTracer._affected).
+def _changed_boxes(parts, keys, st):
+    """(old and new boxes of the parts whose parameters changed since the state ``st``, the
+    parts' boxes now); ``st`` itself is left as it was until the frame succeeds."""
+    part_boxes = [list(b) for b in st["part_boxes"]]
+    boxes = []
+    for b, (items, _) in enumerate(parts):
+        for i, item in enumerate(items):
+            if keys[b][i] != st["keys"][b][i]:
+                boxes.append(part_boxes[b][i])
+                part_boxes[b][i] = _bounds(item)
+                boxes.append(part_boxes[b][i])
+    return boxes, part_boxes
+
+
+def _blank(mi, integ, film):
+    """(block, image, hit distances) before a full frame. An RGB(A) film's image comes out of
+    the kernel and only it is kept (the block, for the film, would cost another copy of the
+    image per frame, ~0.7 ms at 512^2)."""
+    w, h = (int(v) for v in film.crop_size())
+    c = integ.direct_channels(film)
+    direct = integ.develops_directly(film)
+    data = None if direct else dr.zeros(mi.Float, w * h * c)
+    image = dr.zeros(mi.Float, w * h * (c - 1)) if direct else None
+    return data, image, dr.full(mi.Float, dr.inf, w * h)
+
+
+def _edit_frozen(key, scene, state, data, image, t, boxes, shadow, seed):
+    # ``shadow``: the previous union box and what _affected needs with it (see SphereTracer._affected).
     # ``key`` and ``state`` as in sdfcsg.frozen._render_frozen: inputs only, so that a new
     # structure or new variables re-trace.
     from .render import mitsuba
 
     integ = scene.integrator()
-    integ._frame["keep"] = {"data": data, "image": image, "t": t, "boxes": boxes, **union}
+    integ._frame["keep"] = {"data": data, "image": image, "t": t, "boxes": boxes, **shadow}
     try:
         img = mitsuba().render(scene, spp=1, seed=seed)
         out = integ._frame.pop("keep_out")
