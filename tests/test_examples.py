@@ -25,3 +25,16 @@ def test_example_renders(path, tmp_path):
     sc.save_scene(scene, tmp_path / "again.json")
     again = sc.load_scene(tmp_path / "again.json")
     assert again.body.to_dict() == scene.body.to_dict()
+
+
+def test_edit_loop_example_runs(capsys):
+    import importlib.util
+
+    path = os.path.join(os.path.dirname(__file__), "..", "examples", "edit_loop.py")
+    spec = importlib.util.spec_from_file_location("edit_loop", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    stats = mod.main(res=32, frames=3)
+    assert len(stats) == 3 and stats[0][1] == 1.0
+    assert all(0.0 < f < 1.0 for _, f in stats[1:])  # later frames trace only part of the image
+    assert "incremental" in capsys.readouterr().out
