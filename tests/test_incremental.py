@@ -144,6 +144,18 @@ def test_random_bodies_and_edits_match_fresh_renders(variant_llvm_ad_rgb, seed):
         _check(view, scene, incremental=True)
 
 
+@pytest.mark.parametrize("opts", [{"prune": False}, {"cast": False}, {"ao_samples": 0}, {"shadow_softness": 0.0}])
+def test_integrator_settings(variant_llvm_ad_rgb, opts):
+    body = _body()
+    mi = mitsuba()
+    scene = mi.load_dict(scene_dict(body, camera=CAM, resolution=RES, spp=1, lights=[SUN, SKY], integrator=opts))
+    view = EditView(scene)
+    view.render()
+    for c in ([0.0, 0.0, 0.8], [-0.3, 0.2, 0.7]):
+        body.set_params({"ball.center": c})
+        _check(view, scene, incremental=True, max_fraction=0.6)
+
+
 def test_nothing_changed_traces_nothing(variant_llvm_ad_rgb):
     scene = _scene(_body())
     view = EditView(scene)
