@@ -46,6 +46,11 @@ class EditView:
     """
 
     def __init__(self, scene, seed: int = 0):
+        from .render import mitsuba
+
+        if not isinstance(scene, mitsuba().Scene):
+            raise TypeError(f"scene: EditView needs a loaded Mitsuba scene (mi.load_dict(sc.scene_dict(...))), "
+                            f"got {type(scene).__name__}")
         integ = scene.integrator()
         if not hasattr(integ, "prepare_frame"):
             raise TypeError(f"scene: EditView needs the sdfcsg integrator, got {type(integ).__name__}")

@@ -243,6 +243,8 @@ def test_bad_arguments(variant_llvm_ad_rgb):
     native = mi.load_dict({"type": "scene", "integrator": {"type": "path"}, "s": {"type": "sphere"}})
     with pytest.raises(TypeError, match="scene: EditView needs the sdfcsg integrator"):
         EditView(native)
+    with pytest.raises(TypeError, match="scene: EditView needs a loaded Mitsuba scene"):
+        EditView(sc.Scene(body=_body()))
     for seed in (-1, 1.5, True):
         with pytest.raises(ValueError, match="seed"):
             EditView(_scene(_body()), seed=seed)
