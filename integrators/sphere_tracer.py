@@ -178,6 +178,12 @@ def _is_environment(emitter) -> bool:
     return mi.has_flag(f, mi.EmitterFlags.Infinite) and not mi.has_flag(f, mi.EmitterFlags.Delta)
 
 
+def _enters(o, d, lo, hi, t_max):
+    """Lanes whose ray ``o + t d`` enters the box ``[lo, hi]`` at some ``0 <= t <= t_max``."""
+    tn, tf = trace.ray_box(o, d, lo, hi)
+    return (tn <= tf) & (tf >= 0.0) & (tn <= t_max)
+
+
 class _Hit:
     """Nearest surface along a ray batch: a few arrays, no Mitsuba interaction record."""
 
@@ -529,8 +535,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             # Unused slots are empty boxes (lo > hi), which the slab test alone would not see.
             used = [(lo.x <= hi.x) & (lo.y <= hi.y) & (lo.z <= hi.z) for lo, hi in keep["boxes"]]
             for (lo, hi), ok in zip(keep["boxes"], used):
-                tn, tf = trace.ray_box(o, d, lo, hi)
-                out |= ok & (tn <= tf) & (tf >= 0.0) & (tn <= t_prev)
+                out |= ok & _enters(o, d, lo, hi, t_prev)
             if not (self.shading and self.shadow_softness > 0):
                 return out
             was_hit = dr.isfinite(t_prev)
@@ -542,8 +547,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                     continue
                 ds, _ = em.sample_direction(it, mi.Point2f(0.5), was_hit)
                 for (lo, hi), ok in zip(keep["boxes"], used):
-                    tn, tf = trace.ray_box(it.p, ds.d, lo, hi)
-                    out |= ok & was_hit & (ds.pdf > 0) & (tn <= tf) & (tf >= 0.0) & (tn <= ds.dist)
+                    out |= ok & was_hit & (ds.pdf > 0) & _enters(it.p, ds.d, lo, hi, ds.dist)
                 if None not in union:
                     # The soft-shadow march ends where its ray leaves the bodies' union box: where
                     # an edit moved that exit, the shadow's minimum may come out different, unless
@@ -552,8 +556,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                     (_, tf_old), (_, tf_new) = (trace.ray_box(it.p, ds.d, lo, hi) for lo, hi in union)
                     near = mi.Bool(False)
                     for lo, hi in keep["union_grown"]:
-                        tn, tf = trace.ray_box(it.p, ds.d, lo, hi)
-                        near |= (tn <= tf) & (tf >= 0.0)
+                        near |= _enters(it.p, ds.d, lo, hi, dr.inf)
                     short = dr.maximum(dr.minimum(tf_old, ds.dist), dr.minimum(tf_new, ds.dist)) <= keep["reach_t"]
                     out |= was_hit & (ds.pdf > 0) & (tf_old != tf_new) & (near | ~short)
             return out
