@@ -178,6 +178,11 @@ def _is_environment(emitter) -> bool:
     return mi.has_flag(f, mi.EmitterFlags.Infinite) and not mi.has_flag(f, mi.EmitterFlags.Delta)
 
 
+def _diagonal(lo, hi) -> float:
+    """Length of the box's diagonal, its extents clipped to [0, trace.BIG]."""
+    return float(np.linalg.norm(np.clip(np.asarray(hi) - np.asarray(lo), 0.0, trace.BIG)))
+
+
 def _enters(o, d, lo, hi, t_max):
     """Lanes whose ray ``o + t d`` enters the box ``[lo, hi]`` at some ``0 <= t <= t_max``."""
     tn, tf = trace.ray_box(o, d, lo, hi)
@@ -336,9 +341,9 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         # Fixed when first computed: it is a literal of the kernels, which edits should not change.
         reach = self._reach.get(id(pr))
         if reach is None:
-            diag = float(np.linalg.norm(np.clip(hi - lo, 0.0, trace.BIG))) if q["nonempty"] else 0.0
             reach = self._reach[id(pr)] = max(pr.cutoff, self.ao_samples * self.ao_step,
-                                              diag / max(self.shadow_softness, 1.0))
+                                              (_diagonal(lo, hi) if q["nonempty"] else 0.0)
+                                              / max(self.shadow_softness, 1.0))
         q.update(sdf=pr, reach=lambda p: pr(p, cutoff=reach), albedo=pr.sdf_albedo, vars=pr.box_variables())
         return q
 
@@ -570,8 +575,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             reach = self.ao_samples * self.ao_step
             bounds = self._frame["union_bounds"]
             if self.shadow_softness > 0 and bounds is not None:
-                diag = float(np.linalg.norm(np.clip(bounds[1] - bounds[0], 0.0, trace.BIG)))
-                reach = max(reach, diag / self.shadow_softness)
+                reach = max(reach, _diagonal(*bounds) / self.shadow_softness)
             r += reach
         return r
 
