@@ -604,6 +604,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             with_albedo = self.shading and not fast["attached"]
 
             def surface(o_, d_, t_, h_, fast=fast, with_albedo=with_albedo):
+                if not self.shading:  # no normal wanted: most hits need one probe, not six taps
+                    return trace.surface_ahead(fast["sdf"], o_, d_, t_, h_, self.eps, self.normal_eps)
                 return trace.surface_loop(fast["sdf"], o_, d_, t_, h_, self.eps, self.normal_eps,
                                           sdf_albedo=fast["albedo"] if with_albedo else None)
 
@@ -613,7 +615,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                                                  then=surface, by_items=self.cast)
             h &= t < t_best
             t_best = dr.select(h, t, t_best)
-            grad = dr.select(h, g, grad)
+            if g is not None:
+                grad = dr.select(h, g, grad)
             if a is not None:
                 albedo = dr.select(h, mi.Color3f(a), mi.Color3f(0.0) if albedo is None else albedo)
             which = dr.select(h, i, which)

@@ -212,7 +212,9 @@ def _unpermute(x, src):
 
 
 def is_surface(sdf, o, d, t, hit, eps=1e-4, h=1e-3, loop=False, return_gradient=False):
-    """Keep hits with solid behind them: f < 0 a little way inside along -grad f.
+    """Keep hits with solid behind them: f < 0 a little way inside along -grad f, or a little
+    way further along the ray (the probe of :func:`surface_ahead`, for hits on creases and seams
+    whose gradient straddles them).
 
     A zero set without interior (``a - a`` is ``|f_a|``: it touches zero on a's surface but is
     never negative) stops the march like a surface would; this probe rejects it. The probe depth
@@ -230,6 +232,8 @@ def is_surface(sdf, o, d, t, hit, eps=1e-4, h=1e-3, loop=False, return_gradient=
             f = sdf(p)
             delta = (dr.abs(f) + 4.0 * eps * fmax(dr.detach(t), 1e-3) + 1e-5) / fmax(glen, 0.1)
             ok = hit & (sdf(p - g * (delta / glen)) < 0.0)
+        ahead = sdf(dr.fma(dr.detach(d), dr.detach(t) + _ahead_depth(eps, dr.detach(t)), dr.detach(o))) < 0.0
+        ok |= hit & ahead
         return (ok, g) if return_gradient else ok
 
 
@@ -246,17 +250,34 @@ def _probe_loop(sdf, p, g, glen, tol, active):
     return f
 
 
-def surface_loop(sdf, o, d, t, hit, eps=1e-4, h=1e-3, sdf_albedo=None):
+#: Depth of the probe ahead of a hit (:func:`surface_ahead`), in hit tolerances (``eps t``).
+AHEAD = 8.0
+
+
+def _ahead_depth(eps, t):
+    return dr.fma(AHEAD * eps, fmax(t, 1e-3), 1e-5)
+
+
+def surface_loop(sdf, o, d, t, hit, eps=1e-4, h=1e-3, sdf_albedo=None, ahead=True):
     """:func:`is_surface`, the gradient there and (optionally) the albedo, in one symbolic loop.
 
     Six evaluations of one SDF copy: the four gradient taps, ``f(p)`` and the probe below ``p``.
     ``sdf_albedo``: a callable ``p -> (f, albedo)`` used instead of ``sdf``, so the albedo at ``p``
     comes from the same copy (no separate albedo evaluation in the kernel). Detached.
+
+    ``ahead``: hits whose probe below ``p`` finds no solid get a seventh evaluation, the probe of
+    :func:`surface_ahead` (solid a little way further along the ray), and are kept where it finds
+    one. The taps of a hit on a crease or a CSG seam can straddle it: their gradient is short and
+    turned, the probe along it then ends outside, and the tracer left a pinhole in the solid
+    (the mesh booleans' render has a surface there; 3 of 74k hits at N=64, 20 of 97k at N=256
+    for the benchmark bodies at 512^2). SIMD packets without such a lane skip the extra step.
     Returns ``(hit, gradient, albedo or None)``.
     """
     with dr.suspend_grad():
-        p = dr.fma(dr.detach(d), dr.detach(t), dr.detach(o))
-        tol = eps * fmax(dr.detach(t), 1e-3)
+        o, d, t = dr.detach(o), dr.detach(d), Float(dr.detach(t))
+        p = dr.fma(d, t, o)
+        tol = eps * fmax(t, 1e-3)
+        q_ahead = dr.fma(d, t + _ahead_depth(eps, t), o)
         active = Bool(hit)
 
         def body(i, g, f0, f, c):
@@ -264,6 +285,7 @@ def surface_loop(sdf, o, d, t, hit, eps=1e-4, h=1e-3, sdf_albedo=None):
             delta = (dr.abs(f0) + 4.0 * tol + 1e-5) / fmax(glen, 0.1)
             k = _tetra(i)
             q = dr.select(i < 4, dr.fma(k, h, p), dr.select(i == 4, p, p - g * (delta / glen)))
+            q = dr.select(i == 6, q_ahead, q)
             if sdf_albedo is None:
                 fq, cq = sdf(q), c
             else:
@@ -271,10 +293,30 @@ def surface_loop(sdf, o, d, t, hit, eps=1e-4, h=1e-3, sdf_albedo=None):
             g = dr.select(i < 4, g + k * (fq * (0.25 / h)), g)
             return i + 1, g, dr.select(i == 4, fq, f0), fq, dr.select(i == 4, Array3f(cq), c)
 
+        def cond(i, g, f0, f, c):
+            return active & ((i < 6) | ((i == 6) & (f >= 0.0))) if ahead else active & (i < 6)
+
         state = (UInt32(0), Array3f(0.0), Float(0.0), Float(0.0), Array3f(0.0))
-        _, g, _, f, c = dr.while_loop(state, lambda i, g, f0, f, c: (i < 6) & active, body,
-                                      labels=("i", "g", "f0", "f", "c"), label="sdfcsg.surface")
+        _, g, _, f, c = dr.while_loop(state, cond, body, labels=("i", "g", "f0", "f", "c"), label="sdfcsg.surface")
         return hit & (f < 0.0), g, (c if sdf_albedo is not None else None)
+
+
+def surface_ahead(sdf, o, d, t, hit, eps=1e-4, h=1e-3):
+    """:func:`surface_loop`'s hit test, for frames that need no gradient (depth or mask only).
+
+    The same hits (a probe below ``p`` along the gradient, or one a little way further along
+    the ray: ``f < 0`` at ``t + AHEAD eps t + 1e-5``), tested in the other order: the probe
+    ahead first, one evaluation, which a face hit at ``|cos| > 1 / AHEAD`` passes; only the
+    other hits (grazing ones, parts thinner than the probe depth, zero sets without interior)
+    take the gradient taps and the probe below, in a loop that SIMD packets without such a lane
+    skip. Detached; returns ``(hit, None, None)``, as ``surface_loop`` without the gradient.
+    """
+    with dr.suspend_grad():
+        o, d, t = dr.detach(o), dr.detach(d), Float(dr.detach(t))
+        hit = Bool(hit)
+        ahead = hit & (sdf(dr.fma(d, t + _ahead_depth(eps, t), o)) < 0.0)
+        rest, _, _ = surface_loop(sdf, o, d, t, hit & ~ahead, eps, h, ahead=False)
+        return ahead | rest, None, None
 
 
 def _tap_loop(point, weight, count, sdf, acc, label, active=True):

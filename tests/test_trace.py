@@ -136,6 +136,66 @@ def test_is_surface_rejects_zero_set_without_interior():
         assert np.array(trace.is_surface(body._eval, O, D, t, hit))[0] == want  # ... only one is a solid
 
 
+
+def _rim_rays(rng, n):
+    """Rays from (3.2, 2.4, 2) onto the rim where a box cuts a sphere (one part of the benchmark's
+    N=64 body): the gradient taps of hits on the rim straddle the crease."""
+    part = (sc.sphere(0.1308088, center=(0.540533, -0.1417317, 0.5524217))
+            - sc.box((0.1895206, 0.1098647, 0.1818159), center=(0.5702929, -0.1858312, 0.5919389)))
+    cam = np.array([3.2, 2.4, 2.0])
+    aim = np.array([0.59, -0.2406, 0.6197]) + rng.normal(size=(n, 3)) * 0.03
+    O, D, dn = _rays(np.broadcast_to(cam, (n, 3)), aim - cam)
+    t, hit = trace.sphere_trace(part._eval, O, D, Float(0.0), Float(20.0), omega=1.0)
+    return part, O, D, dn, cam, t, hit
+
+
+def _solid_ahead(part, cam, dn, t, eps=1e-4):
+    """Whether dense samples of the SDF find solid all along the second half of the probe depth
+    behind each stop (the ray enters the solid there and stays in it)."""
+    depth = trace.AHEAD * eps * np.maximum(t, 1e-3) + 1e-5
+    s = np.linspace(0.5, 1.0, 26)
+    P = cam[None, None] + dn[:, None] * (t[:, None] + s[None] * depth[:, None])[..., None]
+    f = np.array(part._eval(Array3f(P.reshape(-1, 3).T.astype(np.float32).copy()))).reshape(len(t), -1)
+    return (f < -1e-6).all(axis=1)
+
+
+def test_surface_test_keeps_hits_on_creases(rng):
+    # Hits whose taps straddle the rim get a short, turned gradient; the probe along it ended
+    # outside the solid and left pinholes (the mesh booleans render a surface there).
+    part, O, D, dn, cam, t, hit = _rim_rays(rng, 20000)
+    kept, _, _ = trace.surface_loop(part._eval, O, D, t, hit)
+    gradient_only, _, _ = trace.surface_loop(part._eval, O, D, t, hit, ahead=False)
+    t, hit, kept, gradient_only = (np.array(x) for x in (t, hit, kept, gradient_only))
+    solid = hit & _solid_ahead(part, cam, dn, t)
+    assert solid.sum() > 1000
+    assert not np.any(solid & ~kept)  # solid right behind the stop: always a hit
+    assert np.sum(solid & ~gradient_only) > 10  # ... which the gradient's probe alone missed
+    assert np.array(trace.is_surface(part._eval, O, D, Float(t), Bool(hit)))[solid].all()
+
+
+def test_surface_ahead_keeps_the_same_hits(rng):
+    # The depth/mask frames' test (probe ahead first) against the shading frames' one, on rim
+    # hits, thin plates and shells, and zero sets without interior.
+    part, O, D, _, _, t, hit = _rim_rays(rng, 20000)
+    cases = [(part, O, D, t, hit)]
+    body = _plates_and_shells()
+    o = rng.uniform(-1.5, 1.5, size=(4000, 3)) + np.array([0.0, 3.5, 0.0])
+    O2, D2, _ = _rays(o, rng.uniform(-1.0, 1.0, size=(4000, 3)) - o)
+    cases.append((body, O2, D2) + trace.sphere_trace(body._eval, O2, D2, Float(0.0), Float(20.0), omega=1.0))
+    a = sc.sphere(1.0)
+    for b in (a - a, sc.box((1, 1, 1)) - sc.box((1, 1, 0.5), center=(0, 0, 0.25))):
+        o = rng.normal(size=(2000, 3))
+        o = 4 * o / np.linalg.norm(o, axis=1, keepdims=True)
+        O3, D3, _ = _rays(o, rng.uniform(-0.6, 0.6, size=(2000, 3)) - o)
+        cases.append((b, O3, D3) + trace.sphere_trace(b._eval, O3, D3, Float(0.0), Float(20.0), omega=1.0))
+    for body, O, D, t, hit in cases:
+        want = np.array(trace.surface_loop(body._eval, O, D, t, hit)[0])
+        got, g, albedo = trace.surface_ahead(body._eval, O, D, t, hit)
+        assert g is None and albedo is None
+        np.testing.assert_array_equal(np.array(got), want)
+    ghost = cases[2]  # a - a: stops everywhere on the sphere, never a hit
+    assert np.array(ghost[4]).sum() > 100 and not np.array(trace.surface_ahead(ghost[0]._eval, *ghost[1:])[0]).any()
+
 def _plates_and_shells():
     """Thin parts a too-long step would jump: plates and a spherical shell 2e-3 thick."""
     plates = [sc.box((1.6, 0.002, 1.6), center=(0.0, y, 0.0)) for y in (-0.6, 0.0, 0.45)]
