@@ -7,7 +7,9 @@
    - Sphere-tracing steps per primary ray (default: 256).
  * - eps
    - |float|
-   - Relative hit tolerance: a ray stops when ``f < eps * t`` (default: 1e-4).
+   - Relative hit tolerance: a ray stops when ``f < eps * t`` (default: 1e-4). A stop with no
+     solid just behind it (a graze within the tolerance, a zero set without interior such as
+     ``a - a``) is not a hit: the ray marches on, up to ``RETRIES`` times.
  * - min_step
    - |float|
    - Smallest march step, so grazing rays make progress (default: 1e-4).
@@ -82,6 +84,11 @@ import numpy as np
 from sdfcsg import trace, visibility
 
 from .csg_shape import BOUNDS_PAD, lookup_body, proxies_in, shape_index
+
+#: Restarts of a primary ray past a stop with no solid behind it (a graze within the hit tolerance,
+#: a zero set without interior): the ray sees what lies behind instead of the background
+#: (``trace.sphere_trace``'s ``retries``).
+RETRIES = 16
 
 #: AOV name -> channel names.
 AOV_CHANNELS = {"depth": ("depth",), "normal": ("normal.X", "normal.Y", "normal.Z"), "mask": ("mask",),
@@ -612,7 +619,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             t, _, (h, g, a) = trace.sphere_trace(fast["sdf"], o, d, t0, t1, active & (t0 <= t1),
                                                  max_steps=self.max_steps, eps=self.eps, min_step=self.min_step,
                                                  image_size=None if self._lanes_tiled else self._frame["image"],
-                                                 then=surface, by_items=self.cast)
+                                                 then=surface, by_items=self.cast, retries=RETRIES)
             h &= t < t_best
             t_best = dr.select(h, t, t_best)
             if g is not None:

@@ -59,7 +59,7 @@ RELAX_SAFETY = 0.95
 
 
 def sphere_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-4, min_step=1e-4, omega=None,
-                 return_steps=False, image_size=None, then=None, by_items=True):
+                 return_steps=False, image_size=None, then=None, by_items=True, retries=0):
     """March o + t d from ``t_min`` to ``t_max``; returns detached (t, hit) (and the step count per
     lane with ``return_steps``).
 
@@ -86,6 +86,15 @@ def sphere_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-
     surface test) run on the same, regrouped lanes; its tuple (``None`` entries allowed) comes
     back last, in the caller's order.
 
+    ``retries``: with ``then`` (whose first entry is then the mask of hits it keeps), a lane whose
+    stop ``then`` rejects (a graze within the hit tolerance, a zero set without interior: no
+    solid there) marches on from a little way past it, up to ``retries`` times, instead of
+    ending as a miss: the ray sees what is behind. One loop around the march and ``then`` (one
+    copy of each in the kernel); SIMD packets without a rejected lane leave it after one round.
+    The restart is ``RETRY_STEP eps t`` past the stop, so a graze along a face as long as
+    ``retries * RETRY_STEP eps t`` is passed. Returns the kept hits' ``t`` and the last round's
+    raw hit mask.
+
     ``by_items``: when ``sdf`` has a ``cast`` method (``sdfcsg.accel.PrunedSDF`` of a hard union),
     the first hit is found by marching only the items each ray passes through instead
     (:mod:`sdfcsg.cast`: the same hits up to the tolerance, less work in dense bodies); the steps
@@ -109,70 +118,124 @@ def sphere_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-
             o, d, t, t_max, active = (dr.gather(type(x), x, src) if dr.width(x) == n else x
                                       for x in (o, d, t, t_max, active))
         active &= t <= t_max
-        hit = Bool(False)
-        i = UInt32(0)
         cast = getattr(sdf, "cast", None) if by_items else None
-        res = cast(o, d, t, t_max, active, max_steps=max_steps, eps=eps, min_step=min_step) if cast else None
-        if res is not None:
-            t, hit, i = res
-        elif omega == 1.0:
-            def cond(t, i, hit, active):
-                return active
 
-            def body(t, i, hit, active):
-                dist = sdf(dr.fma(d, t, o))
-                h = dist < eps * fmax(t, 1e-3)
-                hit |= active & h
-                t = dr.select(active & ~h, t + fmax(dist, min_step), t)
-                i += 1
-                active &= ~h & (t <= t_max) & (i < max_steps)
-                return t, i, hit, active
+        def march(t, active):
+            return _march(sdf, cast, o, d, t, t_max, active, max_steps, eps, min_step, omega)
 
-            t, i, hit, active = dr.while_loop((t, i, hit, active), cond, body, labels=("t", "i", "hit", "active"),
-                                              label="sdfcsg.sphere_trace")
+        if then is not None and retries > 0:
+            t, hit, i, tested = _march_retrying(march, then, o, d, t, t_max, active, eps, int(retries))
         else:
-            # State: the previous covered point t_prev, its distance f_prev, and whether the
-            # step to t was a plain one (covered by f_prev alone, no check needed). The first
-            # point is covered (f_prev = inf).
-            t_prev, f_prev = Float(t), dr.full(Float, dr.inf, dr.width(t))
-            plain = Bool(True)
-
-            def cond(t, i, hit, active, t_prev, f_prev, plain):
-                return active
-
-            def body(t, i, hit, active, t_prev, f_prev, plain):
-                dist = sdf(dr.fma(d, t, o))
-                step = t - t_prev
-                ok = plain | (f_prev + dist >= step)
-                h = ok & (dist < eps * fmax(t, 1e-3))
-                hit |= active & h
-                go = active & ~h
-                # The largest covered step where f falls linearly with slope c along the ray is
-                # 2 f / (1 + c); c from the last two points (f = distance with slope <= 1).
-                c = fclip((f_prev - dist) / fmax(step, 1e-20), 0.0, 1.0)
-                w_new = fclip(RELAX_SAFETY * 2.0 / (1.0 + c), 1.0, omega)
-                # Past t_max only where the plain step gets there (an over-relaxed step that would
-                # leave stops at t_max, so the stretch before it is still checked).
-                t_plain = t + fmax(dist, min_step)
-                t_relax = dr.select(t_plain > t_max, t_plain, fmin(t + fmax(w_new * dist, min_step), t_max))
-                t_new = dr.select(ok, t_relax, t_prev + fmax(f_prev, min_step))
-                t_prev = dr.select(go & ok, t, t_prev)
-                f_prev = dr.select(go & ok, dist, f_prev)
-                plain = dr.select(ok, (w_new == 1.0) | (t_plain > t_max), True)
-                t = dr.select(go, t_new, t)
-                i += 1
-                active &= ~h & (t <= t_max) & (i < max_steps)
-                return t, i, hit, active, t_prev, f_prev, plain
-
-            t, i, hit, active, _, _, _ = dr.while_loop(
-                (t, i, hit, active, t_prev, f_prev, plain), cond, body,
-                labels=("t", "i", "hit", "active", "t_prev", "f_prev", "plain"), label="sdfcsg.sphere_trace")
+            t, hit, i = march(t, active)
+            tested = None
         out = (t, hit, i) if return_steps else (t, hit)
     if then is not None:
-        out += (tuple(then(o, d, t, hit)),)
+        out += (tuple(then(o, d, t, hit)) if tested is None else tested,)
     if src is not None:  # back to the caller's lane order
         out = tuple(_unpermute(x, src) for x in out)
     return out
+
+
+#: Restart of a rejected stop (:func:`sphere_trace`'s ``retries``), in hit tolerances past it.
+RETRY_STEP = 4.0
+
+
+def _march_retrying(march, then, o, d, t, t_max, active, eps, retries):
+    """``march`` and ``then`` in a loop: lanes whose stop ``then`` rejects march on from
+    ``RETRY_STEP eps t`` past it (see :func:`sphere_trace`). Returns ``(t, hit, steps, then's
+    tuple)``, the last round's values of each lane."""
+    n = max(dr.width(t), dr.width(o), dr.width(d), dr.width(active))
+    # then's output types, from a call that traces nothing (no lane is a hit).
+    shapes = tuple(then(o, d, t, Bool(False)))
+    keep = [i for i, x in enumerate(shapes) if x is not None]
+    init = tuple(dr.zeros(type(shapes[i]), n) for i in keep)
+
+    def body(t_start, t_out, hit_out, steps, k, again, *vals):
+        t, hit, i = march(t_start, again)
+        res = tuple(then(o, d, t, hit))
+        rejected = again & hit & ~Bool(res[0])
+        t_out = dr.select(again, t, t_out)
+        hit_out = dr.select(again, hit, hit_out)
+        steps = steps + dr.select(again, i, 0)
+        vals = tuple(dr.select(again, type(v)(res[j]), v) for j, v in zip(keep, vals))
+        nxt = dr.fma(RETRY_STEP * eps, fmax(t, 1e-3), t)
+        again = rejected & (k < retries) & (nxt <= t_max)
+        return (dr.select(again, nxt, t_start), t_out, hit_out, steps, k + 1, again) + vals
+
+    # (Every state variable at the lanes' width: a width-1 state would stay width 1.)
+    t = Float(t) + dr.zeros(Float, n)
+    state = (t, Float(t), dr.zeros(Bool, n), dr.zeros(UInt32, n), dr.zeros(UInt32, n),
+             Bool(active) | dr.zeros(Bool, n)) + init
+    labels = ("t_start", "t", "hit", "steps", "k", "again") + tuple(f"then_{i}" for i in keep)
+    out = dr.while_loop(state, lambda *s: s[5], body, labels=labels, label="sdfcsg.retrying")
+    t, hit, steps = out[1], out[2], out[3]
+    tested = [None] * len(shapes)
+    for j, v in zip(keep, out[6:]):
+        tested[j] = v
+    return t, hit, steps, tuple(tested)
+
+
+def _march(sdf, cast, o, d, t, t_max, active, max_steps, eps, min_step, omega):
+    """The march of :func:`sphere_trace` from ``t``: detached ``(t, hit, steps)``."""
+    active = Bool(active)  # a copy: the loops update it in place, and callers read theirs afterwards
+    hit = Bool(False)
+    i = UInt32(0)
+    res = cast(o, d, t, t_max, active, max_steps=max_steps, eps=eps, min_step=min_step) if cast else None
+    if res is not None:
+        return res
+    if omega == 1.0:
+        def cond(t, i, hit, active):
+            return active
+
+        def body(t, i, hit, active):
+            dist = sdf(dr.fma(d, t, o))
+            h = dist < eps * fmax(t, 1e-3)
+            hit |= active & h
+            t = dr.select(active & ~h, t + fmax(dist, min_step), t)
+            i += 1
+            active &= ~h & (t <= t_max) & (i < max_steps)
+            return t, i, hit, active
+
+        t, i, hit, active = dr.while_loop((t, i, hit, active), cond, body, labels=("t", "i", "hit", "active"),
+                                          label="sdfcsg.sphere_trace")
+        return t, hit, i
+    # State: the previous covered point t_prev, its distance f_prev, and whether the step to t
+    # was a plain one (covered by f_prev alone, no check needed). The first point is covered
+    # (f_prev = inf).
+    t_prev, f_prev = Float(t), dr.full(Float, dr.inf, dr.width(t))
+    plain = Bool(True)
+
+    def cond(t, i, hit, active, t_prev, f_prev, plain):
+        return active
+
+    def body(t, i, hit, active, t_prev, f_prev, plain):
+        dist = sdf(dr.fma(d, t, o))
+        step = t - t_prev
+        ok = plain | (f_prev + dist >= step)
+        h = ok & (dist < eps * fmax(t, 1e-3))
+        hit |= active & h
+        go = active & ~h
+        # The largest covered step where f falls linearly with slope c along the ray is
+        # 2 f / (1 + c); c from the last two points (f = distance with slope <= 1).
+        c = fclip((f_prev - dist) / fmax(step, 1e-20), 0.0, 1.0)
+        w_new = fclip(RELAX_SAFETY * 2.0 / (1.0 + c), 1.0, omega)
+        # Past t_max only where the plain step gets there (an over-relaxed step that would
+        # leave stops at t_max, so the stretch before it is still checked).
+        t_plain = t + fmax(dist, min_step)
+        t_relax = dr.select(t_plain > t_max, t_plain, fmin(t + fmax(w_new * dist, min_step), t_max))
+        t_new = dr.select(ok, t_relax, t_prev + fmax(f_prev, min_step))
+        t_prev = dr.select(go & ok, t, t_prev)
+        f_prev = dr.select(go & ok, dist, f_prev)
+        plain = dr.select(ok, (w_new == 1.0) | (t_plain > t_max), True)
+        t = dr.select(go, t_new, t)
+        i += 1
+        active &= ~h & (t <= t_max) & (i < max_steps)
+        return t, i, hit, active, t_prev, f_prev, plain
+
+    t, i, hit, active, _, _, _ = dr.while_loop(
+        (t, i, hit, active, t_prev, f_prev, plain), cond, body,
+        labels=("t", "i", "hit", "active", "t_prev", "f_prev", "plain"), label="sdfcsg.sphere_trace")
+    return t, hit, i
 
 
 #: Pixels per tile side of :func:`tile_order`.

@@ -221,6 +221,19 @@ def test_two_bodies_nearest_wins_and_both_are_traversed():
     np.testing.assert_allclose(albedo[32, 20], [0, 1, 0], atol=1e-6)  # beside the sphere: the box
 
 
+
+@pytest.mark.parametrize("shading, cast", [(True, True), (False, True), (False, False)])
+def test_rays_pass_zero_sets_without_interior(shading, cast):
+    # ``a - a`` is a's surface with nothing inside: the march stops on it, the surface test finds
+    # no solid, and the ray goes on to the wall behind (as the mesh booleans' empty result shows).
+    a = sc.sphere(1.0)
+    wall = sc.box((4.0, 0.2, 4.0), center=(0.0, 3.0, 0.0))
+    opts = {"shading": shading, "cast": cast}
+    depth = render_loaded(_load((a - a) | wall, aov="depth", integrator=opts), spp=1, aov="depth")[..., 0]
+    want = render_loaded(_load(wall, aov="depth", integrator=opts), spp=1, aov="depth")[..., 0]
+    assert np.all(want[20:44, 20:44] > 0)  # the ghost's disc, seen in front of the wall
+    np.testing.assert_allclose(depth, want, atol=2e-3)
+
 def test_native_albedo_comes_from_its_bsdf():
     scene = _load(sc.sphere(0.3, center=(0, 3, 3)), aov="albedo", shapes={"cube": _cube((0.05, 0, 0), 0.5)})
     albedo = render_loaded(scene, spp=1, aov="albedo")

@@ -196,6 +196,36 @@ def test_surface_ahead_keeps_the_same_hits(rng):
     ghost = cases[2]  # a - a: stops everywhere on the sphere, never a hit
     assert np.array(ghost[4]).sum() > 100 and not np.array(trace.surface_ahead(ghost[0]._eval, *ghost[1:])[0]).any()
 
+
+def _ghost_before_wall():
+    """A zero set without interior (``a - a``: the sphere's surface, never negative) in front of
+    a wall; rays along +x from x = -5 meet it at t = 4 and t = 6, the wall at t = 7.9."""
+    a = sc.sphere(1.0)
+    return (a - a) | sc.box((0.2, 4.0, 4.0), center=(3.0, 0.0, 0.0))
+
+
+@pytest.mark.parametrize("shading", [True, False])
+def test_rejected_stops_march_on_to_what_is_behind(shading):
+    body = _ghost_before_wall()
+    O, D, _ = _rays([[-5.0, y, 0.0] for y in (0.0, 0.3, -0.6, 1.5)], [[1.0, 0.0, 0.0]] * 4)
+
+    def test(o, d, t, hit):
+        if shading:
+            return trace.surface_loop(body._eval, o, d, t, hit)
+        return trace.surface_ahead(body._eval, o, d, t, hit)
+
+    for omega in (1.0, None):
+        t, _, (kept, *_) = trace.sphere_trace(body._eval, O, D, Float(0.0), Float(20.0), then=test,
+                                              retries=16, omega=omega)
+        np.testing.assert_array_equal(np.array(kept), [True, True, True, True])
+        np.testing.assert_allclose(np.array(t), 7.9, atol=2e-3)  # through the ghost, onto the wall
+    # Without restarts (or too few to pass both of the ghost's sheets: the plain march stops at
+    # each) the ghost leaves a miss.
+    for retries in (0, 1):
+        t, _, (kept, *_) = trace.sphere_trace(body._eval, O, D, Float(0.0), Float(20.0), then=test, retries=retries,
+                                              omega=1.0)
+        np.testing.assert_array_equal(np.array(kept), [False, False, False, True])
+
 def _plates_and_shells():
     """Thin parts a too-long step would jump: plates and a spherical shell 2e-3 thick."""
     plates = [sc.box((1.6, 0.002, 1.6), center=(0.0, y, 0.0)) for y in (-0.6, 0.0, 0.45)]
