@@ -234,6 +234,24 @@ def test_rays_pass_zero_sets_without_interior(shading, cast):
     assert np.all(want[20:44, 20:44] > 0)  # the ghost's disc, seen in front of the wall
     np.testing.assert_allclose(depth, want, atol=2e-3)
 
+
+@pytest.mark.parametrize("shading", [True, False])
+def test_flush_cut_renders_like_the_solid_it_leaves(shading):
+    # a - b with b flush with four faces of a: the SDF max(fa, -fb) is 0 on those faces beyond the
+    # cut (sheets without interior); the rays stopping there must go on, so the image is that of
+    # the half box the mesh booleans give.
+    a = sc.box((2.0, 2.0, 2.0))
+    cut = a - sc.box((2.0, 2.0, 2.0), center=(1.0, 0.0, 0.0))
+    half = sc.box((1.0, 2.0, 2.0), center=(-0.5, 0.0, 0.0))
+    cam = sc.Camera(origin=(2.5, -3.0, 2.0), target=(0, 0, 0), up=(0, 0, 1), fov=40)
+    opts = {"shading": shading}
+    depth = render_loaded(_load(cut, camera=cam, aov="depth", integrator=opts), spp=1, aov="depth")[..., 0]
+    want = render_loaded(_load(half, camera=cam, aov="depth", integrator=opts), spp=1, aov="depth")[..., 0]
+    assert (want > 0).sum() > 500
+    assert np.sum((depth > 0) != (want > 0)) <= 4  # (pixels on the silhouette may differ)
+    both = (depth > 0) & (want > 0)
+    np.testing.assert_allclose(depth[both], want[both], atol=2e-3)
+
 def test_native_albedo_comes_from_its_bsdf():
     scene = _load(sc.sphere(0.3, center=(0, 3, 3)), aov="albedo", shapes={"cube": _cube((0.05, 0, 0), 0.5)})
     albedo = render_loaded(scene, spp=1, aov="albedo")
