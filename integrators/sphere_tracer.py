@@ -9,7 +9,7 @@
    - |float|
    - Relative hit tolerance: a ray stops when ``f < eps * t`` (default: 1e-4). A stop with no
      solid just behind it (a graze within the tolerance, a zero set without interior such as
-     ``a - a``) is not a hit: the ray marches on, up to ``RETRIES`` times.
+     ``a - a``) is not a hit: the ray marches on, up to 16 times (``RETRIES``).
  * - min_step
    - |float|
    - Smallest march step, so grazing rays make progress (default: 1e-4).

@@ -145,7 +145,7 @@ def _march_retrying(march, then, o, d, t, t_max, active, eps, retries):
     ``RETRY_STEP eps t`` past it (see :func:`sphere_trace`). Returns ``(t, hit, steps, then's
     tuple)``, the last round's values of each lane."""
     n = max(dr.width(t), dr.width(o), dr.width(d), dr.width(active))
-    # then's output types, from a call that traces nothing (no lane is a hit).
+    # then's output types, from a call on no hit lanes (its results are dropped: none of it reaches a kernel).
     shapes = tuple(then(o, d, t, Bool(False)))
     keep = [i for i, x in enumerate(shapes) if x is not None]
     init = tuple(dr.zeros(type(shapes[i]), n) for i in keep)
