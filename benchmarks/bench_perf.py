@@ -304,14 +304,26 @@ def bench_render(body, res: int, repeats: int, warmup: int) -> dict:
     return out
 
 
+#: Jittered frames per path of the mask comparison against the mesh (see :func:`compare_renders`).
+MASK_FRAMES = 4
+
+
 def compare_renders(body, res: int) -> dict:
-    """Pruned vs unpruned render: mask differences and the largest depth difference."""
+    """Pruned vs unpruned render: mask differences and the largest depth difference; and the
+    mask against the mesh booleans' render: pixels that are background in each of
+    ``MASK_FRAMES`` jittered SDF frames and a surface in each mesh frame ("holes"), and the
+    other way round ("extra": mostly the mesh's chords inside curved silhouettes)."""
     mi = mitsuba()
     a = np.array(mi.render(sdf_scene(body, res, "depth", prune=True), spp=1))[..., 3]
     b = np.array(mi.render(sdf_scene(body, res, "depth", prune=False), spp=1))[..., 3]
     both = (a > 0) & (b > 0)
+    s, m = sdf_scene(body, res, "depth"), mesh_scene(*mesh_arrays(body), res, "depth")
+    sdf_hit = np.stack([np.array(sdf_frame(s, seed=k))[..., 3] > 0 for k in range(MASK_FRAMES)])
+    mesh_hit = np.stack([np.array(mesh_frame(m, seed=k))[..., 0] > 0 for k in range(MASK_FRAMES)])
     return {"mask_diff_pixels": int(np.sum((a > 0) != (b > 0))),
-            "depth_max_diff": float(np.abs(a - b)[both].max()) if both.any() else 0.0}
+            "depth_max_diff": float(np.abs(a - b)[both].max()) if both.any() else 0.0,
+            "mesh_holes": int(np.sum(~sdf_hit.any(0) & mesh_hit.all(0))),
+            "mesh_extra": int(np.sum(sdf_hit.all(0) & ~mesh_hit.any(0)))}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -661,7 +673,8 @@ def print_report(res: dict) -> None:
         p("  * first full frame in this process: tracing + compile, or a hit in the disk kernel cache")
         for n, c in res.get("render_compare", {}).items():
             p(f"  N={n}: pruned vs unpruned depth: {c['mask_diff_pixels']} mask pixels differ, "
-              f"max depth diff {c['depth_max_diff']:.2e}")
+              f"max depth diff {c['depth_max_diff']:.2e}; against the mesh ({MASK_FRAMES} jittered frames "
+              f"each): {c['mesh_holes']} holes, {c['mesh_extra']} extra pixels")
     if "edit" in res:
         e = res["edit"]
         p(f"\nEdit loop (N={e['n']}, {e['res']}^2, set_params -> finished image in numpy; mesh path: "
