@@ -4,7 +4,8 @@
 
  * - max_steps
    - |int|
-   - Sphere-tracing steps per primary ray (default: 256).
+   - Sphere-tracing steps of a primary ray's march (default: 256; with ``cast``, of each leaf's
+     march; a restart past a stop with no solid behind it marches again).
  * - eps
    - |float|
    - Relative hit tolerance: a ray stops when ``f < eps * t`` (default: 1e-4). A stop with no
