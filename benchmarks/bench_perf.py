@@ -314,10 +314,11 @@ def compare_renders(body, res: int) -> dict:
     ``MASK_FRAMES`` jittered SDF frames and a surface in each mesh frame ("holes"), and the
     other way round ("extra": mostly the mesh's chords inside curved silhouettes)."""
     mi = mitsuba()
-    a = np.array(mi.render(sdf_scene(body, res, "depth", prune=True), spp=1))[..., 3]
+    s = sdf_scene(body, res, "depth", prune=True)
+    a = np.array(mi.render(s, spp=1))[..., 3]
     b = np.array(mi.render(sdf_scene(body, res, "depth", prune=False), spp=1))[..., 3]
     both = (a > 0) & (b > 0)
-    s, m = sdf_scene(body, res, "depth"), mesh_scene(*mesh_arrays(body), res, "depth")
+    m = mesh_scene(*mesh_arrays(body), res, "depth")
     sdf_hit = np.stack([np.array(sdf_frame(s, seed=k))[..., 3] > 0 for k in range(MASK_FRAMES)])
     mesh_hit = np.stack([np.array(mesh_frame(m, seed=k))[..., 0] > 0 for k in range(MASK_FRAMES)])
     return {"mask_diff_pixels": int(np.sum((a > 0) != (b > 0))),
