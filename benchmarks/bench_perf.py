@@ -532,9 +532,10 @@ def _kernels_per_step(step, count=3):
 
 def bench_diff(body, res: int, repeats: int, warmup: int) -> dict:
     """Forward+backward of an image loss w.r.t. one primitive's centre over the forward render,
-    and the number of kernels launched per step: the frozen step (``sdfcsg.frozen.backward_frame``,
-    what ``sdfcsg.fit`` runs) and the plain ``mi.render`` + ``dr.backward``, each timed in blocks
-    alternating with blocks of the frozen forward frame."""
+    and the number of kernels launched per step: the frozen step (``sdfcsg.frozen.backward_frame``)
+    in one pass (``decorrelate=False``, what ``sdfcsg.fit`` runs with its fixed sample pattern)
+    and decorrelated (``mi.render``'s two passes), and the plain ``mi.render`` + ``dr.backward``,
+    each timed in blocks alternating with blocks of the frozen forward frame."""
     from sdfcsg.frozen import backward_frame
     from sdfcsg.render import param_key
 
@@ -572,9 +573,19 @@ def bench_diff(body, res: int, repeats: int, warmup: int) -> dict:
         _finish(g)
         return g
 
-    def frozen_step():
+    def frozen_step(decorrelate=False):
         attach()
-        backward_frame(s, params, _l2, (target,), spp=1, seed=1)
+        backward_frame(s, params, _l2, (target,), spp=1, seed=1, decorrelate=decorrelate)
+        g = dr.grad(params[key])
+        _finish(g)
+        return g
+
+    def frozen_step_decorrelated():
+        return frozen_step(True)
+
+    def one_pass_step():  # the plain calls of the one-pass step
+        attach()
+        dr.backward(_l2(s.integrator().render_attached(s, seed=1, spp=1), target))
         g = dr.grad(params[key])
         _finish(g)
         return g
@@ -582,15 +593,22 @@ def bench_diff(body, res: int, repeats: int, warmup: int) -> dict:
     t_fwd, _ = timed(forward, repeats, warmup)
     t_frozen, t_fstep = timed_blocks(frame, frozen_step, repeats, warmup + 2)
     fcounts = _kernels_per_step(frozen_step)
+    t_frozen3, t_dstep = timed_blocks(frame, frozen_step_decorrelated, repeats, warmup + 2)
+    dcounts = _kernels_per_step(frozen_step_decorrelated)
     t_frozen2, t_step = timed_blocks(frame, step, repeats, warmup)
     counts = _kernels_per_step(step)
-    g, gf = np.array(step()).ravel(), np.array(frozen_step()).ravel()
+    g, gf = np.array(step()).ravel(), np.array(frozen_step_decorrelated()).ravel()
+    g1, gf1 = np.array(one_pass_step()).ravel(), np.array(frozen_step()).ravel()
+    grads = (g, gf, g1, gf1)
     return {"n": count_primitives(body), "res": res, "forward_s": t_fwd, "forward_frozen_s": t_frozen,
             "step_s": t_step, "frozen_step_s": t_fstep, "ratio": t_fstep / t_frozen,
-            "ratio_plain": t_step / t_frozen2, "kernels_per_step": fcounts, "kernels_per_plain_step": counts,
-            "grad": gf.tolist(), "grad_plain": g.tolist(),
-            "grad_finite": bool(np.all(np.isfinite(gf)) and np.all(np.isfinite(g))),
-            "grads_agree": bool(np.allclose(g, gf, rtol=1e-3, atol=1e-7))}
+            "decorrelated_step_s": t_dstep, "ratio_decorrelated": t_dstep / t_frozen3,
+            "ratio_plain": t_step / t_frozen2, "kernels_per_step": fcounts, "kernels_per_decorrelated_step": dcounts,
+            "kernels_per_plain_step": counts,
+            "grad": gf1.tolist(), "grad_decorrelated": gf.tolist(), "grad_plain": g.tolist(),
+            "grad_finite": bool(all(np.all(np.isfinite(x)) for x in grads)),
+            "grads_agree": bool(np.allclose(g, gf, rtol=1e-3, atol=1e-7)
+                                and np.allclose(g1, gf1, rtol=1e-3, atol=1e-7))}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -637,7 +655,10 @@ def targets(res: dict) -> list[dict]:
         out.append(_check("warm first image N=64 <= 0.15 s (process start)", fi["sdf_warm_s"], 0.15))
     df = res.get("diff")
     if df:
-        out.append(_check("forward+backward <= 3x forward (frozen step / frozen frame)", df["ratio"], 3.0))
+        out.append(_check("forward+backward <= 3x forward (frozen one-pass step, as sdfcsg.fit / frozen frame)",
+                          df["ratio"], 3.0))
+        out.append(_check("forward+backward <= 3x forward (frozen decorrelated step / frozen frame)",
+                          df["ratio_decorrelated"], 3.0))
         k = df["kernels_per_step"]
         out.append({"target": "constant kernel count per step", "value": k, "goal": "constant",
                     "ok": len(set(k)) == 1, "missed_by": None if len(set(k)) == 1 else "varies"})
@@ -712,11 +733,14 @@ def print_report(res: dict) -> None:
         p(f"\nDifferentiable step (N={d['n']}, {d['res']}^2, image loss, grad w.r.t. one centre); steps timed in "
           f"blocks alternating with the frozen forward frame ({_fmt_t(d['forward_frozen_s'])}; unfrozen "
           f"{_fmt_t(d['forward_s'])})")
-        p(f"  frozen step (sdfcsg.frozen.backward_frame, as sdfcsg.fit): {_fmt_t(d['frozen_step_s'])}  ratio "
-          f"{d['ratio']:.2f}  JIT kernels per step {d['kernels_per_step']}")
-        p(f"  mi.render + dr.backward:                                {_fmt_t(d['step_s'])}  ratio "
+        p(f"  frozen step, one pass (backward_frame(decorrelate=False), as sdfcsg.fit): {_fmt_t(d['frozen_step_s'])}"
+          f"  ratio {d['ratio']:.2f}  JIT kernels per step {d['kernels_per_step']}")
+        p(f"  frozen step, decorrelated (backward_frame(), as mi.render):            "
+          f"{_fmt_t(d['decorrelated_step_s'])}  ratio {d['ratio_decorrelated']:.2f}  JIT kernels per step "
+          f"{d['kernels_per_decorrelated_step']}")
+        p(f"  mi.render + dr.backward:                                               {_fmt_t(d['step_s'])}  ratio "
           f"{d['ratio_plain']:.2f}  JIT kernels per step {d['kernels_per_plain_step']}")
-        p(f"  same gradient both ways: {d['grads_agree']}")
+        p(f"  frozen and plain steps give the same gradients: {d['grads_agree']}")
     if res.get("targets"):
         p("\nTargets")
         for t in res["targets"]:

@@ -82,7 +82,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from sdfcsg import trace, visibility
+from sdfcsg import atoms, trace, visibility
 
 from .csg_shape import BOUNDS_PAD, lookup_body, proxies_in, shape_index
 
@@ -337,10 +337,11 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         bounds = body.subtree_memo("bounds", body.bounds, values)
         lo, hi = np.asarray(bounds[0]), np.asarray(bounds[1])
         box = body.subtree_memo("frame_box", lambda: trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD), values)
-        q = {"bounds": (lo, hi), "box": box, "nonempty": bool(np.all(lo <= hi)), "grad": body.grad_enabled(values)}
+        q = {"bounds": (lo, hi), "box": box, "nonempty": bool(np.all(lo <= hi)), "grad": body.grad_enabled(values),
+             "body": body}
         q["attached"] = q["grad"]  # per sample() call: only where derivatives are wanted
         if not self.prune:
-            q.update(sdf=body._eval, reach=body._eval, albedo=body.sdf_albedo, vars=[])
+            q.update(sdf=body._eval, reach=body._eval, reach_cutoff=None, albedo=body.sdf_albedo, vars=[])
             return q
         from sdfcsg import accel
 
@@ -352,8 +353,19 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             reach = self._reach[id(pr)] = max(pr.cutoff, self.ao_samples * self.ao_step,
                                               (_diagonal(lo, hi) if q["nonempty"] else 0.0)
                                               / max(self.shadow_softness, 1.0))
-        q.update(sdf=pr, reach=lambda p: pr(p, cutoff=reach), albedo=pr.sdf_albedo, vars=pr.box_variables())
+        q.update(sdf=pr, reach=lambda p: pr(p, cutoff=reach), reach_cutoff=reach, albedo=pr.sdf_albedo,
+                 vars=pr.box_variables())
         return q
+
+    @staticmethod
+    def attached_sdf(q):
+        """The differentiable evaluator of a frame body ``q`` (``self._frame["fast"][i]``): the
+        value of its frame evaluator, derivatives from the atom selected (sdfcsg.atoms)."""
+        att = q.get("att")
+        if att is None:
+            att = q["att"] = atoms.attached(q["body"], q["sdf"] if callable(getattr(q["sdf"], "sdf_index", None))
+                                            else None)
+        return att
 
     # -- primary rays ----------------------------------------------------------------------------
     def sample_rays(self, scene, sensor, sampler):
@@ -388,6 +400,31 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                                                          sample3=aperture)
         # A box filter splats at the pixel itself (as Mitsuba does: no random offset).
         return ray, weight, (mi.Vector2f(pos) if film.rfilter().is_box_filter() else pos_f)
+
+    # -- differentiable frames -------------------------------------------------------------------
+    def render_attached(self, scene, sensor=0, seed=0, spp=0):
+        """The image with its AD graph attached, from one pass (``render_backward``'s pass).
+
+        ``mi.render(scene, params)`` renders the image detached and differentiates a second pass
+        with another seed (``seed_grad``), so that the loss gradient and the image derivative use
+        independent samples. This is one pass for both: about one frame less per step, at the
+        price of that correlation (see ``sdfcsg.frozen.backward_frame``'s ``decorrelate``)."""
+        if isinstance(sensor, int):
+            sensor = scene.sensors()[sensor]
+        film = sensor.film()
+        with dr.suspend_grad():
+            sampler, spp = self.prepare(sensor, seed, spp, self.aov_names())
+            ray, weight, pos = self.sample_rays(scene, sensor, sampler)
+            with dr.resume_grad():
+                L, valid, aovs, _ = self.sample(mode=dr.ADMode.Backward, scene=scene, sampler=sampler, ray=ray,
+                                                active=mi.Bool(True))
+                block = film.create_block()
+                block.set_coalesce(block.coalesce() and spp >= 4)
+                mi.ad.integrators.common.ADIntegrator._splat_to_block(
+                    block, film, pos, value=L * weight, weight=1, alpha=dr.select(valid, mi.Float(1), mi.Float(0)),
+                    aovs=aovs, wavelengths=ray.wavelengths)
+                film.put_block(block)
+                return film.develop()
 
     # -- primal frames ---------------------------------------------------------------------------
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
@@ -645,15 +682,21 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 # symbolic ifs differentiate; it keeps the AD graph small for large trees.
                 # Refined, faded implicit step (sdfcsg.visibility.reattach); rays that only graze
                 # an edge within the hit tolerance shade detached (the silhouette term moves them).
-                sdf_a = self._storing(fast["sdf"])  # every attached tap's value stored once
+                att = self.attached_sdf(fast)
+                sdf_a = self._storing(att)  # every attached tap's value stored once
                 # Other lanes evaluate at the ray origin, finite and (for a camera outside the
                 # body) pruned at the root: 70% of the lanes at N=64, whose results are dropped.
                 ti, on = visibility.reattach(sdf_a, o, d, dr.select(sel, t, 0.0), active=sel)
                 p = dr.fma(d, ti, o)
                 if self._pix is not None and "normal" not in self.aovs:
-                    # The shading's derivative goes through the pixel-wide normal: no attached taps.
-                    with dr.suspend_grad():
-                        ni = trace.normal(fast["sdf"], dr.detach(p), self.normal_eps)
+                    # The shading's derivative goes through the pixel-wide normal: no attached taps,
+                    # and the value is the tracer's (its surface test's gradient at this point;
+                    # without shading it has none).
+                    if self.shading:
+                        ni = trace.unit(mi.Vector3f(dr.detach(grad)))
+                    else:
+                        with dr.suspend_grad():
+                            ni = trace.normal(fast["sdf"], dr.detach(p), self.normal_eps)
                 else:
                     ni = trace.normal(sdf_a, p, self.normal_eps)
                 self._store(ti, p, ni)  # primal values the backward kernels would recompute
@@ -662,7 +705,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                     self._store(h)
                     ng = visibility.pixel_normal(sdf_a, p, h, self.normal_eps)
                     n_grad = dr.select(sel & on, ng, n_grad)
-                _, ai = fast["albedo"](p)
+                _, ai = att.sdf_albedo(p)
                 self._store(ai)
                 ni, ai = dr.select(on, ni, dr.detach(ni)), dr.select(on, ai, dr.detach(ai))
                 smooth = dr.select(sel, on, smooth)
@@ -753,13 +796,18 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         return f
 
     # -- shading ---------------------------------------------------------------------------------
-    def _scene_sdf(self, bodies):
-        fast = self._frame["fast"]  # AO and shadows: detached, exact below their reach
+    def _scene_sdf(self, bodies, attached=False):
+        """Union of the bodies for AO and shadows, exact below their reach; ``attached``: with
+        derivatives (:meth:`attached_sdf`), for the zero-valued AO and shadow terms."""
+        fast = self._frame["fast"]
 
         def f(p, cutoff=None):  # cutoff (per lane): exact only below it, as PrunedSDF
             d = None
             for q in fast:
-                e = q["reach"](p) if cutoff is None or not self.prune else q["sdf"](p, cutoff)
+                if attached:
+                    e = self.attached_sdf(q)(p, q["reach_cutoff"] if cutoff is None or not self.prune else cutoff)
+                else:
+                    e = q["reach"](p) if cutoff is None or not self.prune else q["sdf"](p, cutoff)
                 d = e if d is None else dr.minimum(d, e)
             return d
         return f
@@ -806,7 +854,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         o = dr.fma(n, self.shadow_bias, hit.p)
         k = self.shadow_softness
         # Exact below t / k, where the clip passes a derivative.
-        attached = self._storing(lambda p, t: sdf(p, t * (1.0 / k)))
+        sdf_att = self._scene_sdf(bodies, attached=True)
+        attached = self._storing(lambda p, t: sdf_att(p, t * (1.0 / k)))
         res, t_arg = argmin
         att = visibility.shadow_derivative(attached, o, wo, res, t_arg, k=k)
         return dr.select(active & smooth, att - dr.detach(att), 0.0)
@@ -821,8 +870,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         n_grad = getattr(hit, "n_grad", None)
         if n_grad is not None:  # as the shadow term: the fine normal's motion across a crease is a spike
             n = dr.detach(n) + (n_grad - dr.detach(n_grad))
-        att = visibility.ambient_occlusion_attached(self._storing(sdf), hit.p, n, self.ao_samples, self.ao_step,
-                                                    self.ao_strength)
+        sdf_att = self._storing(self._scene_sdf(self._frame["bodies"], attached=True))
+        att = visibility.ambient_occlusion_attached(sdf_att, hit.p, n, self.ao_samples, self.ao_step, self.ao_strength)
         return dr.select(valid & smooth, att - dr.detach(att), 0.0)
 
     def _env_radiance(self, scene, direction, active):

@@ -33,8 +33,9 @@ import math
 
 import drjit as dr
 import numpy as np
-from drjit.llvm.ad import Array3f, Float
+from drjit.llvm.ad import Array3f, Float, UInt32
 
+from .atoms import NO_ATOM, takes_second
 from .fastmath import fmax, fmin
 from .nodes import Node, elementwise_max, elementwise_min, to_numpy
 from .ops import Difference, Intersection, Round, Shell, Union
@@ -317,6 +318,7 @@ class PrunedSDF:
         self.cutoff = cutoff
         self.min_items = min_items
         self.plans: dict[int, _UnionPlan] = {}
+        self._atom_counts: dict = {}  # id(node) -> atom count (sdfcsg.atoms), for atom indices
         self._plan(body, leaf_size, {})
 
     def _plan(self, node, leaf_size, memo):
@@ -373,7 +375,23 @@ class PrunedSDF:
     def sdf_albedo(self, p, cutoff=None):
         """``(g(p), albedo)`` like ``body.sdf_albedo``; the albedo is exact wherever ``f < cutoff``
         (ties between union items may pick another, equally near, item than the plain tree)."""
-        return self._ev(self.body, p, self._cutoff(p, cutoff), True)
+        return self._ev(self.body, p, self._cutoff(p, cutoff), True)[:2]
+
+    def sdf_index(self, p, cutoff=None, albedo=False):
+        """``(g(p), atom index, albedo or None)``: the index (``sdfcsg.atoms.atoms`` order) of the
+        atom whose value ``g`` is, or ``sdfcsg.atoms.NO_ATOM`` where ``g`` is a skipped box's bound
+        (only where ``f >= cutoff``)."""
+        g, c, i = self._ev(self.body, p, self._cutoff(p, cutoff), albedo, 0)
+        return g, i, c
+
+    def _atom_bases(self, kids, base):
+        from .atoms import atom_count
+
+        out = []
+        for k in kids:
+            out.append(base)
+            base += atom_count(k, self._atom_counts)
+        return out
 
     def _cutoff(self, p, cutoff):
         D = cutoff if cutoff is not None else self.cutoff
@@ -381,54 +399,63 @@ class PrunedSDF:
             return D(p)
         return None if D is None else Float(D)
 
-    # Each _ev returns (g, albedo or None) with: g = f where f < D, D <= g <= f elsewhere
-    # (D None: g = f everywhere).
-    def _ev(self, node, p, D, alb):
+    # Each _ev returns (g, albedo or None, atom index or None) with: g = f where f < D,
+    # D <= g <= f elsewhere (D None: g = f everywhere). ``base``: the index of the node's first
+    # atom (sdfcsg.atoms), or None for no index.
+    def _ev(self, node, p, D, alb, base=None):
         if isinstance(node, Union) and id(node) in self.plans:
-            return self._union(self.plans[id(node)], p, D, alb)
+            return self._union(self.plans[id(node)], p, D, alb, base)
         if isinstance(node, (Union, Intersection, Difference)):
             hard = not node.smooth
             k = None if hard else node._f("k", p)
             kids = _union_items(node) if isinstance(node, Union) and hard else node.children
-            d, c = self._ev(kids[0], p, D if hard else None, alb)
+            # A smooth boolean is one atom: its children carry no index.
+            bases = self._atom_bases(kids, base) if hard and base is not None else [None] * len(kids)
+            d, c, i = self._ev(kids[0], p, D if hard else None, alb, bases[0])
 
-            def rest(d, c):
-                for child in kids[1:]:
+            def rest(d, c, i):
+                for child, b in zip(kids[1:], bases[1:]):
                     # Subtracted shapes need f on both sides of zero: evaluate them exactly.
                     Dc = D if hard and not isinstance(node, Difference) else None
-                    d2, c2 = self._ev(child, p, Dc, alb)
+                    d2, c2, i2 = self._ev(child, p, Dc, alb, b)
+                    if i is not None:
+                        i = dr.select(takes_second(node, d, d2), i2, i)
                     d, c = node._combine(d, d2, c, c2, k)
-                return d, c
+                return d, c, i
 
             if hard and D is not None and not isinstance(node, Union):
                 # A hard intersection or difference is >= its first child: where that is already
                 # >= D, it is a valid result (D <= g <= f), and the other children are skipped.
-                return dr.if_stmt((d, c), d < D, rest, lambda d, c: (d, c), arg_labels=("d", "c"),
+                return dr.if_stmt((d, c, i), d < D, rest, lambda d, c, i: (d, c, i), arg_labels=("d", "c", "i"),
                                   label="sdfcsg.prune_rest")
-            return rest(d, c)
+            d, c, i = rest(d, c, i)
+            if not hard and base is not None:
+                i = dr.full(UInt32, base, dr.width(d))
+            return d, c, i
         if isinstance(node, Round):
             r = node._f("radius", p)
-            d, c = self._ev(node.child, p, None if D is None else D + r, alb)
-            return d - r, c
+            d, c, i = self._ev(node.child, p, None if D is None else D + r, alb, base)
+            return d - r, c, i
         if isinstance(node, Shell):
-            d, c = self._ev(node.child, p, None, alb)
-            return node._apply(d, p), c
+            d, c, i = self._ev(node.child, p, None, alb, base)
+            return node._apply(d, p), c, i
         if isinstance(node, Transform):
             Dc = D if isinstance(node, (Translate, Rotate, Mirror)) else None
             if isinstance(node, Scale) and D is not None:
                 Dc = D / node._f("factor", p)
-            d, c = self._ev(node.child, node._inverse(p), Dc, alb)
-            return node._post(d, p), c
-        if alb:
-            return node._eval_albedo(p)
-        return node._eval(p), None
+            d, c, i = self._ev(node.child, node._inverse(p), Dc, alb, base)
+            return node._post(d, p), c, i
+        d, c = node._eval_albedo(p) if alb else (node._eval(p), None)
+        return d, c, None if base is None else dr.full(UInt32, base, dr.width(d))
 
-    def _union(self, plan: _UnionPlan, p, D, alb):
+    def _union(self, plan: _UnionPlan, p, D, alb, base=None):
         items = plan.items
+        bases = self._atom_bases(items, base) if base is not None else [None] * len(items)
         v = dr.full(Float, dr.inf, dr.width(p))
         c = Array3f(0.0) if alb else None
+        ix = dr.full(UInt32, base, dr.width(p)) if base is not None else None
         for i in plan.loose:
-            v, c = _pick_min(v, c, *self._ev(items[i], p, D, alb))
+            v, c, ix = _pick_min(v, c, ix, *self._ev(items[i], p, D, alb, bases[i]))
         # Lower bounds of skipped subtrees: plain boxes (alpha 1, beta 0) as squared distances,
         # so their tests need no square root (the bottleneck); the others as distances.
         if D is None and plan.anchors:
@@ -440,7 +467,7 @@ class PrunedSDF:
         m_lb = dr.full(Float, dr.inf, dr.width(p)) if D is not None else None
         m2 = dr.full(Float, dr.inf, dr.width(p)) if D is not None else None
 
-        def visit(b, v, m_lb, m2, c):
+        def visit(b, v, m_lb, m2, c, ix):
             lo, hi, alpha, beta = b.vars
             q = fmax(fmax(lo - p, p - hi), 0.0)
             dist2 = dr.squared_norm(q)
@@ -460,32 +487,37 @@ class PrunedSDF:
                 if m_lb is not None:
                     m_lb = dr.select(go, m_lb, fmin(m_lb, lb))
 
-            def true_fn(v, m_lb, m2, c):
+            def true_fn(v, m_lb, m2, c, ix):
                 if b.kids:
                     for k in b.kids:
-                        v, m_lb, m2, c = visit(k, v, m_lb, m2, c)
-                    return v, m_lb, m2, c
+                        v, m_lb, m2, c, ix = visit(k, v, m_lb, m2, c, ix)
+                    return v, m_lb, m2, c, ix
                 for i in b.items:
-                    g, ci = self._ev(items[i], p, v if D is None else fmin(v, D), alb)
-                    v, c = _pick_min(v, c, g, ci)
-                return v, m_lb, m2, c
+                    g, ci, gi = self._ev(items[i], p, v if D is None else fmin(v, D), alb, bases[i])
+                    v, c, ix = _pick_min(v, c, ix, g, ci, gi)
+                return v, m_lb, m2, c, ix
 
-            def false_fn(v, m_lb, m2, c):
-                return v, m_lb, m2, c
+            def false_fn(v, m_lb, m2, c, ix):
+                return v, m_lb, m2, c, ix
 
-            return dr.if_stmt((v, m_lb, m2, c), go, true_fn, false_fn, arg_labels=("v", "m_lb", "m2", "c"),
-                              label="sdfcsg.prune")
+            return dr.if_stmt((v, m_lb, m2, c, ix), go, true_fn, false_fn,
+                              arg_labels=("v", "m_lb", "m2", "c", "ix"), label="sdfcsg.prune")
 
-        v, m_lb, m2, c = visit(plan.root, v, m_lb, m2, c)
+        v, m_lb, m2, c, ix = visit(plan.root, v, m_lb, m2, c, ix)
         if m_lb is None:
-            return v, c
-        return fmin(v, fmin(m_lb, dr.sqrt(m2))), c
+            return v, c, ix
+        bound = fmin(m_lb, dr.sqrt(m2))
+        if ix is not None:  # a skipped box's bound is no atom's value (and does not move with them)
+            ix = dr.select(bound < v, NO_ATOM, ix)
+        return fmin(v, bound), c, ix
 
 
-def _pick_min(v, c, g, cg):
+def _pick_min(v, c, ix, g, cg, ig):
+    take = g < v
+    ix = None if ix is None else dr.select(take, ig, ix)
     if c is None:
-        return fmin(v, g), None
-    return fmin(v, g), dr.select(g < v, Array3f(cg), c)
+        return fmin(v, g), None, ix
+    return fmin(v, g), dr.select(take, Array3f(cg), c), ix
 
 
 def pruned(body: Node, cutoff=None, **kw) -> PrunedSDF:

@@ -307,7 +307,7 @@ def _value(v):
 def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: str = "l2", spp: int = 4,
         seed: int = 0, *, tol: float = 1e-5, patience: int = 10, lights=None, background=None,
         integrator: dict | None = None, vary_seed: bool = False, progress: bool = True,
-        callback=None, lr_final: float | None = None) -> FitResult:
+        callback=None, lr_final: float | None = None, decorrelate: bool | None = None) -> FitResult:
     """Fit ``params`` of ``body`` (a node or :class:`Scene`) to target images; returns a :class:`FitResult`.
 
     ``targets``: list of ``(camera, image)`` or ``(camera, image, mask)``; images are numpy arrays
@@ -320,6 +320,11 @@ def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: st
     constant). Stops early when the relative loss change stays below ``tol`` for ``patience``
     iterations. ``vary_seed``: new sample pattern each step (default: the same, so a target
     rendered with the same ``spp``/``seed`` is matched exactly at the true parameters).
+    ``decorrelate`` (default: ``vary_seed``): differentiate an independent sample pattern, as
+    ``mi.render`` does (see :func:`sdfcsg.frozen.backward_frame`). With one fixed pattern the loss
+    is a deterministic function of the parameters, and one pass gives its own gradient (about
+    one frame less per step); with a new pattern each step, independent samples keep the
+    gradient that of the loss of the expected image.
     ``lights``, ``background``, ``integrator``: as :func:`sdfcsg.render`. ``callback(iteration,
     loss, values)`` is called after each step with the new (clamped) values by key.
 
@@ -334,6 +339,10 @@ def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: st
                                  or not math.isfinite(lr_final) or lr_final <= 0):
         raise ValueError(f"lr_final: expected a finite number > 0, got {lr_final!r}")
     spp, seed = _check_spp(spp), _check_seed(seed)
+    if decorrelate is None:
+        decorrelate = bool(vary_seed)
+    if not isinstance(decorrelate, bool):
+        raise ValueError(f"decorrelate: expected True, False or None, got {decorrelate!r}")
     if isinstance(body, Scene):
         src = body
     elif isinstance(body, Node):
@@ -380,7 +389,7 @@ def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: st
             for v in views:
                 # render + loss + dr.backward, recorded once and replayed (sdfcsg.frozen)
                 value = backward_frame(v.scene, v.sp, _view_loss, _loss_args(loss, v, 1.0 / len(views)), spp=spp,
-                                       seed=s)
+                                       seed=s, decorrelate=decorrelate)
                 total += float(value.array[0])
             _check_finite(it, total, {k: dr.grad(opt[k]) for k in keys}, initial)
             history.append(total)

@@ -126,14 +126,17 @@ def render_frame(scene, spp: int = 1, seed: int = 0, params=None):
                      spp)
 
 
-def _backward_frozen(key, scene, params, state, seed, spp, loss, args):
+def _backward_frozen(key, scene, params, state, seed, spp, loss, args, decorrelate=True):
     import drjit as dr
 
     from .render import mitsuba
 
-    # seed_grad left to mi.render, which derives it from seed without reading it (a recording
-    # cannot read variables).
-    img = mitsuba().render(scene, params=params, spp=spp, seed=seed)
+    if decorrelate:
+        # seed_grad left to mi.render, which derives it from seed without reading it (a recording
+        # cannot read variables).
+        img = mitsuba().render(scene, params=params, spp=spp, seed=seed)
+    else:
+        img = scene.integrator().render_attached(scene, seed=seed, spp=spp)
     value = loss(img, *args)
     _check_loss_value(value)
     dr.backward(value)
@@ -149,7 +152,7 @@ def _check_loss_value(value):
         raise ValueError(f"loss: must return one Dr.Jit float (e.g. dr.mean(..., axis=None)), got a {what}")
 
 
-def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0):
+def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0, decorrelate: bool = True):
     """``value = loss(mi.render(scene, params, spp=spp, seed=seed), *args)``
     and ``dr.backward(value)``, replayed without per-step Python; returns ``value`` (detached).
 
@@ -158,25 +161,37 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0):
     the plain calls. With the ``sdfcsg`` integrator the step runs through ``dr.freeze``: the first
     call records it (kernels of the primal render, its AD graph and the backward pass), later
     calls replay it with the current parameter values, so the step costs kernel time only
-    (N=64, 512^2: 123 against 223 ms for the plain calls, see ``benchmarks/``; the first two or
-    three calls record). It re-records when the body's structure, the integrator settings,
-    ``spp``, which parameters carry gradients, ``params`` or ``loss`` (compared by identity: pass
-    the same objects each step) or the types and sizes of ``args`` change.
+    (N=64, 512^2: about 75 ms decorrelated and 60 ms in one pass, against 175 ms for the plain
+    calls, see ``benchmarks/``; the first two or three calls record). It re-records when the
+    body's structure, the integrator settings, ``spp``, ``decorrelate``, which parameters carry
+    gradients, ``params`` or ``loss`` (compared by identity: pass the same objects each step) or
+    the types and sizes of ``args`` change.
 
     ``loss(image, *args)`` must return one Dr.Jit float (e.g. ``dr.mean(..., axis=None)``) and read
     only the image and ``args`` (Dr.Jit arrays such as the target image: their values may change
-    between steps; Python values captured by ``loss`` are baked into the recording). The
-    differential phase samples with ``mi.render``'s default ``seed_grad``, derived from ``seed``.
+    between steps; Python values captured by ``loss`` are baked into the recording).
+
+    ``decorrelate=True`` (Mitsuba's way): the differential phase samples with ``mi.render``'s
+    default ``seed_grad``, derived from ``seed``, independently of the image, so the step
+    estimates the gradient of the loss of the expected image. ``False``: one pass gives the image
+    and its derivative (``render_attached`` of the ``sdfcsg`` integrator), about one frame less per
+    step; with the same samples in both, the step estimates the gradient of the expected loss,
+    which adds the image's sampling variance (``Var/spp`` per pixel: at edges, pixel jitter) to
+    what is minimised.
     """
     from .render import mitsuba
 
     mi = mitsuba()
     if not callable(loss):
         raise TypeError(f"loss: expected a function of the image, got {type(loss).__name__}")
+    if not isinstance(decorrelate, bool):
+        raise TypeError(f"decorrelate: expected True or False, got {decorrelate!r}")
     args = tuple(args)
     integ = scene.integrator()
+    if not decorrelate and not hasattr(integ, "render_attached"):
+        raise ValueError(f"decorrelate: False needs the sdfcsg integrator, the scene has {type(integ).__name__}")
     if not FREEZE or not hasattr(integ, "prepare_frame"):  # traced in Python, as the plain calls
-        return _backward_frozen(None, scene, params, None, seed, spp, loss, args)
+        return _backward_frozen(None, scene, params, None, seed, spp, loss, args, decorrelate)
     with _prepared(integ, scene) as frame:
         if not _attached(frame):
             raise ValueError("params: no body parameter has gradients enabled (dr.enable_grad(params[key]) and "
@@ -184,7 +199,7 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0):
         frozen = _frozen("backward", integ, _backward_frozen)
         try:
             value = _call(frozen, _key((id(scene), id(params), integ.frame_key())), scene, params,
-                          integ.frame_state(), mi.UInt32(seed), spp, loss, args)
+                          integ.frame_state(), mi.UInt32(seed), spp, loss, args, decorrelate)
         except RuntimeError as e:
             cause = e.__cause__
             while isinstance(cause, RuntimeError) and cause.__cause__ is not None:

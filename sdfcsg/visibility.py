@@ -50,12 +50,13 @@ blend (its shadow factor is irrelevant to its black value), so the blend toward 
 return_argmin=True)``) gives the derivative of the shadow factor w.r.t. the SDF parameters and
 the shading point (envelope theorem), with no second march.
 
-**Cost.** In differentiable frames the integrator stores (``dr.schedule``) the detached marches,
-the value of every attached SDF tap and the detached weights (shadow factors, AO, the
-silhouette's radiance jump): Dr.Jit runs one backward kernel per attached call of a pruned
-(symbolic-if) evaluator, and each of them would otherwise recompute everything upstream. The
-pixel-wide normal's 8 taps are one call on 8 lanes per point (:func:`pixel_normal`), and the
-silhouette march uses the pruned evaluator with a per-lane cutoff above the kernel's reach.
+**Cost.** Every attached SDF evaluation takes its value from the detached pruned evaluator and
+its derivatives from the one atom of the tree that value belongs to (:mod:`sdfcsg.atoms`): the
+backward pass differentiates a primitive per lane, not the tree. In differentiable frames the
+integrator stores (``dr.schedule``) the detached marches, the value of every attached SDF tap and
+the detached weights (shadow factors, AO, the silhouette's radiance jump), so that no backward
+kernel recomputes them. The silhouette march uses the pruned evaluator with a per-lane cutoff
+above the kernel's reach and refines only minima that can fall in it.
 
 Handled: silhouettes of the CSG bodies against the background or a surface behind them
 (occlusion contours included), in the radiance and in the mask AOV; creases between visible
@@ -118,15 +119,18 @@ def pixel_normal(sdf, p, h, min_h=1e-3, active=None):
     silhouette kernel; on smooth surfaces it changes the normal by O(h^2 curvature).
     """
     h = dr.maximum(Float(dr.detach(h)), min_h)
-    if dr.grad_enabled(p):
+    if dr.grad_enabled(p) and not dr.flag(dr.JitFlag.FreezingScope):
         return trace.unit(_batched_gradient(sdf, p, h))
-    if active is not None:
+    if active is not None and not dr.grad_enabled(p):
         def point(i):
             return dr.fma(trace._tetra(i >> 1), dr.select((i & 1) == 0, h, -h), p)
 
         def weight(i, f):
             return trace._tetra(i >> 1) * dr.select((i & 1) == 0, f, -f)
         return trace.unit(trace._tap_loop(point, weight, 8, sdf, Array3f(0.0), "sdfcsg.pixel_normal", active))
+    # Attached taps in a recording (dr.freeze): unrolled. With atom-wise derivatives (sdfcsg.atoms)
+    # each tap is one small dispatch; batched on 8 lanes per point they cost more in the kernels
+    # (gathers, 8x wide gradient buffers), unrolled more Python to trace, which replays skip.
     g = Array3f(0.0)
     # Both tetrahedra (central differences along the four diagonals): the single tetrahedron's
     # error is O(h |f_xy|), which at a pixel-wide offset tilts a sphere's normal by ~1%.
@@ -138,8 +142,8 @@ def pixel_normal(sdf, p, h, min_h=1e-3, active=None):
 
 def _batched_gradient(sdf, p, h):
     """The 8-tap gradient of :func:`pixel_normal` (unnormalised) from one evaluation of ``sdf`` on
-    8 lanes per point. Same values; for attached evaluations, whose reverse pass costs a kernel per
-    call of a pruned (symbolic-if) evaluator: one call instead of eight."""
+    8 lanes per point. Same values; for attached evaluations traced in Python (not recorded by
+    ``dr.freeze``), where tracing the attached evaluator dominates: one call instead of eight."""
     n = dr.width(p)
     tap, src = _tap_lanes(n, 8)  # lanes [2j n, (2j+1) n): +k_j taps, then the -k_j taps
     sign = dr.select((tap & 1) == 0, 1.0, -1.0)
@@ -170,7 +174,7 @@ def _tap(y, j, n):
 
 
 def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-4, min_step=1e-4,
-                    refine=8, t_hit=None):
+                    refine=8, t_hit=None, reach=None):
     """Sphere trace that also finds the ray's closest approach to the surface before any hit.
 
     Detached. Returns ``(t, hit, t_star, s, found)``: ``t, hit`` exactly as the plain
@@ -182,6 +186,11 @@ def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=
     ``t_hit``: where the ray is known to hit a surface behind (e.g. the first tracer's hit, inf
     on a miss; ``t_max`` should not exceed it). A lane that stops there is approaching that hit,
     not grazing: its last sample is not reported as a minimum.
+
+    ``reach`` (optional, ``t -> Float``): the caller only wants minima below ``reach(t)``. Minima
+    whose best sample is at least ``2 reach`` are then not refined (they keep that sample): a
+    1-Lipschitz ``f`` sampled at steps of ``f`` stays above half the best sample between the
+    samples that bracket it, so the refined value could not fall below ``reach`` either.
     """
     with dr.suspend_grad():
         o, d = Array3f(dr.detach(o)), Array3f(dr.detach(d))
@@ -236,7 +245,9 @@ def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=
             labels=("t", "i", "hit", "active", "f_prev", "t_prev", "t_prev2", "best", "lo", "hi", "tb"),
             label="sdfcsg.near_miss_trace")
         found = dr.isfinite(best)
-        t_star, s = _golden_min(sdf, o, d, lo, hi, refine, active=found)
+        wanted = found if reach is None else found & (best < dr.fma(2.0, reach(hi), min_step))
+        t_star, s = _golden_min(sdf, o, d, lo, hi, refine, active=wanted)
+        t_star, s = dr.select(wanted, t_star, tb), dr.select(wanted, s, best)
         # The refinement can only improve on the best sample; keep the sample (value and place:
         # the attached evaluation must see the same point) if it did not.
         worse = s > best
@@ -382,22 +393,26 @@ def _refine(sdf, o, d, t, h, newton, min_cos, tol, active):
 
 def ambient_occlusion_attached(sdf, p, n, samples=5, step=0.05, strength=1.0):
     """:func:`sdfcsg.trace.ambient_occlusion` with derivatives w.r.t. the SDF parameters, ``p`` and
-    ``n``: the taps ``f(p + n h_i)`` in one call of ``sdf(q, cutoff)`` on ``samples`` lanes per
-    point (cutoff ``h_i``: a tap only counts where ``f < h_i``, so a pruned evaluator may return any
-    lower bound above it). Same value up to the evaluator's rounding; the integrator adds it as a
-    zero-valued term. In concave places (smooth blends, CSG seams) AO changes with the shape:
-    detached, a smooth union's blend-radius gradient was 62% high."""
+    ``n``: the taps ``f(p + n h_i)`` of ``sdf(q, cutoff)`` (cutoff ``h_i``: a tap only counts
+    where ``f < h_i``, so a pruned evaluator may return any lower bound above it).
+    Same value up to the evaluator's rounding; the integrator adds it as a zero-valued term. In
+    concave places (smooth blends, CSG seams) AO changes with the shape: detached, a smooth
+    union's blend-radius gradient was 62% high."""
     m = int(samples)
     if m < 1:
         return Float(1.0)
-    w = max(dr.width(p), dr.width(n))
-    tap, src = _tap_lanes(w, m)
-    h = Float(tap + 1) * step
-    y = sdf(dr.fma(_gather3(n, src), h, _gather3(p, src)), h)
     occ = Float(0.0)
+    if dr.flag(dr.JitFlag.FreezingScope):  # unrolled in recordings, batched otherwise (pixel_normal)
+        taps = [sdf(dr.fma(n, (i + 1) * step, p), Float((i + 1) * step)) for i in range(m)]
+    else:
+        w = max(dr.width(p), dr.width(n))
+        tap, src = _tap_lanes(w, m)
+        h = Float(tap + 1) * step
+        y = sdf(dr.fma(_gather3(n, src), h, _gather3(p, src)), h)
+        taps = [_tap(y, i, w) for i in range(m)]
     for i in range(m):
         hi = (i + 1) * step
-        occ += dr.maximum(hi - _tap(y, i, w), 0.0) / hi
+        occ += dr.maximum(hi - taps[i], 0.0) / hi
     return dr.clip(1.0 - strength * occ / m, 0.0, 1.0)
 
 
@@ -469,30 +484,42 @@ def silhouette_term(integrator, scene, sampler, bodies, ray, t_first, L, active,
                 continue
             blo, bhi = frame["fast"][i]["box"]
             sdf, sdf_albedo = _near_miss_sdf(frame["fast"][i]["sdf"], body, o, pix, width_px, fallback_width)
+            # The weight's one attached evaluation: derivatives from the atom selected.
+            sdf_w = _near_miss_sdf(integrator.attached_sdf(frame["fast"][i]), body, o, pix, width_px,
+                                   fallback_width)[0]
         else:
             lo, hi = body.bounds()
             if not all(a <= b for a, b in zip(lo, hi)):
                 continue
             blo, bhi = trace.box_param(lo, hi)
+            sdf_w = sdf
         tn, tf = trace.ray_box(o, d, blo, bhi)
         # Near misses lie up to CUTOFF widths outside the body: grow the box by that much.
         far = dr.minimum(dr.maximum(tf, 0.0), trace.BIG)
         pad = CUTOFF * (width_px * pix * far if pix is not None else Float(fallback_width)) + 1e-3
         tn, tf = trace.ray_box(o, d, blo - pad, bhi + pad)
         t0, t1 = dr.maximum(tn, 0.0), dr.minimum(tf, t_first)
+        if pix is not None:  # only near misses closer than CUTOFF kernel widths count (the band)
+            def reach(t):
+                return (CUTOFF * width_px) * pix * t
+        else:
+            def reach(t):
+                return Float(CUTOFF * fallback_width)
         _, hit, t_star, s, found = near_miss_trace(sdf, o, d, t0, t1, active & (t0 <= t1),
                                                    max_steps=integrator.max_steps, eps=integrator.eps,
-                                                   min_step=integrator.min_step, t_hit=t_first)
+                                                   min_step=integrator.min_step, t_hit=t_first, reach=reach)
+        store = getattr(integrator, "_store", None)
+        if store is not None:  # the weight's f stored: not re-evaluated by the backward kernels
+            sdf_w = integrator._storing(sdf_w)
         width = width_px * pix * t_star if pix is not None else Float(fallback_width)
         found &= t_star < t_first  # a graze in front of what the ray sees (a miss: inf)
-        dw, band, p_surf, n_surf = silhouette_weight(sdf, o, d, t_star, s, found, width,
+        dw, band, p_surf, n_surf = silhouette_weight(sdf_w, o, d, t_star, s, found, width,
                                                      eps=integrator.eps, normal_eps=integrator.normal_eps)
         with dr.suspend_grad():
             L_surf, ok = _surface_radiance(integrator, scene, sampler, bodies, sdf, sdf_albedo, o, p_surf, n_surf,
                                            t_star, dr.detach(width), band)
         band &= ok
         jump = dr.select(band, L_surf - L_d, 0.0)
-        store = getattr(integrator, "_store", None)
         if store is not None:
             store(jump, band, width)
         dL += dr.select(band, dw * jump, 0.0)
@@ -508,10 +535,10 @@ def _near_miss_sdf(pruned, body, o, pix, width_px, fallback_width):
     its own tracing cutoff, for the normals) returns the exact distance there and a lower bound
     elsewhere, which keeps the march safe and adds no minimum that could count.
     """
-    if not callable(getattr(pruned, "box_variables", None)):
-        return body._eval, body.sdf_albedo  # not pruned (``prune=false``): the plain tree
+    c = getattr(pruned, "cutoff", None)
+    if c is None:  # not pruned (``prune=false``): the plain tree, exact everywhere
+        return pruned, getattr(pruned, "sdf_albedo", body.sdf_albedo)
 
-    c = pruned.cutoff
     base = Float(c) if isinstance(c, (int, float)) else Float(0.0)
     o = dr.detach(o)
 

@@ -40,7 +40,7 @@ def test_unknown_param_key_names_it(sphere_target):
 @pytest.mark.parametrize("kw, word", [({"lr": 0.0}, "lr"), ({"lr": float("nan")}, "lr"),
                                       ({"iterations": 0}, "iterations"), ({"iterations": 2.5}, "iterations"),
                                       ({"loss": "l3"}, "loss"), ({"patience": 0}, "patience"),
-                                      ({"lr_final": -1.0}, "lr_final")])
+                                      ({"lr_final": -1.0}, "lr_final"), ({"decorrelate": "yes"}, "decorrelate")])
 def test_bad_arguments_name_the_argument(sphere_target, kw, word):
     args = {"iterations": 2, **kw}
     with pytest.raises(ValueError, match=word):

@@ -26,18 +26,32 @@ def l2(img, target):
     return dr.mean(dr.square(img - target), axis=None)
 
 
-def _step(scene, sp, key, value, target, seed, plain=False):
+def _step(scene, sp, key, value, target, seed, plain=False, decorrelate=True):
     """(loss, gradient) of one step at ``value``: backward_frame, or the plain calls."""
     mi = mitsuba()
     sp[key] = mi.Vector3f(*value)
     dr.enable_grad(sp[key])
     sp.update()
     if plain:
-        loss = l2(mi.render(scene, params=sp, spp=1, seed=seed), target)
+        if decorrelate:
+            img = mi.render(scene, params=sp, spp=1, seed=seed)
+        else:
+            img = scene.integrator().render_attached(scene, seed=seed, spp=1)
+        loss = l2(img, target)
         dr.backward(loss)
     else:
-        loss = frozen.backward_frame(scene, sp, l2, (target,), spp=1, seed=seed)
+        loss = frozen.backward_frame(scene, sp, l2, (target,), spp=1, seed=seed, decorrelate=decorrelate)
     return float(loss.array[0]), np.array(dr.grad(sp[key])).ravel()
+
+
+def _with_grad(key):
+    """A scene of ``_body()``, its parameters, and gradients enabled on ``key``."""
+    mi = mitsuba()
+    scene = _scene(_body())
+    sp = mi.traverse(scene)
+    dr.enable_grad(sp[param_key(key)])
+    sp.update()
+    return scene, sp
 
 
 def _recordings(scene):
@@ -65,6 +79,58 @@ def test_backward_frame_equals_the_plain_step_as_values_change(variant_llvm_ad_r
     # Replayed: the first calls may record again (Mitsuba objects settle after a first render),
     # later ones with new values and seeds do not.
     assert counts[-1] == counts[-3] and counts[-1] <= 3
+
+
+@pytest.mark.parametrize("decorrelate", [True, False])
+def test_replays_equal_the_plain_step_between_detached_frames(variant_llvm_ad_rgb, decorrelate):
+    # Recordings hold the atom dispatch of sdfcsg.atoms; a first version built on dr.switch
+    # replayed varying gradients, interleaved with detached frames as here.
+    mi = mitsuba()
+
+    def body():  # eight atoms (the drift needed a few)
+        parts = [sc.sphere(0.3, center=(x, y, 0.3 * x)) for x in (-0.6, 0.6) for y in (-0.6, 0.6)]
+        parts += [sc.cylinder(0.2, 0.8, center=(0.0, 0.7, 0.0)), sc.box(0.5, center=(0.0, -0.7, 0.2))]
+        return sc.union(*parts) | (sc.box(0.9, name="cube") - sc.sphere(0.35, center=(0.1, 0.0, 0.45), name="hole"))
+
+    target = mi.render(_scene(body()), spp=1, seed=0)
+    a, b = _scene(body()), _scene(body())
+    sa, sb = mi.traverse(a), mi.traverse(b)
+    key = param_key("hole.center")
+    for i in range(6):
+        value = (0.1, 0.02 * (i % 2), 0.45)
+        want = _step(a, sa, key, value, target, 1, plain=True, decorrelate=decorrelate)
+        got = _step(b, sb, key, value, target, 1, decorrelate=decorrelate)
+        assert got[0] == pytest.approx(want[0], rel=1e-5)
+        np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-7)
+        assert np.any(got[1] != 0)
+        dr.disable_grad(sb[key])
+        sb.update()
+        frozen.render_frame(b, spp=1, seed=i)
+
+
+def test_one_pass_image_is_the_rendered_image(variant_llvm_ad_rgb):
+    mi = mitsuba()
+    scene = _scene(_body())
+    sp = mi.traverse(scene)
+    want = np.array(mi.render(scene, spp=1, seed=3))
+    dr.enable_grad(sp[param_key("ball.radius")])
+    sp.update()
+    img = scene.integrator().render_attached(scene, seed=3, spp=1)
+    assert dr.grad_enabled(img)
+    np.testing.assert_allclose(np.array(dr.detach(img)), want, rtol=0, atol=1e-6)
+
+
+def test_decorrelate_is_checked(variant_llvm_ad_rgb):
+    mi = mitsuba()
+    scene, sp = _with_grad("hole.radius")
+    target = mi.render(scene, spp=1, seed=0)
+    with pytest.raises(TypeError, match="decorrelate"):
+        frozen.backward_frame(scene, sp, l2, (target,), decorrelate=1)
+    native = mi.load_dict({"type": "scene", "integrator": {"type": "direct"},
+                           "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 8, "height": 8}},
+                           "ball": {"type": "sphere", "bsdf": {"type": "diffuse"}}, "light": {"type": "constant"}})
+    with pytest.raises(ValueError, match="decorrelate: False needs the sdfcsg integrator"):
+        frozen.backward_frame(native, mi.traverse(native), l2, (target,), decorrelate=False)
 
 
 def test_backward_frame_re_records_on_structure_change(variant_llvm_ad_rgb):
@@ -100,11 +166,7 @@ def test_backward_frame_without_freezing_matches(variant_llvm_ad_rgb, monkeypatc
 
 
 def test_backward_frame_bad_loss(variant_llvm_ad_rgb):
-    mi = mitsuba()
-    scene = _scene(_body())
-    sp = mi.traverse(scene)
-    dr.enable_grad(sp[param_key("hole.radius")])
-    sp.update()
+    scene, sp = _with_grad("hole.radius")
     with pytest.raises(TypeError, match="loss"):
         frozen.backward_frame(scene, sp, "l2")
     with pytest.raises(Exception, match="loss: must return one Dr.Jit float"):

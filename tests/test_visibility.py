@@ -411,3 +411,26 @@ def test_pixel_normal_loop_equals_the_unrolled_stencil():
     m = np.array(active)
     np.testing.assert_allclose(b[m], a[m], atol=2e-6)
     np.testing.assert_array_equal(b[~m], 0.0)
+
+
+def test_near_misses_within_reach_are_the_same_without_refining_the_others(rays):
+    o, d = rays
+    body = (sc.box(1.0) - sc.sphere(0.45, center=(0.3, -0.5, 0.2))) | sc.torus(0.6, 0.15, center=(0.0, 0.3, 0.9))
+
+    def reach(t):
+        return 0.02 * t
+
+    full = vis.near_miss_trace(body._eval, o, d, Float(0.0), Float(6.0))
+    part = vis.near_miss_trace(body._eval, o, d, Float(0.0), Float(6.0), reach=reach)
+    t, hit, ts, s, found = (np.array(x) for x in full)
+    t2, hit2, ts2, s2, found2 = (np.array(x) for x in part)
+    np.testing.assert_array_equal(t2, t)
+    np.testing.assert_array_equal(hit2, hit)
+    np.testing.assert_array_equal(found2, found)
+    near = found & (s < 0.02 * ts)
+    assert near.sum() > 500 and (found & ~near).sum() > 500
+    # Every near miss the caller wants is the same; the others were not refined, and stay out.
+    np.testing.assert_array_equal(ts2[near], ts[near])
+    np.testing.assert_array_equal(s2[near], s[near])
+    assert np.all(s2[found & ~near] >= 0.02 * ts2[found & ~near])
+    assert np.any(s2[found & ~near] > s[found & ~near])

@@ -1,0 +1,228 @@
+"""Derivatives of a CSG body's distance from the one part of the tree that decides it.
+
+A hard boolean's value is one child's value (negated for a subtracted child), and transforms,
+round and shell map one child's value. So at every point ``f(p) = P_i(p)``, where the *atom*
+``i`` is the part the hard booleans select there (a primitive, a smooth boolean with all it
+holds, or any other node that is not a hard boolean or a one-child map), and ``P_i`` is the chain
+of one-child maps from the root down to it: its transforms, rounds, shells and negations.
+
+Differentiating the whole tree costs a pass over all of it per evaluation, backward included,
+although only the selected atom's derivative survives the min/max selections. An
+:class:`AttachedSDF` instead takes the value and the atom's index from one detached evaluation
+(the pruned one, :meth:`sdfcsg.accel.PrunedSDF.sdf_index`, or :func:`indexed_eval`), and the
+derivatives from ``P_i`` alone, dispatched by a tree of symbolic ifs on the index: a SIMD packet
+runs the atoms its lanes select, forward and backward. The value is the detached evaluation's,
+bit for bit; the derivative is the plain tree's wherever that evaluation is exact (below its
+cutoff), almost everywhere (at ties between parts the tree's derivative is one-sided anyway).
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+from drjit.llvm.ad import Array3f, Bool, Float, UInt32
+
+from .nodes import Node
+from .ops import Difference, Intersection, Modifier, Union
+from .transforms import Transform
+
+#: Path marker: the subtracted child of a hard difference (its value enters negated).
+NEGATE = "negate"
+#: Atom index of values that are no atom's (a pruned evaluator's box bounds): no derivative.
+NO_ATOM = 0xFFFFFFFF
+
+
+def is_selector(node: Node) -> bool:
+    """Whether ``node`` picks one child's value (a hard union, intersection or difference)."""
+    return isinstance(node, (Union, Intersection, Difference)) and not node.smooth
+
+
+def is_map(node: Node) -> bool:
+    """Whether ``node`` maps its one child's value (a transform, round or shell)."""
+    return isinstance(node, (Transform, Modifier))
+
+
+def atom_count(node: Node, memo: dict | None = None) -> int:
+    """Number of atoms of ``node`` (1 unless it is a selector or a map)."""
+    memo = {} if memo is None else memo
+    key = id(node)
+    if key not in memo:
+        if is_selector(node):
+            memo[key] = sum(atom_count(c, memo) for c in node.children)
+        elif is_map(node):
+            memo[key] = atom_count(node.children[0], memo)
+        else:
+            memo[key] = 1
+    return memo[key]
+
+
+def atoms(body: Node) -> list[tuple[Node, tuple]]:
+    """``[(atom, path)]`` in depth-first order (the order of the atom indices); ``path``: the maps
+    and :data:`NEGATE` markers from the root down to the atom."""
+    out: list[tuple[Node, tuple]] = []
+
+    def walk(node, path):
+        if is_selector(node):
+            for j, c in enumerate(node.children):
+                walk(c, path + ((NEGATE,) if isinstance(node, Difference) and j > 0 else ()))
+        elif is_map(node):
+            walk(node.children[0], path + (node,))
+        else:
+            out.append((node, path))
+    walk(body, ())
+    return out
+
+
+def path_eval(atom: Node, path: tuple, p, albedo: bool = False):
+    """``(P(p), albedo or None)``: the atom seen through its path (see the module doc)."""
+    points = []
+    q = p
+    for m in path:
+        points.append(q)
+        if isinstance(m, Transform):
+            q = m._inverse(q)
+    d, c = atom._eval_albedo(q) if albedo else (atom._eval(q), None)
+    for m, pm in zip(reversed(path), reversed(points)):
+        if m is NEGATE:
+            d = -d
+        elif isinstance(m, Transform):
+            d = m._post(d, pm)
+        else:
+            d = m._apply(d, pm)
+    return d, c
+
+
+def takes_second(node: Node, a, b):
+    """Mask of lanes where the selector ``node`` combining ``a`` (so far) with the next child's
+    ``b`` returns ``b`` (as ``fastmath.fmin``/``fmax`` do; ties keep ``a``)."""
+    if isinstance(node, Union):
+        return b < a
+    if isinstance(node, Intersection):
+        return b > a
+    return -b > a
+
+
+def indexed_eval(node: Node, p, albedo: bool = False, base: int = 0, memo: dict | None = None):
+    """``(f(p), atom index, albedo or None)`` of the plain tree (``node._eval``'s value and
+    ``sdf_albedo``'s albedo, the same selections)."""
+    memo = {} if memo is None else memo
+    if is_selector(node):
+        kids = node.children
+        d, i, c = indexed_eval(kids[0], p, albedo, base, memo)
+        b = base + atom_count(kids[0], memo)
+        for child in kids[1:]:
+            d2, i2, c2 = indexed_eval(child, p, albedo, b, memo)
+            b += atom_count(child, memo)
+            i = dr.select(takes_second(node, d, d2), i2, i)
+            d, c = node._combine(d, d2, c, c2, None)
+        return d, i, c
+    if isinstance(node, Transform):
+        d, i, c = indexed_eval(node.child, node._inverse(p), albedo, base, memo)
+        return node._post(d, p), i, c
+    if isinstance(node, Modifier):
+        d, i, c = indexed_eval(node.child, p, albedo, base, memo)
+        return node._apply(d, p), i, c
+    d, c = node._eval_albedo(p) if albedo else (node._eval(p), None)
+    return d, dr.full(UInt32, base, dr.width(d)), c
+
+
+def _grad_enabled(nodes) -> bool:
+    return any(dr.grad_enabled(v) for n in nodes for v in n._params.values())
+
+
+class AttachedSDF:
+    """Differentiable evaluation of ``body``: the value of a detached evaluation, the derivative
+    of the atom it selects (see the module doc).
+
+    ``indexed(p, cutoff, albedo)`` returns ``(g, atom index, albedo or None)`` from a detached
+    evaluation: :meth:`sdfcsg.accel.PrunedSDF.sdf_index` (exact below its cutoff, and the
+    derivative with it) or, by default, :func:`indexed_eval` (exact everywhere). Where the index
+    is :data:`NO_ATOM` (``g`` is a pruned box's bound, no atom's value), ``g`` has no derivative.
+    Callable like an SDF (``f(p, cutoff=None)``); :meth:`sdf_albedo` as ``body.sdf_albedo``.
+    Without gradients on ``p`` or any parameter (``dr.suspend_grad`` included) it is just the
+    detached evaluation.
+    """
+
+    def __init__(self, body: Node, indexed=None, cutoff=None):
+        self.body = body
+        #: The detached evaluation's cutoff (exact below it; None: everywhere).
+        self.cutoff = cutoff
+        self.atoms = atoms(body)
+        self._nodes = [[m for m in path if m is not NEGATE] + list(atom.walk()) for atom, path in self.atoms]
+        self._indexed = indexed or (lambda p, cutoff, albedo: indexed_eval(body, p, albedo))
+
+    def __call__(self, p, cutoff=None):
+        return self.evaluate(p, cutoff, False)[0]
+
+    def sdf_albedo(self, p, cutoff=None):
+        return self.evaluate(p, cutoff, True)
+
+    def wanted(self, p) -> list[int]:
+        """Atoms whose derivative can be nonzero: all when ``p`` carries gradients, else those
+        with a parameter (on the path included) that does."""
+        if dr.grad_enabled(p):
+            return list(range(len(self.atoms)))
+        return [i for i, nodes in enumerate(self._nodes) if _grad_enabled(nodes)]
+
+    def evaluate(self, p, cutoff=None, albedo=False):
+        """``(value, albedo or None)``, differentiable (see the class doc)."""
+        with dr.suspend_grad():
+            g, idx, c = self._indexed(Array3f(dr.detach(p)), cutoff, albedo)
+        want = self.wanted(p)
+        if not want:
+            return g, c
+        if len(want) == len(self.atoms):
+            dense, active = idx, idx != NO_ATOM
+        else:  # few atoms carry gradients: only they run, renumbered
+            dense, active = UInt32(0), Bool(False)
+            for j, i in enumerate(want):
+                m = idx == i
+                dense = dr.select(m, j, dense)
+                active |= m
+        targets = [self._target(i, albedo) for i in want]
+        out = _dispatch(dense, targets, p, active, albedo)
+        d_att, c_att = out if albedo else (out, None)
+        g = g + dr.select(active, d_att - dr.detach(d_att), 0.0)
+        if albedo:
+            c = c + dr.select(active, c_att - dr.detach(c_att), 0.0)
+        return g, c
+
+    def _target(self, i, albedo):
+        atom, path = self.atoms[i]
+
+        def target(p):  # (one type in every branch of the dispatch)
+            d, c = path_eval(atom, path, p, albedo)
+            return (Float(d), Array3f(c)) if albedo else Float(d)
+        return target
+
+
+def _dispatch(dense, targets, p, active, albedo):
+    """``targets[dense](p)`` per lane (0 where not ``active``), by a balanced tree of symbolic ifs
+    on ``dense``: a SIMD packet takes the branches its lanes need, and the backward pass runs
+    only those atoms too. Not ``dr.switch``: measured slower here (a frozen N=64 step 80 against
+    58 ms), a one-target switch beside another holding the same function emits it twice (LLVM
+    rejects the kernel), and a first version of this module built on it replayed wrong, varying
+    gradients from ``dr.freeze`` recordings (Dr.Jit 1.5)."""
+    def node(lo, hi, p):
+        if hi - lo == 1:
+            return targets[lo](p)
+        mid = (lo + hi) // 2
+        return dr.if_stmt((p,), dense < mid, lambda p: node(lo, mid, p), lambda p: node(mid, hi, p),
+                          arg_labels=("p",), label="sdfcsg.atom")
+
+    def none(p):
+        z = dr.zeros(Float, dr.width(p))
+        return (z, Array3f(z)) if albedo else z
+    return dr.if_stmt((p,), Bool(active), lambda p: node(0, len(targets), p), none, arg_labels=("p",),
+                      label="sdfcsg.atoms")
+
+
+def attached(body: Node, pruned=None) -> AttachedSDF:
+    """The :class:`AttachedSDF` of ``body`` over its ``pruned`` evaluator
+    (:class:`sdfcsg.accel.PrunedSDF`; kept with it) or, without one, over the plain tree."""
+    if pruned is None:
+        return AttachedSDF(body)
+    att = getattr(pruned, "_attached", None)
+    if att is None or att.body is not body:
+        att = pruned._attached = AttachedSDF(body, lambda p, cutoff, albedo: pruned.sdf_index(p, cutoff, albedo),
+                                             pruned.cutoff)
+    return att
