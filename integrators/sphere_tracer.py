@@ -780,9 +780,9 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
     def _store(self, *values):
         """In differentiable frames, store these detached values with the primal kernel.
 
-        The backward pass runs one kernel per attached (pruned, symbolic-if) SDF evaluation; a
-        weight left unevaluated (a shadow factor, AO, the silhouette's radiance jump) would be
-        recomputed, marches and all, inside every one of them."""
+        A backward kernel recomputes every unevaluated value it reads: a weight left so (a shadow
+        factor, AO, the silhouette's radiance jump) would be recomputed, marches and all, in
+        each backward kernel that reads it."""
         # (Not inside symbolic loops: their values are per iteration, and cannot be stored.)
         if self._frame is not None and self._frame.get("ad") and not dr.flag(dr.JitFlag.SymbolicScope):
             dr.schedule(*values)
