@@ -678,8 +678,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         for i, fast in enumerate(self._frame["fast"]):
             sel = hit & (which == i)
             if fast["attached"]:
-                # The pruned evaluator is exact at these points (|f| << its cutoff), and its
-                # symbolic ifs differentiate; it keeps the AD graph small for large trees.
+                # Values from the pruned evaluator (exact at these points, |f| << its cutoff),
+                # derivatives from the atom each value belongs to (sdfcsg.atoms).
                 # Refined, faded implicit step (sdfcsg.visibility.reattach); rays that only graze
                 # an edge within the hit tolerance shade detached (the silhouette term moves them).
                 att = self.attached_sdf(fast)
@@ -837,7 +837,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             argmin = (res, t_arg)
         return vis, argmin
 
-    def _shadow_derivative(self, bodies, sdf, hit, wo, argmin, active):
+    def _shadow_derivative(self, bodies, hit, wo, argmin, active):
         """Zero-valued term carrying d(soft shadow)/d(parameters, shading point); 0 without AD.
 
         Re-attaches the primal shadow march's minimum (``argmin``: its raw value and step, from
@@ -919,7 +919,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 facing = ok & (dr.dot(dr.detach(hit.n), ds.d) > 0)
                 vis, argmin = self._visibility(scene, bodies, sdf, p_d, n_d, ds.d, ds.dist, facing)
                 self._store(vis, weight, ok, *(argmin or ()))
-            vis = vis + self._shadow_derivative(bodies, sdf, hit, ds.d, argmin, facing & (vis > 0))
+            vis = vis + self._shadow_derivative(bodies, hit, ds.d, argmin, facing & (vis > 0))
             cos = dr.maximum(dr.dot(hit.n, ds.d), 0.0)
             n_grad = getattr(hit, "n_grad", None)
             if n_grad is None:  # primal renders: this exact expression (bit-identical images)

@@ -35,7 +35,7 @@ import drjit as dr
 import numpy as np
 from drjit.llvm.ad import Array3f, Float, UInt32
 
-from .atoms import NO_ATOM, takes_second
+from .atoms import NO_ATOM, atom_count, takes_second
 from .fastmath import fmax, fmin
 from .nodes import Node, elementwise_max, elementwise_min, to_numpy
 from .ops import Difference, Intersection, Round, Shell, Union
@@ -385,8 +385,6 @@ class PrunedSDF:
         return g, i, c
 
     def _atom_bases(self, kids, base):
-        from .atoms import atom_count
-
         out = []
         for k in kids:
             out.append(base)
