@@ -773,6 +773,13 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                    dr.select(hit, n_c, native.n), dr.select(hit, a_c, native.albedo),
                    dr.select(hit, 0.0, native.emitted), csg=hit)
         out.smooth = hit & smooth
+        # Points that stay where they are as parameters change (native surfaces, bodies without
+        # gradients): receivers of moving shadows and occlusion.
+        moving = mi.Bool(False)
+        for i, q in enumerate(self._frame["fast"]):
+            if q["attached"]:
+                moving |= which == i
+        out.fixed = out.valid & ~(hit & moving)
         if self._pix is not None:
             out.n_grad = dr.select(out.smooth, n_grad, dr.detach(out.n))
         return out
@@ -845,8 +852,9 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         smooth = getattr(hit, "smooth", None)
         if smooth is None or argmin is None or not any(q["attached"] for q in self._frame["fast"]):
             return mi.Float(0.0)
-        # Differentiable CSG hits, and native surfaces (fixed receivers of moving SDF shadows).
-        smooth = smooth | (hit.valid & ~mi.Bool(hit.csg))
+        # Differentiable CSG hits, and fixed receivers of moving SDF shadows (native surfaces,
+        # bodies without gradients).
+        smooth = smooth | hit.fixed
         n = hit.n
         n_grad = getattr(hit, "n_grad", None)
         if n_grad is not None:  # the fine normal's motion across a crease band is a spike (see shade)
@@ -872,7 +880,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             n = dr.detach(n) + (n_grad - dr.detach(n_grad))
         sdf_att = self._storing(self._scene_sdf(self._frame["bodies"], attached=True))
         att = visibility.ambient_occlusion_attached(sdf_att, hit.p, n, self.ao_samples, self.ao_step, self.ao_strength)
-        return dr.select(valid & smooth, att - dr.detach(att), 0.0)
+        # As the shadow term: fixed receivers (native surfaces, bodies without gradients) too.
+        return dr.select(valid & (smooth | hit.fixed), att - dr.detach(att), 0.0)
 
     def _env_radiance(self, scene, direction, active):
         L = mi.Color3f(0.0)

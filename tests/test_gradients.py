@@ -48,10 +48,10 @@ REL = 0.25
 ABS = 5e-4
 
 
-def _load(body, cam, res=RES, spp=SPP, aov=None):
+def _load(body, cam, res=RES, spp=SPP, aov=None, **scene_kw):
     mi = mitsuba()
     scene = mi.load_dict(scene_dict(body, camera=cam, resolution=(res, res), spp=spp, aov=aov,
-                                    integrator={"type": INTEGRATOR}))
+                                    integrator={"type": INTEGRATOR}, **scene_kw))
     return mi, scene, mi.traverse(scene)
 
 
@@ -79,10 +79,11 @@ def loss_weights(res, seed=1):
     return out
 
 
-def grad_and_fd(body, cam, key, h=H, res=RES, spp=SPP, seed=0):
+def grad_and_fd(body, cam, key, h=H, res=RES, spp=SPP, seed=0, **scene_kw):
     """(reverse-mode gradients, central FDs) of ``mean(W_j * image)`` w.r.t. ``key`` for the two
-    weights of :func:`loss_weights`, concatenated; numpy arrays."""
-    mi, scene, sp = _load(body, cam, res, spp)
+    weights of :func:`loss_weights`, concatenated; numpy arrays. ``scene_kw``: more of
+    ``scene_dict``'s arguments (shapes, lights)."""
+    mi, scene, sp = _load(body, cam, res, spp, **scene_kw)
     k = param_key(key)
     Ws = [mi.TensorXf(w) for w in loss_weights(res)]
     v0 = np.array(dr.detach(sp[k]), dtype=np.float64).ravel()
@@ -278,3 +279,17 @@ def _ad_graph_size(scene, sp, k):
         n = dr.graphviz_ad(as_string=True).count("->")
         del L
     return n
+
+
+def test_a_body_moving_its_shadow_on_another_body():
+    """Two CSG bodies: the ball's soft shadow on a slab (a second body, whose distance the
+    shadow's attached evaluation reads at a moving point) and the ball itself; against FD."""
+    ball = sc.sphere(0.45, center=(0.1, 0.0, 0.55), name="b")
+    slab = sc.box((2.4, 2.4, 0.2), center=(0.0, 0.0, -0.1))
+    light = {"type": "directional", "direction": [-0.35, 0.2, -0.9],
+             "irradiance": {"type": "rgb", "value": [3.0, 3.0, 3.0]}}
+    cam = sc.Camera(origin=(0.5, -3.2, 2.6), target=(0.0, 0.0, 0.1), fov=42)
+    g, fd = grad_and_fd(ball, cam, "b.center", shapes={"slab": sc.csg_shape(slab)},
+                        lights=[light, {"type": "constant", "radiance": {"type": "rgb", "value": [0.2, 0.2, 0.2]}}])
+    assert np.linalg.norm(fd) > 10 * ABS
+    assert np.linalg.norm(g - fd) <= REL * np.linalg.norm(fd) + ABS, f"grad {g} vs FD {fd}"
