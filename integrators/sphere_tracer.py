@@ -90,6 +90,9 @@ from .csg_shape import BOUNDS_PAD, lookup_body, proxies_in, shape_index
 #: a zero set without interior): the ray sees what lies behind instead of the background
 #: (``trace.sphere_trace``'s ``retries``).
 RETRIES = 16
+#: Frames of at most this many atoms (sdfcsg.atoms) unroll the attached pixel-normal and AO taps
+#: in recordings: faster kernels (about 11 ms a step at 64 atoms, 512^2), a longer compile.
+UNROLL_ATOMS = 64
 
 #: AOV name -> channel names.
 AOV_CHANNELS = {"depth": ("depth",), "normal": ("normal.X", "normal.Y", "normal.Z"), "mask": ("mask",),
@@ -703,7 +706,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 if self._pix is not None:  # derivative-carrying normal (sdfcsg.visibility.pixel_normal)
                     h = visibility.pixel_stencil(self._pix, ti, ni, d)
                     self._store(h)
-                    ng = visibility.pixel_normal(sdf_a, p, h, self.normal_eps)
+                    ng = visibility.pixel_normal(sdf_a, p, h, self.normal_eps, batched=self._batched_taps())
                     n_grad = dr.select(sel & on, ng, n_grad)
                 _, ai = att.sdf_albedo(p)
                 self._store(ai)
@@ -783,6 +786,15 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         if self._pix is not None:
             out.n_grad = dr.select(out.smooth, n_grad, dr.detach(out.n))
         return out
+
+    def _batched_taps(self):
+        """Whether the attached taps of the pixel normal and AO are batched (one dispatch over
+        the atoms) rather than unrolled: outside recordings (Python tracing dominates), and for
+        frames of more than UNROLL_ATOMS atoms, whose unrolled dispatches would dominate the compile
+        (N=256: 148 s to the first differentiable step, 36 s batched; N=64: 13.7 s unrolled)."""
+        if not dr.flag(dr.JitFlag.FreezingScope):
+            return True
+        return sum(len(self.attached_sdf(q).atoms) for q in self._frame["fast"]) > UNROLL_ATOMS
 
     def _store(self, *values):
         """In differentiable frames, store these detached values with the primal kernel.
@@ -879,7 +891,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         if n_grad is not None:  # as the shadow term: the fine normal's motion across a crease is a spike
             n = dr.detach(n) + (n_grad - dr.detach(n_grad))
         sdf_att = self._storing(self._scene_sdf(self._frame["bodies"], attached=True))
-        att = visibility.ambient_occlusion_attached(sdf_att, hit.p, n, self.ao_samples, self.ao_step, self.ao_strength)
+        att = visibility.ambient_occlusion_attached(sdf_att, hit.p, n, self.ao_samples, self.ao_step, self.ao_strength,
+                                                    batched=self._batched_taps())
         # As the shadow term: fixed receivers (native surfaces, bodies without gradients) too.
         return dr.select(valid & (smooth | hit.fixed), att - dr.detach(att), 0.0)
 

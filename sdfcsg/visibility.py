@@ -103,11 +103,13 @@ def pixel_stencil(pix, t, n, d):
         return dr.detach(pix) * dr.detach(t) / dr.maximum(c, 1.0 / OBLIQUE_MAX)
 
 
-def pixel_normal(sdf, p, h, min_h=1e-3, active=None):
+def pixel_normal(sdf, p, h, min_h=1e-3, active=None, batched=None):
     """Unit normal from the tetrahedral stencil of offset ``max(h, min_h)`` (``h``: per lane).
 
     ``active`` (detached ``p`` only): evaluate the taps in a symbolic loop for these lanes (one
-    SDF copy; the others get 0).
+    SDF copy; the others get 0). ``batched`` (attached ``p``): the taps in one call on 8 lanes per
+    point (see :func:`_batched_gradient`), or unrolled; default: batched unless a ``dr.freeze``
+    recording is under way.
 
     The derivative of the shading goes through this normal, its value through the renderer's
     fine one. At a crease (box edge, CSG seam, the rim of a silhouette edge) the fine stencil
@@ -119,7 +121,9 @@ def pixel_normal(sdf, p, h, min_h=1e-3, active=None):
     silhouette kernel; on smooth surfaces it changes the normal by O(h^2 curvature).
     """
     h = dr.maximum(Float(dr.detach(h)), min_h)
-    if dr.grad_enabled(p) and not dr.flag(dr.JitFlag.FreezingScope):
+    if batched is None:
+        batched = not dr.flag(dr.JitFlag.FreezingScope)
+    if dr.grad_enabled(p) and batched:
         return trace.unit(_batched_gradient(sdf, p, h))
     if active is not None and not dr.grad_enabled(p):
         def point(i):
@@ -128,9 +132,10 @@ def pixel_normal(sdf, p, h, min_h=1e-3, active=None):
         def weight(i, f):
             return trace._tetra(i >> 1) * dr.select((i & 1) == 0, f, -f)
         return trace.unit(trace._tap_loop(point, weight, 8, sdf, Array3f(0.0), "sdfcsg.pixel_normal", active))
-    # Attached taps in a recording (dr.freeze): unrolled. With atom-wise derivatives (sdfcsg.atoms)
-    # each tap is one small dispatch; batched on 8 lanes per point they cost more in the kernels
-    # (gathers, 8x wide gradient buffers), unrolled more Python to trace, which replays skip.
+    # Attached taps unrolled (in recordings, for bodies of few atoms): with atom-wise derivatives
+    # (sdfcsg.atoms) each tap is one small dispatch; batched on 8 lanes per point they cost more
+    # in the kernels (gathers, 8x wide gradient buffers), unrolled more Python to trace (which
+    # replays skip) and eight dispatches over all atoms to compile.
     g = Array3f(0.0)
     # Both tetrahedra (central differences along the four diagonals): the single tetrahedron's
     # error is O(h |f_xy|), which at a pixel-wide offset tilts a sphere's normal by ~1%.
@@ -143,7 +148,8 @@ def pixel_normal(sdf, p, h, min_h=1e-3, active=None):
 def _batched_gradient(sdf, p, h):
     """The 8-tap gradient of :func:`pixel_normal` (unnormalised) from one evaluation of ``sdf`` on
     8 lanes per point. Same values; for attached evaluations traced in Python (not recorded by
-    ``dr.freeze``), where tracing the attached evaluator dominates: one call instead of eight."""
+    ``dr.freeze``), where tracing the attached evaluator dominates, and for bodies of many atoms,
+    whose eight dispatches would dominate the compile: one call instead of eight."""
     n = dr.width(p)
     tap, src = _tap_lanes(n, 8)  # lanes [2j n, (2j+1) n): +k_j taps, then the -k_j taps
     sign = dr.select((tap & 1) == 0, 1.0, -1.0)
@@ -391,10 +397,11 @@ def _refine(sdf, o, d, t, h, newton, min_cos, tol, active):
     return p, f, g
 
 
-def ambient_occlusion_attached(sdf, p, n, samples=5, step=0.05, strength=1.0):
+def ambient_occlusion_attached(sdf, p, n, samples=5, step=0.05, strength=1.0, batched=None):
     """:func:`sdfcsg.trace.ambient_occlusion` with derivatives w.r.t. the SDF parameters, ``p`` and
     ``n``: the taps ``f(p + n h_i)`` of ``sdf(q, cutoff)`` (cutoff ``h_i``: a tap only counts
-    where ``f < h_i``, so a pruned evaluator may return any lower bound above it).
+    where ``f < h_i``, so a pruned evaluator may return any lower bound above it); ``batched``: in
+    one call on ``samples`` lanes per point, or unrolled (default as :func:`pixel_normal`).
     Same value up to the evaluator's rounding; the integrator adds it as a zero-valued term. In
     concave places (smooth blends, CSG seams) AO changes with the shape: detached, a smooth
     union's blend-radius gradient was 62% high."""
@@ -402,7 +409,9 @@ def ambient_occlusion_attached(sdf, p, n, samples=5, step=0.05, strength=1.0):
     if m < 1:
         return Float(1.0)
     occ = Float(0.0)
-    if dr.flag(dr.JitFlag.FreezingScope):  # unrolled in recordings, batched otherwise (pixel_normal)
+    if batched is None:  # as pixel_normal's taps
+        batched = not dr.flag(dr.JitFlag.FreezingScope)
+    if not batched:
         taps = [sdf(dr.fma(n, (i + 1) * step, p), Float((i + 1) * step)) for i in range(m)]
     else:
         w = max(dr.width(p), dr.width(n))

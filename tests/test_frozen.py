@@ -81,8 +81,13 @@ def test_backward_frame_equals_the_plain_step_as_values_change(variant_llvm_ad_r
     assert counts[-1] == counts[-3] and counts[-1] <= 3
 
 
-@pytest.mark.parametrize("decorrelate", [True, False])
-def test_replays_equal_the_plain_step_between_detached_frames(variant_llvm_ad_rgb, decorrelate):
+@pytest.mark.parametrize("decorrelate, unroll_atoms", [(True, 64), (False, 64), (False, 0)])
+def test_replays_equal_the_plain_step_between_detached_frames(variant_llvm_ad_rgb, monkeypatch, decorrelate,
+                                                              unroll_atoms):
+    # unroll_atoms 0: the recording batches the attached taps too, as for bodies of many atoms.
+    from sdfcsg.integrators import sphere_tracer
+
+    monkeypatch.setattr(sphere_tracer, "UNROLL_ATOMS", unroll_atoms)
     # Recordings hold the atom dispatch of sdfcsg.atoms; a first version built on dr.switch
     # replayed varying gradients, interleaved with detached frames as here.
     mi = mitsuba()
