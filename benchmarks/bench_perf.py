@@ -590,7 +590,27 @@ def bench_diff(body, res: int, repeats: int, warmup: int) -> dict:
         _finish(g)
         return g
 
+    # The same body with gradients on every primitive's centre (a fit of all of them): its own
+    # copy and scene, so that the frames above stay detached.
+    from sdfcsg.scene import node_from_dict
+
+    s_all = sdf_scene(node_from_dict(body.to_dict()), res, None)
+    p_all = mi.traverse(s_all)
+    keys_all = [param_key(f"{k}.center") for k in primitive_keys(body)]
+    x_all = [np.array(dr.detach(p_all[k])).ravel() for k in keys_all]
+
+    def frozen_step_all():
+        for k, x in zip(keys_all, x_all):
+            p_all[k] = mi.Vector3f(*[float(v) for v in x])
+            dr.enable_grad(p_all[k])
+        p_all.update()
+        backward_frame(s_all, p_all, _l2, (target,), spp=1, seed=1, decorrelate=False)
+        g = [dr.grad(p_all[k]) for k in keys_all]
+        _finish(*g)
+        return g
+
     t_fwd, _ = timed(forward, repeats, warmup)
+    t_frozen4, t_astep = timed_blocks(frame, frozen_step_all, repeats, warmup + 2)
     t_frozen, t_fstep = timed_blocks(frame, frozen_step, repeats, warmup + 2)
     fcounts = _kernels_per_step(frozen_step)
     t_frozen3, t_dstep = timed_blocks(frame, frozen_step_decorrelated, repeats, warmup + 2)
@@ -603,6 +623,7 @@ def bench_diff(body, res: int, repeats: int, warmup: int) -> dict:
     return {"n": count_primitives(body), "res": res, "forward_s": t_fwd, "forward_frozen_s": t_frozen,
             "step_s": t_step, "frozen_step_s": t_fstep, "ratio": t_fstep / t_frozen,
             "decorrelated_step_s": t_dstep, "ratio_decorrelated": t_dstep / t_frozen3,
+            "all_centres_step_s": t_astep, "ratio_all_centres": t_astep / t_frozen4,
             "ratio_plain": t_step / t_frozen2, "kernels_per_step": fcounts, "kernels_per_decorrelated_step": dcounts,
             "kernels_per_plain_step": counts,
             "grad": gf1.tolist(), "grad_decorrelated": gf.tolist(), "grad_plain": g.tolist(),
@@ -738,6 +759,8 @@ def print_report(res: dict) -> None:
         p(f"  frozen step, decorrelated (backward_frame(), as mi.render):            "
           f"{_fmt_t(d['decorrelated_step_s'])}  ratio {d['ratio_decorrelated']:.2f}  JIT kernels per step "
           f"{d['kernels_per_decorrelated_step']}")
+        p(f"  frozen step, one pass, gradients on all {d['n']} centres:                  "
+          f"{_fmt_t(d['all_centres_step_s'])}  ratio {d['ratio_all_centres']:.2f}")
         p(f"  mi.render + dr.backward:                                               {_fmt_t(d['step_s'])}  ratio "
           f"{d['ratio_plain']:.2f}  JIT kernels per step {d['kernels_per_plain_step']}")
         p(f"  frozen and plain steps give the same gradients: {d['grads_agree']}")

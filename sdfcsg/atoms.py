@@ -163,13 +163,14 @@ class AttachedSDF:
             return list(range(len(self.atoms)))
         return [i for i, nodes in enumerate(self._nodes) if _grad_enabled(nodes)]
 
-    def evaluate(self, p, cutoff=None, albedo=False):
-        """``(value, albedo or None)``, differentiable (see the class doc)."""
+    def evaluate(self, p, cutoff=None, albedo=False, lanes=False):
+        """``(value, albedo or None)``, differentiable (see the class doc); ``lanes``: and the mask
+        of the lanes whose value carries a derivative (its atom has one), third."""
         with dr.suspend_grad():
             g, idx, c = self._indexed(Array3f(dr.detach(p)), cutoff, albedo)
         want = self.wanted(p)
         if not want:
-            return g, c
+            return (g, c, Bool(False)) if lanes else (g, c)
         if len(want) == len(self.atoms):
             dense, active = idx, idx != NO_ATOM
         else:  # few atoms carry gradients: only they run, renumbered
@@ -184,7 +185,7 @@ class AttachedSDF:
         g = g + dr.select(active, d_att - dr.detach(d_att), 0.0)
         if albedo:
             c = c + dr.select(active, c_att - dr.detach(c_att), 0.0)
-        return g, c
+        return (g, c, active) if lanes else (g, c)
 
     def _target(self, i, albedo):
         atom, path = self.atoms[i]

@@ -304,7 +304,7 @@ def pixel_width(ray_d, ray_dx, ray_dy):
     return 0.5 * (dr.norm(ray_dx - ray_d) + dr.norm(ray_dy - ray_d))
 
 
-def silhouette_weight(sdf, o, d, t_star, s, found, width, eps=1e-4, normal_eps=1e-3):
+def silhouette_weight(sdf, o, d, t_star, s, found, width, eps=1e-4, normal_eps=1e-3, f_lanes=None):
     """Zero-valued attached coverage ``w - detach(w)`` of near-miss rays, and where to shade.
 
     ``width``: kernel width in world units at the near-miss point (e.g. ``pixels * t_star *``
@@ -315,10 +315,19 @@ def silhouette_weight(sdf, o, d, t_star, s, found, width, eps=1e-4, normal_eps=1
     tracer's relative hit tolerance; rays closer than ``eps * t`` count as hits, so the primal
     silhouette lies at ``s = eps * t`` and the kernel starts there (else it loses ``1 - exp(-eps t /
     width)`` of its mass, a few percent for narrow kernels).
+
+    ``f_lanes`` (optional, ``p -> (f, mask)``): the attached evaluation and the lanes whose ``f``
+    carries a derivative (:meth:`sdfcsg.atoms.AttachedSDF.evaluate` with ``lanes``). ``band`` then
+    leaves out the others: their ``dw`` has no derivative whatever the radiance jump, so nobody
+    needs to shade their silhouette point (most of a scene, when few parts carry gradients).
     """
     band = Bool(found) & (dr.detach(s) < CUTOFF * dr.detach(width)) & (dr.detach(width) > 0)
     p_star = dr.fma(dr.detach(d), dr.detach(t_star), dr.detach(o))
-    f = sdf(p_star)
+    if f_lanes is None:
+        f = sdf(p_star)
+    else:
+        f, carries = f_lanes(p_star)
+        band &= carries
     s0 = eps * dr.maximum(dr.detach(t_star), 1e-3)
     x = dr.maximum(f - s0, 0.0) / dr.detach(width)
     w = (1.0 - x) * dr.exp(-x)
@@ -492,16 +501,22 @@ def silhouette_term(integrator, scene, sampler, bodies, ray, t_first, L, active,
             if not frame["fast"][i]["nonempty"]:
                 continue
             blo, bhi = frame["fast"][i]["box"]
-            sdf, sdf_albedo = _near_miss_sdf(frame["fast"][i]["sdf"], body, o, pix, width_px, fallback_width)
-            # The weight's one attached evaluation: derivatives from the atom selected.
-            sdf_w = _near_miss_sdf(integrator.attached_sdf(frame["fast"][i]), body, o, pix, width_px,
-                                   fallback_width)[0]
+            sdf, sdf_albedo, cutoff = _near_miss_sdf(frame["fast"][i]["sdf"], body, o, pix, width_px,
+                                                     fallback_width)
+            # The weight's one attached evaluation: derivatives from the atom selected, and the
+            # lanes where there is one.
+            att = integrator.attached_sdf(frame["fast"][i])
+
+            def f_lanes(p, att=att, cutoff=cutoff):
+                g, _, carries = att.evaluate(p, None if cutoff is None else cutoff(p), lanes=True)
+                integrator._store(g)  # not re-evaluated by the backward kernels
+                return g, carries
         else:
             lo, hi = body.bounds()
             if not all(a <= b for a, b in zip(lo, hi)):
                 continue
             blo, bhi = trace.box_param(lo, hi)
-            sdf_w = sdf
+            f_lanes = None
         tn, tf = trace.ray_box(o, d, blo, bhi)
         # Near misses lie up to CUTOFF widths outside the body: grow the box by that much.
         far = dr.minimum(dr.maximum(tf, 0.0), trace.BIG)
@@ -518,12 +533,10 @@ def silhouette_term(integrator, scene, sampler, bodies, ray, t_first, L, active,
                                                    max_steps=integrator.max_steps, eps=integrator.eps,
                                                    min_step=integrator.min_step, t_hit=t_first, reach=reach)
         store = getattr(integrator, "_store", None)
-        if store is not None:  # the weight's f stored: not re-evaluated by the backward kernels
-            sdf_w = integrator._storing(sdf_w)
         width = width_px * pix * t_star if pix is not None else Float(fallback_width)
         found &= t_star < t_first  # a graze in front of what the ray sees (a miss: inf)
-        dw, band, p_surf, n_surf = silhouette_weight(sdf_w, o, d, t_star, s, found, width,
-                                                     eps=integrator.eps, normal_eps=integrator.normal_eps)
+        dw, band, p_surf, n_surf = silhouette_weight(sdf, o, d, t_star, s, found, width, eps=integrator.eps,
+                                                     normal_eps=integrator.normal_eps, f_lanes=f_lanes)
         with dr.suspend_grad():
             L_surf, ok = _surface_radiance(integrator, scene, sampler, bodies, sdf, sdf_albedo, o, p_surf, n_surf,
                                            t_star, dr.detach(width), band)
@@ -537,7 +550,8 @@ def silhouette_term(integrator, scene, sampler, bodies, ray, t_first, L, active,
 
 
 def _near_miss_sdf(pruned, body, o, pix, width_px, fallback_width):
-    """The frame's evaluator for the silhouette term: exact wherever a near miss can count.
+    """The frame's evaluator for the silhouette term, exact wherever a near miss can count:
+    ``(sdf, sdf_albedo, cutoff)``, ``cutoff``: its per-lane cutoff ``p -> Float`` (None: exact).
 
     A near miss counts below ``CUTOFF`` kernel widths, ``CUTOFF * width_px * pix * t`` at distance
     ``t`` from the ray origin; the pruned evaluator with a per-lane cutoff above that (and above
@@ -546,7 +560,7 @@ def _near_miss_sdf(pruned, body, o, pix, width_px, fallback_width):
     """
     c = getattr(pruned, "cutoff", None)
     if c is None:  # not pruned (``prune=false``): the plain tree, exact everywhere
-        return pruned, getattr(pruned, "sdf_albedo", body.sdf_albedo)
+        return pruned, getattr(pruned, "sdf_albedo", body.sdf_albedo), None
 
     base = Float(c) if isinstance(c, (int, float)) else Float(0.0)
     o = dr.detach(o)
@@ -557,7 +571,7 @@ def _near_miss_sdf(pruned, body, o, pix, width_px, fallback_width):
         else:
             r = 2.0 * CUTOFF * width_px * dr.detach(pix) * dr.norm(dr.detach(p) - o)
         return dr.maximum(r, base)
-    return (lambda p: pruned(p, cutoff=reach(p))), (lambda p: pruned.sdf_albedo(p, cutoff=reach(p)))
+    return (lambda p: pruned(p, cutoff=reach(p))), (lambda p: pruned.sdf_albedo(p, cutoff=reach(p))), reach
 
 
 def _surface_radiance(integrator, scene, sampler, bodies, sdf, sdf_albedo, o, p_surf, n_surf, t_star, width, active):

@@ -434,3 +434,28 @@ def test_near_misses_within_reach_are_the_same_without_refining_the_others(rays)
     np.testing.assert_array_equal(s2[near], s[near])
     assert np.all(s2[found & ~near] >= 0.02 * ts2[found & ~near])
     assert np.any(s2[found & ~near] > s[found & ~near])
+
+
+def test_silhouette_band_keeps_only_lanes_whose_weight_has_a_derivative(rays):
+    from sdfcsg import atoms
+
+    o, d = rays
+    a = sc.sphere(0.5, center=(-0.6, 0.0, 0.0), name="a")
+    body = a | sc.box(0.7, center=(0.6, 0.0, 0.1))
+    att = atoms.AttachedSDF(body)
+    key = "a.center"
+    p = body.params()[key]
+    out = []
+    for f_lanes in (None, lambda q: att.evaluate(q, lanes=True)[::2]):
+        dr.enable_grad(p)
+        _, hit, ts, s, found = vis.near_miss_trace(body._eval, o, d, Float(0.0), Float(6.0))
+        dw, band, _, _ = vis.silhouette_weight(body._eval if f_lanes is None else att, o, d, ts, s, found & ~hit,
+                                               Float(0.02), f_lanes=f_lanes)
+        dr.backward(dr.sum(dw))
+        out.append((np.array(dr.grad(p)).ravel(), np.array(band)))
+        dr.disable_grad(p)
+    (g0, b0), (g1, b1) = out
+    assert np.abs(g0).max() > 1e-3
+    # (The same terms; the parallel sum over lanes adds them in another order.)
+    np.testing.assert_allclose(g1, g0, rtol=1e-4, atol=1e-6)
+    assert np.all(b0[b1]) and b1.sum() < 0.8 * b0.sum() and b1.sum() > 100
