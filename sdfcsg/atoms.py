@@ -142,10 +142,8 @@ class AttachedSDF:
     detached evaluation.
     """
 
-    def __init__(self, body: Node, indexed=None, cutoff=None):
+    def __init__(self, body: Node, indexed=None):
         self.body = body
-        #: The detached evaluation's cutoff (exact below it; None: everywhere).
-        self.cutoff = cutoff
         self.atoms = atoms(body)
         self._nodes = [[m for m in path if m is not NEGATE] + list(atom.walk()) for atom, path in self.atoms]
         self._indexed = indexed or (lambda p, cutoff, albedo: indexed_eval(body, p, albedo))
@@ -224,6 +222,5 @@ def attached(body: Node, pruned=None) -> AttachedSDF:
         return AttachedSDF(body)
     att = getattr(pruned, "_attached", None)
     if att is None or att.body is not body:
-        att = pruned._attached = AttachedSDF(body, lambda p, cutoff, albedo: pruned.sdf_index(p, cutoff, albedo),
-                                             pruned.cutoff)
+        att = pruned._attached = AttachedSDF(body, lambda p, cutoff, albedo: pruned.sdf_index(p, cutoff, albedo))
     return att

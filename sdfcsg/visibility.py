@@ -558,10 +558,10 @@ def _near_miss_sdf(pruned, body, o, pix, width_px, fallback_width):
     its own tracing cutoff, for the normals) returns the exact distance there and a lower bound
     elsewhere, which keeps the march safe and adds no minimum that could count.
     """
-    c = getattr(pruned, "cutoff", None)
-    if c is None:  # not pruned (``prune=false``): the plain tree, exact everywhere
-        return pruned, getattr(pruned, "sdf_albedo", body.sdf_albedo), None
+    if not callable(getattr(pruned, "box_variables", None)):
+        return body._eval, body.sdf_albedo, None  # not pruned (``prune=false``): the plain tree
 
+    c = pruned.cutoff
     base = Float(c) if isinstance(c, (int, float)) else Float(0.0)
     o = dr.detach(o)
 
