@@ -240,7 +240,8 @@ EDGE_CASES = {"translate"}
 def test_recovery_on_ten_scenes():
     """Each parameter within 1% of the body's scale (half its largest extent), at 64x64.
 
-    The goal is 9 of 10 scenes; measured: 9 (0.002-0.21%). The translated box stalls at 28%
+    The goal is 9 of 10 scenes; measured: 9 (0.002-0.52% with fit's one-pass steps, 0.001-0.12%
+    decorrelated; 0.002-0.21% before the atom-wise derivatives). The translated box stalls at 28-35%
     (offset 0.06, 0.14, 0.03 against 0.2, 0, 0.1): the error left is nearly along the first
     view's axis, where that view sees only a slight change of scale, and the second view (from
     below) sees three unlit faces barely darker than the background, whose gradient for that
