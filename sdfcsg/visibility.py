@@ -69,7 +69,8 @@ a hole's centre seen at a grazing angle through its rim 21% low, both shrinking 
 The implicit step differentiates ``f`` *on* the surface, so every SDF needs a defined parameter
 derivative there (``tests/test_primitives.py``). The kernels spread derivatives over about a pixel: at 32x32 the
 sphere-centre fit still carries a 1% bias; at 64x64 fits recover 9 of 10 test scenes within
-0.52% (``sdfcsg.fit``'s one-pass steps; 0.12% decorrelated). A warp-field reparameterization (Vicini et al. 2022) is not implemented.
+0.52% (``sdfcsg.fit``'s one-pass steps; 0.12% decorrelated). A warp-field reparameterization
+(Vicini et al. 2022) is not implemented.
 """
 
 from __future__ import annotations
