@@ -496,6 +496,7 @@ def silhouette_term(integrator, scene, sampler, bodies, ray, t_first, L, active,
     L_d = dr.detach(L)
     t_first = dr.detach(t_first)
     frame = getattr(integrator, "_frame", None)
+    store = getattr(integrator, "_store", None)
     for i, (body, _) in enumerate(bodies):
         sdf, sdf_albedo = body._eval, body.sdf_albedo
         if frame is not None:  # the per-frame boxes (opaque variables: fine for frozen renders)
@@ -510,7 +511,8 @@ def silhouette_term(integrator, scene, sampler, bodies, ray, t_first, L, active,
 
             def f_lanes(p, att=att, cutoff=cutoff):
                 g, _, carries = att.evaluate(p, None if cutoff is None else cutoff(p), lanes=True)
-                integrator._store(g)  # not re-evaluated by the backward kernels
+                if store is not None:  # not re-evaluated by the backward kernels
+                    store(g)
                 return g, carries
         else:
             lo, hi = body.bounds()
@@ -533,7 +535,6 @@ def silhouette_term(integrator, scene, sampler, bodies, ray, t_first, L, active,
         _, hit, t_star, s, found = near_miss_trace(sdf, o, d, t0, t1, active & (t0 <= t1),
                                                    max_steps=integrator.max_steps, eps=integrator.eps,
                                                    min_step=integrator.min_step, t_hit=t_first, reach=reach)
-        store = getattr(integrator, "_store", None)
         width = width_px * pix * t_star if pix is not None else Float(fallback_width)
         found &= t_star < t_first  # a graze in front of what the ray sees (a miss: inf)
         dw, band, p_surf, n_surf = silhouette_weight(sdf, o, d, t_star, s, found, width, eps=integrator.eps,
