@@ -77,6 +77,7 @@ through its taps.
 from __future__ import annotations
 
 import math
+import weakref
 
 import drjit as dr
 import mitsuba as mi
@@ -93,6 +94,13 @@ RETRIES = 16
 #: Frames of at most this many atoms (sdfcsg.atoms) unroll the attached pixel-normal and AO taps
 #: in recordings: faster kernels (about 11 ms a step at 64 atoms, 512^2), a longer compile.
 UNROLL_ATOMS = 64
+#: Bodies with at most this many atoms carrying gradients skip derivative work on lanes that are
+#: provably far from all of them (their boxes are tested per lane); more: every lane does it.
+GRAD_BOXES = 16
+#: Lanes whose pixel-normal taps (offset sqrt(3) h) can see an atom with gradients lie within this
+#: many h of its bound (twice the offset for the tap values, with slack for SDFs that are not quite
+#: 1-Lipschitz).
+NORMAL_REACH = 8.0
 
 #: AOV name -> channel names.
 AOV_CHANNELS = {"depth": ("depth",), "normal": ("normal.X", "normal.Y", "normal.Z"), "mask": ("mask",),
@@ -214,6 +222,8 @@ class _Hit:
 _FRAMES: dict = {}
 #: id(integrator) -> (bounds key, opaque box) of the bodies' union box in its last prepared frame.
 _UNION_BOXES: dict = {}
+#: AttachedSDF -> (bounds key, box variables) of its atoms with gradients (weak: ids are reused).
+_GRAD_BOXES = weakref.WeakKeyDictionary()
 
 
 class SphereTracer(mi.ad.integrators.common.ADIntegrator):
@@ -312,6 +322,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             union_box = held[1]
         ids = {pid for _, pid in bodies}
         only_proxies = all(shape_index(sh) in ids for sh in scene.shapes())
+        for q in fast:
+            q["grad_boxes"] = self._grad_boxes(q) if q["grad"] else None
         self._frame = {"bodies": bodies, "fast": fast, "union_box": union_box, "union_bounds": union_bounds,
                        "only_proxies": only_proxies,
                        "image": _wavefront_size(scene)}
@@ -322,7 +334,44 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         out = list(self._frame["union_box"] or ())
         for (body, _), q in zip(self._frame["bodies"], self._frame["fast"]):
             out += body.param_values() + list(q["box"]) + q["vars"]
+            for b in q["grad_boxes"] or ():
+                out += list(b)
         return out
+
+    def _grad_boxes(self, q):
+        """Opaque ``(lo, hi, alpha, beta)`` bounds (:func:`sdfcsg.accel.atom_bounds`) of the atoms of
+        frame body ``q`` with a parameter that carries gradients, or None (too many of them, or one
+        without a bound): derivative work can skip lanes that are provably far from all of them
+        (:func:`sdfcsg.visibility.near_boxes`)."""
+        from sdfcsg import accel
+
+        att = self.attached_sdf(q)
+        want = att.param_atoms()
+        if not want or len(want) > GRAD_BOXES:
+            return None
+        body = q["body"]
+        every = body.subtree_memo("atom_bounds", lambda: accel.atom_bounds(body), body.param_values())
+        bounds = []
+        for i in want:
+            b = every[i]
+            if b is None or not np.all(np.isfinite(b[0])) or not np.all(np.isfinite(b[1])) or b[2] <= 0:
+                return None
+            bounds.append(b)
+        # The same variables while the bounds are (re-renders, steps that do not move them).
+        key = tuple((lo.tobytes(), hi.tobytes(), float(a), float(beta)) for lo, hi, a, beta in bounds)
+        held = _GRAD_BOXES.get(att)
+        if held is None or held[0] != key or dr.flag(dr.JitFlag.FreezingScope):
+            out = []
+            for lo, hi, a, beta in bounds:
+                lo32, hi32 = accel.padded_f32(lo, hi)
+                v = (mi.Point3f(*lo32.tolist()), mi.Point3f(*hi32.tolist()), dr.opaque(mi.Float, float(a)),
+                     dr.opaque(mi.Float, float(beta)))
+                dr.make_opaque(v[0], v[1])
+                out.append(v)
+            held = (key, out)
+            if not dr.flag(dr.JitFlag.FreezingScope):  # variables made in a recording are its own
+                _GRAD_BOXES[att] = held
+        return held[1]
 
     def frame_key(self) -> tuple:
         """Hashable structure of the prepared frame (bodies and the settings baked into kernels): a
@@ -677,6 +726,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         carries derivatives and their derivative-carrying normal."""
         t_att, n, albedo = mi.Float(t), mi.Vector3f(0.0), mi.Color3f(0.0)
         smooth = mi.Bool(False)  # hits whose shading carries derivatives
+        deriv = mi.Bool(False)  # hits whose point or normal can carry one
         n_grad = mi.Vector3f(0.0)
         for i, fast in enumerate(self._frame["fast"]):
             sel = hit & (which == i)
@@ -687,9 +737,16 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 # an edge within the hit tolerance shade detached (the silhouette term moves them).
                 att = self.attached_sdf(fast)
                 sdf_a = self._storing(att)  # every attached tap's value stored once
+                def f_lanes(p, att=att):
+                    g, _, carries = att.evaluate(p, lanes=True)
+                    self._store(g)
+                    return g, carries
                 # Other lanes evaluate at the ray origin, finite and (for a camera outside the
                 # body) pruned at the root: 70% of the lanes at N=64, whose results are dropped.
-                ti, on = visibility.reattach(sdf_a, o, d, dr.select(sel, t, 0.0), active=sel)
+                # ``moving``: the lanes whose hit point can move (its atom has gradients).
+                ti, on, moving = visibility.reattach(sdf_a, o, d, dr.select(sel, t, 0.0), active=sel, f_lanes=f_lanes)
+                if dr.grad_enabled(o) or dr.grad_enabled(d):
+                    moving = mi.Bool(sel)  # a moving camera moves every hit point
                 p = dr.fma(d, ti, o)
                 if self._pix is not None and "normal" not in self.aovs:
                     # The shading's derivative goes through the pixel-wide normal: no attached taps,
@@ -703,15 +760,26 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 else:
                     ni = trace.normal(sdf_a, p, self.normal_eps)
                 self._store(ti, p, ni)  # primal values the backward kernels would recompute
+                need = sel & on  # lanes whose point or normal can carry a derivative
                 if self._pix is not None:  # derivative-carrying normal (sdfcsg.visibility.pixel_normal)
                     h = visibility.pixel_stencil(self._pix, ti, ni, d)
                     self._store(h)
-                    ng = visibility.pixel_normal(sdf_a, p, h, self.normal_eps, batched=self._batched_taps())
-                    n_grad = dr.select(sel & on, ng, n_grad)
+                    if fast["grad_boxes"] is not None:
+                        # Its derivative is that of the taps' atoms and of the hit point: none on
+                        # lanes whose point is fixed and whose taps (within sqrt(3) h, so of values
+                        # within about that) reach no atom with gradients. Those evaluate at the
+                        # ray origin (pruned at the root box), as the misses.
+                        reach = NORMAL_REACH * dr.maximum(dr.detach(h), self.normal_eps)
+                        need &= moving | visibility.near_boxes(dr.detach(p), fast["grad_boxes"], reach)
+                    self._store(need)
+                    ng = visibility.pixel_normal(sdf_a, dr.select(need, p, dr.detach(o)), h, self.normal_eps,
+                                                 batched=self._batched_taps())
+                    n_grad = dr.select(need, ng, dr.detach(ni))
                 _, ai = att.sdf_albedo(p)
                 self._store(ai)
                 ni, ai = dr.select(on, ni, dr.detach(ni)), dr.select(on, ai, dr.detach(ai))
                 smooth = dr.select(sel, on, smooth)
+                deriv = dr.select(sel, need, deriv)
             else:  # no derivatives wanted: the primal t, detached pruned evaluations
                 ti = mi.Float(t)
                 if not self.shading:
@@ -723,7 +791,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             t_att = dr.select(sel, ti, t_att)
             n = dr.select(sel, mi.Vector3f(ni), n)
             albedo = dr.select(sel, mi.Color3f(ai), albedo)
-        return t_att, dr.fma(d, t_att, o), n, albedo, smooth, n_grad
+        return t_att, dr.fma(d, t_att, o), n, albedo, smooth, n_grad, deriv
 
     @staticmethod
     def _is_proxy(shape_ptr, proxy_ids):
@@ -768,7 +836,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         native = self._native_surface(scene, o, d, maxt, active, proxy_ids)
         hit, t, which, grad, hit_albedo = self._trace_bodies(bodies, o, d, dr.minimum(maxt, native.t), active)
         hit &= t < native.t
-        t_c, p_c, n_c, a_c, smooth, n_grad = self._csg_surface(bodies, o, d, t, which, hit, grad, hit_albedo)
+        t_c, p_c, n_c, a_c, smooth, n_grad, deriv = self._csg_surface(bodies, o, d, t, which, hit, grad, hit_albedo)
         # Lanes without a hit get the ray origin: attached evaluations there (shadow and AO
         # derivatives, masked out) are finite and cheap.
         out = _Hit(hit | native.valid, dr.select(hit, t_c, native.t),
@@ -776,6 +844,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                    dr.select(hit, n_c, native.n), dr.select(hit, a_c, native.albedo),
                    dr.select(hit, 0.0, native.emitted), csg=hit)
         out.smooth = hit & smooth
+        out.deriv = hit & deriv
         # Points that stay where they are as parameters change (native surfaces, bodies without
         # gradients): receivers of moving shadows and occlusion.
         moving = mi.Bool(False)
@@ -877,7 +946,10 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         sdf_att = self._scene_sdf(bodies, attached=True)
         attached = self._storing(lambda p, t: sdf_att(p, t * (1.0 / k)))
         res, t_arg = argmin
-        att = visibility.shadow_derivative(attached, o, wo, res, t_arg, k=k)
+        # The clip passes a derivative where f < t / k at the minimum's point.
+        ta = dr.maximum(dr.detach(t_arg), 1e-6)
+        idle = self._derivative_lanes(hit, dr.fma(wo, ta, dr.detach(o)), ta * (1.0 / k) + 1e-3)
+        att = visibility.shadow_derivative(attached, o, wo, res, t_arg, k=k, idle=idle)
         return dr.select(active & smooth, att - dr.detach(att), 0.0)
 
     def _ao_derivative(self, sdf, hit, valid):
@@ -891,10 +963,35 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         if n_grad is not None:  # as the shadow term: the fine normal's motion across a crease is a spike
             n = dr.detach(n) + (n_grad - dr.detach(n_grad))
         sdf_att = self._storing(self._scene_sdf(self._frame["bodies"], attached=True))
-        att = visibility.ambient_occlusion_attached(sdf_att, hit.p, n, self.ao_samples, self.ao_step, self.ao_strength,
+        # A tap at height h passes a derivative where f < h: within 2 h of the point.
+        p, need = hit.p, mi.Bool(valid)  # (a copy: &= below works in place)
+        idle = self._derivative_lanes(hit, hit.p, 2.0 * self.ao_samples * self.ao_step + 1e-3)
+        if idle is not None:
+            need = need & idle[0]
+            p = dr.select(need, p, idle[1])
+        att = visibility.ambient_occlusion_attached(sdf_att, p, n, self.ao_samples, self.ao_step, self.ao_strength,
                                                     batched=self._batched_taps())
         # As the shadow term: fixed receivers (native surfaces, bodies without gradients) too.
-        return dr.select(valid & (smooth | hit.fixed), att - dr.detach(att), 0.0)
+        return dr.select(need & (smooth | hit.fixed), att - dr.detach(att), 0.0)
+
+    def _derivative_lanes(self, hit, p, reach):
+        """``(mask, point)``: the lanes where an attached evaluation at ``p`` that passes a
+        derivative only for values below ``reach`` can carry one (the shading point or normal
+        moves, or an atom with gradients may be selected there: :func:`sdfcsg.visibility.near_boxes`),
+        and a point outside every body where the others can evaluate (pruned at the root); None
+        when that is not known (a body with too many such atoms, or unbounded ones)."""
+        deriv = getattr(hit, "deriv", None)
+        if deriv is None or self._frame["union_box"] is None:
+            return None
+        boxes = []
+        for q in self._frame["fast"]:
+            if q["attached"]:
+                if q["grad_boxes"] is None:
+                    return None
+                boxes += q["grad_boxes"]
+        mask = deriv | visibility.near_boxes(dr.detach(p), boxes, reach)
+        self._store(mask)
+        return mask, self._frame["union_box"][0] - 1.0
 
     def _env_radiance(self, scene, direction, active):
         L = mi.Color3f(0.0)

@@ -88,24 +88,58 @@ def _bound_box_uncached(node: Node, memo: dict):
     if isinstance(node, (Intersection, Difference)):
         # max(a, ...) >= a, and the smooth versions are >= the hard ones.
         return bound_box(node.children[0], memo)
+    if isinstance(node, (Round, Shell, Translate, Rotate, Mirror, Scale)):
+        return _map_box(node, bound_box(node.child, memo))
+    return None
+
+
+def _map_box(node: Node, b):
+    """The bound of a one-child map ``node`` (round, shell, transform) whose child has bound ``b``
+    (None: none, also for maps of other types)."""
+    if b is None:
+        return None
+    lo, hi, a, beta = b
     if isinstance(node, (Round, Shell)):
-        b = bound_box(node.child, memo)
-        return None if b is None else (b[0], b[1], b[2], b[3] + node._growth())
-    if isinstance(node, (Translate, Rotate, Mirror, Scale)):
-        b = bound_box(node.child, memo)
-        if b is None:
-            return None
-        lo, hi, a, beta = b
-        if isinstance(node, Translate):
-            t = to_numpy(node._params["offset"])
-            return lo + t, hi + t, a, beta
-        if isinstance(node, Scale):
-            s = to_numpy(node._params["factor"])
-            return lo * s, hi * s, a, beta * s
+        return lo, hi, a, beta + node._growth()
+    if isinstance(node, Translate):
+        t = to_numpy(node._params["offset"])
+        return lo + t, hi + t, a, beta
+    if isinstance(node, Scale):
+        s = to_numpy(node._params["factor"])
+        return lo * s, hi * s, a, beta * s
+    if isinstance(node, (Rotate, Mirror)):
         from .nodes import transform_bounds
         lo2, hi2 = transform_bounds(lo, hi, node.matrix())
         return lo2, hi2, a, beta
     return None
+
+
+def atom_bounds(body: Node, memo: dict | None = None) -> list:
+    """Per atom of ``body`` (in :func:`sdfcsg.atoms.atoms` order) ``(lo, hi, alpha, beta)`` or
+    None: at every point where the atom is the one the hard booleans select and its value ``v``
+    (through its path) is below ``r``, ``alpha dist(p, [lo, hi]) - beta < r``. The atom's own
+    bound, moved by the maps above it (as :func:`bound_box`), except past a subtraction: the
+    subtracted value ``-P_b`` is selected only where it is at least the kept child's, so there the
+    difference's bound (its first child's) holds instead."""
+    from .atoms import is_map, is_selector
+
+    memo = {} if memo is None else memo
+    out = []
+
+    def walk(node, chain):
+        if is_selector(node):
+            for j, c in enumerate(node.children):
+                negated = isinstance(node, Difference) and j > 0
+                walk(c, chain + ((node,),) if negated else chain)
+        elif is_map(node):
+            walk(node.children[0], chain + (node,))
+        else:
+            b = _bound_box(node, memo)
+            for m in reversed(chain):
+                b = _bound_box(m[0], memo) if isinstance(m, tuple) else _map_box(m, b)
+            out.append(b)
+    walk(body, ())
+    return out
 
 
 def _primitive_box(node: Primitive):

@@ -159,6 +159,10 @@ class AttachedSDF:
         with a parameter (on the path included) that does."""
         if dr.grad_enabled(p):
             return list(range(len(self.atoms)))
+        return self.param_atoms()
+
+    def param_atoms(self) -> list[int]:
+        """Atoms with a parameter (on the path included) that carries gradients."""
         return [i for i, nodes in enumerate(self._nodes) if _grad_enabled(nodes)]
 
     def evaluate(self, p, cutoff=None, albedo=False, lanes=False):

@@ -152,6 +152,15 @@ def _check_loss_value(value):
         raise ValueError(f"loss: must return one Dr.Jit float (e.g. dr.mean(..., axis=None)), got a {what}")
 
 
+def _reset_films(scene):
+    """Clear the films of ``scene``: a recording that failed after ``mi.render`` (a bad loss) leaves
+    a film holding one of its variables, and every later frozen call on the scene then failed
+    (Dr.Jit 1.5: "collect(): found variable ... in unsupported state")."""
+    for sensor in scene.sensors():
+        film = sensor.film()
+        film.clear()
+
+
 def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0, decorrelate: bool = True):
     """``value = loss(mi.render(scene, params, spp=spp, seed=seed), *args)``
     and ``dr.backward(value)``, replayed without per-step Python; returns ``value`` (detached).
@@ -201,6 +210,9 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0, de
             value = _call(frozen, _key((id(scene), id(params), integ.frame_key())), scene, params,
                           integ.frame_state(), mi.UInt32(seed), spp, loss, args, decorrelate)
         except RuntimeError as e:
+            # Nothing of a failed recording is kept: the next step records afresh, on clean films.
+            _drop_frozen(("backward", id(integ)))
+            _reset_films(scene)
             cause = e.__cause__
             while isinstance(cause, RuntimeError) and cause.__cause__ is not None:
                 cause = cause.__cause__

@@ -79,6 +79,7 @@ import drjit as dr
 from drjit.llvm.ad import Array3f, Bool, Float, UInt32
 
 from . import trace
+from .accel import box_distance
 
 #: Golden-section ratio for the minimiser refinement.
 _INV_PHI = 0.6180339887498949
@@ -324,10 +325,13 @@ def silhouette_weight(sdf, o, d, t_star, s, found, width, eps=1e-4, normal_eps=1
     """
     band = Bool(found) & (dr.detach(s) < CUTOFF * dr.detach(width)) & (dr.detach(width) > 0)
     p_star = dr.fma(dr.detach(d), dr.detach(t_star), dr.detach(o))
+    # The other lanes evaluate at the ray origin (for a camera outside the body a pruned
+    # evaluator stops at its root box there, and no atom's derivative runs): their dw is 0 anyway.
+    p_eval = dr.select(band, p_star, dr.detach(o))
     if f_lanes is None:
-        f = sdf(p_star)
+        f = sdf(p_eval)
     else:
-        f, carries = f_lanes(p_star)
+        f, carries = f_lanes(p_eval)
         band &= carries
     s0 = eps * dr.maximum(dr.detach(t_star), 1e-3)
     x = dr.maximum(f - s0, 0.0) / dr.detach(width)
@@ -339,10 +343,12 @@ def silhouette_weight(sdf, o, d, t_star, s, found, width, eps=1e-4, normal_eps=1
     return dw, band, p_surf, n
 
 
-def reattach(sdf, o, d, t, h=1e-4, min_cos=0.02, fade_cos=0.05, newton=3, tight=2e-5, active=True):
+def reattach(sdf, o, d, t, h=1e-4, min_cos=0.02, fade_cos=0.05, newton=3, tight=2e-5, active=True, f_lanes=None):
     """Hit distance with AD attached by the implicit step at a refined hit point; same value as ``t``.
 
-    Returns ``(t_attached, on_surface)``; ``on_surface`` is False for rays that the tracer counts
+    Returns ``(t_attached, on_surface)``, and with ``f_lanes`` (``p -> (f, mask)``, the attached
+    evaluation and the lanes whose ``f`` carries a derivative, as :func:`silhouette_weight`'s) a
+    third mask: the lanes whose ``t_attached`` can carry one. ``on_surface`` is False for rays that the tracer counts
     as hits but that pass an edge within its tolerance: their normal (radial about the edge,
     turning at a rate ``1/(eps t)``) and shading should be used detached, or each of them adds
     a spike that grows as the normal stencil shrinks.
@@ -373,8 +379,11 @@ def reattach(sdf, o, d, t, h=1e-4, min_cos=0.02, fade_cos=0.05, newton=3, tight=
         scale = w / dr.minimum(gd, -min_cos)
         # Stored once: else each kernel of a backward pass re-runs the Newton steps.
         dr.schedule(p, scale, on_surface)
-    f = sdf(p)
-    return t - (f - dr.detach(f)) * scale, on_surface
+    if f_lanes is None:
+        f = sdf(p)
+        return t - (f - dr.detach(f)) * scale, on_surface
+    f, carries = f_lanes(p)
+    return t - (f - dr.detach(f)) * scale, on_surface, on_surface & carries & (scale != 0)
 
 
 def _refine(sdf, o, d, t, h, newton, min_cos, tol, active):
@@ -439,7 +448,7 @@ def ambient_occlusion_attached(sdf, p, n, samples=5, step=0.05, strength=1.0, ba
 ATTACH_MIN_T = 0.05
 
 
-def shadow_derivative(sdf_attached, o, d, res, t_arg, *, k=16.0, attach_min_t=ATTACH_MIN_T):
+def shadow_derivative(sdf_attached, o, d, res, t_arg, *, k=16.0, attach_min_t=ATTACH_MIN_T, idle=None):
     """The soft shadow factor ``smoothstep(clip(res))`` with the derivative of ``k f(o + t* d) / t*``
     at the detached minimising step ``t* = t_arg`` (envelope theorem), through the clip and the
     smoothstep; ``res, t_arg``: the raw minimum and its step from
@@ -448,13 +457,19 @@ def shadow_derivative(sdf_attached, o, d, res, t_arg, *, k=16.0, attach_min_t=AT
     Minima closer than ``attach_min_t`` to the shading point stay detached: there the shadow ray
     grazes the receiver's own surface next to an edge, ``k / t*`` is huge and the term is a
     sub-pixel self-shadowing band whose derivative is all variance and no signal.
+    ``idle`` (optional ``(mask, point)``): lanes outside ``mask`` carry no derivative and
+    evaluate at ``point`` instead (somewhere cheap).
     ``sdf_attached``: the exact, differentiable SDF (exact wherever ``f < t / k`` is enough: only
     there does the clip pass a derivative). One attached evaluation per lane.
     """
     t_arg = dr.detach(t_arg)
     moved = t_arg > attach_min_t  # 0: no step set the minimum (res stays 1, a constant)
     ta = dr.maximum(t_arg, 1e-6)
-    r_att = k * sdf_attached(dr.fma(dr.detach(d), ta, o), ta) / ta
+    q = dr.fma(dr.detach(d), ta, o)
+    if idle is not None:
+        moved &= idle[0]
+        q = dr.select(idle[0], q, idle[1])
+    r_att = k * sdf_attached(q, ta) / ta
     return trace.penumbra(dr.detach(res) + dr.select(moved, r_att - dr.detach(r_att), 0.0))
 
 
@@ -532,7 +547,13 @@ def silhouette_term(integrator, scene, sampler, bodies, ray, t_first, L, active,
         else:
             def reach(t):
                 return Float(CUTOFF * fallback_width)
-        _, hit, t_star, s, found = near_miss_trace(sdf, o, d, t0, t1, active & (t0 <= t1),
+        marched = active & (t0 <= t1)
+        boxes = frame["fast"][i].get("grad_boxes") if frame is not None else None
+        if boxes is not None:
+            # Only grazes of atoms with gradients count (the weight's lanes): a ray that passes
+            # none of their boxes within the band has no derivative here, whatever it grazes.
+            marched &= ray_near_boxes(o, d, t0, t1, boxes, reach(t1) + 1e-3)
+        _, hit, t_star, s, found = near_miss_trace(sdf, o, d, t0, t1, marched,
                                                    max_steps=integrator.max_steps, eps=integrator.eps,
                                                    min_step=integrator.min_step, t_hit=t_first, reach=reach)
         width = width_px * pix * t_star if pix is not None else Float(fallback_width)
@@ -549,6 +570,28 @@ def silhouette_term(integrator, scene, sampler, bodies, ray, t_first, L, active,
         dL += dr.select(band, dw * jump, 0.0)
         dmask += dr.select(band & ~dr.isfinite(t_first), dw, 0.0)
     return dL, dmask
+
+
+def near_boxes(p, boxes, r):
+    """Lanes where an atom bounded by one of ``boxes`` may be selected with a value below ``r``
+    (``>= 0``): ``alpha dist(p, [lo, hi]) - beta <= r`` for some ``(lo, hi, alpha, beta)``
+    (:func:`sdfcsg.accel.atom_bounds`). Elsewhere an evaluation that passes a derivative only for
+    values below ``r`` gets none from those atoms."""
+    m = Bool(False)
+    for lo, hi, a, beta in boxes:
+        m |= a * box_distance(p, lo, hi) <= r + beta
+    return m
+
+
+def ray_near_boxes(o, d, t0, t1, boxes, r):
+    """Lanes whose segment ``o + t d``, ``t`` in ``[t0, t1]``, comes within ``(r + beta) / alpha``
+    of one of ``boxes`` (as :func:`near_boxes`, for every point of the segment)."""
+    m = Bool(False)
+    for lo, hi, a, beta in boxes:
+        pad = (r + beta) / a
+        tn, tf = trace.ray_box(o, d, lo - pad, hi + pad)
+        m |= dr.maximum(tn, t0) <= dr.minimum(tf, t1)
+    return m
 
 
 def _near_miss_sdf(pruned, body, o, pix, width_px, fallback_width):

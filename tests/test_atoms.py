@@ -168,3 +168,38 @@ def test_pruned_bounds_carry_no_atom(rng):
     for i in np.unique(idx[~none]):
         sel = idx == i
         np.testing.assert_allclose(np.array(atoms.path_eval(*parts[i], _arr(pts[sel]))[0]), g[sel], atol=1e-6)
+
+
+@pytest.mark.parametrize("seed,body,rng", list(_trees()), ids=lambda x: str(x) if isinstance(x, int) else "")
+def test_atom_bounds_hold_where_the_atom_is_selected(seed, body, rng):
+    # accel.atom_bounds: wherever atom i is selected with value v, alpha dist(p, box_i) - beta <=
+    # max(v, 0) (the promise the integrator's derivative lanes rest on: a value below r >= 0 puts
+    # the point near the box), subtracted atoms included.
+    bounds = accel.atom_bounds(body)
+    assert len(bounds) == len(atoms.atoms(body))
+    assert any(b is not None for b in bounds)
+    pts = _points(body, rng)
+    d, idx, _ = atoms.indexed_eval(body, _arr(pts))
+    d, idx = np.array(d), np.array(idx)
+    checked = 0
+    for i, b in enumerate(bounds):
+        m = idx == i
+        if b is None or not m.any():
+            continue
+        lo, hi, alpha, beta = b
+        dist = np.linalg.norm(np.maximum(np.maximum(lo - pts[m], pts[m] - hi), 0.0), axis=1)
+        kind = type(atoms.atoms(body)[i][0]).__name__
+        assert np.all(alpha * dist - beta <= np.maximum(d[m], 0.0) + 1e-4), f"atom {i}: {kind}"
+        checked += int(m.sum())
+    assert checked > len(pts) // 4
+
+
+def test_atom_bounds_of_a_subtracted_atom_are_the_kept_part(rng):
+    # The hole's value -f_b is selected only inside the cube, far from the hole's own box too.
+    body = sc.box(1.0) - sc.sphere(0.2, center=(0.3, 0.0, 0.0))
+    (clo, chi, _, _), (hlo, hhi, _, _) = accel.atom_bounds(body)
+    np.testing.assert_allclose(hlo, clo)
+    np.testing.assert_allclose(hhi, chi)
+    p = _arr(np.array([[-0.45, 0.0, 0.0]], np.float32))  # inside the cube, 0.55 from the hole's centre
+    d, idx, _ = atoms.indexed_eval(body, p)
+    assert np.array(idx)[0] in (0, 1)

@@ -301,3 +301,20 @@ def test_frozen_frames_replay_over_new_seeds_and_edits(variant_llvm_ad_rgb):
         counts.append(frozen._FROZEN[("frame", id(scene.integrator()))].n_recordings)
     # Seeds and parameter values are opaque inputs from the first call: no recording for them.
     assert counts[-1] == counts[-3] and counts[-1] <= 2
+
+
+def test_a_step_after_a_failed_step_works(variant_llvm_ad_rgb):
+    # A loss that fails inside the recording left the scene's film holding a variable of it, and
+    # every later step on the scene failed ("backward_frame(): None"): nothing may be left broken.
+    mi = mitsuba()
+    scene, sp = _with_grad("hole.radius")
+    target = mi.render(scene, spp=1, seed=0) * 0.9
+    with pytest.raises(ValueError, match="loss: must return one Dr.Jit float"):
+        frozen.backward_frame(scene, sp, lambda img: img)
+    value = frozen.backward_frame(scene, sp, l2, (target,), spp=1, seed=0)
+    g = np.array(dr.grad(sp[param_key("hole.radius")])).ravel()
+    dr.set_grad(sp[param_key("hole.radius")], 0.0)
+    plain = l2(mi.render(scene, params=sp, spp=1, seed=0), target)
+    dr.backward(plain)
+    np.testing.assert_allclose(np.array(value), np.array(dr.detach(plain)), rtol=1e-6)
+    np.testing.assert_allclose(g, np.array(dr.grad(sp[param_key("hole.radius")])).ravel(), rtol=1e-4)

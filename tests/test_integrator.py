@@ -441,3 +441,35 @@ def test_unchanged_body_keeps_its_prepared_frame_values():
     # Frames of both integrators after the edits are those of a fresh scene.
     fresh = render_loaded(_load(body), spp=1, aov="depth")
     np.testing.assert_array_equal(render_loaded(scene, spp=1, aov="depth"), fresh)
+
+
+@pytest.mark.parametrize("keys", [("ball.center",), ("hole.radius", "cube.albedo"), ("ball.radius", "hole.center")])
+def test_derivative_lanes_from_atom_boxes_give_the_same_gradients(keys, monkeypatch):
+    # With few atoms carrying gradients, the AD pass skips lanes provably far from their boxes
+    # (pixel normal, AO, shadow and silhouette work): the image and every gradient must be those
+    # of the pass that does the work everywhere (GRAD_BOXES = 0), a subtracted atom included.
+    from sdfcsg.integrators import sphere_tracer
+
+    cam = sc.Camera(origin=(3.5, -3.0, 2.5), target=(0, 0, 0.2), up=(0, 0, 1), fov=40)
+    light = [{"type": "directional", "direction": [-0.3, 0.4, -1.0], "irradiance": 3.0}]
+
+    def run(limit):
+        monkeypatch.setattr(sphere_tracer, "GRAD_BOXES", limit)
+        body = (sc.box(1.0, name="cube") - sc.cylinder(0.3, 2.0, center=(0.1, 0, 0), name="hole")) | sc.sphere(
+            0.35, center=(0.2, 0.9, 0.6), name="ball") | sc.box((0.3, 0.3, 0.3), center=(-0.8, -0.6, 0.0))
+        scene = _load(body, camera=cam, lights=light, shapes={"floor": _floor(-0.5)},
+                      integrator={"ao_samples": 4, "shadow_softness": 12})
+        params = mi.traverse(scene)
+        for k in keys:
+            dr.enable_grad(params[param_key(k)])
+        params.update()
+        img = scene.integrator().render_attached(scene, seed=2, spp=1)
+        dr.backward(dr.mean(dr.square(img - 0.3), axis=None))
+        return np.array(dr.detach(img)), [np.array(dr.grad(params[param_key(k)])).ravel() for k in keys]
+
+    img_all, g_all = run(0)
+    img, g = run(16)
+    np.testing.assert_array_equal(img, img_all)
+    for k, a, b in zip(keys, g, g_all):
+        assert np.abs(b).max() > 1e-6, k
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-7 * np.abs(b).max(), err_msg=k)
