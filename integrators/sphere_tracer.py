@@ -771,9 +771,9 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                         # ray origin (pruned at the root box), as the misses.
                         reach = NORMAL_REACH * dr.maximum(dr.detach(h), self.normal_eps)
                         need &= moving | visibility.near_boxes(dr.detach(p), fast["grad_boxes"], reach)
-                    self._store(need)
-                    ng = visibility.pixel_normal(sdf_a, dr.select(need, p, dr.detach(o)), h, self.normal_eps,
-                                                 batched=self._batched_taps())
+                    p_n = dr.select(need, p, dr.detach(o))
+                    self._store(need, p_n)  # (batched taps gather p_n: one kernel for it, not three)
+                    ng = visibility.pixel_normal(sdf_a, p_n, h, self.normal_eps, batched=self._batched_taps())
                     n_grad = dr.select(need, ng, dr.detach(ni))
                 _, ai = att.sdf_albedo(p)
                 self._store(ai)
@@ -989,9 +989,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 if q["grad_boxes"] is None:
                     return None
                 boxes += q["grad_boxes"]
-        mask = deriv | visibility.near_boxes(dr.detach(p), boxes, reach)
-        self._store(mask)
-        return mask, self._frame["union_box"][0] - 1.0
+        return deriv | visibility.near_boxes(dr.detach(p), boxes, reach), self._frame["union_box"][0] - 1.0
 
     def _env_radiance(self, scene, direction, active):
         L = mi.Color3f(0.0)
