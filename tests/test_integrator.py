@@ -443,11 +443,15 @@ def test_unchanged_body_keeps_its_prepared_frame_values():
     np.testing.assert_array_equal(render_loaded(scene, spp=1, aov="depth"), fresh)
 
 
-@pytest.mark.parametrize("keys", [("ball.center",), ("hole.radius", "cube.albedo"), ("ball.radius", "hole.center")])
-def test_derivative_lanes_from_atom_boxes_give_the_same_gradients(keys, monkeypatch):
+@pytest.mark.parametrize("keys,settings", [(("ball.center",), {}), (("hole.radius", "cube.albedo"), {}),
+                                           (("ball.radius", "hole.center"), {}),
+                                           (("ball.center", "hole.radius"), {"prune": False}),
+                                           (("ball.center",), {"aovs": "normal"})])
+def test_derivative_lanes_from_atom_boxes_give_the_same_gradients(keys, settings, monkeypatch):
     # With few atoms carrying gradients, the AD pass skips lanes provably far from their boxes
     # (pixel normal, AO, shadow and silhouette work): the image and every gradient must be those
-    # of the pass that does the work everywhere (GRAD_BOXES = 0), a subtracted atom included.
+    # of the pass that does the work everywhere (GRAD_BOXES = 0), a subtracted atom, a second
+    # body without gradients, the unpruned evaluator and the normal AOV included.
     from sdfcsg.integrators import sphere_tracer
 
     cam = sc.Camera(origin=(3.5, -3.0, 2.5), target=(0, 0, 0.2), up=(0, 0, 1), fov=40)
@@ -457,8 +461,12 @@ def test_derivative_lanes_from_atom_boxes_give_the_same_gradients(keys, monkeypa
         monkeypatch.setattr(sphere_tracer, "GRAD_BOXES", limit)
         body = (sc.box(1.0, name="cube") - sc.cylinder(0.3, 2.0, center=(0.1, 0, 0), name="hole")) | sc.sphere(
             0.35, center=(0.2, 0.9, 0.6), name="ball") | sc.box((0.3, 0.3, 0.3), center=(-0.8, -0.6, 0.0))
-        scene = _load(body, camera=cam, lights=light, shapes={"floor": _floor(-0.5)},
-                      integrator={"ao_samples": 4, "shadow_softness": 12})
+        other = sc.sphere(0.3, center=(-0.6, 0.8, 0.9), name="other")  # a second body, no gradients
+        d = _centre_sampler(scene_dict(body, camera=cam, resolution=RES, spp=1, lights=light,
+                                       shapes={"floor": _floor(-0.5)},
+                                       integrator={"ao_samples": 4, "shadow_softness": 12, **settings}))
+        d["other"] = sc.csg_shape(other)
+        scene = load_mitsuba_scene(d)
         params = mi.traverse(scene)
         for k in keys:
             dr.enable_grad(params[param_key(k)])
