@@ -584,8 +584,9 @@ def near_boxes(p, boxes, r):
 
 
 def ray_near_boxes(o, d, t0, t1, boxes, r):
-    """Lanes whose segment ``o + t d``, ``t`` in ``[t0, t1]``, comes within ``(r + beta) / alpha``
-    of one of ``boxes`` (as :func:`near_boxes`, for every point of the segment)."""
+    """Lanes whose segment ``o + t d``, ``t`` in ``[t0, t1]``, meets one of ``boxes`` grown by
+    ``(r + beta) / alpha``: every lane with a point that :func:`near_boxes` counts (and a few
+    more, near the grown boxes' corners)."""
     m = Bool(False)
     for lo, hi, a, beta in boxes:
         pad = (r + beta) / a

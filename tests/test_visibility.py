@@ -459,3 +459,20 @@ def test_silhouette_band_keeps_only_lanes_whose_weight_has_a_derivative(rays):
     # (The same terms; the parallel sum over lanes adds them in another order.)
     np.testing.assert_allclose(g1, g0, rtol=1e-4, atol=1e-6)
     assert np.all(b0[b1]) and b1.sum() < 0.8 * b0.sum() and b1.sum() > 100
+
+
+def test_near_boxes_and_rays_near_boxes():
+    # A unit box at the origin, bound (alpha, beta) = (0.5, 0.1): points count within
+    # (r + beta) / alpha of it; a segment counts where some point of it does.
+    lo, hi = Array3f(-0.5, -0.5, -0.5), Array3f(0.5, 0.5, 0.5)
+    boxes = [(lo, hi, Float(0.5), Float(0.1))]
+    p = Array3f([0.0, 1.0, 1.5, 2.0], [0.0] * 4, [0.0] * 4)  # distances 0, 0.5, 1.0, 1.5
+    assert np.array(vis.near_boxes(p, boxes, Float(0.3))).tolist() == [True, True, False, False]
+    assert np.array(vis.near_boxes(p, boxes, Float(0.6))).tolist() == [True, True, True, False]
+    # Rays along +x at heights 0.8 and 1.5 above the box's top (z = 0.5); the box grown by
+    # (0.3 + 0.1) / 0.5 = 0.8 reaches x = -1.3.
+    o = Array3f([-3.0] * 3, [0.0] * 3, [1.3, 2.0, 1.3])
+    d = Array3f([1.0] * 3, [0.0] * 3, [0.0] * 3)
+    t0, t1 = Float([0.0, 0.0, 0.0]), Float([6.0, 6.0, 1.5])  # the third stops before the grown box
+    assert np.array(vis.ray_near_boxes(o, d, t0, t1, boxes, Float(0.3))).tolist() == [True, False, False]
+    assert not np.array(vis.ray_near_boxes(o, d, t0, t1, [], Float(0.3))).any()
