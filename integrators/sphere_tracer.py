@@ -263,6 +263,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         self._reach = {}  # id(PrunedSDF) -> cutoff of the AO/shadow evaluations
         self._pix = None  # during a differentiable sample(): normal stencil width / distance
         self._lanes_tiled = False  # whether sample_rays generated the lanes in 4x4 tiles
+        self._derivative_only = False  # inside Mitsuba's render_backward / render_forward
 
     # -- Mitsuba object protocol ----------------------------------------------------------------
     def aov_names(self):
@@ -454,6 +455,23 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         return ray, weight, (mi.Vector2f(pos) if film.rfilter().is_box_filter() else pos_f)
 
     # -- differentiable frames -------------------------------------------------------------------
+    def render_backward(self, scene, params, grad_in, sensor=0, seed=0, spp=0):
+        """Mitsuba's ``render_backward``. Its pass needs the image's derivative, not its value: it
+        shades only the lanes a derivative can come from (:meth:`_shading_lanes`)."""
+        self._derivative_only = True
+        try:
+            return super().render_backward(scene, params, grad_in, sensor, seed, spp)
+        finally:
+            self._derivative_only = False
+
+    def render_forward(self, scene, params, sensor=0, seed=0, spp=0):
+        """Mitsuba's ``render_forward``, shading as :meth:`render_backward`."""
+        self._derivative_only = True
+        try:
+            return super().render_forward(scene, params, sensor, seed, spp)
+        finally:
+            self._derivative_only = False
+
     def render_attached(self, scene, sensor=0, seed=0, spp=0):
         """The image with its AD graph attached, from one pass (``render_backward``'s pass).
 
@@ -983,13 +1001,51 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         deriv = getattr(hit, "deriv", None)
         if deriv is None or self._frame["union_box"] is None:
             return None
+        boxes = self._all_grad_boxes()
+        if boxes is None:
+            return None
+        return deriv | visibility.near_boxes(dr.detach(p), boxes, reach), self._frame["union_box"][0] - 1.0
+
+    def _shading_lanes(self, hit, parts, ray):
+        """``(mask, boxes)`` for a derivative-only pass (:meth:`shade`), or None (every lane):
+        ``mask`` holds the lanes whose radiance can carry a derivative apart from shadows cast on
+        them (the point or normal moves, the albedo, AO or shading point's atom may carry a
+        gradient, a silhouette band needs the ray's radiance); ``boxes`` the bounds of the atoms
+        with gradients, for the shadow rays' test. None when a body has too many such atoms or
+        unbounded ones, or the camera moves."""
+        boxes = self._all_grad_boxes()
+        if boxes is None or getattr(hit, "deriv", None) is None or dr.grad_enabled(ray.o) or dr.grad_enabled(ray.d):
+            return None
+        # The hit's own atom (albedo) within the hit tolerance; AO taps within twice their height.
+        r = 1e-3 + self.eps * dr.maximum(dr.detach(hit.t), 1e-3)
+        if self.ao_samples > 0 and self.ao_strength > 0:
+            r = dr.maximum(r, 2.0 * self.ao_samples * self.ao_step + 1e-3)
+        mask = hit.deriv | visibility.near_boxes(dr.detach(hit.p), boxes, r)
+        for part in parts:
+            mask |= part[1]
+        return mask, boxes
+
+    def _shadow_near(self, bodies, p, n, wo, dist, boxes):
+        """Lanes whose soft shadow ray towards ``wo`` can pass a derivative from an atom bounded by
+        ``boxes``: only where ``f < t / k`` at its minimum (:func:`visibility.shadow_derivative`)."""
+        if not bodies or self.shadow_softness <= 0:
+            return mi.Bool(False)
+        o = dr.fma(n, self.shadow_bias, p)
+        lo, hi = self._union_box(bodies)
+        _, tf = trace.ray_box(o, wo, lo, hi)
+        t1 = dr.minimum(tf, dist)
+        return visibility.ray_near_boxes(o, wo, mi.Float(0.0), t1, boxes, t1 * (1.0 / self.shadow_softness) + 1e-3)
+
+    def _all_grad_boxes(self):
+        """The atom bounds of every body with gradients in this pass (``q["grad_boxes"]``), or None
+        when one of them has none."""
         boxes = []
         for q in self._frame["fast"]:
             if q["attached"]:
                 if q["grad_boxes"] is None:
                     return None
                 boxes += q["grad_boxes"]
-        return deriv | visibility.near_boxes(dr.detach(p), boxes, reach), self._frame["union_box"][0] - 1.0
+        return boxes
 
     def _env_radiance(self, scene, direction, active):
         L = mi.Color3f(0.0)
@@ -1000,8 +1056,11 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 L += em.eval(si, active)
         return L
 
-    def shade(self, scene, sampler, bodies, hit, active):
-        """Lambert radiance at the hit points, and the AO factor."""
+    def shade(self, scene, sampler, bodies, hit, active, lanes=None):
+        """Lambert radiance at the hit points, and the AO factor. ``lanes`` (a derivative-only
+        pass, :meth:`_shading_lanes`): ``(mask, boxes)``; the AO and shadow marches run only on
+        ``mask`` and the lanes whose shadow ray passes near ``boxes``; the others' values are
+        not needed (their derivatives are 0)."""
         if not self.shading:
             return mi.Color3f(0.0), mi.Float(1.0)
         valid = active & hit.valid
@@ -1010,8 +1069,9 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             p_d, n_d = dr.detach(hit.p), dr.detach(hit.n)
             ao = mi.Float(1.0)
             if sdf is not None and self.ao_samples > 0:
+                marched = valid if lanes is None else valid & lanes[0]
                 ao = dr.select(valid, trace.ambient_occlusion(sdf, p_d, n_d, self.ao_samples, self.ao_step,
-                                                              self.ao_strength, loop=True, active=valid), 1.0)
+                                                              self.ao_strength, loop=True, active=marched), 1.0)
                 self._store(ao)
         if any(_is_environment(em) for em in scene.emitters()):  # AO only scales the environment's light
             ao = ao + self._ao_derivative(sdf, hit, valid)
@@ -1034,6 +1094,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 # A face turned away from the light gets nothing from it whatever its shadow (below,
                 # its visibility only ever multiplies cos = 0): no shadow ray.
                 facing = ok & (dr.dot(dr.detach(hit.n), ds.d) > 0)
+                if lanes is not None:
+                    facing &= lanes[0] | self._shadow_near(bodies, p_d, n_d, ds.d, ds.dist, lanes[1])
                 vis, argmin = self._visibility(scene, bodies, sdf, p_d, n_d, ds.d, ds.dist, facing)
                 self._store(vis, weight, ok, *(argmin or ()))
             vis = vis + self._shadow_derivative(bodies, hit, ds.d, argmin, facing & (vis > 0))
@@ -1081,7 +1143,15 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         self._pix = None
         if self._frame.get("keep") is not None:  # an incremental frame keeps the hit distances
             self._frame["lane_t"] = dr.select(hit.valid, dr.detach(hit.t), dr.inf)
-        L, ao = self.shade(scene, sampler, bodies, hit, active)
+        t_first = dr.select(hit.valid, dr.detach(hit.t), dr.inf)
+        parts, lanes = None, None
+        if self._frame["ad"]:
+            # Visibility derivatives at silhouettes (zero-valued; see sdfcsg.visibility): the
+            # near misses first, so that a derivative-only pass knows which rays need shading.
+            parts = visibility.silhouette_bands(self, bodies, ray, t_first, active)
+            if self._derivative_only and mode != dr.ADMode.Primal:
+                lanes = self._shading_lanes(hit, parts, ray)
+        L, ao = self.shade(scene, sampler, bodies, hit, active, lanes=lanes)
         if self.background is not None:
             miss = mi.Color3f(*self.background)
         else:
@@ -1089,10 +1159,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                 miss = self._env_radiance(scene, d, active)
         L = dr.select(hit.valid, L, miss)
         dmask = mi.Float(0.0)
-        if self._frame["ad"]:
-            # Visibility derivatives at silhouettes (zero-valued; see sdfcsg.visibility).
-            dL, dmask = visibility.silhouette_term(self, scene, sampler, bodies, ray,
-                                                   dr.select(hit.valid, dr.detach(hit.t), dr.inf), L, active)
+        if parts is not None:
+            dL, dmask = visibility.silhouette_apply(self, scene, sampler, bodies, parts, t_first, L)
             L = L + dL
         aovs = []
         for name in self.aovs:

@@ -500,18 +500,28 @@ def silhouette_term(integrator, scene, sampler, bodies, ray, t_first, L, active,
     the near-miss distance (from the ray differential; ``fallback_width`` world units without one).
     ``L_surf`` is the primal shading of the silhouette point (see :func:`_surface_radiance`).
     Returns ``(dL, dmask)``, both 0 in value: add them to the radiance and to the mask AOV.
+    :func:`silhouette_bands` and :func:`silhouette_apply` are its two halves (the bands need no
+    radiance: a caller can shade knowing them).
     """
+    parts = silhouette_bands(integrator, bodies, ray, t_first, active, width_px=width_px,
+                             fallback_width=fallback_width)
+    return silhouette_apply(integrator, scene, sampler, bodies, parts, t_first, L)
+
+
+def silhouette_bands(integrator, bodies, ray, t_first, active, *, width_px=WIDTH_PX, fallback_width=0.01):
+    """The near-miss half of :func:`silhouette_term`: per body ``(dw, band, p_surf, n_surf, t_star,
+    width, sdf, sdf_albedo, o)``, where ``band`` marks the rays whose silhouette weight ``dw`` can
+    carry a derivative (see :func:`silhouette_weight`)."""
     import mitsuba as mi  # the integrator's variant is set by now
 
     o, d = mi.Point3f(dr.detach(ray.o)), mi.Vector3f(dr.detach(ray.d))
     pix = None
     if getattr(ray, "has_differentials", False):
         pix = pixel_width(d, mi.Vector3f(ray.d_x), mi.Vector3f(ray.d_y))
-    dL, dmask = mi.Color3f(0.0), mi.Float(0.0)
-    L_d = dr.detach(L)
     t_first = dr.detach(t_first)
     frame = getattr(integrator, "_frame", None)
     store = getattr(integrator, "_store", None)
+    parts = []
     for i, (body, _) in enumerate(bodies):
         sdf, sdf_albedo = body._eval, body.sdf_albedo
         if frame is not None:  # the per-frame boxes (opaque variables: fine for frozen renders)
@@ -560,10 +570,24 @@ def silhouette_term(integrator, scene, sampler, bodies, ray, t_first, L, active,
         found &= t_star < t_first  # a graze in front of what the ray sees (a miss: inf)
         dw, band, p_surf, n_surf = silhouette_weight(sdf, o, d, t_star, s, found, width, eps=integrator.eps,
                                                      normal_eps=integrator.normal_eps, f_lanes=f_lanes)
+        parts.append((dw, band, p_surf, n_surf, t_star, width, sdf, sdf_albedo, o))
+    return parts
+
+
+def silhouette_apply(integrator, scene, sampler, bodies, parts, t_first, L):
+    """The shading half of :func:`silhouette_term`: ``(dL, dmask)`` from the bands of
+    :func:`silhouette_bands` and the radiance ``L`` of each ray (read on the band lanes only)."""
+    import mitsuba as mi
+
+    dL, dmask = mi.Color3f(0.0), mi.Float(0.0)
+    L_d = dr.detach(L)
+    t_first = dr.detach(t_first)
+    store = getattr(integrator, "_store", None)
+    for dw, band, p_surf, n_surf, t_star, width, sdf, sdf_albedo, o in parts:
         with dr.suspend_grad():
             L_surf, ok = _surface_radiance(integrator, scene, sampler, bodies, sdf, sdf_albedo, o, p_surf, n_surf,
                                            t_star, dr.detach(width), band)
-        band &= ok
+        band = band & ok
         jump = dr.select(band, L_surf - L_d, 0.0)
         if store is not None:
             store(jump, band, width)

@@ -447,9 +447,11 @@ def test_unchanged_body_keeps_its_prepared_frame_values():
                                            (("ball.radius", "hole.center"), {}),
                                            (("ball.center", "hole.radius"), {"prune": False}),
                                            (("ball.center",), {"aovs": "normal"})])
-def test_derivative_lanes_from_atom_boxes_give_the_same_gradients(keys, settings, monkeypatch):
+@pytest.mark.parametrize("one_pass", [True, False])
+def test_derivative_lanes_from_atom_boxes_give_the_same_gradients(keys, settings, one_pass, monkeypatch):
     # With few atoms carrying gradients, the AD pass skips lanes provably far from their boxes
-    # (pixel normal, AO, shadow and silhouette work): the image and every gradient must be those
+    # (pixel normal, AO, shadow and silhouette work; in Mitsuba's derivative pass the shading of
+    # lanes without derivatives too): the image and every gradient must be those
     # of the pass that does the work everywhere (GRAD_BOXES = 0), a subtracted atom, a second
     # body without gradients, the unpruned evaluator and the normal AOV included.
     from sdfcsg.integrators import sphere_tracer
@@ -466,12 +468,16 @@ def test_derivative_lanes_from_atom_boxes_give_the_same_gradients(keys, settings
                                        shapes={"floor": _floor(-0.5)},
                                        integrator={"ao_samples": 4, "shadow_softness": 12, **settings}))
         d["other"] = sc.csg_shape(other)
+        d["sky"] = {"type": "constant", "radiance": {"type": "rgb", "value": [0.3, 0.35, 0.4]}}  # AO counts
         scene = load_mitsuba_scene(d)
         params = mi.traverse(scene)
         for k in keys:
             dr.enable_grad(params[param_key(k)])
         params.update()
-        img = scene.integrator().render_attached(scene, seed=2, spp=1)
+        if one_pass:
+            img = scene.integrator().render_attached(scene, seed=2, spp=1)
+        else:  # Mitsuba's derivative pass (render_backward): it shades only where derivatives can be
+            img = mi.render(scene, params, spp=1, seed=2, seed_grad=5)
         dr.backward(dr.mean(dr.square(img - 0.3), axis=None))
         return np.array(dr.detach(img)), [np.array(dr.grad(params[param_key(k)])).ravel() for k in keys]
 
@@ -481,3 +487,32 @@ def test_derivative_lanes_from_atom_boxes_give_the_same_gradients(keys, settings
     for k, a, b in zip(keys, g, g_all):
         assert np.abs(b).max() > 1e-6, k
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-7 * np.abs(b).max(), err_msg=k)
+
+
+def test_derivative_only_pass_shades_what_silhouette_rays_see(monkeypatch):
+    # Mitsuba's derivative pass skips the shading of lanes without derivatives, but a ray in a
+    # silhouette's band needs the radiance of what it sees (the jump): here a wall, far from the
+    # moving ball, in the shadow of a slab that has no gradients.
+    from sdfcsg.integrators import sphere_tracer
+
+    light = [{"type": "directional", "direction": [0.0, 0.5, -1.0], "irradiance": 3.0}]
+
+    def run(limit):
+        monkeypatch.setattr(sphere_tracer, "GRAD_BOXES", limit)
+        # The slab shades the wall behind the ball, not the ball.
+        body = sc.sphere(0.5, name="ball") | sc.box((6.0, 0.2, 6.0), center=(0.0, 2.0, 0.0)) | sc.box(
+            (6.0, 2.0, 0.2), center=(0.0, 1.0, 2.5))
+        d = _centre_sampler(scene_dict(body, camera=FRONT, resolution=RES, spp=1, lights=light,
+                                       integrator={"ao_samples": 0, "shadow_softness": 12}))
+        scene = load_mitsuba_scene(d)
+        params = mi.traverse(scene)
+        key = param_key("ball.center")
+        dr.enable_grad(params[key])
+        params.update()
+        img = mi.render(scene, params, spp=1, seed=2, seed_grad=5)
+        dr.backward(dr.mean(img[:, :30, :], axis=None) - dr.mean(img[:, 34:, :], axis=None))  # moves in x
+        return np.array(dr.grad(params[key])).ravel()
+
+    g_all, g = run(0), run(16)
+    assert np.abs(g_all).max() > 1e-5
+    np.testing.assert_allclose(g, g_all, rtol=1e-4, atol=1e-7 * np.abs(g_all).max())
