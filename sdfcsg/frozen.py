@@ -170,8 +170,8 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0, de
     the plain calls. With the ``sdfcsg`` integrator the step runs through ``dr.freeze``: the first
     call records it (kernels of the primal render, its AD graph and the backward pass), later
     calls replay it with the current parameter values, so the step costs kernel time only
-    (N=64, 512^2, gradients on one centre: about 3x the frame decorrelated and 2.2x in one pass,
-    against 9-10x for the plain calls, see ``benchmarks/``; the first two or three calls record). It re-records when the
+    (N=64, 512^2, gradients on one centre: about 2.8x the frame decorrelated and 2.2x in one pass,
+    against 9x for the plain calls, see ``benchmarks/``; the first two or three calls record). It re-records when the
     body's structure, the integrator settings, ``spp``, ``decorrelate``, which parameters carry
     gradients, ``params`` or ``loss`` (compared by identity: pass the same objects each step) or
     the types and sizes of ``args`` change.
