@@ -516,3 +516,44 @@ def test_derivative_only_pass_shades_what_silhouette_rays_see(monkeypatch):
     g_all, g = run(0), run(16)
     assert np.abs(g_all).max() > 1e-5
     np.testing.assert_allclose(g, g_all, rtol=1e-4, atol=1e-7 * np.abs(g_all).max())
+
+
+@pytest.mark.parametrize("seed", [3, 6, 13])
+def test_derivative_lanes_on_random_trees(seed, monkeypatch):
+    # The atom boxes on random trees (transforms, subtractions, smooth booleans for odd seeds, all
+    # primitive types), two random parameters with gradients: both passes give the gradients of
+    # the passes that skip nothing. (16 seeds were checked this way when this was written.)
+    from csg_random import random_tree
+    from sdfcsg.integrators import sphere_tracer
+
+    cam = sc.Camera(origin=(3.5, -3.0, 2.5), target=(0, 0, 0.0), up=(0, 0, 1), fov=45)
+    light = [{"type": "directional", "direction": [-0.3, 0.4, -1.0], "irradiance": 3.0}]
+    n_prims = int(np.random.default_rng(1000 + seed).integers(3, 9))
+    tree = random_tree(np.random.default_rng(seed), n_prims, hard_only=seed % 2 == 0)
+    keys = [k for k in tree.params() if not k.endswith("albedo")]
+    pick = [keys[i] for i in np.random.default_rng(seed).choice(len(keys), size=min(2, len(keys)), replace=False)]
+
+    def run(limit, one_pass):
+        monkeypatch.setattr(sphere_tracer, "GRAD_BOXES", limit)
+        body = random_tree(np.random.default_rng(seed), n_prims, hard_only=seed % 2 == 0)
+        d = _centre_sampler(scene_dict(body, camera=cam, resolution=(48, 48), spp=1, lights=light,
+                                       shapes={"floor": _floor(-1.5)},
+                                       integrator={"ao_samples": 3, "shadow_softness": 12}))
+        d["sky"] = {"type": "constant", "radiance": {"type": "rgb", "value": [0.3, 0.35, 0.4]}}
+        scene = load_mitsuba_scene(d)
+        params = mi.traverse(scene)
+        for k in pick:
+            dr.enable_grad(params[param_key(k)])
+        params.update()
+        if one_pass:
+            img = scene.integrator().render_attached(scene, seed=2, spp=1)
+        else:
+            img = mi.render(scene, params, spp=1, seed=2, seed_grad=5)
+        dr.backward(dr.mean(dr.square(img - 0.3), axis=None))
+        return [np.array(dr.grad(params[param_key(k)])).ravel() for k in pick]
+
+    for one_pass in (True, False):
+        skipping, everywhere = run(16, one_pass), run(0, one_pass)
+        assert max(np.abs(g).max() for g in everywhere) > 1e-5
+        for k, a, b in zip(pick, skipping, everywhere):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6 * max(np.abs(b).max(), 1e-3), err_msg=k)
