@@ -96,6 +96,8 @@ RETRIES = 16
 UNROLL_ATOMS = 64
 #: Bodies with at most this many atoms carrying gradients skip derivative work on lanes that are
 #: provably far from all of them (their boxes are tested per lane); more: every lane does it.
+#: (N=64 one-pass step, 16 of 64 centres with gradients: 47 ms with the boxes, 53-62 without; 32
+#: of 64: 58 with, 54 without.)
 GRAD_BOXES = 16
 #: Lanes whose pixel-normal taps (offset sqrt(3) h) can see an atom with gradients lie within this
 #: many h of its bound (twice the offset for the tap values, with slack for SDFs that are not quite
