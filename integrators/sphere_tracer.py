@@ -99,6 +99,8 @@ UNROLL_ATOMS = 64
 #: (N=64 one-pass step, 16 of 64 centres with gradients: 47 ms with the boxes, 53-62 without; 32
 #: of 64: 58 with, 54 without.)
 GRAD_BOXES = 16
+#: ... unless their boxes (clipped to the body's) fill more than this fraction of the body's box.
+GRAD_BOXES_FILL = 0.5
 #: Lanes whose pixel-normal taps (offset sqrt(3) h) can see an atom with gradients lie within this
 #: many h of its bound (twice the offset for the tap values, with slack for SDFs that are not quite
 #: 1-Lipschitz).
@@ -360,6 +362,13 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             if b is None or not np.all(np.isfinite(b[0])) or not np.all(np.isfinite(b[1])) or b[2] <= 0:
                 return None
             bounds.append(b)
+        # Boxes that fill most of the body's own skip little and cost their tests (a subtracted
+        # part's box is the kept part's): then every lane does the work.
+        lo, hi = q["bounds"]
+        whole = float(np.prod(np.maximum(hi - lo, 0.0)))
+        if whole > 0 and sum(float(np.prod(np.maximum(np.minimum(b[1], hi) - np.maximum(b[0], lo), 0.0)))
+                             for b in bounds) > GRAD_BOXES_FILL * whole:
+            return None
         # The same variables while the bounds are (re-renders, steps that do not move them).
         key = tuple((lo.tobytes(), hi.tobytes(), float(a), float(beta)) for lo, hi, a, beta in bounds)
         held = _GRAD_BOXES.get(att)
@@ -791,10 +800,12 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                         # ray origin (pruned at the root box), as the misses.
                         reach = NORMAL_REACH * dr.maximum(dr.detach(h), self.normal_eps)
                         need &= moving | visibility.near_boxes(dr.detach(p), fast["grad_boxes"], reach)
-                    p_n = dr.select(need, p, dr.detach(o))
-                    self._store(need, p_n)  # (batched taps gather p_n: one kernel for it, not three)
+                        p_n = dr.select(need, p, dr.detach(o))
+                        self._store(need, p_n)  # (batched taps gather p_n: one kernel, not three)
+                    else:
+                        p_n = p
                     ng = visibility.pixel_normal(sdf_a, p_n, h, self.normal_eps, batched=self._batched_taps())
-                    n_grad = dr.select(need, ng, dr.detach(ni))
+                    n_grad = dr.select(need, ng, n_grad)  # (other lanes: no derivative, any value)
                 _, ai = att.sdf_albedo(p)
                 self._store(ai)
                 ni, ai = dr.select(on, ni, dr.detach(ni)), dr.select(on, ai, dr.detach(ai))

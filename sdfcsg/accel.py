@@ -134,9 +134,15 @@ def atom_bounds(body: Node, memo: dict | None = None) -> list:
         elif is_map(node):
             walk(node.children[0], chain + (node,))
         else:
-            b = _bound_box(node, memo)
-            for m in reversed(chain):
-                b = _bound_box(m[0], memo) if isinstance(m, tuple) else _map_box(m, b)
+            # Start at the subtraction nearest the root, if any: what lies below it is replaced by
+            # its bound (and is not read: the atom's own parameters may be changing every step).
+            start = min((j for j, m in enumerate(chain) if isinstance(m, tuple)), default=None)
+            if start is None:
+                b, above = _bound_box(node, memo), chain
+            else:
+                b, above = _bound_box(chain[start][0], memo), chain[:start]
+            for m in reversed(above):
+                b = _map_box(m, b)
             out.append(b)
     walk(body, ())
     return out

@@ -443,10 +443,14 @@ def test_unchanged_body_keeps_its_prepared_frame_values():
     np.testing.assert_array_equal(render_loaded(scene, spp=1, aov="depth"), fresh)
 
 
+OTHER_CENTRE = "integrator.other.other.center"
+
+
 @pytest.mark.parametrize("keys,settings", [(("ball.center",), {}), (("hole.radius", "cube.albedo"), {}),
                                            (("ball.radius", "hole.center"), {}),
                                            (("ball.center", "hole.radius"), {"prune": False}),
-                                           (("ball.center",), {"aovs": "normal"})])
+                                           (("ball.center",), {"aovs": "normal"}),
+                                           (("ball.center", "other"), {})])
 @pytest.mark.parametrize("one_pass", [True, False])
 def test_derivative_lanes_from_atom_boxes_give_the_same_gradients(keys, settings, one_pass, monkeypatch):
     # With few atoms carrying gradients, the AD pass skips lanes provably far from their boxes
@@ -461,6 +465,7 @@ def test_derivative_lanes_from_atom_boxes_give_the_same_gradients(keys, settings
 
     def run(limit):
         monkeypatch.setattr(sphere_tracer, "GRAD_BOXES", limit)
+        monkeypatch.setattr(sphere_tracer, "GRAD_BOXES_FILL", 1e9)  # boxes however large
         body = (sc.box(1.0, name="cube") - sc.cylinder(0.3, 2.0, center=(0.1, 0, 0), name="hole")) | sc.sphere(
             0.35, center=(0.2, 0.9, 0.6), name="ball") | sc.box((0.3, 0.3, 0.3), center=(-0.8, -0.6, 0.0))
         other = sc.sphere(0.3, center=(-0.6, 0.8, 0.9), name="other")  # a second body, no gradients
@@ -469,17 +474,23 @@ def test_derivative_lanes_from_atom_boxes_give_the_same_gradients(keys, settings
                                        integrator={"ao_samples": 4, "shadow_softness": 12, **settings}))
         d["other"] = sc.csg_shape(other)
         d["sky"] = {"type": "constant", "radiance": {"type": "rgb", "value": [0.3, 0.35, 0.4]}}  # AO counts
+        for v in d.values():  # load_mitsuba_scene binds both bodies to the integrator
+            if isinstance(v, dict) and v.get("type") == "sdfcsg":
+                v.pop("bodies", None)
         scene = load_mitsuba_scene(d)
+        assert OTHER_CENTRE in mi.traverse(scene)
         params = mi.traverse(scene)
-        for k in keys:
-            dr.enable_grad(params[param_key(k)])
+        # "other": the second body's centre (then both bodies carry gradients)
+        names = [OTHER_CENTRE if k == "other" else param_key(k) for k in keys]
+        for k in names:
+            dr.enable_grad(params[k])
         params.update()
         if one_pass:
             img = scene.integrator().render_attached(scene, seed=2, spp=1)
         else:  # Mitsuba's derivative pass (render_backward): it shades only where derivatives can be
             img = mi.render(scene, params, spp=1, seed=2, seed_grad=5)
         dr.backward(dr.mean(dr.square(img - 0.3), axis=None))
-        return np.array(dr.detach(img)), [np.array(dr.grad(params[param_key(k)])).ravel() for k in keys]
+        return np.array(dr.detach(img)), [np.array(dr.grad(params[k])).ravel() for k in names]
 
     img_all, g_all = run(0)
     img, g = run(16)
@@ -499,6 +510,7 @@ def test_derivative_only_pass_shades_what_silhouette_rays_see(monkeypatch):
 
     def run(limit):
         monkeypatch.setattr(sphere_tracer, "GRAD_BOXES", limit)
+        monkeypatch.setattr(sphere_tracer, "GRAD_BOXES_FILL", 1e9)  # boxes however large
         # The slab shades the wall behind the ball, not the ball.
         body = sc.sphere(0.5, name="ball") | sc.box((6.0, 0.2, 6.0), center=(0.0, 2.0, 0.0)) | sc.box(
             (6.0, 2.0, 0.2), center=(0.0, 1.0, 2.5))
@@ -535,6 +547,7 @@ def test_derivative_lanes_on_random_trees(seed, monkeypatch):
 
     def run(limit, one_pass):
         monkeypatch.setattr(sphere_tracer, "GRAD_BOXES", limit)
+        monkeypatch.setattr(sphere_tracer, "GRAD_BOXES_FILL", 1e9)  # boxes however large
         body = random_tree(np.random.default_rng(seed), n_prims, hard_only=seed % 2 == 0)
         d = _centre_sampler(scene_dict(body, camera=cam, resolution=(48, 48), spp=1, lights=light,
                                        shapes={"floor": _floor(-1.5)},
@@ -557,3 +570,67 @@ def test_derivative_lanes_on_random_trees(seed, monkeypatch):
         assert max(np.abs(g).max() for g in everywhere) > 1e-5
         for k, a, b in zip(pick, skipping, everywhere):
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6 * max(np.abs(b).max(), 1e-3), err_msg=k)
+
+
+@pytest.mark.parametrize("one_pass", [True, False])
+def test_a_second_body_with_gradients_leaves_the_first_bodys_gradient(one_pass):
+    # Each body's attached terms are its own: enabling gradients on another body must not change
+    # this one's (a per-body select once overwrote the first body's normal derivative).
+    cam = sc.Camera(origin=(3.5, -3.0, 2.5), target=(0, 0, 0.2), up=(0, 0, 1), fov=40)
+    light = [{"type": "directional", "direction": [-0.3, 0.4, -1.0], "irradiance": 3.0}]
+
+    def grad(keys):
+        body = sc.box(1.0, name="cube") | sc.sphere(0.35, center=(0.2, 0.9, 0.6), name="ball")
+        d = _centre_sampler(scene_dict(body, camera=cam, resolution=RES, spp=1, lights=light,
+                                       integrator={"ao_samples": 4, "shadow_softness": 12}))
+        d["other"] = sc.csg_shape(sc.sphere(0.3, center=(-0.6, 0.8, 0.9), name="other"))
+        for v in d.values():
+            if isinstance(v, dict) and v.get("type") == "sdfcsg":
+                v.pop("bodies", None)
+        scene = load_mitsuba_scene(d)
+        params = mi.traverse(scene)
+        for k in keys:
+            dr.enable_grad(params[k])
+        params.update()
+        if one_pass:
+            img = scene.integrator().render_attached(scene, seed=2, spp=1)
+        else:
+            img = mi.render(scene, params, spp=1, seed=2, seed_grad=5)
+        dr.backward(dr.mean(dr.square(img - 0.3), axis=None))
+        return np.array(dr.grad(params[keys[0]])).ravel()
+
+    alone = grad([param_key("ball.center")])
+    both = grad([param_key("ball.center"), "integrator.other.other.center"])
+    assert np.abs(alone).max() > 1e-6
+    np.testing.assert_allclose(both, alone, rtol=1e-4, atol=1e-7 * np.abs(alone).max())
+
+
+def test_atom_boxes_are_used_only_where_they_can_skip_work(monkeypatch):
+    # A subtracted part's box is the kept part's (here the whole body): no boxes, every lane
+    # does the work; a small part's box is kept, up to GRAD_BOXES atoms with gradients.
+    from sdfcsg.integrators import sphere_tracer
+
+    body = (sc.box(1.6, name="cube") - sc.cylinder(0.3, 3.0, name="hole")) | sc.sphere(0.2, center=(1.2, 0, 0),
+                                                                                         name="ball")
+    scene = _load(body)
+    integ = scene.integrator()
+    params = mi.traverse(scene)
+
+    def boxes(keys):
+        for k in [param_key(k) for k in ("hole.radius", "ball.center", "cube.size")]:
+            dr.disable_grad(params[k])
+        for k in keys:
+            dr.enable_grad(params[param_key(k)])
+        params.update()
+        frame = integ.prepare_frame(scene)
+        integ._frame = None
+        return frame["fast"][0]["grad_boxes"]
+
+    assert boxes(["hole.radius"]) is None
+    got = boxes(["ball.center"])
+    assert got is not None and len(got) == 1
+    np.testing.assert_allclose(np.array(got[0][0]).ravel(), [1.0, -0.2, -0.2], atol=1e-4)
+    assert boxes(["cube.size"]) is None
+    assert boxes([]) is None
+    monkeypatch.setattr(sphere_tracer, "GRAD_BOXES", 0)
+    assert boxes(["ball.center"]) is None
