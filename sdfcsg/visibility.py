@@ -348,8 +348,8 @@ def reattach(sdf, o, d, t, h=1e-4, min_cos=0.02, fade_cos=0.05, newton=3, tight=
 
     Returns ``(t_attached, on_surface)``, and with ``f_lanes`` (``p -> (f, mask)``, the attached
     evaluation and the lanes whose ``f`` carries a derivative, as :func:`silhouette_weight`'s) a
-    third mask: the lanes whose ``t_attached`` can carry one. ``on_surface`` is False for rays that the tracer counts
-    as hits but that pass an edge within its tolerance: their normal (radial about the edge,
+    third mask: the lanes whose ``t_attached`` can carry one. ``on_surface`` is False for rays that
+    the tracer counts as hits but that pass an edge within its tolerance: their normal (radial about the edge,
     turning at a rate ``1/(eps t)``) and shading should be used detached, or each of them adds
     a spike that grows as the normal stencil shrinks.
 
