@@ -1026,17 +1026,19 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         gradient, a silhouette band needs the ray's radiance); ``boxes`` the bounds of the atoms
         with gradients, for the shadow rays' test. None when a body has too many such atoms or
         unbounded ones, or the camera moves."""
-        boxes = self._all_grad_boxes()
-        if boxes is None or getattr(hit, "deriv", None) is None or dr.grad_enabled(ray.o) or dr.grad_enabled(ray.d):
+        if dr.grad_enabled(ray.o) or dr.grad_enabled(ray.d):
             return None
         # The hit's own atom (albedo) within the hit tolerance; AO taps within twice their height.
         r = 1e-3 + self.eps * dr.maximum(dr.detach(hit.t), 1e-3)
         if self.ao_samples > 0 and self.ao_strength > 0:
             r = dr.maximum(r, 2.0 * self.ao_samples * self.ao_step + 1e-3)
-        mask = hit.deriv | visibility.near_boxes(dr.detach(hit.p), boxes, r)
+        near = self._derivative_lanes(hit, hit.p, r)
+        if near is None:
+            return None
+        mask = near[0]
         for part in parts:
             mask |= part[1]
-        return mask, boxes
+        return mask, self._all_grad_boxes()
 
     def _shadow_near(self, bodies, p, n, wo, dist, boxes):
         """Lanes whose soft shadow ray towards ``wo`` can pass a derivative from an atom bounded by

@@ -446,6 +446,39 @@ def test_unchanged_body_keeps_its_prepared_frame_values():
 OTHER_CENTRE = "integrator.other.other.center"
 
 
+def _bind_every_body(d):
+    """``d`` without the integrator's explicit body list: load_mitsuba_scene then binds every
+    ``sdfcsg`` shape of it (a second body is a body, not a native proxy)."""
+    for v in d.values():
+        if isinstance(v, dict) and v.get("type") == "sdfcsg":
+            v.pop("bodies", None)
+    return d
+
+
+def _boxes_limit(monkeypatch, limit):
+    """The integrator's atom boxes for up to ``limit`` atoms with gradients, however large."""
+    from sdfcsg.integrators import sphere_tracer
+
+    monkeypatch.setattr(sphere_tracer, "GRAD_BOXES", limit)
+    monkeypatch.setattr(sphere_tracer, "GRAD_BOXES_FILL", 1e9)
+
+
+def _l2_step(scene, keys, one_pass):
+    """Gradients enabled on the ``mi.traverse`` keys ``keys``, the image in one pass
+    (``render_attached``) or Mitsuba's two (its derivative pass is ``render_backward``), and the
+    backward pass of an L2 loss: ``(image, [gradient of each key])``."""
+    params = mi.traverse(scene)
+    for k in keys:
+        dr.enable_grad(params[k])
+    params.update()
+    if one_pass:
+        img = scene.integrator().render_attached(scene, seed=2, spp=1)
+    else:
+        img = mi.render(scene, params, spp=1, seed=2, seed_grad=5)
+    dr.backward(dr.mean(dr.square(img - 0.3), axis=None))
+    return np.array(dr.detach(img)), [np.array(dr.grad(params[k])).ravel() for k in keys]
+
+
 @pytest.mark.parametrize("keys,settings", [(("ball.center",), {}), (("hole.radius", "cube.albedo"), {}),
                                            (("ball.radius", "hole.center"), {}),
                                            (("ball.center", "hole.radius"), {"prune": False}),
@@ -458,14 +491,11 @@ def test_derivative_lanes_from_atom_boxes_give_the_same_gradients(keys, settings
     # lanes without derivatives too): the image and every gradient must be those
     # of the pass that does the work everywhere (GRAD_BOXES = 0), a subtracted atom, a second
     # body without gradients, the unpruned evaluator and the normal AOV included.
-    from sdfcsg.integrators import sphere_tracer
-
     cam = sc.Camera(origin=(3.5, -3.0, 2.5), target=(0, 0, 0.2), up=(0, 0, 1), fov=40)
     light = [{"type": "directional", "direction": [-0.3, 0.4, -1.0], "irradiance": 3.0}]
 
     def run(limit):
-        monkeypatch.setattr(sphere_tracer, "GRAD_BOXES", limit)
-        monkeypatch.setattr(sphere_tracer, "GRAD_BOXES_FILL", 1e9)  # boxes however large
+        _boxes_limit(monkeypatch, limit)
         body = (sc.box(1.0, name="cube") - sc.cylinder(0.3, 2.0, center=(0.1, 0, 0), name="hole")) | sc.sphere(
             0.35, center=(0.2, 0.9, 0.6), name="ball") | sc.box((0.3, 0.3, 0.3), center=(-0.8, -0.6, 0.0))
         other = sc.sphere(0.3, center=(-0.6, 0.8, 0.9), name="other")  # a second body, no gradients
@@ -474,23 +504,10 @@ def test_derivative_lanes_from_atom_boxes_give_the_same_gradients(keys, settings
                                        integrator={"ao_samples": 4, "shadow_softness": 12, **settings}))
         d["other"] = sc.csg_shape(other)
         d["sky"] = {"type": "constant", "radiance": {"type": "rgb", "value": [0.3, 0.35, 0.4]}}  # AO counts
-        for v in d.values():  # load_mitsuba_scene binds both bodies to the integrator
-            if isinstance(v, dict) and v.get("type") == "sdfcsg":
-                v.pop("bodies", None)
-        scene = load_mitsuba_scene(d)
+        scene = load_mitsuba_scene(_bind_every_body(d))
         assert OTHER_CENTRE in mi.traverse(scene)
-        params = mi.traverse(scene)
         # "other": the second body's centre (then both bodies carry gradients)
-        names = [OTHER_CENTRE if k == "other" else param_key(k) for k in keys]
-        for k in names:
-            dr.enable_grad(params[k])
-        params.update()
-        if one_pass:
-            img = scene.integrator().render_attached(scene, seed=2, spp=1)
-        else:  # Mitsuba's derivative pass (render_backward): it shades only where derivatives can be
-            img = mi.render(scene, params, spp=1, seed=2, seed_grad=5)
-        dr.backward(dr.mean(dr.square(img - 0.3), axis=None))
-        return np.array(dr.detach(img)), [np.array(dr.grad(params[k])).ravel() for k in names]
+        return _l2_step(scene, [OTHER_CENTRE if k == "other" else param_key(k) for k in keys], one_pass)
 
     img_all, g_all = run(0)
     img, g = run(16)
@@ -504,13 +521,10 @@ def test_derivative_only_pass_shades_what_silhouette_rays_see(monkeypatch):
     # Mitsuba's derivative pass skips the shading of lanes without derivatives, but a ray in a
     # silhouette's band needs the radiance of what it sees (the jump): here a wall, far from the
     # moving ball, in the shadow of a slab that has no gradients.
-    from sdfcsg.integrators import sphere_tracer
-
     light = [{"type": "directional", "direction": [0.0, 0.5, -1.0], "irradiance": 3.0}]
 
     def run(limit):
-        monkeypatch.setattr(sphere_tracer, "GRAD_BOXES", limit)
-        monkeypatch.setattr(sphere_tracer, "GRAD_BOXES_FILL", 1e9)  # boxes however large
+        _boxes_limit(monkeypatch, limit)
         # The slab shades the wall behind the ball, not the ball.
         body = sc.sphere(0.5, name="ball") | sc.box((6.0, 0.2, 6.0), center=(0.0, 2.0, 0.0)) | sc.box(
             (6.0, 2.0, 0.2), center=(0.0, 1.0, 2.5))
@@ -536,7 +550,6 @@ def test_derivative_lanes_on_random_trees(seed, monkeypatch):
     # primitive types), two random parameters with gradients: both passes give the gradients of
     # the passes that skip nothing. (16 seeds were checked this way when this was written.)
     from csg_random import random_tree
-    from sdfcsg.integrators import sphere_tracer
 
     cam = sc.Camera(origin=(3.5, -3.0, 2.5), target=(0, 0, 0.0), up=(0, 0, 1), fov=45)
     light = [{"type": "directional", "direction": [-0.3, 0.4, -1.0], "irradiance": 3.0}]
@@ -546,24 +559,13 @@ def test_derivative_lanes_on_random_trees(seed, monkeypatch):
     pick = [keys[i] for i in np.random.default_rng(seed).choice(len(keys), size=min(2, len(keys)), replace=False)]
 
     def run(limit, one_pass):
-        monkeypatch.setattr(sphere_tracer, "GRAD_BOXES", limit)
-        monkeypatch.setattr(sphere_tracer, "GRAD_BOXES_FILL", 1e9)  # boxes however large
+        _boxes_limit(monkeypatch, limit)
         body = random_tree(np.random.default_rng(seed), n_prims, hard_only=seed % 2 == 0)
         d = _centre_sampler(scene_dict(body, camera=cam, resolution=(48, 48), spp=1, lights=light,
                                        shapes={"floor": _floor(-1.5)},
                                        integrator={"ao_samples": 3, "shadow_softness": 12}))
         d["sky"] = {"type": "constant", "radiance": {"type": "rgb", "value": [0.3, 0.35, 0.4]}}
-        scene = load_mitsuba_scene(d)
-        params = mi.traverse(scene)
-        for k in pick:
-            dr.enable_grad(params[param_key(k)])
-        params.update()
-        if one_pass:
-            img = scene.integrator().render_attached(scene, seed=2, spp=1)
-        else:
-            img = mi.render(scene, params, spp=1, seed=2, seed_grad=5)
-        dr.backward(dr.mean(dr.square(img - 0.3), axis=None))
-        return [np.array(dr.grad(params[param_key(k)])).ravel() for k in pick]
+        return _l2_step(load_mitsuba_scene(d), [param_key(k) for k in pick], one_pass)[1]
 
     for one_pass in (True, False):
         skipping, everywhere = run(16, one_pass), run(0, one_pass)
@@ -584,23 +586,10 @@ def test_a_second_body_with_gradients_leaves_the_first_bodys_gradient(one_pass):
         d = _centre_sampler(scene_dict(body, camera=cam, resolution=RES, spp=1, lights=light,
                                        integrator={"ao_samples": 4, "shadow_softness": 12}))
         d["other"] = sc.csg_shape(sc.sphere(0.3, center=(-0.6, 0.8, 0.9), name="other"))
-        for v in d.values():
-            if isinstance(v, dict) and v.get("type") == "sdfcsg":
-                v.pop("bodies", None)
-        scene = load_mitsuba_scene(d)
-        params = mi.traverse(scene)
-        for k in keys:
-            dr.enable_grad(params[k])
-        params.update()
-        if one_pass:
-            img = scene.integrator().render_attached(scene, seed=2, spp=1)
-        else:
-            img = mi.render(scene, params, spp=1, seed=2, seed_grad=5)
-        dr.backward(dr.mean(dr.square(img - 0.3), axis=None))
-        return np.array(dr.grad(params[keys[0]])).ravel()
+        return _l2_step(load_mitsuba_scene(_bind_every_body(d)), keys, one_pass)[1][0]
 
     alone = grad([param_key("ball.center")])
-    both = grad([param_key("ball.center"), "integrator.other.other.center"])
+    both = grad([param_key("ball.center"), OTHER_CENTRE])
     assert np.abs(alone).max() > 1e-6
     np.testing.assert_allclose(both, alone, rtol=1e-4, atol=1e-7 * np.abs(alone).max())
 
