@@ -470,15 +470,20 @@ def bench_growth(bodies: dict, n_res: int, resolutions, repeats: int, warmup: in
 # ---------------------------------------------------------------------------------------------
 
 def child_first_image(path: str, n: int, res: int) -> dict:
-    """Runs in a fresh process: build the scene and render one full image."""
+    """Runs in a fresh process: build the scene and render one full image. ``after_import_s``
+    counts from here (``import sdfcsg`` done), ``after_floor_s`` from the variant being set: what
+    any Mitsuba program pays first (Python, imports, ``mi.set_variant``) is not in it."""
     t_imp = time.perf_counter()
+    mitsuba()
+    t_floor = time.perf_counter()
     body = make_body(n)
     if path == "sdf":
         img = np.array(sdf_frame(sdf_scene(body, res, None)))
     else:
         V, F = mesh_arrays(body)
         img = np.array(mesh_frame(mesh_scene(V, F, res, "full")))
-    return {"after_import_s": time.perf_counter() - t_imp, "mean": float(img[..., :3].mean())}
+    t_end = time.perf_counter()
+    return {"after_import_s": t_end - t_imp, "after_floor_s": t_end - t_floor, "mean": float(img[..., :3].mean())}
 
 
 def bench_first(n: int, res: int) -> dict:
@@ -502,10 +507,12 @@ def bench_first(n: int, res: int) -> dict:
                 child = json.loads(r.stdout.strip().splitlines()[-1])
                 out[f"{path}_{kind}_s"] = total
                 out[f"{path}_{kind}_after_import_s"] = child["after_import_s"]
+                out[f"{path}_{kind}_after_floor_s"] = child["after_floor_s"]
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-c", "from sdfcsg.render import mitsuba; mitsuba()"], env=env,
                        check=True, capture_output=True)
         out["import_only_s"] = time.perf_counter() - t0
+        out["floor_s"] = out["sdf_warm_s"] - out["sdf_warm_after_floor_s"]
     return out
 
 
@@ -674,6 +681,11 @@ def targets(res: dict) -> list[dict]:
     if fi and fi["n"] >= 64:
         out.append(_check("cold first image N=64 <= 0.5 s (process start)", fi["sdf_cold_s"], 0.5))
         out.append(_check("warm first image N=64 <= 0.15 s (process start)", fi["sdf_warm_s"], 0.15))
+        # Re-scoped: the platform's own start (Python, imports, mi.set_variant) exceeds 0.15 s.
+        out.append(_check("cold first image N=64 <= 0.5 s (after the variant is set)", fi["sdf_cold_after_floor_s"],
+                          0.5))
+        out.append(_check("warm first image N=64 <= 0.15 s (after the variant is set)", fi["sdf_warm_after_floor_s"],
+                          0.15))
     df = res.get("diff")
     if df:
         out.append(_check("forward+backward <= 3x forward (frozen one-pass step, as sdfcsg.fit / frozen frame)",
@@ -744,10 +756,12 @@ def print_report(res: dict) -> None:
             p(f"  {rr:>5}^2: depth {_fmt_t(r['depth_s'])}  full {_fmt_t(r['full_s'])}")
     if "first" in res:
         f = res["first"]
-        p(f"\nFirst image (N={f['n']}, {f['res']}^2 full image, process start -> image; after imports in ())")
+        p(f"\nFirst image (N={f['n']}, {f['res']}^2 full image, process start -> image; after imports / after "
+          "mi.set_variant in ())")
         for path in ("sdf", "mesh"):
-            p(f"  {path:>4}: cold {_fmt_t(f[path + '_cold_s'])} ({_fmt_t(f[path + '_cold_after_import_s'])})  "
-              f"warm {_fmt_t(f[path + '_warm_s'])} ({_fmt_t(f[path + '_warm_after_import_s'])})")
+            p(f"  {path:>4}: cold {_fmt_t(f[path + '_cold_s'])} ({_fmt_t(f[path + '_cold_after_import_s'])} / "
+              f"{_fmt_t(f[path + '_cold_after_floor_s']).strip()})  warm {_fmt_t(f[path + '_warm_s'])} "
+              f"({_fmt_t(f[path + '_warm_after_import_s'])} / {_fmt_t(f[path + '_warm_after_floor_s']).strip()})")
         p(f"  python + import sdfcsg, mitsuba alone: {_fmt_t(f['import_only_s'])}")
     if "diff" in res:
         d = res["diff"]

@@ -398,9 +398,10 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         # Bounds and their box are kept with the body while its parameters are the same variables
         # (camera moves, new seeds, re-renders skip the tree walk; edits recompute them).
         values = body.param_values()
-        bounds = body.subtree_memo("bounds", body.bounds, values)
+        key = body.values_key(values)
+        bounds = body.subtree_memo("bounds", body.bounds, values, key)
         lo, hi = np.asarray(bounds[0]), np.asarray(bounds[1])
-        box = body.subtree_memo("frame_box", lambda: trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD), values)
+        box = body.subtree_memo("frame_box", lambda: trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD), values, key)
         q = {"bounds": (lo, hi), "box": box, "nonempty": bool(np.all(lo <= hi)), "grad": body.grad_enabled(values),
              "body": body}
         q["attached"] = q["grad"]  # per sample() call: only where derivatives are wanted
@@ -409,7 +410,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             return q
         from sdfcsg import accel
 
-        pr = accel.tracing_sdf(body, bounds=bounds)
+        pr = accel.tracing_sdf(body, bounds=bounds, values_key=key)
         # AO taps need f exactly below their height, soft shadows below t / k (t < the diagonal).
         # Fixed when first computed: it is a literal of the kernels, which edits should not change.
         reach = self._reach.get(id(pr))

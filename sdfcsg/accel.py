@@ -583,9 +583,10 @@ def tracing_cutoff(body: Node, bounds=None) -> float:
 _CACHE: "dict[int, tuple[object, PrunedSDF]]" = {}
 
 
-def tracing_sdf(body: Node, refresh: bool = True, bounds=None) -> PrunedSDF:
+def tracing_sdf(body: Node, refresh: bool = True, bounds=None, values_key=None) -> PrunedSDF:
     """The cached :class:`PrunedSDF` of ``body`` with :func:`tracing_cutoff`, boxes refitted to
-    the current parameters (``refresh``). One per body node, kept while the node lives."""
+    the current parameters (``refresh``). One per body node, kept while the node lives.
+    ``values_key``: ``body.values_key()`` where the caller has it."""
     import weakref
 
     entry = _CACHE.get(id(body))
@@ -599,5 +600,6 @@ def tracing_sdf(body: Node, refresh: bool = True, bounds=None) -> PrunedSDF:
         # Refitted only when a parameter changed: the boxes are kernel inputs shared by every
         # frame (and integrator) that traces this body, and unchanged values keep their variables.
         # The cutoff stays: it is a kernel literal, and any value > 0 is correct.
-        body.subtree_memo("tracing_refresh", pr.refresh)
+        body.subtree_memo("tracing_refresh", pr.refresh, None if values_key is None else body.param_values(),
+                          values_key)
     return pr

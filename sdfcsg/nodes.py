@@ -236,13 +236,16 @@ class Node:
         from parameters that every frame needs, such as primitive boxes; see :func:`cached`)."""
         return cached(self._memo, name, tuple(self._params.values()), compute)
 
-    def subtree_memo(self, name: str, compute, values=None):
+    def subtree_memo(self, name: str, compute, values=None, key=None):
         """``compute()``, kept until a parameter of this node or below changes (values a frame
         derives from the whole subtree: its bounds, its pruning boxes; see :func:`cached`).
-        ``values``: ``self.param_values()`` where the caller already has it."""
+        ``values``: ``self.param_values()`` where the caller already has it; ``key``:
+        ``self.values_key(values)``, where it has that too (one look at the variables for
+        several memos)."""
         # id(self) in the key: shallow copies of a node share its memo dict (sdfcsg.compare).
         values = self.param_values() if values is None else values
-        return cached(self._memo, ("subtree", name, id(self)), values, compute, self.values_key(values))
+        return cached(self._memo, ("subtree", name, id(self)), values, compute,
+                      self.values_key(values) if key is None else key)
 
     def values_key(self, values=None) -> tuple[list, list]:
         """:func:`value_key` of ``self.param_values()`` (or ``values``, the same list), made once
@@ -257,7 +260,7 @@ class Node:
     def param_values(self) -> list:
         """The parameter arrays of this subtree, in the order of ``params()`` (without building
         the keys: per-frame code needs only the variables)."""
-        return [v for n in self.walk() for v in n._params.values()]
+        return [v for n in self._subtree() for v in n._params.values()]
 
     def grad_enabled(self, values=None) -> bool:
         """Whether a parameter of this node or below has gradients enabled (``values``:
@@ -341,22 +344,46 @@ class Node:
 
     def walk(self) -> Iterator["Node"]:
         """Unique nodes of the tree, depth first, parents before children."""
+        return iter(self._subtree())
+
+    def _subtree(self) -> tuple["Node", ...]:
+        # Every frame walks the tree several times (parameters, bounds, structure): the order is
+        # kept with the node. Children are fixed at construction; a copy given new children (as
+        # sdfcsg.compare.hard_version makes) gets a new tuple, which invalidates it.
+        c = self.__dict__.get("_subtree_cache")
+        if c is not None and c[0] is self.children and c[1][0] is self:
+            return c[1]
         seen: set[int] = set()
+        out = []
         stack = [self]
         while stack:
             n = stack.pop()
             if id(n) in seen:
                 continue
             seen.add(id(n))
-            yield n
+            out.append(n)
             stack.extend(reversed(n.children))
+        nodes = tuple(out)
+        self.__dict__["_subtree_cache"] = (self.children, nodes)
+        return nodes
 
     def node_keys(self) -> dict[str, "Node"]:
         """Key prefix -> node: the node's name, or ``<type><index>`` for unnamed nodes."""
+        nodes = self._subtree()
+        names = tuple(n.name for n in nodes)
+        c = self.__dict__.get("_keys_cache")
+        if c is not None and c[0] is nodes and c[1] == names:
+            return dict(c[2])
+        out = self._node_keys(nodes)
+        self.__dict__["_keys_cache"] = (nodes, names, out)
+        return dict(out)
+
+    @staticmethod
+    def _node_keys(nodes) -> dict[str, "Node"]:
         out: dict[str, Node] = {}
         counters: dict[str, int] = {}
-        named = {n.name for n in self.walk() if n.name}
-        for n in self.walk():
+        named = {n.name for n in nodes if n.name}
+        for n in nodes:
             if n.name:
                 if n.name in out:
                     raise ValueError(f"name: {n.name!r} is used by two different nodes")

@@ -294,6 +294,25 @@ def test_shared_node_is_one_key_set():
     assert sorted(body.params()) == ["c.albedo", "c.center", "c.radius", "translate0.offset"]
 
 
+
+def test_kept_walk_and_keys_follow_copies_and_renames():
+    # walk() and node_keys() are kept with the node: a copy with new children (hard_version) walks
+    # its own tree, the original keeps its own, and a renamed node changes the keys.
+    from sdfcsg.compare import hard_version
+
+    a, b = sc.sphere(1.0, name="a"), sc.box(1.0)
+    body = sc.union(a, sc.union(b, sc.cylinder(0.5, 1.0), k=0.1))
+    before = list(body.walk())
+    hard = hard_version(body)
+    assert hard is not body and list(hard.walk())[0] is hard
+    assert [n.type_name for n in hard.walk()] == [n.type_name for n in before]
+    assert not any(getattr(n, "smooth", False) for n in hard.walk())
+    assert list(body.walk()) == before and before[2].smooth
+    keys = body.node_keys()
+    keys.pop("a")  # the caller's copy
+    assert body.node_keys()["a"] is a
+    a.name = "ball"
+    assert "ball.radius" in body.params() and "a.radius" not in body.params()
 @pytest.mark.parametrize("name", ["", "a.b", 3])
 def test_bad_names(name):
     with pytest.raises(ValueError, match="name"):
