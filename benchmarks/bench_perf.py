@@ -170,19 +170,24 @@ def timed_blocks(fa, fb, repeats: int, warmup: int, rounds: int = 3) -> tuple[fl
     """Medians of ``fa()`` and ``fb()``, each timed in blocks of back-to-back calls (``rounds``
     blocks of each, alternating), for work whose memory traffic would slow down the other one
     right after it (a differentiable step before a frame); the first call of a block is not timed."""
+    return tuple(timed_block_turns((fa, fb), repeats, warmup, rounds))
+
+
+def timed_block_turns(fns, repeats: int, warmup: int, rounds: int = 3) -> list[float]:
+    """:func:`timed_blocks` for any number of calls ``fns``: medians, in their order."""
     for _ in range(warmup):
-        fa()
-        fb()
+        for f in fns:
+            f()
     per = max(1, -(-repeats // rounds))
-    ta, tb = [], []
+    ts = [[] for _ in fns]
     for _ in range(rounds):
-        for f, out in ((fa, ta), (fb, tb)):
+        for f, out in zip(fns, ts):
             f()
             for _ in range(per):
                 t0 = time.perf_counter()
                 f()
                 out.append(time.perf_counter() - t0)
-    return float(np.median(ta)), float(np.median(tb))
+    return [float(np.median(t)) for t in ts]
 
 
 def _finish(*xs):
@@ -367,7 +372,10 @@ def bench_edit(body, res: int, repeats: int, warmup: int) -> dict:
             V, F = mesh_arrays(body)
             return np.array(mesh_frame(mesh_scene(V, F, res, integ)))
 
-        out[f"sdf_{key}_s"], out[f"view_{key}_s"], out[f"mesh_{key}_s"] = timed_turns(
+        # In blocks of back-to-back edits per path, as an edit loop runs them: right after ~0.1 s
+        # of mesh booleans an SDF frame finds cold caches and sleeping worker threads.
+        timer = timed_turns if os.environ.get("SDFCSG_BENCH_EDIT_TURNS") else timed_block_turns
+        out[f"sdf_{key}_s"], out[f"view_{key}_s"], out[f"mesh_{key}_s"] = timer(
             (sdf_edit, view_edit, mesh_edit), repeats, warmup)
         out[f"{key}_ratio"] = out[f"sdf_{key}_s"] / out[f"mesh_{key}_s"]
         out[f"view_{key}_ratio"] = out[f"view_{key}_s"] / out[f"mesh_{key}_s"]

@@ -383,6 +383,8 @@ def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: st
     bar = tqdm(range(iterations), desc="fit", unit="it", disable=not progress or None, leave=False)
     try:
         for it in bar:
+            if it == 0:  # what the bar waits for before its first tick (seconds, at dozens of parts)
+                bar.set_postfix_str("first step: tracing and compiling (a new tree's kernels are cached after it)")
             push()
             s = seed + it if vary_seed else seed
             total = 0.0
