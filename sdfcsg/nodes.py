@@ -350,12 +350,17 @@ class Node:
         # Every frame walks the tree several times (parameters, bounds, structure): the order is
         # kept with the node. Children are fixed at construction; a copy given new children (as
         # sdfcsg.compare.hard_version makes) gets a new tuple, which invalidates it.
+        # Only the descendants are kept: a node holding itself would be freed by the cyclic
+        # garbage collector instead of when its last reference goes.
+        return (self,) + self._descendants()
+
+    def _descendants(self) -> tuple["Node", ...]:
         c = self.__dict__.get("_subtree_cache")
-        if c is not None and c[0] is self.children and c[1][0] is self:
+        if c is not None and c[0] is self.children:
             return c[1]
-        seen: set[int] = set()
+        seen: set[int] = {id(self)}
         out = []
-        stack = [self]
+        stack = list(reversed(self.children))
         while stack:
             n = stack.pop()
             if id(n) in seen:
@@ -363,20 +368,22 @@ class Node:
             seen.add(id(n))
             out.append(n)
             stack.extend(reversed(n.children))
-        nodes = tuple(out)
-        self.__dict__["_subtree_cache"] = (self.children, nodes)
-        return nodes
+        rest = tuple(out)
+        self.__dict__["_subtree_cache"] = (self.children, rest)
+        return rest
 
     def node_keys(self) -> dict[str, "Node"]:
         """Key prefix -> node: the node's name, or ``<type><index>`` for unnamed nodes."""
-        nodes = self._subtree()
-        names = tuple(n.name for n in nodes)
+        rest = self._descendants()
+        names = (self.name,) + tuple(n.name for n in rest)
         c = self.__dict__.get("_keys_cache")
-        if c is not None and c[0] is nodes and c[1] == names:
-            return dict(c[2])
-        out = self._node_keys(nodes)
-        self.__dict__["_keys_cache"] = (nodes, names, out)
-        return dict(out)
+        if c is not None and c[0] is rest and c[1] == names:
+            return {c[2]: self, **c[3]}
+        out = self._node_keys((self,) + rest)
+        # Kept without the node itself (see _subtree); it comes first in walk order.
+        own = next(iter(out))
+        self.__dict__["_keys_cache"] = (rest, names, own, {k: n for k, n in out.items() if k != own})
+        return out
 
     @staticmethod
     def _node_keys(nodes) -> dict[str, "Node"]:

@@ -313,6 +313,26 @@ def test_kept_walk_and_keys_follow_copies_and_renames():
     assert body.node_keys()["a"] is a
     a.name = "ball"
     assert "ball.radius" in body.params() and "a.radius" not in body.params()
+    assert list(body.params()) == list(body.params())  # the same order from the kept keys
+
+
+def test_kept_walk_leaves_nodes_free_without_the_cycle_collector():
+    # What a node keeps of its tree must not hold the node itself: nodes (and the Dr.Jit
+    # variables and per-body caches that go with them) are freed when the last reference goes.
+    import gc
+    import weakref
+
+    body = sc.sphere(1.0, name="a") | sc.box(1.0)
+    list(body.walk()), body.params(), body.node_keys()
+    ref = weakref.ref(body)
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        del body
+        assert ref() is None
+    finally:
+        if was:
+            gc.enable()
 @pytest.mark.parametrize("name", ["", "a.b", 3])
 def test_bad_names(name):
     with pytest.raises(ValueError, match="name"):
