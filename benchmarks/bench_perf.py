@@ -520,7 +520,6 @@ def bench_first(n: int, res: int) -> dict:
         subprocess.run([sys.executable, "-c", "from sdfcsg.render import mitsuba; mitsuba()"], env=env,
                        check=True, capture_output=True)
         out["import_only_s"] = time.perf_counter() - t0
-        out["floor_s"] = out["sdf_warm_s"] - out["sdf_warm_after_floor_s"]
     return out
 
 

@@ -375,15 +375,13 @@ class Node:
     def node_keys(self) -> dict[str, "Node"]:
         """Key prefix -> node: the node's name, or ``<type><index>`` for unnamed nodes."""
         rest = self._descendants()
-        names = (self.name,) + tuple(n.name for n in rest)
+        nodes = (self,) + rest
+        names = tuple(n.name for n in nodes)
         c = self.__dict__.get("_keys_cache")
-        if c is not None and c[0] is rest and c[1] == names:
-            return {c[2]: self, **c[3]}
-        out = self._node_keys((self,) + rest)
-        # Kept without the node itself (see _subtree); it comes first in walk order.
-        own = next(iter(out))
-        self.__dict__["_keys_cache"] = (rest, names, own, {k: n for k, n in out.items() if k != own})
-        return out
+        if c is None or c[0] is not rest or c[1] != names:
+            # The keys in walk order, one per node (kept without the nodes, see _subtree).
+            c = self.__dict__["_keys_cache"] = (rest, names, tuple(self._node_keys(nodes)))
+        return dict(zip(c[2], nodes))
 
     @staticmethod
     def _node_keys(nodes) -> dict[str, "Node"]:

@@ -294,7 +294,6 @@ def test_shared_node_is_one_key_set():
     assert sorted(body.params()) == ["c.albedo", "c.center", "c.radius", "translate0.offset"]
 
 
-
 def test_kept_walk_and_keys_follow_copies_and_renames():
     # walk() and node_keys() are kept with the node: a copy with new children (hard_version) walks
     # its own tree, the original keeps its own, and a renamed node changes the keys.
@@ -333,6 +332,8 @@ def test_kept_walk_leaves_nodes_free_without_the_cycle_collector():
     finally:
         if was:
             gc.enable()
+
+
 @pytest.mark.parametrize("name", ["", "a.b", 3])
 def test_bad_names(name):
     with pytest.raises(ValueError, match="name"):
