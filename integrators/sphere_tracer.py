@@ -94,6 +94,12 @@ RETRIES = 16
 #: Frames of at most this many atoms (sdfcsg.atoms) unroll the attached pixel-normal and AO taps
 #: in recordings: faster kernels (about 11 ms a step at 64 atoms, 512^2), a longer compile.
 UNROLL_ATOMS = 64
+#: ... and of at most this many atoms whose parameters carry gradients: each unrolled tap holds
+#: their parameter derivatives, and the backward kernel's compile grows faster than its size.
+#: First one-pass step (cold kernel cache; 32^2, compile-bound) with gradients on every centre,
+#: unrolled -> batched: 15.0 -> 4.4 s at 32 atoms, 49.8 -> 12.7 s at 64; the steps (512^2) 4.5 and
+#: ~8 ms slower. At 16 atoms unrolled steps are 13 ms faster for 3.9 s more compile.
+UNROLL_GRAD_ATOMS = 16
 #: Bodies with at most this many atoms carrying gradients skip derivative work on lanes that are
 #: provably far from all of them (their boxes are tested per lane); more: every lane does it.
 #: (N=64 one-pass step, 16 of 64 centres with gradients: 47 ms with the boxes, 53-62 without; 32
@@ -891,11 +897,14 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
     def _batched_taps(self):
         """Whether the attached taps of the pixel normal and AO are batched (one dispatch over
         the atoms) rather than unrolled: outside recordings (Python tracing dominates), and for
-        frames of more than UNROLL_ATOMS atoms, whose unrolled dispatches would dominate the compile
-        (N=256: 148 s to the first differentiable step, 36 s batched; N=64: 13.7 s unrolled)."""
+        frames of more than UNROLL_ATOMS atoms or more than UNROLL_GRAD_ATOMS atoms with
+        gradients, whose unrolled dispatches would dominate the compile (N=256: 148 s to the first
+        differentiable step, 36 s batched; N=64 with gradients on every centre: 49.8 s, 12.7 s)."""
         if not dr.flag(dr.JitFlag.FreezingScope):
             return True
-        return sum(len(self.attached_sdf(q).atoms) for q in self._frame["fast"]) > UNROLL_ATOMS
+        atts = [self.attached_sdf(q) for q in self._frame["fast"]]
+        return (sum(len(a.atoms) for a in atts) > UNROLL_ATOMS
+                or sum(len(a.param_atoms()) for a in atts) > UNROLL_GRAD_ATOMS)
 
     def _store(self, *values):
         """In differentiable frames, store these detached values with the primal kernel.

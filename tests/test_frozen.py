@@ -113,6 +113,43 @@ def test_replays_equal_the_plain_step_between_detached_frames(variant_llvm_ad_rg
         frozen.render_frame(b, spp=1, seed=i)
 
 
+def _kernels_of_last_step(scene, sp, key, value, target, steps=3):
+    """JIT kernels launched by the last of ``steps`` frozen one-pass steps, and its gradient."""
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        for _ in range(steps):
+            dr.kernel_history()
+            got = _step(scene, sp, key, value, target, 1, decorrelate=False)
+        kernels = sum(1 for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT)
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    return kernels, got
+
+
+def test_many_atoms_with_gradients_batch_the_attached_taps(variant_llvm_ad_rgb, monkeypatch):
+    # Above UNROLL_GRAD_ATOMS atoms with gradients the recording batches the pixel-normal and AO
+    # taps (kernels of their own, 8 lanes per point) instead of unrolling them: same gradients.
+    from sdfcsg.integrators import sphere_tracer
+
+    mi = mitsuba()
+    target = mi.render(_scene(_body()), spp=1, seed=0)
+    key = param_key("hole.center")
+    value = (0.12, 0.02, 0.0)
+    out = {}
+    for limit in (1, 0):  # one atom (the hole) carries gradients
+        monkeypatch.setattr(sphere_tracer, "UNROLL_GRAD_ATOMS", limit)
+        scene = _scene(_body())
+        out[limit] = _kernels_of_last_step(scene, mi.traverse(scene), key, value, target)
+    plain_scene = _scene(_body())
+    want = _step(plain_scene, mi.traverse(plain_scene), key, value, target, 1, plain=True, decorrelate=False)
+    (unrolled, got_u), (batched, got_b) = out[1], out[0]
+    assert batched > unrolled
+    for got in (got_u, got_b):
+        assert got[0] == pytest.approx(want[0], rel=1e-5)
+        np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-7)
+    assert np.any(got_b[1] != 0)
+
+
 def test_one_pass_image_is_the_rendered_image(variant_llvm_ad_rgb):
     mi = mitsuba()
     scene = _scene(_body())
