@@ -3,7 +3,7 @@
 import drjit as dr
 import numpy as np
 import pytest
-from csg_random import random_tree
+from csg_random import PRIMITIVES, random_primitive, random_tree
 from drjit.llvm.ad import Array3f
 
 import sdfcsg as sc
@@ -286,3 +286,22 @@ def test_prunes_only_with_a_hierarchy_below_the_root(rng):
     assert not accel.PrunedSDF(spheres(accel.LEAF_SIZE)).prunes  # one leaf: nothing to skip per packet
     assert accel.PrunedSDF(spheres(4 * accel.LEAF_SIZE)).prunes
     assert not accel.PrunedSDF(sc.sphere(1.0)).prunes
+
+
+def test_benchmark_interpreter_matches_the_nodes(rng):
+    """bench_interp's interpreted evaluation (the measured alternative to inlined kernels) gives
+    the nodes' own values for every primitive type and hard boolean, and refuses other nodes."""
+    import importlib
+
+    _bench()  # (puts benchmarks/ on the path)
+    interp = importlib.import_module("bench_interp")
+    prims = [random_primitive(rng, kind) for kind in PRIMITIVES] + [sc.plane((0.3, 0.1, 1.0), 0.2)]
+    body = sc.union(sc.intersection(prims[0], prims[1], prims[2]) - prims[3], *prims[4:])
+    prog = interp.Program(body)
+    assert prog.count == 2 * len(prims) - 1 and set(prog.types) == {type(p) for p in prims}
+    lo, hi = np.full(3, -1.5), np.full(3, 1.5)
+    P = rng.uniform(lo, hi, size=(4096, 3)).astype(np.float32)
+    got = np.asarray(prog(Array3f(P.T.copy())))
+    np.testing.assert_allclose(got, body.sdf(P), rtol=1e-6, atol=1e-6)
+    with pytest.raises(TypeError, match="'Translate' is not interpreted"):
+        interp.Program(prims[0].translate((1.0, 0.0, 0.0)))
