@@ -21,10 +21,8 @@ import argparse
 import atexit
 import os
 import shutil
-import statistics
 import sys
 import tempfile
-import time
 
 if __name__ == "__main__":
     # An empty kernel cache for this run (read when Dr.Jit starts), so compile times are real;
@@ -37,7 +35,7 @@ import numpy as np  # noqa: E402
 from drjit.llvm.ad import Array3f, Float, UInt32  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_perf import count_primitives, make_body, morton_order  # noqa: E402
+from bench_perf import _finish, count_primitives, make_body, morton_order, timed_turns  # noqa: E402
 
 from sdfcsg import accel  # noqa: E402
 from sdfcsg.ops import Difference, Intersection, Union  # noqa: E402
@@ -144,21 +142,15 @@ class Program:
         return stack.read(UInt32(0))
 
 
-def _measure(f, p, repeats):
-    """``(values, kernel operations, LLVM seconds, median seconds per evaluation)``."""
+def _compile(f, p):
+    """``(values, kernel operations, LLVM seconds)`` of the first evaluation of ``f`` at ``p``."""
     dr.kernel_history()
     v = f(p)
-    dr.eval(v)
+    _finish(v)
     kernels = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
     ops = sum(k.get("operation_count", 0) for k in kernels)
     llvm = sum(k.get("backend_time", 0.0) for k in kernels) / 1e3
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        dr.eval(f(p))
-        dr.sync_thread()
-        times.append(time.perf_counter() - t0)
-    return np.asarray(v), ops, llvm, statistics.median(times)
+    return np.asarray(v), ops, llvm
 
 
 def bench(n: int, points: int, repeats: int) -> dict:
@@ -169,15 +161,18 @@ def bench(n: int, points: int, repeats: int) -> dict:
     lo, hi = body.bounds()
     P = np.random.default_rng(1).uniform(lo, hi, size=(1 << points, 3)).astype(np.float32)
     p = Array3f(P[morton_order(P, lo, hi)].T.copy())
-    pruned = accel.PrunedSDF(body)
     prims = count_primitives(body)
     out = {"n": n, "primitives": prims, "instructions": prog.count}
+    evaluators = {"inlined": body._eval, "pruned": accel.PrunedSDF(body), "interpreted": prog}
     ref = None
-    for name, f in (("inlined", body._eval), ("pruned", pruned), ("interpreted", prog)):
-        v, ops, llvm, t = _measure(f, p, repeats)
+    for name, f in evaluators.items():
+        v, ops, llvm = _compile(f, p)
         ref = v if ref is None else ref
-        out[name] = {"ops": ops, "llvm_s": llvm, "eval_s": t, "gprim_s": prims * (1 << points) / t / 1e9,
-                     "max_abs_diff": float(np.max(np.abs(v - ref)))}
+        out[name] = {"ops": ops, "llvm_s": llvm, "max_abs_diff": float(np.max(np.abs(v - ref)))}
+    # Timed in turns, as bench_perf compares paths (load from other processes hits all alike).
+    times = timed_turns([lambda f=f: _finish(f(p)) for f in evaluators.values()], repeats, 1)
+    for name, t in zip(evaluators, times):
+        out[name].update(eval_s=t, gprim_s=prims * (1 << points) / t / 1e9)
     return out
 
 
