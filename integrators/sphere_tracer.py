@@ -957,14 +957,21 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         vis = dr.select(blocked, 0.0, 1.0)
         argmin = None
         if bodies and self.shadow_softness > 0:
-            lo, hi = self._union_box(bodies)
-            _, tf = trace.ray_box(o, wo, lo, hi)
-            soft, res, t_arg = trace.soft_shadow(sdf, o, wo, self.shadow_bias, dr.minimum(tf, dist), active & ~blocked,
+            _, t1 = self._shadow_segment(bodies, p, n, wo, dist)
+            soft, res, t_arg = trace.soft_shadow(sdf, o, wo, self.shadow_bias, t1, active & ~blocked,
                                                  k=self.shadow_softness, max_steps=self.shadow_max_steps, cutoff=True,
                                                  min_step=max(self.min_step, 1e-3), return_argmin=True)
             vis *= soft
             argmin = (res, t_arg)
         return vis, argmin
+
+    def _shadow_segment(self, bodies, p, n, wo, dist):
+        """Origin and end of the soft-shadow march from ``p`` towards ``wo``: off the surface by the
+        bias, up to the light at ``dist`` or out of the bodies' union box."""
+        o = dr.fma(n, self.shadow_bias, p)
+        lo, hi = self._union_box(bodies)
+        _, tf = trace.ray_box(o, wo, lo, hi)
+        return o, dr.minimum(tf, dist)
 
     def _shadow_derivative(self, bodies, hit, wo, argmin, active):
         """Zero-valued term carrying d(soft shadow)/d(parameters, shading point); 0 without AD.
@@ -1055,10 +1062,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         ``boxes``: only where ``f < t / k`` at its minimum (:func:`visibility.shadow_derivative`)."""
         if not bodies or self.shadow_softness <= 0:
             return mi.Bool(False)
-        o = dr.fma(n, self.shadow_bias, p)
-        lo, hi = self._union_box(bodies)
-        _, tf = trace.ray_box(o, wo, lo, hi)
-        t1 = dr.minimum(tf, dist)
+        o, t1 = self._shadow_segment(bodies, p, n, wo, dist)
         return visibility.ray_near_boxes(o, wo, mi.Float(0.0), t1, boxes, t1 * (1.0 / self.shadow_softness) + 1e-3)
 
     def _all_grad_boxes(self):
