@@ -19,6 +19,7 @@ from .camera import Camera
 from .frozen import render_frame
 from .nodes import Node
 from .scene import Scene
+from .scene_checks import FileRef, SceneError, _key_path, check_ids, check_lights, check_shapes, file_refs
 
 VARIANT = "llvm_ad_rgb"
 #: Output names of ``render(aov=...)`` and their channel counts.
@@ -105,37 +106,45 @@ def csg_shape(body: Node, bsdf: dict | None = None) -> dict:
     return d
 
 
-def _transform(value, path):
-    """A JSON-friendly ``to_world``: 4x4 nested list or {"translate", "rotate", "scale"}."""
+def _transform(value):
+    """A checked ``to_world`` (:func:`~sdfcsg.scene_checks.check_transform`) as a Mitsuba transform."""
     mi = mitsuba()
-    if isinstance(value, (mi.ScalarTransform4f, mi.ScalarTransform4d)):
-        return value
-    if isinstance(value, dict):
-        T = mi.ScalarTransform4f()
-        unknown = set(value) - {"translate", "rotate", "scale"}
-        if unknown:
-            raise ValueError(f"{path}: unknown transform keys {sorted(unknown)} (expected translate, rotate, scale)")
-        if "translate" in value:
-            T = T.translate(list(map(float, value["translate"])))
-        if "rotate" in value:
-            r = value["rotate"]
-            T = T.rotate(axis=list(map(float, r["axis"])), angle=float(r["angle"]))
-        if "scale" in value:
-            s = value["scale"]
-            T = T.scale([float(s)] * 3 if np.isscalar(s) else list(map(float, s)))
-        return T
-    m = np.asarray(value, dtype=np.float64)
-    if m.shape != (4, 4):
-        raise ValueError(f"{path}: expected a 4x4 matrix or a translate/rotate/scale object")
-    return mi.ScalarTransform4f(m.tolist())
+    if not isinstance(value, (dict, list)):
+        return value  # already a Mitsuba transform
+    if isinstance(value, list):
+        return mi.ScalarTransform4f(value)
+    T = mi.ScalarTransform4f()
+    if "translate" in value:
+        T = T.translate(value["translate"])
+    if "rotate" in value:
+        T = T.rotate(axis=value["rotate"]["axis"], angle=value["rotate"]["angle"])
+    if "scale" in value:
+        s = value["scale"]
+        T = T.scale([s] * 3 if np.isscalar(s) else s)
+    return T
 
 
-def _mitsuba_value(value, path):
-    """Shape dicts from a JSON file: turn ``to_world`` entries into Mitsuba transforms."""
+def _mitsuba_value(value):
+    """A checked light or shape dict in Mitsuba's form: transforms as objects, file names as str."""
     if isinstance(value, dict):
-        return {k: (_transform(v, f"{path}.{k}") if k == "to_world" else _mitsuba_value(v, f"{path}.{k}"))
-                for k, v in value.items()}
-    return value
+        return {k: (_transform(v) if k == "to_world" else _mitsuba_value(v)) for k, v in value.items()}
+    return str(value) if isinstance(value, FileRef) else value
+
+
+def _native_shape(shape: dict, path: str):
+    """A checked native shape for the scene dict. Shapes that read files are loaded here, one by
+    one, so a file Mitsuba cannot read is named by its path; Mitsuba's message is not shown, since
+    it can quote the file's contents."""
+    d = _mitsuba_value(shape)
+    refs = list(file_refs(shape, path))
+    if not refs:
+        return d
+    try:
+        return mitsuba().load_dict(d)
+    except RuntimeError:
+        names = ", ".join(f"{p} ({os.path.basename(r)!r})" for p, r in refs)
+        raise SceneError(f"{path}: Mitsuba could not read the file(s) {names}: not a valid mesh or image "
+                         f"of its format", refs[0][0]) from None
 
 
 def _as_scene(body_or_scene) -> Scene:
@@ -190,21 +199,29 @@ def scene_dict(body_or_scene, camera: Camera | None = None, resolution=DEFAULT_R
     if lights is None:
         lights = [dict(x) for x in DEFAULT_LIGHTS]
     background = background if background is not None else scene.background
-    shapes = dict(scene.extra_shapes) if shapes is None else dict(shapes)
+    shapes = scene.extra_shapes if shapes is None else shapes
+    if not isinstance(shapes, dict):
+        check_shapes(shapes, "shapes")  # raises, naming the argument
     if not isinstance(integrator or {}, dict):
         raise TypeError(f"integrator: expected a dict of plugin parameters, got {type(integrator).__name__}")
     d = {"type": "scene",
          INTEGRATOR_ID: integrator_dict(aov, {BODY_ID: scene.body}, background, **(integrator or {})),
          "sensor": camera.sensor_dict(_check_resolution(resolution), _check_spp(spp)),
          BODY_ID: csg_shape(scene.body)}
-    for i, light in enumerate(lights):
-        if not isinstance(light, dict) or "type" not in light:
-            raise ValueError(f"lights[{i}]: expected a Mitsuba emitter dict with a 'type'")
-        d[f"light{i}"] = _mitsuba_value(light, f"lights[{i}]")
-    for sid, shape in shapes.items():
+    ids = {f"{INTEGRATOR_ID} (the integrator)": INTEGRATOR_ID, f"{BODY_ID} (the body)": BODY_ID,
+           "sensor": "sensor"}
+    for i, light in enumerate(check_lights(lights, "lights")):
+        key = f"light{i}"
+        ids[f"lights[{i}]" + (".id" if "id" in light else "")] = light.get("id", key)
+        d[key] = _mitsuba_value(light)
+    bodies = {sid: s for sid, s in shapes.items() if isinstance(s, BodyDict)}  # csg_shape() of other bodies
+    native = check_shapes({sid: s for sid, s in shapes.items() if sid not in bodies}, "shapes")
+    for sid, shape in {**bodies, **native}.items():
         if sid in d:
-            raise ValueError(f"shapes.{sid}: id is reserved by the renderer")
-        d[sid] = _mitsuba_value(shape, f"shapes.{sid}")
+            raise SceneError(f"shapes.{sid}: id {sid!r} is reserved by the renderer", f"shapes.{sid}")
+        ids[_key_path("shapes", sid)] = sid
+        d[sid] = shape if sid in bodies else _native_shape(shape, _key_path("shapes", sid))
+    check_ids(ids)
     del mi
     return d
 

@@ -16,6 +16,10 @@ file-only ``id`` that :func:`save_scene` writes) become one object again.
 
 Every problem in a file raises one :class:`SceneError` whose message starts with the file name and
 the JSON path of the offending value (``body.children[2].radius: must be > 0, got -1.0``).
+Lights and native shapes follow the schemas of :mod:`sdfcsg.scene_checks` (the same rules as
+``render(lights=..., shapes=...)``); the files they name (``"filename"`` of a ``ply``/``obj`` mesh
+or a ``bitmap`` texture) resolve against the scene file's folder and must stay inside it unless
+``load_scene(path, allow_paths=[...])`` allows more.
 Node values are checked by the node constructors themselves (one set of rules for the Python API
 and the file); this module only adds what the constructors cannot know: the path, unknown or
 missing fields, and JSON oddities (NaN/Infinity tokens, duplicate keys).
@@ -37,6 +41,8 @@ from .camera import Camera
 from .nodes import REGISTRY, Node
 from .scene_checks import (  # noqa: F401
     LIGHT_TYPES,
+    FileAccess,
+    FileRef,
     SceneError,
     _err,
     _key_path,
@@ -207,8 +213,13 @@ def _scan(obj, path: str, duplicates: dict | None = None) -> None:
             _scan(v, f"{path}[{i}]", duplicates)
 
 
-def scene_from_dict(d) -> Scene:
-    """Scene from a parsed scene file (see the module docstring for the format)."""
+def scene_from_dict(d, base=None, allow_paths=()) -> Scene:
+    """Scene from a parsed scene file (see the module docstring for the format).
+
+    The dict is untrusted input: file names in it resolve against ``base`` (default: the working
+    directory) and must stay inside it or one of the ``allow_paths`` folders.
+    """
+    files = FileAccess.confined(os.getcwd() if base is None else base, allow_paths)
     if not isinstance(d, dict):
         raise SceneError(f'expected a JSON object {{"format": "{FORMAT}", ...}}, got {_kind(d)}')
     _scan(d, "")
@@ -229,7 +240,7 @@ def scene_from_dict(d) -> Scene:
     camera = _camera_from_dict(d["camera"]) if "camera" in d else None
     lights = check_lights(d["lights"], "lights") if "lights" in d else None
     background = tuple(check_rgb(d["background"], "background")) if "background" in d else None
-    shapes = check_shapes(d.get("shapes", {}), "shapes")
+    shapes = check_shapes(d.get("shapes", {}), "shapes", files)
     return Scene(body=body, camera=camera, lights=lights, background=background, extra_shapes=shapes)
 
 
@@ -257,10 +268,16 @@ def _mark_f32(v):
     return _F32(v) if isinstance(v, float) else v
 
 
-def _plain(obj, path: str):
-    """JSON-ready copy (tuples/numpy -> lists/floats); SceneError with the path for anything else."""
+def _plain(obj, path: str, base: str | None = None):
+    """JSON-ready copy (tuples/numpy -> lists/floats, Mitsuba transforms -> 4x4 lists, checked file
+    names relative to ``base`` where they lie inside it); SceneError with the path for anything else."""
+    if isinstance(obj, FileRef):
+        inside = base is not None and os.path.commonpath([obj, base]) == base
+        return os.path.relpath(obj, base) if inside else str(obj)
     if isinstance(obj, (bool, str)) or obj is None:
         return obj
+    if "Transform" in type(obj).__name__ and hasattr(obj, "matrix"):
+        return _plain(np.array(obj.matrix, dtype=np.float64), path)
     if isinstance(obj, (int, np.integer)):
         return int(obj)
     if isinstance(obj, (float, np.floating)):
@@ -268,9 +285,9 @@ def _plain(obj, path: str):
             raise _err(path, f"cannot write the non-finite number {float(obj)} to a scene file")
         return obj if isinstance(obj, _F32) else float(obj)
     if isinstance(obj, dict):
-        return {str(k): _plain(v, _key_path(path, str(k))) for k, v in obj.items()}
+        return {str(k): _plain(v, _key_path(path, str(k)), base) for k, v in obj.items()}
     if isinstance(obj, (list, tuple, np.ndarray)):
-        return [_plain(v, f"{path}[{i}]") for i, v in enumerate(list(obj))]
+        return [_plain(v, f"{path}[{i}]", base) for i, v in enumerate(list(obj))]
     raise _err(path, f"cannot write a {type(obj).__name__} to a scene file")
 
 
@@ -301,8 +318,12 @@ def _body_dict(body: Node) -> dict:
     return d
 
 
-def scene_to_dict(scene) -> dict:
-    """The scene file dict of a :class:`Scene` (or of a bare node, as a scene with only a body)."""
+def scene_to_dict(scene, base=None) -> dict:
+    """The scene file dict of a :class:`Scene` (or of a bare node, as a scene with only a body).
+
+    ``base``: the folder the file will be written to; file names inside it are written relative
+    to it (others absolute).
+    """
     if isinstance(scene, Node):
         scene = Scene(body=scene)
     if not isinstance(scene, Scene):
@@ -320,7 +341,7 @@ def scene_to_dict(scene) -> dict:
         d["background"] = list(scene.background)
     if scene.extra_shapes:
         d["shapes"] = scene.extra_shapes
-    out = _plain(d, "")
+    out = _plain(d, "", None if base is None else os.path.realpath(base))
     _scan(out, "")  # e.g. a float32 parameter that overflowed to inf
     return out
 
@@ -329,10 +350,16 @@ def scene_to_dict(scene) -> dict:
 # Files
 # ---------------------------------------------------------------------------------------------
 
-def load_scene(path) -> Scene:
+def load_scene(path, allow_paths=()) -> Scene:
     """Read a scene file; any problem raises :class:`SceneError` naming the file and JSON path
-    (a missing file raises ``FileNotFoundError``)."""
+    (a missing file raises ``FileNotFoundError``).
+
+    Files the scene references (meshes, textures) resolve against the scene file's folder and must
+    lie inside it, or inside one of the ``allow_paths`` folders.
+    """
     path = os.fspath(path)
+    files_base = os.path.dirname(os.path.abspath(path))
+    FileAccess.confined(files_base, allow_paths)  # bad allow_paths fail before the file is read
     try:
         with open(path, "rb") as f:
             raw = f.read()
@@ -362,7 +389,7 @@ def load_scene(path) -> Scene:
         raise SceneError(f"{path}: not a readable JSON file: {e}") from None
     try:
         _scan(d, "", duplicates)
-        return scene_from_dict(d)
+        return scene_from_dict(d, files_base, allow_paths)
     except SceneError as e:
         raise SceneError(f"{path}: {e}", e.path) from None
     except RecursionError:
@@ -395,9 +422,10 @@ def _to_json(obj, level: int = 0) -> str:
     return json.dumps(obj)
 
 
-def dumps(scene) -> str:
-    """Scene file text of a :class:`Scene` or bare node (what :func:`save_scene` writes)."""
-    return _to_json(scene_to_dict(scene)) + "\n"
+def dumps(scene, base=None) -> str:
+    """Scene file text of a :class:`Scene` or bare node (what :func:`save_scene` writes; ``base``
+    as in :func:`scene_to_dict`)."""
+    return _to_json(scene_to_dict(scene, base)) + "\n"
 
 
 def save_scene(scene, path) -> None:
@@ -406,9 +434,9 @@ def save_scene(scene, path) -> None:
     The text is written to a temporary file in the same folder and moved over ``path`` with
     ``os.replace``, so a failed save leaves an existing file untouched.
     """
-    text = dumps(scene)
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
+    text = dumps(scene, folder)
     tmp, fd = None, None
     for attempt in range(100):
         name = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.{attempt}.tmp")

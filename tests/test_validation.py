@@ -233,7 +233,7 @@ BAD_FILES = [
     ("light-short-position", _set(("lights", 1, "position"), [1, 2]), "lights[1].position"),
     ("light-unknown-field", _set(("lights", 1, "radius"), 1.0), "lights[1].radius"),
     ("light-bad-rgb-object", _set(("lights", 0, "irradiance"), {"type": "srgb", "value": [1, 1, 1]}),
-     "lights[0].irradiance"),
+     "lights[0].irradiance.type"),
     ("light-rgb-object-negative", _set(("lights", 0, "irradiance"), {"type": "rgb", "value": [1, -1, 1]}),
      "lights[0].irradiance.value"),
     ("spot-cutoff-zero", _set(("lights", 1), {"type": "spot", "cutoff_angle": 0.0}), "lights[1].cutoff_angle"),
@@ -381,14 +381,15 @@ def test_save_refuses_non_finite_and_non_json(tmp_path):
     assert info.value.path == "body.radius"
     import mitsuba as mi
 
-    scene = sc.Scene(sc.sphere(1.0), extra_shapes={"floor": {"type": "rectangle",
-                                                             "to_world": mi.ScalarTransform4f()}})
-    with pytest.raises(SceneError) as info:
-        sc.save_scene(scene, tmp_path / "obj.json")
-    assert info.value.path == "shapes.floor.to_world"
+    # A Mitsuba transform (as the README's Mitsuba snippet builds one) is written as its matrix.
+    T = mi.ScalarTransform4f().translate([0, 0, -1]).scale(5)
+    scene = sc.Scene(sc.sphere(1.0), extra_shapes={"floor": {"type": "rectangle", "to_world": T}})
     with pytest.raises(TypeError, match="scene"):
         sc.save_scene("ball", tmp_path / "str.json")
     assert not list(tmp_path.iterdir())
+    sc.save_scene(scene, tmp_path / "obj.json")
+    back = sc.load_scene(tmp_path / "obj.json").extra_shapes["floor"]["to_world"]
+    np.testing.assert_array_equal(back, np.array(T.matrix))
 
 
 def test_cli_reports_scene_errors(tmp_path, capsys):
