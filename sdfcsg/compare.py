@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .camera import Camera
+from .fileio import write_atomic
 from .mesh import to_mesh
 from .nodes import Node, NoExactMeshError
 
@@ -432,18 +433,10 @@ def write_sheet(path, sdf_imgs, mesh_imgs, title: str) -> str:
                 fig.colorbar(im, ax=ax, fraction=0.046)
     fig.suptitle(title)
     fig.tight_layout()
-    import tempfile  # here: a few ms of every import of sdfcsg
-
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".sdfcsg-", suffix=".png", dir=folder)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=80)
-        os.replace(tmp, path)
+        write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=80))
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 

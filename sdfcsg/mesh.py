@@ -17,6 +17,7 @@ import drjit as dr
 import numpy as np
 from drjit.llvm.ad import Array3f, Float, Int32, UInt32
 
+from .fileio import write_atomic
 from .nodes import Node
 
 #: Samples per Dr.Jit kernel launch (one z-slab holds at most this many).
@@ -212,24 +213,11 @@ def _format(path: str) -> str:
 
 
 def write_mesh(mesh, path, fmt: str | None = None) -> None:
-    """Write a trimesh to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    """Write a trimesh to ``path`` atomically (:func:`sdfcsg.fileio.write_atomic`)."""
     path = os.fspath(path)
     fmt = fmt or _format(path)
     data = export_3mf(mesh) if fmt == "3mf" else mesh.export(file_type=fmt)
-    if isinstance(data, str):
-        data = data.encode("utf-8")
-    import tempfile  # here, as zipfile and saxutils below: they add 30 ms to every import of sdfcsg
-
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".sdfcsg-", suffix="." + fmt, dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_atomic(path, data)
 
 
 def export_3mf(mesh, unit: str = "millimeter") -> bytes:

@@ -292,7 +292,8 @@ def _as_image(img) -> np.ndarray:
 
 def save_image(path, img, srgb: bool | None = None) -> None:
     """Write a linear float image. PNG/JPEG: 8-bit, sRGB-encoded (``srgb=False``: values as they
-    are, e.g. for masks); EXR/HDR/TIFF: linear float32."""
+    are, e.g. for masks); EXR/HDR/TIFF: linear float32. Written atomically (see
+    :mod:`sdfcsg.fileio`): a failed write leaves an existing file as it was."""
     import OpenImageIO as oiio
 
     path = os.fspath(path)
@@ -312,11 +313,17 @@ def save_image(path, img, srgb: bool | None = None) -> None:
     if out is None:
         raise ValueError(f"path: no image writer for {path!r} ({oiio.geterror()})")
     spec = oiio.ImageSpec(a.shape[1], a.shape[0], a.shape[2], fmt)
-    try:
-        if not out.open(path, spec) or not out.write_image(data):
-            raise OSError(f"{path}: {out.geterror()}")
-    finally:
-        out.close()
+
+    def write(tmp):  # the temporary name ends with path's extension: the same writer
+        try:
+            if not out.open(tmp, spec) or not out.write_image(data):
+                raise OSError(f"{path}: {out.geterror()}")
+        finally:
+            out.close()
+
+    from .fileio import write_atomic
+
+    write_atomic(path, write)
 
 
 def load_image(path, srgb: bool | None = None) -> np.ndarray:

@@ -403,31 +403,10 @@ def dumps(scene) -> str:
 def save_scene(scene, path) -> None:
     """Write a :class:`Scene` (or a bare node) to ``path`` atomically.
 
-    The text is written to a temporary file in the same folder and moved over ``path`` with
-    ``os.replace``, so a failed save leaves an existing file untouched.
+    The text goes to a temporary file in the same folder, moved over ``path`` with
+    ``os.replace`` (:func:`sdfcsg.fileio.write_atomic`): a failed save leaves an existing file
+    untouched, a new file's mode follows the umask and a replaced file keeps its mode.
     """
-    text = dumps(scene)
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    tmp, fd = None, None
-    for attempt in range(100):
-        name = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.{attempt}.tmp")
-        try:
-            # O_EXCL: never clobber another file; mode 0o666 lets the umask decide, as open() would.
-            fd = os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-        except FileExistsError:
-            continue
-        tmp = name
-        break
-    if tmp is None:
-        raise FileExistsError(f"{path}: could not create a temporary file next to it")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        tmp = None
-    finally:
-        if tmp is not None:
-            os.unlink(tmp)
+    from .fileio import write_atomic
+
+    write_atomic(path, dumps(scene))
