@@ -72,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("scene")
     m.add_argument("-o", "--output", required=True)
     m.add_argument("--edge", type=float, default=0.02)
+    m.add_argument("--method", choices=("marching_cubes", "exact"), default="marching_cubes",
+                   help="exact: the mesh-boolean solid, sharp edges (hard booleans only)")
     m.set_defaults(func=lambda a: _lazy("mesh", "cli_mesh", a))
 
     c = sub.add_parser("compare", help="SDF versus exact mesh-boolean agreement report")

@@ -3,6 +3,11 @@
 The grid is evaluated in z-slabs (each slab one Dr.Jit kernel over index arithmetic), so the
 Dr.Jit temporaries of deep trees stay bounded by ``chunk_samples`` whatever the grid size; only
 the float32 grid itself (4 bytes a sample) is held whole for scikit-image's marching cubes.
+
+Marching cubes rounds every sharp edge (its vertices lie on cube edges, so the nearest one sits
+up to a voxel from a CSG crease); ``method="exact"`` meshes bodies of hard booleans with
+manifold3d instead (``to_manifold``), keeping the edges. Exported files in formats that hold
+vertex colours (:data:`COLOR_FORMATS`) carry each vertex's albedo.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ import numpy as np
 from drjit.llvm.ad import Array3f, Float, Int32, UInt32
 
 from .fileio import write_atomic
-from .nodes import Node
+from .nodes import DEFAULT_SEGMENTS, Node, NoExactMeshError
 
 #: Samples per Dr.Jit kernel launch (one z-slab holds at most this many).
 DEFAULT_CHUNK_SAMPLES = 1 << 22
@@ -27,6 +32,10 @@ DEFAULT_MAX_SAMPLES = 1 << 30
 #: Empty cells added around ``bounds()`` on every side.
 PAD_CELLS = 2
 FORMATS = ("stl", "obj", "ply", "glb", "3mf")
+#: Formats written with per-vertex colours (the albedo), and their encoding: glTF's COLOR_0 is
+#: linear; PLY and OBJ colours are read as sRGB by viewers, like image pixels.
+COLOR_FORMATS = {"glb": "linear", "ply": "srgb", "obj": "srgb"}
+METHODS = ("marching_cubes", "exact")
 
 
 @dataclass(frozen=True)
@@ -69,12 +78,7 @@ def make_grid(node: Node, edge_length: float, bounds=None, max_samples: int = DE
             raise ValueError(f"bounds: body {node.label()!r} is unbounded (bounds() = {lo.tolist()}, "
                              f"{hi.tolist()}); pass bounds=(lo, hi) to mesh a finite piece of it")
     else:
-        try:
-            lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in bounds)
-        except (TypeError, ValueError):
-            raise ValueError(f"bounds: expected (lo, hi), two 3-vectors, got {bounds!r}") from None
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
-            raise ValueError(f"bounds: need finite lo < hi in every axis, got {lo.tolist()}, {hi.tolist()}")
+        lo, hi = _check_bounds(bounds)
     if np.any(lo > hi):
         lo = hi = np.zeros(3)  # empty body: a tiny grid that yields no surface
     i0 = np.floor(lo / h) - PAD_CELLS
@@ -165,17 +169,26 @@ def mesh_from_grid(vol: np.ndarray, grid: Grid):
     return mesh
 
 
-def to_mesh(node: Node, edge_length: float = 0.02, *, bounds=None, chunk_samples: int = DEFAULT_CHUNK_SAMPLES,
-            max_samples: int = DEFAULT_MAX_SAMPLES, progress=None):
+def to_mesh(node: Node, edge_length: float = 0.02, *, method: str = "marching_cubes", segments: int = DEFAULT_SEGMENTS,
+            bounds=None, chunk_samples: int = DEFAULT_CHUNK_SAMPLES, max_samples: int = DEFAULT_MAX_SAMPLES,
+            progress=None):
     """Triangle mesh of ``node``'s zero level set sampled every ``edge_length``.
 
-    ``bounds=(lo, hi)`` overrides ``node.bounds()`` (required for unbounded bodies such as a
-    plane; the result is then clipped to the box). ``progress``: tqdm bar over slabs (None:
-    only on a terminal for large grids). Returns a watertight, consistently wound
-    ``trimesh.Trimesh`` with outward normals (empty when the body is empty).
+    ``method``: ``"marching_cubes"`` (default; any body, sharp edges rounded to the grid) or
+    ``"exact"``: the solid from exact mesh booleans (``node.to_manifold(segments)``), whose
+    edges are sharp; only for bodies of hard booleans (else :class:`NoExactMeshError` naming
+    the node) and ignoring ``edge_length`` and the grid options. ``bounds=(lo, hi)`` overrides
+    ``node.bounds()`` (required for unbounded bodies such as a plane; the result is then
+    clipped to the box). ``progress``: tqdm bar over slabs (None: only on a terminal for large
+    grids). Returns a watertight, consistently wound ``trimesh.Trimesh`` with outward normals
+    (empty when the body is empty).
     """
     if not isinstance(node, Node):
         raise TypeError(f"node: expected an sdfcsg node, got {type(node).__name__}")
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {', '.join(map(repr, METHODS))}, got {method!r}")
+    if method == "exact":
+        return exact_mesh(node, segments, bounds=bounds)
     grid = make_grid(node, edge_length, bounds=bounds, max_samples=max_samples)
     body = node
     if bounds is not None:
@@ -188,18 +201,84 @@ def to_mesh(node: Node, edge_length: float = 0.02, *, bounds=None, chunk_samples
     return mesh_from_grid(vol, grid)
 
 
-def export(node: Node, path, edge_length: float = 0.02, **kw):
-    """Mesh ``node`` (see :func:`to_mesh`) and write it to ``path`` atomically; returns the mesh.
+def exact_mesh(node: Node, segments: int = DEFAULT_SEGMENTS, bounds=None):
+    """``node.to_manifold(segments)`` as a ``trimesh.Trimesh`` (clipped to ``bounds=(lo, hi)``).
 
-    The format follows the suffix: .stl, .obj, .ply, .glb or .3mf. An empty body raises
-    ValueError and writes nothing.
+    Raises :class:`NoExactMeshError` naming the node when the body has smooth booleans,
+    rounding or shells (nodes without an exact mesh-boolean counterpart).
+    """
+    import trimesh
+
+    try:
+        man = node.to_manifold(segments)
+    except NoExactMeshError as e:
+        raise NoExactMeshError(f"method='exact': {e}") from None
+    if bounds is not None:
+        import manifold3d as m3
+
+        lo, hi = _check_bounds(bounds)
+        man = man ^ m3.Manifold.cube(tuple(hi - lo)).translate(tuple(lo))
+    m = man.to_mesh()
+    mesh = trimesh.Trimesh(np.asarray(m.vert_properties)[:, :3].astype(np.float64),
+                           np.asarray(m.tri_verts).astype(np.int64), process=False)
+    mesh.remove_unreferenced_vertices()
+    return mesh
+
+
+def _check_bounds(bounds):
+    try:
+        lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in bounds)
+    except (TypeError, ValueError):
+        raise ValueError(f"bounds: expected (lo, hi), two 3-vectors, got {bounds!r}") from None
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
+        raise ValueError(f"bounds: need finite lo < hi in every axis, got {lo.tolist()}, {hi.tolist()}")
+    return lo, hi
+
+
+def vertex_albedo(node: Node, vertices) -> np.ndarray:
+    """Linear albedo (n, 3) of ``node`` at the points ``vertices`` (n, 3): what a render shows there."""
+    v = np.ascontiguousarray(np.asarray(vertices, dtype=np.float32).reshape(-1, 3).T)
+    if v.shape[1] == 0:
+        return np.zeros((0, 3), dtype=np.float32)
+    with dr.suspend_grad():
+        _, a = node.sdf_albedo(Array3f(v))
+        return np.asarray(a, dtype=np.float32).T.copy()
+
+
+def colored(mesh, node: Node, encoding: str = "srgb"):
+    """A copy of ``mesh`` whose vertex colours are ``node``'s albedo (8-bit, ``"srgb"`` or ``"linear"``)."""
+    import trimesh
+
+    a = np.clip(vertex_albedo(node, mesh.vertices), 0.0, 1.0)
+    if encoding == "srgb":
+        from .render import srgb_encode
+
+        a = srgb_encode(a)
+    elif encoding != "linear":
+        raise ValueError(f"encoding: expected 'srgb' or 'linear', got {encoding!r}")
+    rgba = np.concatenate([np.round(a * 255.0), np.full((len(a), 1), 255.0)], axis=1).astype(np.uint8)
+    out = mesh.copy()
+    out.visual = trimesh.visual.ColorVisuals(out, vertex_colors=rgba)
+    return out
+
+
+def export(node: Node, path, edge_length: float = 0.02, **kw):
+    """Mesh ``node`` (see :func:`to_mesh`, e.g. ``method="exact"``) and write it to ``path``
+    atomically; returns the mesh written.
+
+    The format follows the suffix: .stl, .obj, .ply, .glb or .3mf; OBJ, PLY and GLB files carry
+    the albedo as vertex colours (:data:`COLOR_FORMATS`). An empty body raises ValueError and
+    writes nothing.
     """
     path = os.fspath(path)
     fmt = _format(path)
     mesh = to_mesh(node, edge_length=edge_length, **kw)
     if len(mesh.faces) == 0:
-        raise ValueError(f"{path}: body {node.label()!r} is empty (no surface at edge_length={edge_length}); "
-                         f"nothing written")
+        how = f"method={kw['method']!r}" if kw.get("method", "marching_cubes") != "marching_cubes" \
+            else f"edge_length={edge_length}"
+        raise ValueError(f"{path}: body {node.label()!r} is empty (no surface at {how}); nothing written")
+    if fmt in COLOR_FORMATS:
+        mesh = colored(mesh, node, COLOR_FORMATS[fmt])
     write_mesh(mesh, path, fmt)
     return mesh
 
@@ -263,11 +342,12 @@ def genus(mesh) -> int:
 
 
 def cli_mesh(args) -> int:
-    """``sdfcsg mesh scene.json -o body.stl --edge 0.01``."""
+    """``sdfcsg mesh scene.json -o body.stl --edge 0.01 [--method exact]``."""
     from .scene import load_scene
 
     scene = load_scene(args.scene)
-    mesh = export(getattr(scene, "body", scene), args.output, edge_length=args.edge)
+    method = getattr(args, "method", None) or "marching_cubes"
+    mesh = export(getattr(scene, "body", scene), args.output, edge_length=args.edge, method=method)
     print(f"{args.output}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, "
           f"volume {mesh.volume:.6g}, area {mesh.area:.6g}, watertight {mesh.is_watertight}")
     return 0

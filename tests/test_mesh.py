@@ -278,3 +278,93 @@ def test_progress_bar_runs(capsys):
     assert "slab" in capsys.readouterr().err
     M.evaluate_grid(body, grid, chunk_samples=grid.shape[0] * grid.shape[1])  # default: off, not a tty
     assert "slab" not in capsys.readouterr().err
+
+
+# -- vertex colours ---------------------------------------------------------------------------
+
+def two_colour_body():
+    """A red ball with a blue box cut out of it: the cut surface shows the box's albedo."""
+    return sc.sphere(1.0, albedo=(0.8, 0.2, 0.1)) - sc.box(1.0, center=(0.9, 0, 0), albedo=(0.1, 0.3, 0.9))
+
+
+@pytest.mark.parametrize("fmt", ["glb", "ply", "obj"])
+@pytest.mark.parametrize("method", ["marching_cubes", "exact"])
+def test_export_keeps_albedo_as_vertex_colours(tmp_path, fmt, method):
+    from sdfcsg.render import srgb_encode
+
+    body = two_colour_body()
+    path = tmp_path / f"b.{fmt}"
+    mesh = body.export(path, edge_length=0.05, method=method, segments=32)
+    back = trimesh.load(path, force="mesh", process=False)
+    assert back.visual.kind == "vertex"
+    assert len(back.vertices) == len(mesh.vertices)
+    albedo = M.vertex_albedo(body, back.vertices)
+    want = albedo if M.COLOR_FORMATS[fmt] == "linear" else srgb_encode(albedo)
+    rgb = np.asarray(back.visual.vertex_colors)[:, :3].astype(np.float64) / 255.0
+    np.testing.assert_allclose(rgb, want, atol=0.6 / 255)
+    colours = {tuple(c) for c in np.asarray(back.visual.vertex_colors)[:, :3]}
+    assert len(colours) == 2  # the ball's and the cut's
+
+
+def test_stl_and_3mf_have_no_colours_but_the_same_geometry(tmp_path):
+    body = two_colour_body()
+    a = body.export(tmp_path / "b.stl", edge_length=0.05)
+    b = body.export(tmp_path / "b.ply", edge_length=0.05)
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+    np.testing.assert_array_equal(a.faces, b.faces)
+
+
+# -- exact meshes -----------------------------------------------------------------------------
+
+def test_exact_method_keeps_sharp_edges():
+    body = EXACT_BODIES["box_minus_cylinder"][0]()
+    corners = np.array([[x, y, z] for x in (-0.8, 0.8) for y in (-0.8, 0.8) for z in (-0.8, 0.8)])
+    exact = body.to_mesh(method="exact", segments=64)
+    assert_closed(exact)
+    assert M.genus(exact) == 1
+    assert exact.volume == pytest.approx(body.to_manifold(64).volume(), rel=1e-6)  # float32 vertices
+    nearest = lambda m: np.min(np.linalg.norm(m.vertices[None] - corners[:, None], axis=2), axis=1)  # noqa: E731
+    assert nearest(exact).max() < 1e-6  # every box corner is a vertex
+    assert nearest(body.to_mesh(0.05)).min() > 0.01  # marching cubes cuts the corners
+
+
+def test_exact_method_clipped_to_bounds():
+    mesh = sc.box(2.0).to_mesh(method="exact", bounds=((-0.5, -0.5, -0.5), (0.5, 0.5, 1.5)))
+    assert_closed(mesh)
+    assert mesh.volume == pytest.approx(1.5, rel=1e-6)
+    with pytest.raises(ValueError, match="bounds"):
+        sc.box(2.0).to_mesh(method="exact", bounds=((1, 1, 1), (0, 0, 0)))
+
+
+def test_exact_method_refuses_smooth_bodies(tmp_path):
+    body = sc.union(sc.sphere(0.6), sc.box(0.8, center=(0.5, 0, 0)), k=0.2, name="blend")
+    path = tmp_path / "b.stl"
+    with pytest.raises(sc.NoExactMeshError, match="'blend'.*exact|exact.*'blend'"):
+        body.export(path, method="exact")
+    with pytest.raises(sc.NoExactMeshError, match="round"):
+        sc.box(1.0).round(0.1).to_mesh(method="exact")
+    assert not path.exists()
+    with pytest.raises(ValueError, match="method"):
+        sc.sphere(1.0).to_mesh(method="dual_contouring")
+    with pytest.raises(ValueError, match="segments"):
+        sc.sphere(1.0).to_mesh(method="exact", segments=2)
+    with pytest.raises(ValueError, match="method='exact'"):
+        (sc.box(1.0) - sc.box(1.0)).export(path, method="exact")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_mesh_method_exact(tmp_path, capsys):
+    from sdfcsg import cli, scene
+
+    path = tmp_path / "scene.json"
+    scene.save_scene(Scene(body=sc.box(1.0, name="cube") - sc.sphere(0.6, name="ball")), path)
+    out = tmp_path / "body.stl"
+    assert cli.main(["mesh", str(path), "-o", str(out), "--method", "exact"]) == 0
+    back = trimesh.load(out)
+    assert back.is_watertight
+    assert back.volume == pytest.approx(sc.load_scene(path).body.to_manifold().volume(), rel=1e-6)
+    capsys.readouterr()
+    scene.save_scene(Scene(body=sc.union(sc.box(1.0), sc.sphere(0.6), k=0.1, name="soft")), path)
+    assert cli.main(["mesh", str(path), "-o", str(tmp_path / "soft.stl"), "--method", "exact"]) == 2
+    assert "'soft'" in capsys.readouterr().err
+    assert not (tmp_path / "soft.stl").exists()
