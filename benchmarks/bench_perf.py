@@ -1,12 +1,14 @@
 """Performance of sdfcsg against numpy and the Mitsuba mesh pipeline, measured side by side.
 
-    python benchmarks/bench_perf.py [--quick] [--json benchmarks/results.json] [--only eval,render,...]
+    python benchmarks/bench_perf.py [--quick] [--write-results | --json PATH] [--only eval,render,...]
 
 Scenes are seeded CSG bodies of N primitives (spheres, boxes, cylinders; a union of parts, a quarter
 of which carve a smaller primitive out), seen by a fixed camera with one directional light at
 512x512, 1 spp. All numbers are medians of repeated runs in one process after warm-up (first-image
 times come from fresh subprocesses). Sections (``--only``): eval, render, edit, growth, first, diff.
-Targets of the issue are checked at the end; misses print by how much.
+Targets of the issue are checked at the end; misses print by how much. The results go to
+``benchmarks/output/results.json`` (ignored by git); ``--write-results`` updates the tracked
+``benchmarks/results.json`` (top-level keys of other benchmarks in it are kept).
 """
 
 from __future__ import annotations
@@ -853,8 +855,11 @@ def _jsonable(x):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="smoke run: small N, low resolution, few repeats")
-    p.add_argument("--json", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results.json"),
-                   help="where to write the results (default: benchmarks/results.json)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--json", default=None,
+                       help="where to write the results (default: benchmarks/output/results.json)")
+    where.add_argument("--write-results", action="store_true",
+                       help="write the tracked benchmarks/results.json")
     p.add_argument("--only", default=",".join(SECTIONS), help=f"comma-separated sections of {', '.join(SECTIONS)}")
     p.add_argument("--child-first", nargs=3, metavar=("PATH", "N", "RES"), help=argparse.SUPPRESS)
     a = p.parse_args(argv)
@@ -868,10 +873,45 @@ def main(argv=None) -> int:
         p.error(f"--only: unknown sections {bad} (expected some of {', '.join(SECTIONS)})")
     res = run(QUICK if a.quick else FULL, sections, log=lambda m: print(f"... {m}", file=sys.stderr, flush=True))
     print_report(res)
-    with open(a.json, "w") as f:
-        json.dump(_jsonable(res), f, indent=1)
-    print(f"\nwrote {a.json}")
+    path = write_results(_jsonable(res), results_path(a.json, a.write_results), keep_others=True)
+    print(f"\nwrote {path}")
     return 0
+
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+#: The tracked results file (``--write-results``) and the default, ignored, output folder.
+RESULTS = os.path.join(HERE, "results.json")
+OUTPUT = os.path.join(HERE, "output")
+#: Top-level keys this benchmark writes; others in an existing file (other benchmarks') stay.
+OWN_KEYS = frozenset(("config", "machine", "render_compare", "targets", *SECTIONS))
+
+
+def results_path(json_path=None, tracked: bool = False) -> str:
+    """``json_path`` if given, the tracked results.json if ``tracked``, else output/results.json."""
+    if json_path:
+        return json_path
+    if tracked:
+        return RESULTS
+    os.makedirs(OUTPUT, exist_ok=True)
+    return os.path.join(OUTPUT, "results.json")
+
+
+def write_results(res: dict, path: str, keep_others: bool = True, own=OWN_KEYS) -> str:
+    """Write ``res`` to ``path`` atomically; with ``keep_others``, top-level keys of an existing
+    file that are not in ``own`` (written by other benchmarks) are kept."""
+    from sdfcsg.fileio import write_atomic
+
+    out = dict(res)
+    if keep_others and os.path.exists(path):
+        with open(path) as f:
+            try:
+                old = json.load(f)
+            except ValueError:
+                old = {}
+        if isinstance(old, dict):
+            out.update((k, v) for k, v in old.items() if k not in own and k not in res)
+    write_atomic(path, json.dumps(out, indent=1))
+    return path
 
 
 if __name__ == "__main__":

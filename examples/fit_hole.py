@@ -1,6 +1,6 @@
 """Recover the position and radius of a hole drilled through a box from two views.
 
-    python examples/fit_hole.py [--out fit_hole_report] [--res 64] [--iterations 150]
+    python examples/fit_hole.py [--out examples/output/fit_hole_report] [--res 64] [--iterations 150]
 
 The targets are rendered from known parameters (radius 0.4, centre (0.15, -0.1, 0)); the fit
 starts 25% off and reports the recovered values, a loss curve and before/target/after images.
@@ -12,8 +12,11 @@ The same fit from the command line, on ``examples/fit_hole.json`` and a target i
 from __future__ import annotations
 
 import argparse
+import os
 
 import sdfcsg as sc
+
+HERE = os.path.dirname(os.path.abspath(__file__))
 
 TRUE = {"hole.radius": 0.4, "hole.center": [0.15, -0.1, 0.0]}
 START = {"hole.radius": 0.3, "hole.center": [-0.05, 0.1, 0.0]}
@@ -28,7 +31,8 @@ def body(values):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="fit_hole_report")
+    ap.add_argument("--out", default=os.path.join(HERE, "output", "fit_hole_report"),
+                    help="report folder (default: examples/output/fit_hole_report, ignored by git)")
     ap.add_argument("--res", type=int, default=64)
     ap.add_argument("--iterations", type=int, default=150)
     a = ap.parse_args(argv)

@@ -1,7 +1,8 @@
-"""Build the example scene files ``examples/*.json`` and render them to ``examples/images/``.
+"""Build the example scene files and render them: into ``examples/output/`` (ignored by git).
 
-Run ``python examples/make_gallery.py [--spp 32]``. Each scene can also be rendered with the CLI:
-``sdfcsg render examples/holes.json -o holes.png --res 512x384 --spp 16``.
+Run ``python examples/make_gallery.py [--spp 32] [--out DIR]``; ``--update-gallery`` writes the
+tracked ``examples/*.json`` and ``examples/images/*.png`` instead. Each scene can also be
+rendered with the CLI: ``sdfcsg render examples/holes.json -o holes.png --res 512x384 --spp 16``.
 """
 
 import argparse
@@ -64,20 +65,30 @@ def csg_ground():
 SCENES = {"holes": holes, "smooth_blend": smooth_blend, "floor_shadow": floor_shadow, "csg_ground": csg_ground}
 
 
-def main():
+def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--spp", type=int, default=32)
     ap.add_argument("--res", default="512x384")
-    args = ap.parse_args()
+    where = ap.add_mutually_exclusive_group()
+    where.add_argument("--out", default=os.path.join(HERE, "output"),
+                       help="folder for the scene files and images (default: examples/output)")
+    where.add_argument("--update-gallery", action="store_true",
+                       help="write the tracked examples/*.json and examples/images/*.png")
+    args = ap.parse_args(argv)
     res = tuple(int(v) for v in args.res.split("x"))
+    scenes, images = (HERE, os.path.join(HERE, "images")) if args.update_gallery else (args.out, args.out)
+    os.makedirs(scenes, exist_ok=True)
+    written = []
     for name, build in SCENES.items():
-        path = os.path.join(HERE, f"{name}.json")
+        path = os.path.join(scenes, f"{name}.json")
         save_scene(build(), path)
         scene = load_scene(path)  # render what the file says
         t0 = time.perf_counter()
         img = sc.render(scene, resolution=res, spp=args.spp, seed=0)
-        sc.save_image(os.path.join(HERE, "images", f"{name}.png"), img)
+        sc.save_image(os.path.join(images, f"{name}.png"), img)
+        written += [path, os.path.join(images, f"{name}.png")]
         print(f"{name:14s} {res[0]}x{res[1]} {args.spp} spp: {time.perf_counter() - t0:.2f} s")
+    return written
 
 
 if __name__ == "__main__":
