@@ -901,15 +901,17 @@ def write_results(res: dict, path: str, keep_others: bool = True, own=OWN_KEYS) 
     file that are not in ``own`` (written by other benchmarks) are kept."""
     from sdfcsg.fileio import write_atomic
 
-    out = dict(res)
+    old = {}
     if keep_others and os.path.exists(path):
         with open(path) as f:
             try:
                 old = json.load(f)
             except ValueError:
                 old = {}
-        if isinstance(old, dict):
-            out.update((k, v) for k, v in old.items() if k not in own and k not in res)
+    old = old if isinstance(old, dict) else {}
+    # The file's key order stays; new keys go last.
+    out = {k: res.get(k, v) for k, v in old.items() if k in res or k not in own}
+    out.update((k, v) for k, v in res.items() if k not in out)
     write_atomic(path, json.dumps(out, indent=1))
     return path
 
