@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import os
 import re
-import secrets
 import socket
 import stat
 import time
@@ -91,7 +90,7 @@ def remove_stale_temps(path) -> list[str]:
 def _create_temp(folder: str, base: str, ext: str) -> tuple[int, str]:
     stem = f".{base[:_NAME_KEEP]}~sdfcsg-{_host_tag()}-{os.getpid()}-"
     for _ in range(100):
-        tmp = os.path.join(folder, f"{stem}{secrets.token_hex(4)}{ext}")
+        tmp = os.path.join(folder, f"{stem}{os.urandom(4).hex()}{ext}")
         try:
             # 0o666: the umask decides a new file's mode, as for open(path, "w").
             return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666), tmp
