@@ -8,6 +8,7 @@ evaluates in float32 (rendering) or float64 (finite-difference checks).
 from __future__ import annotations
 
 import math
+import threading
 from typing import Any, ClassVar, Iterator
 
 import drjit as dr
@@ -19,6 +20,19 @@ from .fastmath import fmax
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)
 DEFAULT_SEGMENTS = 128
 FLOAT32_MAX = float(np.finfo(np.float32).max)
+#: Smallest normal float32: a non-zero parameter below it would be stored as a subnormal or 0.
+FLOAT32_TINY = float(np.finfo(np.float32).tiny)
+#: Largest magnitude of a length or coordinate parameter (radii, sizes, centres, offsets, ...).
+#: The formulas square coordinates in float32 (squared norms of differences of a few such
+#: values): ``3 * (4 * MAX_LENGTH)**2`` stays far below ``FLOAT32_MAX`` (3.4e38).
+MAX_LENGTH = 1e18
+#: Smallest positive length (radii, sizes, smooth radius ``k``, shell thickness, scale factor):
+#: well above :func:`safe_norm`'s floor (1e-15), which would leave a smaller solid no inside,
+#: and with a square (1e-24) in float32's normal range.
+MIN_LENGTH = 1e-12
+#: Lock held by :meth:`Node.set_params` while it validates and swaps parameter values; renderers
+#: hold it while they read them, so a ``set_params`` from another thread waits for the frame.
+PARAMS_LOCK = threading.RLock()
 
 #: name -> Node subclass; serves the scene file and the CLI.
 REGISTRY: dict[str, type["Node"]] = {}
@@ -33,7 +47,12 @@ def register(cls):
 
 
 class NoExactMeshError(TypeError):
-    """Raised by ``to_manifold()`` for nodes without an exact mesh-boolean counterpart."""
+    """Raised by ``to_manifold()`` for nodes without an exact mesh-boolean counterpart; ``node``
+    is the node, named in the message by its key in the tree (as in ``body.params()``)."""
+
+    def __init__(self, msg: str, node: "Node | None" = None):
+        super().__init__(msg)
+        self.node = node
 
 
 # ---------------------------------------------------------------------------------------------
@@ -50,7 +69,10 @@ def _as_float(value, name: str) -> float:
         raise TypeError(f"{name}: expected a number, got null/None")
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise TypeError(f"{name}: expected a number, got {type(value).__name__}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # a Python int beyond float64
+        raise ValueError(f"{name}: {_digits(value)} is out of float32 range (|x| <= {FLOAT32_MAX:.3g})") from None
     if not math.isfinite(v):
         raise ValueError(f"{name}: expected a finite number, got {v}")
     if abs(v) > FLOAT32_MAX:
@@ -59,8 +81,25 @@ def _as_float(value, name: str) -> float:
     return v
 
 
+def _tiny(v: np.ndarray) -> np.ndarray:
+    """Where a non-zero value would be stored as a float32 subnormal or 0."""
+    return (v != 0) & (np.abs(v) < FLOAT32_TINY)
+
+
+def _refuse_tiny(v, name: str) -> None:
+    # A positive parameter stored as 0 or a subnormal: a radius of 0, a blend radius dividing by 0.
+    raise ValueError(f"{name}: {v} rounds to 0 or a subnormal in float32 (positive values need "
+                     f">= {FLOAT32_TINY:.3g})")
+
+
+def _digits(value) -> str:
+    return f"an integer of {len(str(abs(int(value))))} digits"
+
+
 def _as_vec3(value, name: str) -> np.ndarray:
     if isinstance(value, (Array3f, Array3f64)):
+        if dr.width(value) != 1:
+            raise ValueError(f"{name}: expected one 3-vector, got an array of width {dr.width(value)}")
         value = np.array(dr.detach(value), dtype=np.float64).reshape(3)
     if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
         raise TypeError(f"{name}: expected 3 numbers, got {type(value).__name__}")
@@ -69,29 +108,77 @@ def _as_vec3(value, name: str) -> np.ndarray:
     return np.array([_as_float(v, f"{name}[{i}]") for i, v in enumerate(value)])
 
 
-def check_scalar(value, name: str, *, positive=False, nonnegative=False) -> float:
-    """Validate a scalar parameter; errors name ``name``."""
+def _check_length(v32: np.ndarray, v, name: str, positive: bool, what: str) -> None:
+    if np.any(np.abs(v32) > MAX_LENGTH):
+        raise ValueError(f"{name}: {what} must lie within +-{MAX_LENGTH:g} (MAX_LENGTH: float32 squares of "
+                         f"coordinates must stay finite), got {v}")
+    if positive and np.any(v32 < float(np.float32(MIN_LENGTH))):  # MIN_LENGTH itself passes
+        raise ValueError(f"{name}: {what} must be >= {MIN_LENGTH:g} (MIN_LENGTH: smaller solids have no "
+                         f"float32 inside), got {v}")
+
+
+def check_scalar(value, name: str, *, positive=False, nonnegative=False, length=False) -> float:
+    """Validate a scalar parameter; errors name ``name``.
+
+    Every number must be finite and within the float32 range; the rules hold for the float32
+    value a parameter stores. A non-zero value below the normal float32 range is refused where it
+    must be positive, and returned as 0 elsewhere (not stored as a subnormal). ``length``: a
+    length or coordinate, within +-:data:`MAX_LENGTH`, and with ``positive`` at least
+    :data:`MIN_LENGTH`.
+    """
     v = _as_float(value, name)
-    if positive and not v > 0:
+    if _tiny(np.array(v)):
+        if positive:
+            _refuse_tiny(v, name)
+        v = 0.0  # closer to 0 than any normal float32: stored as 0, not as a subnormal
+    v32 = float(np.float32(v))
+    if positive and not v32 > 0:
         raise ValueError(f"{name}: must be > 0, got {v}")
-    if nonnegative and not v >= 0:
+    if nonnegative and not v32 >= 0:
         raise ValueError(f"{name}: must be >= 0, got {v}")
+    if length:
+        _check_length(np.array(v32), v, name, positive, "the value")
     return v
 
 
 def check_vec3(value, name: str, *, positive=False, unit_interval=False, nonzero=False,
-               scalar_ok=False) -> np.ndarray:
-    """Validate a 3-vector parameter (``scalar_ok`` broadcasts a number); errors name ``name``."""
+               scalar_ok=False, length=False) -> np.ndarray:
+    """Validate a 3-vector parameter (``scalar_ok`` broadcasts a number); errors name ``name``.
+
+    The rules hold for the float32 values stored, as in :func:`check_scalar` (``length``:
+    every component; the components of a ``nonzero`` direction are returned as given).
+    """
     if scalar_ok and isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool):
         value = [value] * 3
     v = _as_vec3(value, name)
-    if positive and not np.all(v > 0):
+    tiny = _tiny(v)
+    if positive and np.any(tiny):
+        _refuse_tiny(v.tolist(), name)
+    if not nonzero:  # (a direction is normalized from its float64 components)
+        v[tiny] = 0.0
+    v32 = v.astype(np.float32).astype(np.float64)
+    if positive and not np.all(v32 > 0):
         raise ValueError(f"{name}: all components must be > 0, got {v.tolist()}")
-    if unit_interval and not np.all((v >= 0) & (v <= 1)):
+    if unit_interval and not np.all((v32 >= 0) & (v32 <= 1)):
         raise ValueError(f"{name}: components must lie in [0, 1], got {v.tolist()}")
     if nonzero and not np.linalg.norm(v) > 0:
         raise ValueError(f"{name}: must be a non-zero vector")
+    if length:
+        _check_length(v32, v.tolist(), name, positive, "components")
     return v
+
+
+def unit_vector(v) -> np.ndarray:
+    """``v / |v|`` computed in float64 (a float32 norm of tiny or huge components underflows or
+    overflows). A vector already unit to float32 precision is kept as it is: normalizing a stored
+    float32 unit vector again can move its last bit, and a saved scene must reload exactly."""
+    v = np.asarray(v, dtype=np.float64)
+    n = float(np.linalg.norm(v))
+    if abs(n - 1.0) <= 1e-6:
+        return v
+    u = v / n
+    u[np.abs(u) < FLOAT32_TINY] = 0.0  # would be float32 subnormals
+    return u
 
 
 def scalar_param(v: float) -> Float:
@@ -278,6 +365,8 @@ class Node:
             arr = np.asarray(points)
             if arr.ndim != 2 or arr.shape[1] != 3:
                 raise ValueError(f"points: expected an array of shape (N, 3), got {arr.shape}")
+            if len(arr) == 0:  # Dr.Jit has no empty arrays of points to evaluate
+                return np.zeros(0, dtype=np.float32 if arr.dtype == np.float32 else np.float64)
             if arr.dtype == np.float32:
                 p = Array3f(arr.T.copy())
             else:
@@ -332,11 +421,21 @@ class Node:
         """
         if isinstance(segments, bool) or not isinstance(segments, (int, np.integer)) or segments < 3:
             raise ValueError(f"segments: expected an integer >= 3, got {segments!r}")
-        return self._to_manifold(int(segments))
+        try:
+            return self._to_manifold(int(segments))
+        except NoExactMeshError as e:
+            keys = {id(n): k for k, n in self.node_keys().items()}
+            if e.node is None or id(e.node) not in keys:
+                raise
+            raise NoExactMeshError(self._no_mesh_message(e.node, keys[id(e.node)]), e.node) from None
+
+    @staticmethod
+    def _no_mesh_message(node: "Node", key: str) -> str:
+        return (f"node {key!r} ({node.type_name}) has no exact mesh-boolean counterpart; "
+                f"use body.to_mesh() for an SDF mesh instead")
 
     def _to_manifold(self, segments: int):
-        raise NoExactMeshError(f"node {self.label()!r} ({self.type_name}) has no exact mesh-boolean "
-                               f"counterpart; use body.to_mesh() for an SDF mesh instead")
+        raise NoExactMeshError(self._no_mesh_message(self, self.label()), self)
 
     # -- parameters ---------------------------------------------------------------------------
     def label(self) -> str:
@@ -410,11 +509,21 @@ class Node:
     def set_params(self, values: dict[str, Any]) -> None:
         """Replace parameters by dotted key; values are numbers/vectors or Dr.Jit variables.
 
-        Constraints (positive radii, ...) are checked; nothing is changed if any value is bad.
+        Constraints (positive radii, ...) are checked as the constructors check them; nothing is
+        changed if any value is bad. Holds :data:`PARAMS_LOCK` while it checks and swaps.
         """
+        if not isinstance(values, dict):
+            raise TypeError(f"values: expected a dict of dotted key -> value (as body.params() gives), "
+                            f"got {type(values).__name__}")
+        with PARAMS_LOCK:
+            self._set_params(values)
+
+    def _set_params(self, values: dict[str, Any]) -> None:
         nodes = self.node_keys()
         staged = []
         for key, value in values.items():
+            if not isinstance(key, str):
+                raise TypeError(f"values: keys must be dotted parameter names, got {key!r}")
             prefix, _, pname = key.rpartition(".")
             node = nodes.get(prefix)
             if node is None or pname not in node._params:
@@ -423,9 +532,12 @@ class Node:
         old = [(node, pname, node._params[pname]) for node, pname, _ in staged]
         for node, pname, v in staged:
             node._params[pname] = v
-        # Cross-parameter rules (torus minor < major, ...) need the new values together.
+        # Cross-parameter rules (torus minor < major, ...) need the new values together; rules on
+        # a subtree (a scale's extent) see a change anywhere below.
         prefix = {id(n): k for k, n in nodes.items()}
-        for node in {id(n): n for n, _, _ in staged}.values():
+        check = {id(n): n for n, _, _ in staged}
+        check.update((id(n), n) for n in nodes.values() if n.checks_subtree)
+        for node in check.values():
             try:
                 node._check()
             except ValueError as e:
@@ -433,20 +545,42 @@ class Node:
                     n._params[pname] = v
                 raise ValueError(f"{prefix[id(node)]}.{e}") from None
 
+    #: Whether :meth:`_check` reads the subtree's parameters (``set_params`` then runs it on any change).
+    checks_subtree: ClassVar[bool] = False
+
     def _check(self):
         """Cross-parameter checks, run on construction and by ``set_params`` (raise ValueError)."""
 
+    def _adjust(self, pname: str, v):
+        """The value stored for the checked float64 value ``v`` of ``pname`` (a plane normal is
+        normalized, an angle reduced): done in float64 before the float32 rounding. For a vector,
+        the adjusted value must be a positive multiple of ``v``."""
+        return v
+
+    def _store(self, pname: str, kind: str, value, **extra) -> None:
+        """Check and store parameter ``pname`` (``kind``: ``"scalar"`` or ``"vec3"``) as
+        ``set_params`` does (``extra``: constructor-only rules, such as ``scalar_ok``)."""
+        self._params[pname] = self._coerce(pname, kind, value, pname, extra)
+
     def _coerce_param(self, pname: str, value, key: str):
-        old = self._params[pname]
-        rules = self.constraints.get(pname, {})
+        kind = "scalar" if isinstance(self._params[pname], Float) else "vec3"
+        return self._coerce(pname, kind, value, key, {})
+
+    def _coerce(self, pname: str, kind: str, value, key: str, extra: dict):
+        rules = {**self.constraints.get(pname, {}), **extra}
+        check = check_scalar if kind == "scalar" else check_vec3
         if dr.is_array_v(value) and dr.width(value) == 1 and dr.grad_enabled(value):
             # An attached variable (e.g. from an optimizer): keep it, so gradients flow.
-            val = to_numpy(value)
-            (check_scalar if isinstance(old, Float) else check_vec3)(val, key, **rules)
-            return Float(value) if isinstance(old, Float) else Array3f(value)
-        if isinstance(old, Float):
-            return scalar_param(check_scalar(value, key, **rules))
-        return vec3_param(check_vec3(value, key, **rules))
+            val = check(to_numpy(value), key, **rules)
+            new = self._adjust(pname, val)
+            var = Float(value) if kind == "scalar" else Array3f(value)
+            if kind == "scalar" and new != val:  # same derivative, shifted value
+                var = Float(new) + (var - dr.detach(var))
+            elif kind == "vec3" and not np.array_equal(new, val):
+                var = var * Float(float(np.linalg.norm(new) / np.linalg.norm(val)))
+            return var
+        v = self._adjust(pname, check(value, key, **rules))
+        return scalar_param(v) if kind == "scalar" else vec3_param(v)
 
     # -- serialization ------------------------------------------------------------------------
     def to_dict(self) -> dict:

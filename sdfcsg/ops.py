@@ -11,7 +11,7 @@ from __future__ import annotations
 import drjit as dr
 
 from .fastmath import fclip, fmax, fmin
-from .nodes import CompositeNode, Node, check_scalar, elementwise_max, elementwise_min, register, scalar_param, to_numpy
+from .nodes import CompositeNode, Node, _as_float, check_scalar, elementwise_max, elementwise_min, register, to_numpy
 
 
 def smin(a, b, k):
@@ -27,16 +27,17 @@ def _mix(ca, cb, h):
 class Boolean(CompositeNode):
     """n-ary boolean; ``k > 0`` makes it smooth (``k`` is then a differentiable parameter)."""
 
-    constraints = {"k": {"positive": True}}
+    #: ``k`` is a length: 0 (hard) or in [MIN_LENGTH, MAX_LENGTH].
+    constraints = {"k": {"positive": True, "length": True}}
 
     def __init__(self, *children: Node, k=0.0, name=None):
         if len(children) < self.min_children:
             raise ValueError(f"{self.type_name}: needs at least {self.min_children} shapes, got {len(children)}")
         super().__init__(name=name, children=children)
-        k = check_scalar(k, "k", nonnegative=True)
-        self.smooth = k > 0
+        # Any non-zero k is a blend radius (a tiny one is refused, not turned into a hard boolean).
+        self.smooth = check_scalar(k, "k", nonnegative=True) > 0 or _as_float(k, "k") != 0
         if self.smooth:
-            self._params["k"] = scalar_param(k)
+            self._store("k", "scalar", k)
 
     min_children = 2
 
@@ -132,6 +133,10 @@ class Difference(Boolean):
     type_name = "difference"
 
     def __init__(self, a: Node, b: Node, k=0.0, name=None):
+        if isinstance(k, Node) or isinstance(name, Node):
+            n = 3 + isinstance(name, Node)
+            raise TypeError(f"difference: takes exactly two shapes (a minus b), got {n}; "
+                            f"subtract a union of the others instead")
         super().__init__(a, b, k=k, name=name)
 
     def _combine(self, a, b, ca, cb, k):
@@ -162,7 +167,7 @@ class Modifier(CompositeNode):
 
     def __init__(self, child: Node, value, name=None):
         super().__init__(name=name, children=(child,))
-        self._params[self.pname] = scalar_param(check_scalar(value, self.pname, **self.constraints[self.pname]))
+        self._store(self.pname, "scalar", value)
 
     @property
     def child(self) -> Node:
@@ -193,7 +198,7 @@ class Round(Modifier):
     """Offset outward by ``radius``: ``f - r``."""
     type_name = "round"
     pname = "radius"
-    constraints = {"radius": {"nonnegative": True}}
+    constraints = {"radius": {"nonnegative": True, "length": True}}
 
     def __init__(self, child, radius, name=None):
         super().__init__(child, radius, name=name)
@@ -210,7 +215,7 @@ class Shell(Modifier):
     """Onion: a wall of total ``thickness`` centred on the child's surface, ``|f| - t/2``."""
     type_name = "shell"
     pname = "thickness"
-    constraints = {"thickness": {"positive": True}}
+    constraints = {"thickness": {"positive": True, "length": True}}
 
     def __init__(self, child, thickness, name=None):
         super().__init__(child, thickness, name=name)

@@ -16,17 +16,14 @@ from .fastmath import fclip, fmax, fmin
 from .nodes import (
     DEFAULT_ALBEDO,
     Node,
-    check_scalar,
-    check_vec3,
     infinite_bounds,
     max3,
     register,
     rotation_matrix,
     safe_len2,
     safe_norm,
-    scalar_param,
     to_numpy,
-    vec3_param,
+    unit_vector,
 )
 
 #: Half edge of the big cube standing in for a half-space in ``to_manifold()``.
@@ -34,29 +31,28 @@ HALFSPACE_EXTENT = 50.0
 
 
 class Primitive(Node):
-    """A leaf solid. ``spec`` lists its own parameters: name -> (kind, rules, default)."""
+    """A leaf solid. ``spec`` lists its own parameters: name -> (kind, rules, default); the rules
+    are :func:`check_scalar`/:func:`check_vec3` keywords, applied by the constructor and by
+    ``set_params`` alike."""
 
     spec: ClassVar[dict[str, tuple[str, dict, Any]]] = {}
-    constraints: ClassVar[dict[str, dict]] = {"albedo": {"unit_interval": True}}
+    constraints: ClassVar[dict[str, dict]] = {"albedo": {"unit_interval": True, "scalar_ok": True},
+                                              "center": {"length": True}}
 
     def __init__(self, *, center=(0.0, 0.0, 0.0), albedo=DEFAULT_ALBEDO, name=None, **kw):
         super().__init__(name=name)
         for k in kw:
             if k not in self.spec:
                 raise TypeError(f"{self.type_name}: unknown parameter {k!r} (expected {sorted(self.spec)})")
-        for pname, (kind, rules, default) in self.spec.items():
-            value = kw.get(pname, default)
-            if kind == "scalar":
-                self._params[pname] = scalar_param(check_scalar(value, pname, **rules))
-            else:
-                self._params[pname] = vec3_param(check_vec3(value, pname, **rules))
-        self._params["center"] = vec3_param(check_vec3(center, "center"))
-        self._params["albedo"] = vec3_param(check_vec3(albedo, "albedo", unit_interval=True, scalar_ok=True))
+        for pname, (kind, _, default) in self.spec.items():
+            self._store(pname, kind, kw.get(pname, default))
+        self._store("center", "vec3", center)
+        self._store("albedo", "vec3", albedo)
         self._check()
 
     def __init_subclass__(cls, **kw):
         super().__init_subclass__(**kw)
-        cls.constraints = {"albedo": {"unit_interval": True}, **{k: r for k, (_, r, _) in cls.spec.items()}}
+        cls.constraints = {**Primitive.constraints, **{k: r for k, (_, r, _) in cls.spec.items()}}
 
     def value(self, key):
         return to_numpy(self._params[key])
@@ -102,8 +98,10 @@ class Primitive(Node):
         return cls(**fields)
 
 
-POS = {"positive": True}
-NONNEG = {"nonnegative": True}
+#: A positive length (in [MIN_LENGTH, MAX_LENGTH]), a non-negative one, a coordinate.
+POS = {"positive": True, "length": True}
+NONNEG = {"nonnegative": True, "length": True}
+COORD = {"length": True}
 
 
 @register
@@ -130,8 +128,7 @@ def _box_sdf(q, half):
 @register
 class Box(Primitive):
     type_name = "box"
-    spec = {"size": ("vec3", {"positive": True, "scalar_ok": True}, (1.0, 1.0, 1.0))}
-    constraints = {"size": {"positive": True}}
+    spec = {"size": ("vec3", {**POS, "scalar_ok": True}, (1.0, 1.0, 1.0))}
 
     def _local(self, q, p):
         return _box_sdf(q, 0.5 * self._v("size", p))
@@ -147,7 +144,7 @@ class Box(Primitive):
 @register
 class RoundedBox(Primitive):
     type_name = "rounded_box"
-    spec = {"size": ("vec3", {"positive": True, "scalar_ok": True}, (1.0, 1.0, 1.0)),
+    spec = {"size": ("vec3", {**POS, "scalar_ok": True}, (1.0, 1.0, 1.0)),
             "radius": ("scalar", POS, 0.1)}
 
     def _check(self):
@@ -194,7 +191,7 @@ class Cylinder(Primitive):
 class Capsule(Primitive):
     """Segment a-b swept by a ball of ``radius``."""
     type_name = "capsule"
-    spec = {"a": ("vec3", {}, (0.0, 0.0, -0.5)), "b": ("vec3", {}, (0.0, 0.0, 0.5)),
+    spec = {"a": ("vec3", COORD, (0.0, 0.0, -0.5)), "b": ("vec3", COORD, (0.0, 0.0, 0.5)),
             "radius": ("scalar", POS, 0.25)}
 
     def _local(self, q, p):
@@ -280,7 +277,7 @@ class Ellipsoid(Primitive):
     """Axis-aligned ellipsoid. The SDF is a conservative bound (``exact = False``), 1-Lipschitz."""
     type_name = "ellipsoid"
     exact = False
-    spec = {"radii": ("vec3", {"positive": True}, (1.0, 0.5, 0.25))}
+    spec = {"radii": ("vec3", POS, (1.0, 0.5, 0.25))}
 
     def _local(self, q, p):
         r = self._v("radii", p)
@@ -304,9 +301,14 @@ class Ellipsoid(Primitive):
 
 @register
 class Plane(Primitive):
-    """Half-space ``dot(p - center, n) <= offset`` (n = normalized ``normal``); unbounded."""
+    """Half-space ``dot(p - center, n) <= offset`` (n = normalized ``normal``); unbounded.
+
+    The normal is stored normalized (in float64, so tiny or huge components keep their direction)."""
     type_name = "plane"
-    spec = {"normal": ("vec3", {"nonzero": True}, (0.0, 0.0, 1.0)), "offset": ("scalar", {}, 0.0)}
+    spec = {"normal": ("vec3", {"nonzero": True}, (0.0, 0.0, 1.0)), "offset": ("scalar", COORD, 0.0)}
+
+    def _adjust(self, pname, v):
+        return unit_vector(v) if pname == "normal" else v
 
     def _local(self, q, p):
         n = self._v("normal", p)

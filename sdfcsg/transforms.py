@@ -2,20 +2,20 @@
 
 from __future__ import annotations
 
+import math
+
 import drjit as dr
 import numpy as np
 
 from .nodes import (
+    MAX_LENGTH,
     CompositeNode,
     Node,
-    check_scalar,
     check_vec3,
     register,
     rotation_matrix,
-    scalar_param,
     to_numpy,
     transform_bounds,
-    vec3_param,
 )
 
 
@@ -68,10 +68,11 @@ class _Linear(Transform):
 @register
 class Translate(Transform):
     type_name = "translate"
+    constraints = {"offset": {"length": True}}
 
     def __init__(self, child, offset, name=None):
         super().__init__(child, name=name)
-        self._params["offset"] = vec3_param(check_vec3(offset, "offset"))
+        self._store("offset", "vec3", offset)
 
     def _inverse(self, p):
         return p - self._v("offset", p)
@@ -90,14 +91,20 @@ class Translate(Transform):
 
 @register
 class Rotate(_Linear):
-    """Rotation by ``angle`` degrees about the unit ``axis`` through the origin (axis is fixed)."""
+    """Rotation by ``angle`` degrees about the unit ``axis`` through the origin (axis is fixed).
+
+    An angle beyond +-360 is stored reduced modulo 360 (in float64, exactly: the float32 kernels
+    would lose its fraction, or overflow in ``sin``/``cos``)."""
     type_name = "rotate"
 
     def __init__(self, child, angle, axis=(0, 0, 1), name=None):
         super().__init__(child, name=name)
-        self._params["angle"] = scalar_param(check_scalar(angle, "angle"))
+        self._store("angle", "scalar", angle)
         a = check_vec3(axis, "axis", nonzero=True)
         self.axis = _unit(a)
+
+    def _adjust(self, pname, v):
+        return math.fmod(v, 360.0) if abs(v) > 360.0 else v
 
     def matrix(self) -> np.ndarray:
         return rotation_matrix(self.axis, to_numpy(self._params["angle"]))
@@ -122,11 +129,24 @@ class Rotate(_Linear):
 class Scale(Transform):
     """Uniform scale by ``factor`` > 0 about the origin: ``s * f(p / s)``."""
     type_name = "scale"
-    constraints = {"factor": {"positive": True}}
+    constraints = {"factor": {"positive": True, "length": True}}
+    checks_subtree = True
 
     def __init__(self, child, factor, name=None):
         super().__init__(child, name=name)
-        self._params["factor"] = scalar_param(check_scalar(factor, "factor", positive=True))
+        self._store("factor", "scalar", factor)
+        self._check()
+
+    def _check(self):
+        # The scaled child must stay within MAX_LENGTH (its coordinates are squared in float32).
+        s = to_numpy(self._params["factor"])
+        lo, hi = self.child.bounds()
+        ext = np.concatenate([lo, hi])
+        ext = np.abs(ext[np.isfinite(ext)])
+        extent = float(ext.max()) if ext.size else 0.0
+        if extent * s > MAX_LENGTH:
+            raise ValueError(f"factor: {s:g} scales the child (extent {extent:g}) beyond +-{MAX_LENGTH:g} "
+                             f"(MAX_LENGTH: float32 squares of coordinates must stay finite)")
 
     def _inverse(self, p):
         return p / self._f("factor", p)

@@ -138,8 +138,9 @@ def fd_param(node, key, comp, pts, h):
     def at(d):
         v = value0 + d if comp is None else value0 + d * np.eye(3)[comp]
         node.set_params({key: v})
-        stored = to_numpy(node.params()[key])
-        return (stored if comp is None else stored[comp]), node.sdf(pts)
+        # The step as float32 holds it (a plane normal is stored normalized, f does not change).
+        stored = np.float32(v).astype(np.float64)
+        return (float(stored) if comp is None else stored[comp]), node.sdf(pts)
 
     x0 = value0 if comp is None else value0[comp]
     rules = node.node_keys()[key.rpartition(".")[0]].constraints.get(key.rpartition(".")[2], {})
@@ -358,6 +359,16 @@ def test_set_params_changes_f(rng):
     ({"union0.k": -0.1}, ValueError, "union0.k"),
     ({"round0.radius": -0.1}, ValueError, "round0.radius"),
     ({"brick.size": (1, -1, 1)}, ValueError, "brick.size"),
+    # What float32 cannot hold, by the constructors' rules.
+    ({"ball.radius": 1e-46}, ValueError, "ball.radius"),
+    ({"ball.radius": 1e-30}, ValueError, "ball.radius"),
+    ({"ball.radius": 1e30}, ValueError, "ball.radius"),
+    ({"ball.radius": 10 ** 400}, ValueError, "ball.radius"),
+    ({"union0.k": 1e-46}, ValueError, "union0.k"),
+    ({"scale0.factor": 1e-30}, ValueError, "scale0.factor"),
+    ({"scale0.factor": 1e18, "ball.radius": 2.0}, ValueError, "scale0.factor"),  # beyond MAX_LENGTH
+    ({"ball.radius": 1e18}, ValueError, "scale0.factor"),  # the same, from below the scale
+    ({"brick.center": (0, 1e30, 0)}, ValueError, "brick.center"),
 ])
 def test_set_params_validates_all_or_nothing(values, err, match):
     body = sc.union(sc.sphere(1.0, name="ball").scale(1.2), B(), k=0.2).round(0.05)
@@ -391,6 +402,46 @@ def test_set_params_checks_cross_parameter_rules(make, bad, good, match):
     node.set_params(good)   # changed together, the rule holds
     for k, v in good.items():
         np.testing.assert_allclose(to_numpy(node.params()[k]), v, rtol=1e-6)
+
+
+def test_set_params_takes_a_dict():
+    body = S()
+    with pytest.raises(TypeError, match="values: expected a dict"):
+        body.set_params([("ball.radius", 0.5)])
+    with pytest.raises(TypeError, match="values: keys"):
+        body.set_params({("ball", "radius"): 0.5})
+
+
+def test_set_params_holds_the_params_lock():
+    # Renderers hold PARAMS_LOCK while reading parameters: set_params from another thread waits.
+    import threading
+
+    body = S()
+    done = threading.Event()
+    with sc.nodes.PARAMS_LOCK:
+        t = threading.Thread(target=lambda: (body.set_params({"ball.radius": 0.5}), done.set()))
+        t.start()
+        assert not done.wait(0.2)
+        assert to_numpy(body.params()["ball.radius"]) == pytest.approx(0.7)
+    t.join(10)
+    assert done.is_set() and to_numpy(body.params()["ball.radius"]) == 0.5
+
+
+def test_empty_points_give_an_empty_result():
+    body = S() | B()
+    for dtype in (np.float32, np.float64):
+        out = body.sdf(np.zeros((0, 3), dtype=dtype))
+        assert out.shape == (0,) and out.dtype == dtype
+    assert body.sdf(np.zeros((0, 3), dtype=np.int64)).dtype == np.float64
+
+
+def test_no_exact_mesh_error_names_the_key():
+    # The key in the tree (as in body.params()), not the bare type name.
+    body = sc.union(B(), sc.union(S(), sc.torus(0.8, 0.1), k=0.1))
+    with pytest.raises(sc.NoExactMeshError, match="'union1'") as info:
+        body.to_manifold()
+    assert info.value.node is body.children[1]
+    assert "union1.k" in body.params()
 
 
 def test_set_params_keeps_attached_variables():

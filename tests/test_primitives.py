@@ -184,3 +184,53 @@ def test_parameter_derivatives_on_the_surface(name):
             good = np.abs(ad - fd) < 0.02 + 0.02 * np.abs(fd)
             # Points on edges and vertices (kinks) may differ: at most 2%.
             assert good.mean() > 0.98, (name, key, j, float(good.mean()))
+
+
+def test_plane_normal_normalized_in_float64():
+    # A float32 norm of (1e-20, 0, 0) underflows and one of (3e38, 3e38, 0) overflows.
+    x = np.array([[1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [-2.0, 0.5, 3.0]])
+    for normal, unit in [((1e-20, 0, 0), (1, 0, 0)), ((3e38, 3e38, 0), (2 ** -0.5, 2 ** -0.5, 0))]:
+        plane = sc.plane(normal, name="p")
+        np.testing.assert_allclose(plane.sdf(x), x @ np.array(unit), rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(plane.value("normal"), unit, rtol=1e-7)
+        other = sc.plane((0, 0, 1), name="p")
+        other.set_params({"p.normal": normal})  # the same rule
+        np.testing.assert_array_equal(other.value("normal"), plane.value("normal"))
+    # A unit normal is kept bit for bit (a saved plane reloads exactly).
+    n = sc.plane((0.3, -0.5, 1.0)).value("normal")
+    np.testing.assert_array_equal(sc.plane(tuple(n)).value("normal"), n)
+
+
+@pytest.mark.parametrize("make", [
+    lambda r: sc.sphere(r), lambda r: sc.box(2 * r), lambda r: sc.cylinder(r, 2 * r),
+    lambda r: sc.torus(2 * r, r), lambda r: sc.capsule(radius=r, a=(0, 0, 0), b=(0, 0, 0)),
+])
+def test_smallest_solids_have_an_inside(make):
+    # MIN_LENGTH sits above safe_norm's floor: the smallest allowed solid is not empty.
+    node = make(sc.nodes.MIN_LENGTH)
+    lo, hi = node.bounds()
+    c = np.array([(lo + hi) / 2]) + [[sc.nodes.MIN_LENGTH * 1.5 if isinstance(node, sc.Torus) else 0, 0, 0]]
+    for dtype in (np.float32, np.float64):
+        assert node.sdf(c.astype(dtype))[0] < 0
+
+
+def test_largest_solids_stay_finite():
+    # MAX_LENGTH keeps float32 squares of coordinates finite.
+    L = sc.nodes.MAX_LENGTH
+    node = sc.sphere(L, center=(-L, L, -L))
+    d = node.sdf(np.array([[L, -L, L]], dtype=np.float32))[0]
+    assert np.isfinite(d) and d == pytest.approx(np.sqrt(12) * L - L, rel=1e-5)
+
+
+def test_values_below_float32_normal_range():
+    # A coordinate or albedo closer to 0 than any normal float32 is stored as 0 (not as a
+    # subnormal); a positive size there is refused (it would be stored as 0).
+    ball = sc.sphere(1.0, center=(1e-300, -1e-40, 0.5), albedo=(0.5, 1e-42, 0.5), name="b")
+    assert ball.value("center").tolist() == [0.0, 0.0, 0.5]
+    assert ball.value("albedo")[1] == 0.0
+    ball.set_params({"b.center": (2e-39, 0, 0)})
+    assert ball.value("center")[0] == 0.0
+    with pytest.raises(ValueError, match=r"b\.radius"):
+        ball.set_params({"b.radius": 1e-40})
+    # A direction keeps its tiny components until it is normalized in float64.
+    np.testing.assert_allclose(sc.plane((1e-39, 1e-39, 0)).value("normal"), [2 ** -0.5, 2 ** -0.5, 0], rtol=1e-7)

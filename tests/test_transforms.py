@@ -113,3 +113,37 @@ def test_fields_and_params():
 def test_bad_transform_parameters(make, match):
     with pytest.raises((ValueError, TypeError), match=match):
         make()
+
+
+@pytest.mark.parametrize("angle", [1e9, -1e9 + 0.5, 1e30, 721.25])
+def test_large_angles_reduced_in_float64(angle, rng):
+    # float32 keeps no fraction of 1e9 degrees (nor finite sin/cos of 1e30 * pi/180).
+    import math
+
+    reduced = math.fmod(angle, 360.0)
+    p = pts(rng, 500)
+    big, small = chiral().rotate(angle, axis=(1, 2, 3), name="r"), chiral().rotate(reduced, axis=(1, 2, 3))
+    np.testing.assert_array_equal(big.sdf(p), small.sdf(p))
+    assert big.to_dict()["angle"] == pytest.approx(reduced, abs=1e-5)
+    other = chiral().rotate(0.0, axis=(1, 2, 3), name="r")
+    other.set_params({"r.angle": angle})   # the same rule
+    np.testing.assert_array_equal(other.sdf(p), small.sdf(p))
+
+
+def test_large_attached_angle_keeps_its_gradient():
+    import drjit as dr
+    from drjit.llvm.ad import Array3f, Float
+
+    body = sc.box((1.0, 0.4, 0.2), center=(0.5, 0, 0)).rotate(0.0, name="r")
+    ref = sc.box((1.0, 0.4, 0.2), center=(0.5, 0, 0)).rotate(100.0, name="r")
+    p = Array3f(0.3, 0.9, 0.05)
+    grads = []
+    for node, value in ((body, 100.0 + 360.0 * 2778), (ref, 100.0)):
+        a = Float(value)
+        dr.enable_grad(a)
+        node.set_params({"r.angle": a})
+        f = node.sdf(p)
+        dr.backward(f)
+        grads.append((f[0], dr.grad(a)[0]))
+    assert grads[0][0] == pytest.approx(grads[1][0], abs=1e-5)
+    assert grads[0][1] == pytest.approx(grads[1][1], rel=1e-4) and grads[1][1] != 0

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from drjit.llvm.ad import Float
+from drjit.llvm.ad import Array3f, Float
 
 import sdfcsg as sc
 from sdfcsg.scene import SceneError
@@ -110,6 +110,31 @@ BAD_ARGS = [
      ValueError, "ball.radius"),
     ("set-params-unknown-key", lambda: sc.sphere(1.0, name="ball").set_params({"ball.radiu": 1.0}),
      KeyError, "ball.radiu"),
+    # float32 cannot hold it (stored as 0 or a subnormal), or its squares overflow in float32.
+    ("sphere-subnormal-radius", lambda: sc.sphere(1e-46), ValueError, "radius"),
+    ("sphere-radius-below-min-length", lambda: sc.sphere(1e-30), ValueError, "radius"),
+    ("sphere-radius-above-max-length", lambda: sc.sphere(1e30), ValueError, "radius"),
+    ("sphere-huge-integer-radius", lambda: sc.sphere(10 ** 400), ValueError, "radius"),
+    ("sphere-huge-integer-center", lambda: sc.sphere(1.0, center=(0, 10 ** 400, 0)), ValueError, "center[1]"),
+    ("sphere-far-center", lambda: sc.sphere(1.0, center=(0, 0, 3e38)), ValueError, "center"),
+    ("sphere-wide-drjit-center", lambda: sc.sphere(1.0, center=Array3f([0, 1], [0, 1], [0, 1])), ValueError,
+     "center"),
+    ("box-subnormal-size", lambda: sc.box((1, 1e-45, 1)), ValueError, "size"),
+    ("capsule-far-b", lambda: sc.capsule(b=(0, 0, 1e20)), ValueError, "b"),
+    ("plane-far-offset", lambda: sc.plane(offset=1e30), ValueError, "offset"),
+    ("union-subnormal-k", lambda: sc.union(_ball(), _ball(), k=1e-46), ValueError, "k"),
+    ("union-k-below-min-length", lambda: sc.union(_ball(), _ball(), k=1e-20), ValueError, "k"),
+    ("round-far-radius", lambda: _ball().round(1e30), ValueError, "radius"),
+    ("shell-tiny-thickness", lambda: _ball().shell(1e-30), ValueError, "thickness"),
+    ("translate-far-offset", lambda: _ball().translate((1e30, 0, 0)), ValueError, "offset"),
+    ("scale-tiny-factor", lambda: sc.sphere(1e18).scale(1e-30), ValueError, "factor"),
+    ("scale-beyond-max-length", lambda: sc.sphere(1e17).scale(100.0), ValueError, "factor"),
+    ("rotate-huge-integer-angle", lambda: _ball().rotate(10 ** 400), ValueError, "angle"),
+    ("difference-three-shapes", lambda: sc.Difference(_ball(), _ball(), _ball()), TypeError, "two shapes"),
+    ("difference-function-three-shapes", lambda: sc.difference(_ball(), _ball(), _ball()), TypeError,
+     "two shapes"),
+    ("set-params-list", lambda: sc.sphere(1.0, name="ball").set_params([("ball.radius", 1.0)]), TypeError,
+     "values"),
     ("scene-body-not-node", lambda: sc.Scene(body="ball"), TypeError, "body"),
     ("scene-camera-dict", lambda: sc.Scene(_ball(), camera={"fov": 40}), TypeError, "camera"),
     ("scene-light-type", lambda: sc.Scene(_ball(), lights=[{"type": "sun"}]), SceneError, "lights[0].type"),
@@ -211,6 +236,10 @@ BAD_FILES = [
     ("name-not-string", _set(B0 + ("name",), ["ball"]), "body.children[0].name"),
     ("id-not-string", _set(CYL + ("id",), 7), "body.children[1].child.children[0].id"),
     ("float32-overflow", _set(B0 + ("radius",), 1e39), "body.children[0].radius"),
+    ("float32-subnormal", _set(B0 + ("radius",), 1e-40), "body.children[0].radius"),
+    ("float32-subnormal-size", _set(CYL + ("height",), 1e-45), "body.children[1].child.children[0].height"),
+    ("radius-below-min-length", _set(B0 + ("radius",), 1e-30), "body.children[0].radius"),
+    ("k-float32-zero", _set(U + ("k",), 1e-46), "body.children[1].child.k"),
     ("huge-integer", _set(B0 + ("radius",), 10 ** 400), "body.children[0].radius"),
     ("bad-version", _set(("version",), 2), "version"),
     ("string-version", _set(("version",), "1"), "version"),
