@@ -8,7 +8,6 @@ mesh renders use Mitsuba's ray tracer (``trimesh.contains`` takes ~1 ms a point 
 
 from __future__ import annotations
 
-import copy
 import math
 import os
 from dataclasses import asdict, dataclass, field
@@ -115,13 +114,9 @@ def hard_version(node: Node) -> Node:
         kids = tuple(rebuild(c) for c in n.children)
         if not (any(a is not b for a, b in zip(kids, n.children)) or (isinstance(n, Boolean) and n.smooth)):
             return n
-        m = copy.copy(n)
-        m._params = dict(n._params)
-        m.children = kids
-        if isinstance(m, Boolean) and m.smooth:
-            m.smooth = False
-            m._params.pop("k", None)
-        return m
+        if isinstance(n, Boolean) and n.smooth:
+            return n.derived(children=kids, smooth=False, drop_params=("k",))
+        return n.derived(children=kids)
 
     return rebuild(node)
 

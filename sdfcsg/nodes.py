@@ -7,6 +7,7 @@ evaluates in float32 (rendering) or float64 (finite-difference checks).
 
 from __future__ import annotations
 
+import copy
 import math
 import threading
 from typing import Any, ClassVar, Iterator
@@ -294,12 +295,66 @@ def points_like(p):
 # Node base class
 # ---------------------------------------------------------------------------------------------
 
-class Node:
+def _check_name(name) -> None:
+    if name is not None and (not isinstance(name, str) or not name or "." in name):
+        raise ValueError(f"name: expected a non-empty string without '.', got {name!r}")
+
+
+class _Sealed(type):
+    """Seals a node once its constructor returns (see :meth:`Node.__setattr__`)."""
+
+    def __call__(cls, *args, **kw):
+        node = super().__call__(*args, **kw)
+        node.__dict__["_sealed"] = frozenset(k for k in node.__dict__ if not k.startswith("_"))
+        return node
+
+
+class Node(metaclass=_Sealed):
     """Base class of all CSG nodes (primitives, booleans, transforms, modifiers).
 
     Subclasses set ``type_name`` and implement ``_eval``, ``bounds``, ``_to_manifold`` and
     ``_fields`` (the JSON fields besides ``type``, ``name`` and children).
+
+    A node is immutable once built (renders and caches keep what they derived from it): the
+    attributes its constructor set cannot be assigned or deleted, except its ``name``, which may
+    be changed (the keys follow); :meth:`set_params` replaces its parameter values.
     """
+
+    def __setattr__(self, attr: str, value) -> None:
+        if attr not in self.__dict__.get("_sealed", ()):
+            object.__setattr__(self, attr, value)
+        elif attr == "name":
+            _check_name(value)
+            object.__setattr__(self, attr, value)
+        else:
+            raise AttributeError(f"{type(self).__name__}.{attr}: a node cannot be changed after it is built; "
+                                 f"build a new node (or use set_params for its parameters)")
+
+    def __delattr__(self, attr: str) -> None:
+        if attr not in self.__dict__.get("_sealed", ()):
+            object.__delattr__(self, attr)
+        else:
+            raise AttributeError(f"{type(self).__name__}.{attr}: a node cannot be changed after it is built")
+
+    def derived(self, *, children=None, drop_params=(), **attrs) -> "Node":
+        """A shallow copy with new ``children`` and attributes (``attrs``, existing ones only),
+        sharing this node's parameter variables less ``drop_params``: for derived trees such as
+        :func:`sdfcsg.compare.hard_version`. This node is unchanged."""
+        m = copy.copy(self)
+        d = m.__dict__
+        d["_params"] = {k: v for k, v in self._params.items() if k not in drop_params}
+        d.pop("_depth", None)
+        if children is not None:
+            children = tuple(children)
+            for i, c in enumerate(children):
+                if not isinstance(c, Node):
+                    raise TypeError(f"children[{i}]: expected an sdfcsg node, got {type(c).__name__}")
+            d["children"] = children
+        for k, v in attrs.items():
+            if k.startswith("_") or k not in d:
+                raise AttributeError(f"{type(self).__name__}.{k}: no such attribute")
+            d[k] = v
+        return m
 
     type_name: ClassVar[str] = "node"
     #: True when ``sdf`` is the exact Euclidean distance (where the children are exact).
@@ -308,8 +363,7 @@ class Node:
     constraints: ClassVar[dict[str, dict]] = {}
 
     def __init__(self, *, name: str | None = None, children: tuple["Node", ...] = ()):
-        if name is not None and (not isinstance(name, str) or not name or "." in name):
-            raise ValueError(f"name: expected a non-empty string without '.', got {name!r}")
+        _check_name(name)
         for i, c in enumerate(children):
             if not isinstance(c, Node):
                 raise TypeError(f"children[{i}]: expected an sdfcsg node, got {type(c).__name__}")

@@ -335,6 +335,40 @@ def test_kept_walk_leaves_nodes_free_without_the_cycle_collector():
             gc.enable()
 
 
+def test_nodes_are_immutable_but_renameable():
+    # Renders keep what they derive from a node: changing an attribute (Rotate.axis, children,
+    # smooth, ...) would leave them stale. Every node type in the registry, every public attribute.
+    covered = set()
+    for make in EXAMPLES.values():
+        for node in make().walk():
+            covered.add(node.type_name)
+            attrs = [a for a in vars(node) if not a.startswith("_")]
+            assert "children" in attrs and ("axis" in attrs or not isinstance(node, (sc.Rotate, sc.Mirror)))
+            for attr in attrs:
+                if attr == "name":
+                    continue
+                old = vars(node).get(attr)
+                with pytest.raises(AttributeError, match="build a new node"):
+                    setattr(node, attr, getattr(node, attr, None))
+                with pytest.raises(AttributeError):
+                    delattr(node, attr)
+                assert vars(node).get(attr) is old
+            node.name = "renamed"
+            assert node.name == "renamed" and node.node_keys()["renamed"] is node
+            with pytest.raises(ValueError, match="name"):
+                node.name = "a.b"
+            assert node.name == "renamed"
+    assert covered == set(REGISTRY)
+
+
+def test_rotated_render_cannot_go_stale():
+    rot = sc.box((1.0, 0.3, 0.2)).rotate(30.0, axis=(0, 0, 1))
+    before = rot.sdf(np.array([[0.4, 0.1, 0.0]]))
+    with pytest.raises(AttributeError):
+        rot.axis = np.array([1.0, 0.0, 0.0])
+    np.testing.assert_array_equal(rot.sdf(np.array([[0.4, 0.1, 0.0]])), before)
+
+
 @pytest.mark.parametrize("name", ["", "a.b", 3])
 def test_bad_names(name):
     with pytest.raises(ValueError, match="name"):
