@@ -7,8 +7,11 @@ evaluates in float32 (rendering) or float64 (finite-difference checks).
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import functools
 import math
+import sys
 import threading
 from typing import Any, ClassVar, Iterator
 
@@ -295,6 +298,73 @@ def points_like(p):
 # Node base class
 # ---------------------------------------------------------------------------------------------
 
+# ---------------------------------------------------------------------------------------------
+# Deep trees
+# ---------------------------------------------------------------------------------------------
+
+#: Deepest tree (nodes on the longest root-to-leaf path) that evaluation, bounds, meshing and
+#: serialization accept. The walks recurse once per level, a few Python frames each, and some
+#: callers' walks also C stack (about 0.5 KB per level where Python re-enters through C):
+#: 2,000 levels stay within a thread's 8 MB stack; Dr.Jit traces such kernels (5,000-deep
+#: chains were checked), but LLVM compiles them slowly (seconds at 1,000 levels).
+MAX_DEPTH = 2000
+_FRAMES_PER_LEVEL = 12  # the node walks use 2-4 frames per level; upper layers' walks more
+_SHALLOW = 40  # trees up to this depth need no raised limit
+_LIMIT_LOCK = threading.Lock()
+_LIMIT_STATE = {"active": 0, "saved": None}
+
+
+@contextlib.contextmanager
+def deep_tree(node: "Node"):
+    """Context manager letting recursive walks of ``node``'s tree run at its depth: Python's
+    recursion limit is raised (for all threads, restored when the last such context exits) to
+    cover :data:`MAX_DEPTH` levels of walks. A tree deeper than :data:`MAX_DEPTH` raises a
+    ValueError naming its depth. The node entry points (``sdf``, ``sdf_albedo``, ``bounds``,
+    ``to_dict``, ``to_manifold``) use it; upper layers wrap their own walks (rendering, scene
+    files) in it: ``with deep_tree(body): ...``.
+    """
+    depth = node.depth()
+    if depth > MAX_DEPTH:
+        raise ValueError(f"body: the tree is {depth} nodes deep, more than MAX_DEPTH ({MAX_DEPTH}); "
+                         f"balance it (e.g. union(*parts) instead of chained |)")
+    if depth <= _SHALLOW:
+        yield
+        return
+    need = _stack_depth() + _FRAMES_PER_LEVEL * depth + 1000
+    with _LIMIT_LOCK:
+        st = _LIMIT_STATE
+        if st["active"] == 0:
+            st["saved"] = sys.getrecursionlimit()
+        st["active"] += 1
+        if sys.getrecursionlimit() < need:
+            sys.setrecursionlimit(need)
+    try:
+        yield
+    finally:
+        with _LIMIT_LOCK:
+            st["active"] -= 1
+            if st["active"] == 0:
+                sys.setrecursionlimit(st["saved"])
+
+
+def _stack_depth() -> int:
+    f, n = sys._getframe(), 0
+    while f is not None:
+        f, n = f.f_back, n + 1
+    return n
+
+
+def _deep(method):
+    """Runs a node entry point under :func:`deep_tree` when its tree is deep."""
+    @functools.wraps(method)
+    def wrapper(self, *args, **kw):
+        if self.depth() <= _SHALLOW:
+            return method(self, *args, **kw)
+        with deep_tree(self):
+            return method(self, *args, **kw)
+    return wrapper
+
+
 def _check_name(name) -> None:
     if name is not None and (not isinstance(name, str) or not name or "." in name):
         raise ValueError(f"name: expected a non-empty string without '.', got {name!r}")
@@ -371,6 +441,28 @@ class Node(metaclass=_Sealed):
         self.children = tuple(children)
         self._params: dict[str, Any] = {}
         self._memo: dict[str, tuple] = {}
+        for c in self.children:  # (see _flat_operands)
+            c.__dict__["_parents"] = c.__dict__.get("_parents", 0) + 1
+
+    def depth(self) -> int:
+        """Nodes on the longest path from this node to a leaf (1 for a primitive); computed
+        without recursion and kept (children are fixed)."""
+        d = self.__dict__.get("_depth")
+        if d is not None:
+            return d
+        stack = [self]
+        while stack:
+            n = stack[-1]
+            if "_depth" in n.__dict__:
+                stack.pop()
+                continue
+            todo = [c for c in n.children if "_depth" not in c.__dict__]
+            if todo:
+                stack.extend(todo)
+                continue
+            n.__dict__["_depth"] = 1 + max((c.__dict__["_depth"] for c in n.children), default=0)
+            stack.pop()
+        return self.__dict__["_depth"]
 
     def memo(self, name: str, compute):
         """``compute()``, kept until one of this node's own parameters changes (values derived
@@ -409,6 +501,7 @@ class Node(metaclass=_Sealed):
         return any(dr.grad_enabled(v) for v in (self.param_values() if values is None else values))
 
     # -- evaluation ---------------------------------------------------------------------------
+    @_deep
     def sdf(self, points):
         """Signed distance (negative inside).
 
@@ -435,6 +528,7 @@ class Node(metaclass=_Sealed):
     def _eval(self, p):
         raise NotImplementedError
 
+    @_deep
     def sdf_albedo(self, p):
         """(distance, albedo) for Dr.Jit points: a boolean shows the albedo of the surface it picks."""
         _, A = points_like(p)
@@ -468,6 +562,7 @@ class Node(metaclass=_Sealed):
         lo, hi = self.bounds()
         return lo - level, hi + level
 
+    @_deep
     def to_manifold(self, segments: int = DEFAULT_SEGMENTS):
         """The same solid as a ``manifold3d.Manifold`` built with exact mesh booleans.
 
@@ -637,6 +732,7 @@ class Node(metaclass=_Sealed):
         return scalar_param(v) if kind == "scalar" else vec3_param(v)
 
     # -- serialization ------------------------------------------------------------------------
+    @_deep
     def to_dict(self) -> dict:
         """JSON-ready description: ``{"type": ..., "name": ..., <fields>, children}``."""
         d: dict[str, Any] = {"type": self.type_name}
@@ -649,16 +745,20 @@ class Node(metaclass=_Sealed):
         raise NotImplementedError
 
     def __repr__(self):
+        if self.depth() > _SHALLOW:  # (the repr of a deep dict recurses in C)
+            return f"{type(self).__name__}(<{len(self._subtree())} nodes, {self.depth()} deep>)"
         return f"{type(self).__name__}({self.to_dict()})"
 
     # -- operators ----------------------------------------------------------------------------
     def __or__(self, other):
+        """Hard union; chains (``b = b | part``) give one n-ary union (see :func:`_flat_operands`)."""
         from .ops import Union
-        return Union(self, other)
+        return Union(*_flat_operands(Union, self), *_flat_operands(Union, other))
 
     def __and__(self, other):
+        """Hard intersection; chains give one n-ary intersection, as ``|``."""
         from .ops import Intersection
-        return Intersection(self, other)
+        return Intersection(*_flat_operands(Intersection, self), *_flat_operands(Intersection, other))
 
     def __sub__(self, other):
         from .ops import Difference
@@ -695,9 +795,23 @@ class Node(metaclass=_Sealed):
         return Shell(self, thickness, name=name)
 
 
+def _flat_operands(cls, node) -> tuple:
+    """The operands ``node`` stands for in a hard ``cls`` operator: its children where it is
+    itself an unnamed hard ``cls`` that is no other node's child (a chain's previous result),
+    else ``node``. The n-ary boolean is exactly the same solid (min/max are associative, and the
+    albedo goes to the first of equal children either way), with the same parameter keys less
+    the chain's unnamed intermediate nodes, which hold no parameters, and no recursion per part.
+    A node already in a tree stays whole (it is shared: the tree must keep holding it)."""
+    if (type(node) is cls and not node.smooth and node.name is None
+            and not node.__dict__.get("_parents")):
+        return node.children
+    return (node,)
+
+
 class CompositeNode(Node):
     """A node built from children: its box is the sublevel box of its children at level 0."""
 
+    @_deep
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return self._sublevel_bounds(0.0)
 

@@ -2,6 +2,7 @@
 parameter keys, ``set_params``, JSON round trip."""
 
 import json
+import sys
 
 import drjit as dr
 import numpy as np
@@ -550,3 +551,75 @@ def test_json_round_trip_random_trees(seed, n, hard):
     assert back.to_dict() == node.to_dict()
     pts = grad_points(node, np.random.default_rng(seed), n=1000)
     np.testing.assert_array_equal(back.sdf(pts), node.sdf(pts))
+
+
+# ---------------------------------------------------------------------------------------------
+# Deep trees
+# ---------------------------------------------------------------------------------------------
+
+def test_chained_operators_give_one_nary_boolean():
+    parts = [sc.sphere(0.1, center=(0.01 * i, 0, 0)) for i in range(1000)]
+    b = parts[0]
+    for s in parts[1:]:
+        b = b | s
+    assert isinstance(b, sc.Union) and list(b.children) == parts and b.depth() == 2
+    assert b.bounds()[1][0] == pytest.approx(10.09, rel=1e-6)
+    c = parts[0]
+    for s in parts[1:4]:
+        c = c & s
+    assert isinstance(c, sc.Intersection) and list(c.children) == parts[:4]
+    # The same solid and albedo as the nested tree, the same parameter keys.
+    few = [sc.sphere(0.5, center=(0.3 * i, 0, 0), albedo=(0.1 * i, 0, 0)) for i in range(4)]
+    flat = few[0] | few[1] | few[2] | few[3]
+    nested = sc.union(sc.union(sc.union(few[0], few[1]), few[2]), few[3])
+    p = Array3f64(np.linspace(-1, 2, 50), np.zeros(50), np.zeros(50))
+    for a, b2 in zip(flat.sdf_albedo(p), nested.sdf_albedo(p)):
+        np.testing.assert_array_equal(np.array(a), np.array(b2))
+    assert list(flat.params()) == list(nested.params())
+
+
+def test_operators_keep_shared_named_and_smooth_operands_whole():
+    s = [sc.sphere(0.2, center=(0.3 * i, 0, 0)) for i in range(4)]
+    pair = s[0] | s[1]
+    moved = pair.translate((0, 1, 0))        # pair is now in a tree: it stays one node
+    body = pair | moved
+    assert body.children == (pair, moved) and list(pair.children) == s[:2]
+    named = sc.union(s[0], s[1], name="pair")
+    assert (named | s[2]).children == (named, s[2])
+    smooth = sc.union(s[0], s[1], k=0.1)
+    assert (smooth | s[2]).children == (smooth, s[2])
+    assert (s[2] | (s[0] | s[1])).children == (s[2], s[0], s[1])   # right operand too
+    assert ((s[0] | s[1]) - s[2]).children[0].children == (s[0], s[1])
+
+
+def test_deep_trees_evaluate_serialize_and_mesh():
+    # Beyond Python's default recursion limit (1000 frames), within MAX_DEPTH.
+    body = sc.box(1.0)
+    for i in range(400):
+        body = body - sc.sphere(0.01, center=(5, 5, float(i)))
+    np.testing.assert_allclose(body.sdf(np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]])), [-0.5, 1.5])
+    chain = sc.sphere(0.5, name="ball")
+    for _ in range(900):
+        chain = chain.translate((1e-3, 0, 0))
+    assert chain.depth() == 901
+    d = chain.to_dict()
+    assert d["offset"] == pytest.approx([1e-3, 0, 0])
+    lo, hi = chain.bounds()
+    assert lo[0] == pytest.approx(0.4, abs=1e-4) and hi[0] == pytest.approx(1.4, abs=1e-4)
+    assert chain.to_manifold(16).volume() > 0.4
+    assert len(chain.params()) == 903 and "901 deep" in repr(chain)
+    limit = sys.getrecursionlimit()
+    with sc.nodes.deep_tree(chain):
+        assert sys.getrecursionlimit() > 900 * 3
+        json.dumps(chain.to_dict())   # an upper layer's own walk
+    assert sys.getrecursionlimit() == limit
+
+
+def test_too_deep_trees_are_refused_by_depth():
+    chain = sc.sphere(0.5)
+    for _ in range(sc.nodes.MAX_DEPTH):
+        chain = chain.translate((0, 0, 1e-3))
+    with pytest.raises(ValueError, match=f"{sc.nodes.MAX_DEPTH + 1} nodes deep"):
+        chain.sdf(np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="MAX_DEPTH"):
+        chain.to_dict()
