@@ -16,6 +16,8 @@ import contextlib
 import gc
 import weakref
 
+from .nodes import deep_tree
+
 #: Freeze frames and steps of the sdfcsg integrator (set False to trace each one in Python).
 FREEZE = True
 #: Frozen configurations kept per integrator (body structures, spp, AD status); older ones are dropped.
@@ -102,6 +104,7 @@ def _render_frozen(key, scene, state, seed, spp):
     return mitsuba().render(scene, spp=spp, seed=seed)
 
 
+@deep_tree()  # the integrator's walks of deep bodies (see sdfcsg.nodes.MAX_DEPTH)
 def render_frame(scene, spp: int = 1, seed: int = 0, params=None):
     """One frame of a loaded scene as a Dr.Jit tensor, like ``mi.render``, without per-frame Python.
 

@@ -302,11 +302,12 @@ def points_like(p):
 # Deep trees
 # ---------------------------------------------------------------------------------------------
 
-#: Deepest tree (nodes on the longest root-to-leaf path) that evaluation, bounds, meshing and
-#: serialization accept. The walks recurse once per level, a few Python frames each, and some
-#: callers' walks also C stack (about 0.5 KB per level where Python re-enters through C):
-#: 2,000 levels stay within a thread's 8 MB stack; Dr.Jit traces such kernels (5,000-deep
-#: chains were checked), but LLVM compiles them slowly (seconds at 1,000 levels).
+#: Deepest tree (nodes on the longest root-to-leaf path) that the constructors build (and
+#: evaluation, bounds, meshing and serialization walk). The walks recurse once per level, a few
+#: Python frames each; some callers' walks also use C stack (about 0.5 KB per level where
+#: Python re-enters through C): 2,000 levels stay well within a thread's 8 MB stack. Dr.Jit
+#: traces such kernels (5,000-deep chains were checked); LLVM compiles them slowly (seconds at
+#: 1,000 levels).
 MAX_DEPTH = 2000
 _FRAMES_PER_LEVEL = 12  # the node walks use 2-4 frames per level; upper layers' walks more
 _SHALLOW = 40  # trees up to this depth need no raised limit
@@ -315,15 +316,15 @@ _LIMIT_STATE = {"active": 0, "saved": None}
 
 
 @contextlib.contextmanager
-def deep_tree(node: "Node"):
-    """Context manager letting recursive walks of ``node``'s tree run at its depth: Python's
-    recursion limit is raised (for all threads, restored when the last such context exits) to
-    cover :data:`MAX_DEPTH` levels of walks. A tree deeper than :data:`MAX_DEPTH` raises a
-    ValueError naming its depth. The node entry points (``sdf``, ``sdf_albedo``, ``bounds``,
-    ``to_dict``, ``to_manifold``) use it; upper layers wrap their own walks (rendering, scene
-    files) in it: ``with deep_tree(body): ...``.
+def deep_tree(*nodes: "Node"):
+    """Context manager (or, called, decorator) letting recursive walks of the trees of ``nodes``
+    run at their depth: Python's recursion limit is raised (for all threads, restored when the
+    last such context exits) to cover the deepest one's walks; without nodes, to cover any tree
+    (:data:`MAX_DEPTH`, which constructors enforce). The node entry points (``sdf``,
+    ``sdf_albedo``, ``bounds``, ``to_dict``, ``to_manifold``) use it; upper layers wrap their own
+    walks (rendering, scene files) in it: ``with deep_tree(body): ...`` or ``@deep_tree()``.
     """
-    depth = node.depth()
+    depth = max((n.depth() for n in nodes), default=MAX_DEPTH)
     if depth > MAX_DEPTH:
         raise ValueError(f"body: the tree is {depth} nodes deep, more than MAX_DEPTH ({MAX_DEPTH}); "
                          f"balance it (e.g. union(*parts) instead of chained |)")
@@ -441,12 +442,17 @@ class Node(metaclass=_Sealed):
         self.children = tuple(children)
         self._params: dict[str, Any] = {}
         self._memo: dict[str, tuple] = {}
+        depth = 1 + max((c.depth() for c in self.children), default=0)
+        if depth > MAX_DEPTH:
+            raise ValueError(f"children: the tree would be {depth} nodes deep, more than MAX_DEPTH ({MAX_DEPTH}); "
+                             f"balance it (e.g. union(*parts) instead of nesting)")
+        self._depth = depth
         for c in self.children:  # (see _flat_operands)
             c.__dict__["_parents"] = c.__dict__.get("_parents", 0) + 1
 
     def depth(self) -> int:
-        """Nodes on the longest path from this node to a leaf (1 for a primitive); computed
-        without recursion and kept (children are fixed)."""
+        """Nodes on the longest path from this node to a leaf (1 for a primitive, at most
+        :data:`MAX_DEPTH`); computed without recursion and kept (children are fixed)."""
         d = self.__dict__.get("_depth")
         if d is not None:
             return d

@@ -355,3 +355,15 @@ def test_a_step_after_a_failed_step_works(variant_llvm_ad_rgb):
     dr.backward(plain)
     np.testing.assert_allclose(np.array(value), np.array(dr.detach(plain)), rtol=1e-6)
     np.testing.assert_allclose(g, np.array(dr.grad(sp[param_key("hole.radius")])).ravel(), rtol=1e-4)
+
+
+def test_render_frame_of_a_deep_tree():
+    # 1,000 levels: the integrator's own walks (pruning plans, bounds) recurse past Python's
+    # default limit; render_frame runs them under sdfcsg.nodes.deep_tree.
+    chain = sc.sphere(0.5)
+    for _ in range(999):
+        chain = chain.translate((1e-4, 0, 0))
+    assert chain.depth() == 1000
+    img = sc.render(chain, resolution=(8, 8), spp=1)
+    ref = sc.render(sc.sphere(0.5, center=(0.0999, 0, 0)), resolution=(8, 8), spp=1)
+    np.testing.assert_allclose(img, ref, atol=2e-3)

@@ -617,9 +617,11 @@ def test_deep_trees_evaluate_serialize_and_mesh():
 
 def test_too_deep_trees_are_refused_by_depth():
     chain = sc.sphere(0.5)
-    for _ in range(sc.nodes.MAX_DEPTH):
+    for _ in range(sc.nodes.MAX_DEPTH - 1):
         chain = chain.translate((0, 0, 1e-3))
-    with pytest.raises(ValueError, match=f"{sc.nodes.MAX_DEPTH + 1} nodes deep"):
-        chain.sdf(np.zeros((1, 3)))
+    assert chain.depth() == sc.nodes.MAX_DEPTH
+    assert chain.bounds()[1][2] == pytest.approx(0.5 + 1e-3 * (sc.nodes.MAX_DEPTH - 1), rel=1e-4)
+    with pytest.raises(ValueError, match=f"children: the tree would be {sc.nodes.MAX_DEPTH + 1} nodes deep"):
+        chain.translate((0, 0, 1e-3))
     with pytest.raises(ValueError, match="MAX_DEPTH"):
-        chain.to_dict()
+        chain | sc.box(1.0).translate((0, 0, 1)) - chain
