@@ -282,7 +282,9 @@ class Ellipsoid(Primitive):
     def _local(self, q, p):
         r = self._v("radii", p)
         rmin = fmin(fmin(r.x, r.y), r.z)
-        return (safe_norm(q / r) - 1.0) * rmin
+        # (|q/r| - 1) rmin, with q scaled down (rmin/r <= 1) instead of up: q/r's float32 square
+        # overflows far from a thin ellipsoid.
+        return safe_norm(q * (rmin / r)) - rmin
 
     def _local_bounds(self):
         r = self.value("radii")

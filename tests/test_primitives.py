@@ -234,3 +234,13 @@ def test_values_below_float32_normal_range():
         ball.set_params({"b.radius": 1e-40})
     # A direction keeps its tiny components until it is normalized in float64.
     np.testing.assert_allclose(sc.plane((1e-39, 1e-39, 0)).value("normal"), [2 ** -0.5, 2 ** -0.5, 0], rtol=1e-7)
+
+
+def test_thin_ellipsoid_stays_finite_far_away():
+    # q / radii squared in float32 overflowed at 1e9 from a 1e-12-thin ellipsoid.
+    node = sc.ellipsoid((sc.nodes.MIN_LENGTH, 1.0, 1.0))
+    p = np.array([[1e9, 0, 0], [0, 3.0, 0], [0.0, 0.0, 0.0]], dtype=np.float32)
+    d = node.sdf(p)
+    assert np.all(np.isfinite(d))
+    np.testing.assert_allclose(d[:2], [1e9, 2e-12], rtol=1e-5)
+    assert d[2] < 0
