@@ -3,6 +3,12 @@
 Every node holds its differentiable parameters as opaque Dr.Jit variables (float32, size 1) in
 ``self._params``; evaluation casts them to the precision of the query points, so the same tree
 evaluates in float32 (rendering) or float64 (finite-difference checks).
+
+Constructors and ``set_params`` check parameters by one path (``check_scalar``/``check_vec3``
+with the node's ``constraints``), on the float32 values stored: lengths and coordinates within
++-:data:`MAX_LENGTH`, positive lengths at least :data:`MIN_LENGTH`, so that the formulas'
+float32 squares stay finite and the smallest solid has an inside. Nodes are immutable once built
+(except ``name``), and trees at most :data:`MAX_DEPTH` deep (:func:`deep_tree`).
 """
 
 from __future__ import annotations
@@ -805,9 +811,10 @@ def _flat_operands(cls, node) -> tuple:
     """The operands ``node`` stands for in a hard ``cls`` operator: its children where it is
     itself an unnamed hard ``cls`` that is no other node's child (a chain's previous result),
     else ``node``. The n-ary boolean is exactly the same solid (min/max are associative, and the
-    albedo goes to the first of equal children either way), with the same parameter keys less
-    the chain's unnamed intermediate nodes, which hold no parameters, and no recursion per part.
-    A node already in a tree stays whole (it is shared: the tree must keep holding it)."""
+    albedo goes to the first of equal children either way) without a recursion level per part;
+    the chain's intermediate nodes, which hold no parameters, are not in it (so later unnamed
+    nodes of their type are numbered without them). A node already in a tree stays whole (it is
+    shared: the tree must keep holding it), as do named and smooth ones."""
     if (type(node) is cls and not node.smooth and node.name is None
             and not node.__dict__.get("_parents")):
         return node.children

@@ -127,7 +127,11 @@ class Rotate(_Linear):
 
 @register
 class Scale(Transform):
-    """Uniform scale by ``factor`` > 0 about the origin: ``s * f(p / s)``."""
+    """Uniform scale by ``factor`` > 0 about the origin: ``s * f(p / s)``.
+
+    The factor is a length ratio in [MIN_LENGTH, MAX_LENGTH], and the scaled child must stay
+    within +-MAX_LENGTH. The child sees ``p / s``: a small factor enlarges far points (with
+    ``s = 1e-12``, world points beyond about 1e7 overflow the child's float32 squares)."""
     type_name = "scale"
     constraints = {"factor": {"positive": True, "length": True}}
     checks_subtree = True
