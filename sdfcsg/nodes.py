@@ -3,11 +3,22 @@
 Every node holds its differentiable parameters as opaque Dr.Jit variables (float32, size 1) in
 ``self._params``; evaluation casts them to the precision of the query points, so the same tree
 evaluates in float32 (rendering) or float64 (finite-difference checks).
+
+Constructors and ``set_params`` check parameters by one path (``check_scalar``/``check_vec3``
+with the node's ``constraints``), on the float32 values stored: lengths and coordinates within
++-:data:`MAX_LENGTH`, positive lengths at least :data:`MIN_LENGTH`, so that the formulas'
+float32 squares stay finite and the smallest solid has an inside. Nodes are immutable once built
+(except ``name``), and trees at most :data:`MAX_DEPTH` deep (:func:`deep_tree`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import copy
+import functools
 import math
+import sys
+import threading
 from typing import Any, ClassVar, Iterator
 
 import drjit as dr
@@ -19,6 +30,19 @@ from .fastmath import fmax
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)
 DEFAULT_SEGMENTS = 128
 FLOAT32_MAX = float(np.finfo(np.float32).max)
+#: Smallest normal float32: a non-zero parameter below it would be stored as a subnormal or 0.
+FLOAT32_TINY = float(np.finfo(np.float32).tiny)
+#: Largest magnitude of a length or coordinate parameter (radii, sizes, centres, offsets, ...).
+#: The formulas square coordinates in float32 (squared norms of differences of a few such
+#: values): ``3 * (4 * MAX_LENGTH)**2`` stays far below ``FLOAT32_MAX`` (3.4e38).
+MAX_LENGTH = 1e18
+#: Smallest positive length (radii, sizes, smooth radius ``k``, shell thickness, scale factor):
+#: well above :func:`safe_norm`'s floor (1e-15), which would leave a smaller solid no inside,
+#: and with a square (1e-24) in float32's normal range.
+MIN_LENGTH = 1e-12
+#: Lock held by :meth:`Node.set_params` while it validates and swaps parameter values; renderers
+#: hold it while they read them, so a ``set_params`` from another thread waits for the frame.
+PARAMS_LOCK = threading.RLock()
 
 #: name -> Node subclass; serves the scene file and the CLI.
 REGISTRY: dict[str, type["Node"]] = {}
@@ -33,7 +57,12 @@ def register(cls):
 
 
 class NoExactMeshError(TypeError):
-    """Raised by ``to_manifold()`` for nodes without an exact mesh-boolean counterpart."""
+    """Raised by ``to_manifold()`` for nodes without an exact mesh-boolean counterpart; ``node``
+    is the node, named in the message by its key in the tree (as in ``body.params()``)."""
+
+    def __init__(self, msg: str, node: "Node | None" = None):
+        super().__init__(msg)
+        self.node = node
 
 
 # ---------------------------------------------------------------------------------------------
@@ -50,7 +79,10 @@ def _as_float(value, name: str) -> float:
         raise TypeError(f"{name}: expected a number, got null/None")
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise TypeError(f"{name}: expected a number, got {type(value).__name__}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # a Python int beyond float64
+        raise ValueError(f"{name}: {_digits(value)} is out of float32 range (|x| <= {FLOAT32_MAX:.3g})") from None
     if not math.isfinite(v):
         raise ValueError(f"{name}: expected a finite number, got {v}")
     if abs(v) > FLOAT32_MAX:
@@ -59,8 +91,25 @@ def _as_float(value, name: str) -> float:
     return v
 
 
+def _tiny(v: np.ndarray) -> np.ndarray:
+    """Where a non-zero value would be stored as a float32 subnormal or 0."""
+    return (v != 0) & (np.abs(v) < FLOAT32_TINY)
+
+
+def _refuse_tiny(v, name: str) -> None:
+    # A positive parameter stored as 0 or a subnormal: a radius of 0, a blend radius dividing by 0.
+    raise ValueError(f"{name}: {v} rounds to 0 or a subnormal in float32 (positive values need "
+                     f">= {FLOAT32_TINY:.3g})")
+
+
+def _digits(value) -> str:
+    return f"an integer of {len(str(abs(int(value))))} digits"
+
+
 def _as_vec3(value, name: str) -> np.ndarray:
     if isinstance(value, (Array3f, Array3f64)):
+        if dr.width(value) != 1:
+            raise ValueError(f"{name}: expected one 3-vector, got an array of width {dr.width(value)}")
         value = np.array(dr.detach(value), dtype=np.float64).reshape(3)
     if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
         raise TypeError(f"{name}: expected 3 numbers, got {type(value).__name__}")
@@ -69,29 +118,77 @@ def _as_vec3(value, name: str) -> np.ndarray:
     return np.array([_as_float(v, f"{name}[{i}]") for i, v in enumerate(value)])
 
 
-def check_scalar(value, name: str, *, positive=False, nonnegative=False) -> float:
-    """Validate a scalar parameter; errors name ``name``."""
+def _check_length(v32: np.ndarray, v, name: str, positive: bool, what: str) -> None:
+    if np.any(np.abs(v32) > MAX_LENGTH):
+        raise ValueError(f"{name}: {what} must lie within +-{MAX_LENGTH:g} (MAX_LENGTH: float32 squares of "
+                         f"coordinates must stay finite), got {v}")
+    if positive and np.any(v32 < float(np.float32(MIN_LENGTH))):  # MIN_LENGTH itself passes
+        raise ValueError(f"{name}: {what} must be >= {MIN_LENGTH:g} (MIN_LENGTH: smaller solids have no "
+                         f"float32 inside), got {v}")
+
+
+def check_scalar(value, name: str, *, positive=False, nonnegative=False, length=False) -> float:
+    """Validate a scalar parameter; errors name ``name``.
+
+    Every number must be finite and within the float32 range; the rules hold for the float32
+    value a parameter stores. A non-zero value below the normal float32 range is refused where it
+    must be positive, and returned as 0 elsewhere (not stored as a subnormal). ``length``: a
+    length or coordinate, within +-:data:`MAX_LENGTH`, and with ``positive`` at least
+    :data:`MIN_LENGTH`.
+    """
     v = _as_float(value, name)
-    if positive and not v > 0:
+    if _tiny(np.array(v)):
+        if positive:
+            _refuse_tiny(v, name)
+        v = 0.0  # closer to 0 than any normal float32: stored as 0, not as a subnormal
+    v32 = float(np.float32(v))
+    if positive and not v32 > 0:
         raise ValueError(f"{name}: must be > 0, got {v}")
-    if nonnegative and not v >= 0:
+    if nonnegative and not v32 >= 0:
         raise ValueError(f"{name}: must be >= 0, got {v}")
+    if length:
+        _check_length(np.array(v32), v, name, positive, "the value")
     return v
 
 
 def check_vec3(value, name: str, *, positive=False, unit_interval=False, nonzero=False,
-               scalar_ok=False) -> np.ndarray:
-    """Validate a 3-vector parameter (``scalar_ok`` broadcasts a number); errors name ``name``."""
+               scalar_ok=False, length=False) -> np.ndarray:
+    """Validate a 3-vector parameter (``scalar_ok`` broadcasts a number); errors name ``name``.
+
+    The rules hold for the float32 values stored, as in :func:`check_scalar` (``length``:
+    every component; the components of a ``nonzero`` direction are returned as given).
+    """
     if scalar_ok and isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool):
         value = [value] * 3
     v = _as_vec3(value, name)
-    if positive and not np.all(v > 0):
+    tiny = _tiny(v)
+    if positive and np.any(tiny):
+        _refuse_tiny(v.tolist(), name)
+    if not nonzero:  # (a direction is normalized from its float64 components)
+        v[tiny] = 0.0
+    v32 = v.astype(np.float32).astype(np.float64)
+    if positive and not np.all(v32 > 0):
         raise ValueError(f"{name}: all components must be > 0, got {v.tolist()}")
-    if unit_interval and not np.all((v >= 0) & (v <= 1)):
+    if unit_interval and not np.all((v32 >= 0) & (v32 <= 1)):
         raise ValueError(f"{name}: components must lie in [0, 1], got {v.tolist()}")
     if nonzero and not np.linalg.norm(v) > 0:
         raise ValueError(f"{name}: must be a non-zero vector")
+    if length:
+        _check_length(v32, v.tolist(), name, positive, "components")
     return v
+
+
+def unit_vector(v) -> np.ndarray:
+    """``v / |v|`` computed in float64 (a float32 norm of tiny or huge components underflows or
+    overflows). A vector already unit to float32 precision is kept as it is: normalizing a stored
+    float32 unit vector again can move its last bit, and a saved scene must reload exactly."""
+    v = np.asarray(v, dtype=np.float64)
+    n = float(np.linalg.norm(v))
+    if abs(n - 1.0) <= 1e-6:
+        return v
+    u = v / n
+    u[np.abs(u) < FLOAT32_TINY] = 0.0  # would be float32 subnormals
+    return u
 
 
 def scalar_param(v: float) -> Float:
@@ -204,15 +301,137 @@ def points_like(p):
 
 
 # ---------------------------------------------------------------------------------------------
+# Deep trees
+# ---------------------------------------------------------------------------------------------
+
+#: Deepest tree (nodes on the longest root-to-leaf path) that the constructors build (and
+#: evaluation, bounds, meshing and serialization walk). The walks recurse once per level, a few
+#: Python frames each; some callers' walks also use C stack (about 0.5 KB per level where
+#: Python re-enters through C): 2,000 levels stay well within a thread's 8 MB stack. Dr.Jit
+#: traces such kernels (5,000-deep chains were checked); LLVM compiles them slowly (seconds at
+#: 1,000 levels).
+MAX_DEPTH = 2000
+_FRAMES_PER_LEVEL = 12  # the node walks use 2-4 frames per level; upper layers' walks more
+_SHALLOW = 40  # trees up to this depth need no raised limit
+_LIMIT_LOCK = threading.Lock()
+_LIMIT_STATE = {"active": 0, "saved": None}
+
+
+@contextlib.contextmanager
+def deep_tree(*nodes: "Node"):
+    """Context manager (or, called, decorator) letting recursive walks of the trees of ``nodes``
+    run at their depth: Python's recursion limit is raised (for all threads, restored when the
+    last such context exits) to cover the deepest one's walks; without nodes, to cover any tree
+    (:data:`MAX_DEPTH`, which constructors enforce). The node entry points (``sdf``,
+    ``sdf_albedo``, ``bounds``, ``to_dict``, ``to_manifold``) use it; upper layers wrap their own
+    walks (rendering, scene files) in it: ``with deep_tree(body): ...`` or ``@deep_tree()``.
+    """
+    depth = max((n.depth() for n in nodes), default=MAX_DEPTH)
+    if depth > MAX_DEPTH:
+        raise ValueError(f"body: the tree is {depth} nodes deep, more than MAX_DEPTH ({MAX_DEPTH}); "
+                         f"balance it (e.g. union(*parts) instead of chained |)")
+    if depth <= _SHALLOW:
+        yield
+        return
+    need = _stack_depth() + _FRAMES_PER_LEVEL * depth + 1000
+    with _LIMIT_LOCK:
+        st = _LIMIT_STATE
+        if st["active"] == 0:
+            st["saved"] = sys.getrecursionlimit()
+        st["active"] += 1
+        if sys.getrecursionlimit() < need:
+            sys.setrecursionlimit(need)
+    try:
+        yield
+    finally:
+        with _LIMIT_LOCK:
+            st["active"] -= 1
+            if st["active"] == 0:
+                sys.setrecursionlimit(st["saved"])
+
+
+def _stack_depth() -> int:
+    f, n = sys._getframe(), 0
+    while f is not None:
+        f, n = f.f_back, n + 1
+    return n
+
+
+def _deep(method):
+    """Runs a node entry point under :func:`deep_tree` when its tree is deep."""
+    @functools.wraps(method)
+    def wrapper(self, *args, **kw):
+        if self.depth() <= _SHALLOW:
+            return method(self, *args, **kw)
+        with deep_tree(self):
+            return method(self, *args, **kw)
+    return wrapper
+
+
+# ---------------------------------------------------------------------------------------------
 # Node base class
 # ---------------------------------------------------------------------------------------------
 
-class Node:
+def _check_name(name) -> None:
+    if name is not None and (not isinstance(name, str) or not name or "." in name):
+        raise ValueError(f"name: expected a non-empty string without '.', got {name!r}")
+
+
+class _Sealed(type):
+    """Seals a node once its constructor returns (see :meth:`Node.__setattr__`)."""
+
+    def __call__(cls, *args, **kw):
+        node = super().__call__(*args, **kw)
+        node.__dict__["_sealed"] = frozenset(k for k in node.__dict__ if not k.startswith("_"))
+        return node
+
+
+class Node(metaclass=_Sealed):
     """Base class of all CSG nodes (primitives, booleans, transforms, modifiers).
 
     Subclasses set ``type_name`` and implement ``_eval``, ``bounds``, ``_to_manifold`` and
     ``_fields`` (the JSON fields besides ``type``, ``name`` and children).
+
+    A node is immutable once built (renders and caches keep what they derived from it): the
+    attributes its constructor set cannot be assigned or deleted, except its ``name``, which may
+    be changed (the keys follow); :meth:`set_params` replaces its parameter values.
     """
+
+    def __setattr__(self, attr: str, value) -> None:
+        if attr not in self.__dict__.get("_sealed", ()):
+            object.__setattr__(self, attr, value)
+        elif attr == "name":
+            _check_name(value)
+            object.__setattr__(self, attr, value)
+        else:
+            raise AttributeError(f"{type(self).__name__}.{attr}: a node cannot be changed after it is built; "
+                                 f"build a new node (or use set_params for its parameters)")
+
+    def __delattr__(self, attr: str) -> None:
+        if attr not in self.__dict__.get("_sealed", ()):
+            object.__delattr__(self, attr)
+        else:
+            raise AttributeError(f"{type(self).__name__}.{attr}: a node cannot be changed after it is built")
+
+    def derived(self, *, children=None, drop_params=(), **attrs) -> "Node":
+        """A shallow copy with new ``children`` and attributes (``attrs``, existing ones only),
+        sharing this node's parameter variables less ``drop_params``: for derived trees such as
+        :func:`sdfcsg.compare.hard_version`. This node is unchanged."""
+        m = copy.copy(self)
+        d = m.__dict__
+        d["_params"] = {k: v for k, v in self._params.items() if k not in drop_params}
+        d.pop("_depth", None)
+        if children is not None:
+            children = tuple(children)
+            for i, c in enumerate(children):
+                if not isinstance(c, Node):
+                    raise TypeError(f"children[{i}]: expected an sdfcsg node, got {type(c).__name__}")
+            d["children"] = children
+        for k, v in attrs.items():
+            if k.startswith("_") or k not in d:
+                raise AttributeError(f"{type(self).__name__}.{k}: no such attribute")
+            d[k] = v
+        return m
 
     type_name: ClassVar[str] = "node"
     #: True when ``sdf`` is the exact Euclidean distance (where the children are exact).
@@ -221,8 +440,7 @@ class Node:
     constraints: ClassVar[dict[str, dict]] = {}
 
     def __init__(self, *, name: str | None = None, children: tuple["Node", ...] = ()):
-        if name is not None and (not isinstance(name, str) or not name or "." in name):
-            raise ValueError(f"name: expected a non-empty string without '.', got {name!r}")
+        _check_name(name)
         for i, c in enumerate(children):
             if not isinstance(c, Node):
                 raise TypeError(f"children[{i}]: expected an sdfcsg node, got {type(c).__name__}")
@@ -230,6 +448,33 @@ class Node:
         self.children = tuple(children)
         self._params: dict[str, Any] = {}
         self._memo: dict[str, tuple] = {}
+        depth = 1 + max((c.depth() for c in self.children), default=0)
+        if depth > MAX_DEPTH:
+            raise ValueError(f"children: the tree would be {depth} nodes deep, more than MAX_DEPTH ({MAX_DEPTH}); "
+                             f"balance it (e.g. union(*parts) instead of nesting)")
+        self._depth = depth
+        for c in self.children:  # (see _flat_operands)
+            c.__dict__["_parents"] = c.__dict__.get("_parents", 0) + 1
+
+    def depth(self) -> int:
+        """Nodes on the longest path from this node to a leaf (1 for a primitive, at most
+        :data:`MAX_DEPTH`); computed without recursion and kept (children are fixed)."""
+        d = self.__dict__.get("_depth")
+        if d is not None:
+            return d
+        stack = [self]
+        while stack:
+            n = stack[-1]
+            if "_depth" in n.__dict__:
+                stack.pop()
+                continue
+            todo = [c for c in n.children if "_depth" not in c.__dict__]
+            if todo:
+                stack.extend(todo)
+                continue
+            n.__dict__["_depth"] = 1 + max((c.__dict__["_depth"] for c in n.children), default=0)
+            stack.pop()
+        return self.__dict__["_depth"]
 
     def memo(self, name: str, compute):
         """``compute()``, kept until one of this node's own parameters changes (values derived
@@ -268,6 +513,7 @@ class Node:
         return any(dr.grad_enabled(v) for v in (self.param_values() if values is None else values))
 
     # -- evaluation ---------------------------------------------------------------------------
+    @_deep
     def sdf(self, points):
         """Signed distance (negative inside).
 
@@ -278,6 +524,8 @@ class Node:
             arr = np.asarray(points)
             if arr.ndim != 2 or arr.shape[1] != 3:
                 raise ValueError(f"points: expected an array of shape (N, 3), got {arr.shape}")
+            if len(arr) == 0:  # Dr.Jit has no empty arrays of points to evaluate
+                return np.zeros(0, dtype=np.float32 if arr.dtype == np.float32 else np.float64)
             if arr.dtype == np.float32:
                 p = Array3f(arr.T.copy())
             else:
@@ -292,6 +540,7 @@ class Node:
     def _eval(self, p):
         raise NotImplementedError
 
+    @_deep
     def sdf_albedo(self, p):
         """(distance, albedo) for Dr.Jit points: a boolean shows the albedo of the surface it picks."""
         _, A = points_like(p)
@@ -325,6 +574,7 @@ class Node:
         lo, hi = self.bounds()
         return lo - level, hi + level
 
+    @_deep
     def to_manifold(self, segments: int = DEFAULT_SEGMENTS):
         """The same solid as a ``manifold3d.Manifold`` built with exact mesh booleans.
 
@@ -332,11 +582,21 @@ class Node:
         """
         if isinstance(segments, bool) or not isinstance(segments, (int, np.integer)) or segments < 3:
             raise ValueError(f"segments: expected an integer >= 3, got {segments!r}")
-        return self._to_manifold(int(segments))
+        try:
+            return self._to_manifold(int(segments))
+        except NoExactMeshError as e:
+            keys = {id(n): k for k, n in self.node_keys().items()}
+            if e.node is None or id(e.node) not in keys:
+                raise
+            raise NoExactMeshError(self._no_mesh_message(e.node, keys[id(e.node)]), e.node) from None
+
+    @staticmethod
+    def _no_mesh_message(node: "Node", key: str) -> str:
+        return (f"node {key!r} ({node.type_name}) has no exact mesh-boolean counterpart; "
+                f"use body.to_mesh() for an SDF mesh instead")
 
     def _to_manifold(self, segments: int):
-        raise NoExactMeshError(f"node {self.label()!r} ({self.type_name}) has no exact mesh-boolean "
-                               f"counterpart; use body.to_mesh() for an SDF mesh instead")
+        raise NoExactMeshError(self._no_mesh_message(self, self.label()), self)
 
     # -- parameters ---------------------------------------------------------------------------
     def label(self) -> str:
@@ -410,11 +670,21 @@ class Node:
     def set_params(self, values: dict[str, Any]) -> None:
         """Replace parameters by dotted key; values are numbers/vectors or Dr.Jit variables.
 
-        Constraints (positive radii, ...) are checked; nothing is changed if any value is bad.
+        Constraints (positive radii, ...) are checked as the constructors check them; nothing is
+        changed if any value is bad. Holds :data:`PARAMS_LOCK` while it checks and swaps.
         """
+        if not isinstance(values, dict):
+            raise TypeError(f"values: expected a dict of dotted key -> value (as body.params() gives), "
+                            f"got {type(values).__name__}")
+        with PARAMS_LOCK:
+            self._set_params(values)
+
+    def _set_params(self, values: dict[str, Any]) -> None:
         nodes = self.node_keys()
         staged = []
         for key, value in values.items():
+            if not isinstance(key, str):
+                raise TypeError(f"values: keys must be dotted parameter names, got {key!r}")
             prefix, _, pname = key.rpartition(".")
             node = nodes.get(prefix)
             if node is None or pname not in node._params:
@@ -423,9 +693,12 @@ class Node:
         old = [(node, pname, node._params[pname]) for node, pname, _ in staged]
         for node, pname, v in staged:
             node._params[pname] = v
-        # Cross-parameter rules (torus minor < major, ...) need the new values together.
+        # Cross-parameter rules (torus minor < major, ...) need the new values together; rules on
+        # a subtree (a scale's extent) see a change anywhere below.
         prefix = {id(n): k for k, n in nodes.items()}
-        for node in {id(n): n for n, _, _ in staged}.values():
+        check = {id(n): n for n, _, _ in staged}
+        check.update((id(n), n) for n in nodes.values() if n.checks_subtree)
+        for node in check.values():
             try:
                 node._check()
             except ValueError as e:
@@ -433,22 +706,45 @@ class Node:
                     n._params[pname] = v
                 raise ValueError(f"{prefix[id(node)]}.{e}") from None
 
+    #: Whether :meth:`_check` reads the subtree's parameters (``set_params`` then runs it on any change).
+    checks_subtree: ClassVar[bool] = False
+
     def _check(self):
         """Cross-parameter checks, run on construction and by ``set_params`` (raise ValueError)."""
 
+    def _adjust(self, pname: str, v):
+        """The value stored for the checked float64 value ``v`` of ``pname`` (a plane normal is
+        normalized, an angle reduced): done in float64 before the float32 rounding. For a vector,
+        the adjusted value must be a positive multiple of ``v``."""
+        return v
+
+    def _store(self, pname: str, kind: str, value, **extra) -> None:
+        """Check and store parameter ``pname`` (``kind``: ``"scalar"`` or ``"vec3"``) as
+        ``set_params`` does (``extra``: constructor-only rules, such as ``scalar_ok``)."""
+        self._params[pname] = self._coerce(pname, kind, value, pname, extra)
+
     def _coerce_param(self, pname: str, value, key: str):
-        old = self._params[pname]
-        rules = self.constraints.get(pname, {})
+        kind = "scalar" if isinstance(self._params[pname], Float) else "vec3"
+        return self._coerce(pname, kind, value, key, {})
+
+    def _coerce(self, pname: str, kind: str, value, key: str, extra: dict):
+        rules = {**self.constraints.get(pname, {}), **extra}
+        check = check_scalar if kind == "scalar" else check_vec3
         if dr.is_array_v(value) and dr.width(value) == 1 and dr.grad_enabled(value):
             # An attached variable (e.g. from an optimizer): keep it, so gradients flow.
-            val = to_numpy(value)
-            (check_scalar if isinstance(old, Float) else check_vec3)(val, key, **rules)
-            return Float(value) if isinstance(old, Float) else Array3f(value)
-        if isinstance(old, Float):
-            return scalar_param(check_scalar(value, key, **rules))
-        return vec3_param(check_vec3(value, key, **rules))
+            val = check(to_numpy(value), key, **rules)
+            new = self._adjust(pname, val)
+            var = Float(value) if kind == "scalar" else Array3f(value)
+            if kind == "scalar" and new != val:  # same derivative, shifted value
+                var = Float(new) + (var - dr.detach(var))
+            elif kind == "vec3" and not np.array_equal(new, val):
+                var = var * Float(float(np.linalg.norm(new) / np.linalg.norm(val)))
+            return var
+        v = self._adjust(pname, check(value, key, **rules))
+        return scalar_param(v) if kind == "scalar" else vec3_param(v)
 
     # -- serialization ------------------------------------------------------------------------
+    @_deep
     def to_dict(self) -> dict:
         """JSON-ready description: ``{"type": ..., "name": ..., <fields>, children}``."""
         d: dict[str, Any] = {"type": self.type_name}
@@ -461,16 +757,20 @@ class Node:
         raise NotImplementedError
 
     def __repr__(self):
+        if self.depth() > _SHALLOW:  # (the repr of a deep dict recurses in C)
+            return f"{type(self).__name__}(<{len(self._subtree())} nodes, {self.depth()} deep>)"
         return f"{type(self).__name__}({self.to_dict()})"
 
     # -- operators ----------------------------------------------------------------------------
     def __or__(self, other):
+        """Hard union; chains (``b = b | part``) give one n-ary union (see :func:`_flat_operands`)."""
         from .ops import Union
-        return Union(self, other)
+        return Union(*_flat_operands(Union, self), *_flat_operands(Union, other))
 
     def __and__(self, other):
+        """Hard intersection; chains give one n-ary intersection, as ``|``."""
         from .ops import Intersection
-        return Intersection(self, other)
+        return Intersection(*_flat_operands(Intersection, self), *_flat_operands(Intersection, other))
 
     def __sub__(self, other):
         from .ops import Difference
@@ -507,9 +807,24 @@ class Node:
         return Shell(self, thickness, name=name)
 
 
+def _flat_operands(cls, node) -> tuple:
+    """The operands ``node`` stands for in a hard ``cls`` operator: its children where it is
+    itself an unnamed hard ``cls`` that is no other node's child (a chain's previous result),
+    else ``node``. The n-ary boolean is exactly the same solid (min/max are associative, and the
+    albedo goes to the first of equal children either way) without a recursion level per part;
+    the chain's intermediate nodes, which hold no parameters, are not in it (so later unnamed
+    nodes of their type are numbered without them). A node already in a tree stays whole (it is
+    shared: the tree must keep holding it), as do named and smooth ones."""
+    if (type(node) is cls and not node.smooth and node.name is None
+            and not node.__dict__.get("_parents")):
+        return node.children
+    return (node,)
+
+
 class CompositeNode(Node):
     """A node built from children: its box is the sublevel box of its children at level 0."""
 
+    @_deep
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return self._sublevel_bounds(0.0)
 

@@ -2,6 +2,7 @@
 parameter keys, ``set_params``, JSON round trip."""
 
 import json
+import sys
 
 import drjit as dr
 import numpy as np
@@ -138,8 +139,9 @@ def fd_param(node, key, comp, pts, h):
     def at(d):
         v = value0 + d if comp is None else value0 + d * np.eye(3)[comp]
         node.set_params({key: v})
-        stored = to_numpy(node.params()[key])
-        return (stored if comp is None else stored[comp]), node.sdf(pts)
+        # The step as float32 holds it (a plane normal is stored normalized, f does not change).
+        stored = np.float32(v).astype(np.float64)
+        return (float(stored) if comp is None else stored[comp]), node.sdf(pts)
 
     x0 = value0 if comp is None else value0[comp]
     rules = node.node_keys()[key.rpartition(".")[0]].constraints.get(key.rpartition(".")[2], {})
@@ -334,6 +336,40 @@ def test_kept_walk_leaves_nodes_free_without_the_cycle_collector():
             gc.enable()
 
 
+def test_nodes_are_immutable_but_renameable():
+    # Renders keep what they derive from a node: changing an attribute (Rotate.axis, children,
+    # smooth, ...) would leave them stale. Every node type in the registry, every public attribute.
+    covered = set()
+    for make in EXAMPLES.values():
+        for node in make().walk():
+            covered.add(node.type_name)
+            attrs = [a for a in vars(node) if not a.startswith("_")]
+            assert "children" in attrs and ("axis" in attrs or not isinstance(node, (sc.Rotate, sc.Mirror)))
+            for attr in attrs:
+                if attr == "name":
+                    continue
+                old = vars(node).get(attr)
+                with pytest.raises(AttributeError, match="build a new node"):
+                    setattr(node, attr, getattr(node, attr, None))
+                with pytest.raises(AttributeError):
+                    delattr(node, attr)
+                assert vars(node).get(attr) is old
+            node.name = "renamed"
+            assert node.name == "renamed" and node.node_keys()["renamed"] is node
+            with pytest.raises(ValueError, match="name"):
+                node.name = "a.b"
+            assert node.name == "renamed"
+    assert covered == set(REGISTRY)
+
+
+def test_rotated_render_cannot_go_stale():
+    rot = sc.box((1.0, 0.3, 0.2)).rotate(30.0, axis=(0, 0, 1))
+    before = rot.sdf(np.array([[0.4, 0.1, 0.0]]))
+    with pytest.raises(AttributeError):
+        rot.axis = np.array([1.0, 0.0, 0.0])
+    np.testing.assert_array_equal(rot.sdf(np.array([[0.4, 0.1, 0.0]])), before)
+
+
 @pytest.mark.parametrize("name", ["", "a.b", 3])
 def test_bad_names(name):
     with pytest.raises(ValueError, match="name"):
@@ -358,6 +394,16 @@ def test_set_params_changes_f(rng):
     ({"union0.k": -0.1}, ValueError, "union0.k"),
     ({"round0.radius": -0.1}, ValueError, "round0.radius"),
     ({"brick.size": (1, -1, 1)}, ValueError, "brick.size"),
+    # What float32 cannot hold, by the constructors' rules.
+    ({"ball.radius": 1e-46}, ValueError, "ball.radius"),
+    ({"ball.radius": 1e-30}, ValueError, "ball.radius"),
+    ({"ball.radius": 1e30}, ValueError, "ball.radius"),
+    ({"ball.radius": 10 ** 400}, ValueError, "ball.radius"),
+    ({"union0.k": 1e-46}, ValueError, "union0.k"),
+    ({"scale0.factor": 1e-30}, ValueError, "scale0.factor"),
+    ({"scale0.factor": 1e18, "ball.radius": 2.0}, ValueError, "scale0.factor"),  # beyond MAX_LENGTH
+    ({"ball.radius": 1e18}, ValueError, "scale0.factor"),  # the same, from below the scale
+    ({"brick.center": (0, 1e30, 0)}, ValueError, "brick.center"),
 ])
 def test_set_params_validates_all_or_nothing(values, err, match):
     body = sc.union(sc.sphere(1.0, name="ball").scale(1.2), B(), k=0.2).round(0.05)
@@ -391,6 +437,46 @@ def test_set_params_checks_cross_parameter_rules(make, bad, good, match):
     node.set_params(good)   # changed together, the rule holds
     for k, v in good.items():
         np.testing.assert_allclose(to_numpy(node.params()[k]), v, rtol=1e-6)
+
+
+def test_set_params_takes_a_dict():
+    body = S()
+    with pytest.raises(TypeError, match="values: expected a dict"):
+        body.set_params([("ball.radius", 0.5)])
+    with pytest.raises(TypeError, match="values: keys"):
+        body.set_params({("ball", "radius"): 0.5})
+
+
+def test_set_params_holds_the_params_lock():
+    # Renderers hold PARAMS_LOCK while reading parameters: set_params from another thread waits.
+    import threading
+
+    body = S()
+    done = threading.Event()
+    with sc.nodes.PARAMS_LOCK:
+        t = threading.Thread(target=lambda: (body.set_params({"ball.radius": 0.5}), done.set()))
+        t.start()
+        assert not done.wait(0.2)
+        assert to_numpy(body.params()["ball.radius"]) == pytest.approx(0.7)
+    t.join(10)
+    assert done.is_set() and to_numpy(body.params()["ball.radius"]) == 0.5
+
+
+def test_empty_points_give_an_empty_result():
+    body = S() | B()
+    for dtype in (np.float32, np.float64):
+        out = body.sdf(np.zeros((0, 3), dtype=dtype))
+        assert out.shape == (0,) and out.dtype == dtype
+    assert body.sdf(np.zeros((0, 3), dtype=np.int64)).dtype == np.float64
+
+
+def test_no_exact_mesh_error_names_the_key():
+    # The key in the tree (as in body.params()), not the bare type name.
+    body = sc.union(B(), sc.union(S(), sc.torus(0.8, 0.1), k=0.1))
+    with pytest.raises(sc.NoExactMeshError, match="'union1'") as info:
+        body.to_manifold()
+    assert info.value.node is body.children[1]
+    assert "union1.k" in body.params()
 
 
 def test_set_params_keeps_attached_variables():
@@ -465,3 +551,77 @@ def test_json_round_trip_random_trees(seed, n, hard):
     assert back.to_dict() == node.to_dict()
     pts = grad_points(node, np.random.default_rng(seed), n=1000)
     np.testing.assert_array_equal(back.sdf(pts), node.sdf(pts))
+
+
+# ---------------------------------------------------------------------------------------------
+# Deep trees
+# ---------------------------------------------------------------------------------------------
+
+def test_chained_operators_give_one_nary_boolean():
+    parts = [sc.sphere(0.1, center=(0.01 * i, 0, 0)) for i in range(1000)]
+    b = parts[0]
+    for s in parts[1:]:
+        b = b | s
+    assert isinstance(b, sc.Union) and list(b.children) == parts and b.depth() == 2
+    assert b.bounds()[1][0] == pytest.approx(10.09, rel=1e-6)
+    c = parts[0]
+    for s in parts[1:4]:
+        c = c & s
+    assert isinstance(c, sc.Intersection) and list(c.children) == parts[:4]
+    # The same solid and albedo as the nested tree, the same parameter keys.
+    few = [sc.sphere(0.5, center=(0.3 * i, 0, 0), albedo=(0.1 * i, 0, 0)) for i in range(4)]
+    flat = few[0] | few[1] | few[2] | few[3]
+    nested = sc.union(sc.union(sc.union(few[0], few[1]), few[2]), few[3])
+    p = Array3f64(np.linspace(-1, 2, 50), np.zeros(50), np.zeros(50))
+    for a, b2 in zip(flat.sdf_albedo(p), nested.sdf_albedo(p)):
+        np.testing.assert_array_equal(np.array(a), np.array(b2))
+    assert list(flat.params()) == list(nested.params())
+
+
+def test_operators_keep_shared_named_and_smooth_operands_whole():
+    s = [sc.sphere(0.2, center=(0.3 * i, 0, 0)) for i in range(4)]
+    pair = s[0] | s[1]
+    moved = pair.translate((0, 1, 0))        # pair is now in a tree: it stays one node
+    body = pair | moved
+    assert body.children == (pair, moved) and list(pair.children) == s[:2]
+    named = sc.union(s[0], s[1], name="pair")
+    assert (named | s[2]).children == (named, s[2])
+    smooth = sc.union(s[0], s[1], k=0.1)
+    assert (smooth | s[2]).children == (smooth, s[2])
+    assert (s[2] | (s[0] | s[1])).children == (s[2], s[0], s[1])   # right operand too
+    assert ((s[0] | s[1]) - s[2]).children[0].children == (s[0], s[1])
+
+
+def test_deep_trees_evaluate_serialize_and_mesh():
+    # Beyond Python's default recursion limit (1000 frames), within MAX_DEPTH.
+    body = sc.box(1.0)
+    for i in range(400):
+        body = body - sc.sphere(0.01, center=(5, 5, float(i)))
+    np.testing.assert_allclose(body.sdf(np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]])), [-0.5, 1.5])
+    chain = sc.sphere(0.5, name="ball")
+    for _ in range(900):
+        chain = chain.translate((1e-3, 0, 0))
+    assert chain.depth() == 901
+    d = chain.to_dict()
+    assert d["offset"] == pytest.approx([1e-3, 0, 0])
+    lo, hi = chain.bounds()
+    assert lo[0] == pytest.approx(0.4, abs=1e-4) and hi[0] == pytest.approx(1.4, abs=1e-4)
+    assert chain.to_manifold(16).volume() > 0.4
+    assert len(chain.params()) == 903 and "901 deep" in repr(chain)
+    limit = sys.getrecursionlimit()
+    with sc.nodes.deep_tree(chain):
+        assert sys.getrecursionlimit() > 900 * 3
+        json.dumps(chain.to_dict())   # an upper layer's own walk
+    assert sys.getrecursionlimit() == limit
+
+
+def test_too_deep_trees_are_refused_by_depth():
+    chain = sc.sphere(0.5)
+    for _ in range(sc.nodes.MAX_DEPTH - 1):
+        chain = chain.translate((0, 0, 1e-3))
+    assert chain.depth() == sc.nodes.MAX_DEPTH
+    assert chain.bounds()[1][2] == pytest.approx(0.5 + 1e-3 * (sc.nodes.MAX_DEPTH - 1), rel=1e-4)
+    with pytest.raises(ValueError, match=f"children: the tree would be {sc.nodes.MAX_DEPTH + 1} nodes deep"):
+        chain.translate((0, 0, 1e-3))
+    with pytest.raises(ValueError, match="MAX_DEPTH"):
+        chain | sc.box(1.0).translate((0, 0, 1)) - chain
