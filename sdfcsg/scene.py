@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from .camera import Camera
-from .nodes import REGISTRY, Node
+from .nodes import MAX_DEPTH, REGISTRY, Node, deep_tree
 from .scene_checks import (  # noqa: F401
     LIGHT_TYPES,
     FileAccess,
@@ -220,6 +220,11 @@ def scene_from_dict(d, base=None, allow_paths=()) -> Scene:
     directory) and must stay inside it or one of the ``allow_paths`` folders.
     """
     files = FileAccess.confined(os.getcwd() if base is None else base, allow_paths)
+    with deep_tree():  # trees as deep as the constructors allow (nodes.MAX_DEPTH)
+        return _scene_from_dict(d, files)
+
+
+def _scene_from_dict(d, files: FileAccess) -> Scene:
     if not isinstance(d, dict):
         raise SceneError(f'expected a JSON object {{"format": "{FORMAT}", ...}}, got {_kind(d)}')
     _scan(d, "")
@@ -328,6 +333,11 @@ def scene_to_dict(scene, base=None) -> dict:
         scene = Scene(body=scene)
     if not isinstance(scene, Scene):
         raise TypeError(f"scene: expected an sdfcsg Scene or Node, got {type(scene).__name__}")
+    with deep_tree(scene.body):
+        return _scene_dict(scene, base)
+
+
+def _scene_dict(scene: Scene, base) -> dict:
     try:
         body = _body_dict(scene.body)
     except ValueError as e:
@@ -371,6 +381,11 @@ def load_scene(path, allow_paths=()) -> Scene:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
         raise SceneError(f"{path}: not a UTF-8 JSON text file ({e.reason} at byte {e.start})") from None
+    with deep_tree():  # trees as deep as the constructors allow (nodes.MAX_DEPTH)
+        return _parse(path, text, files_base, allow_paths)
+
+
+def _parse(path: str, text: str, files_base: str, allow_paths) -> Scene:
     duplicates: dict[int, list[str]] = {}  # id(object) -> keys given twice (json keeps the last)
 
     def pairs(items):
@@ -385,7 +400,10 @@ def load_scene(path, allow_paths=()) -> Scene:
     except json.JSONDecodeError as e:
         raise SceneError(f"{path}:{e.lineno}:{e.colno}: not valid JSON: {e.msg} "
                          f"(line {e.lineno}, column {e.colno})") from None
-    except (ValueError, RecursionError) as e:  # e.g. an integer literal beyond Python's digit limit
+    except RecursionError:
+        raise SceneError(f"{path}: body: nodes nested too deeply (sdfcsg reads trees up to "
+                         f"{MAX_DEPTH} levels)") from None
+    except ValueError as e:  # e.g. an integer literal beyond Python's digit limit
         raise SceneError(f"{path}: not a readable JSON file: {e}") from None
     try:
         _scan(d, "", duplicates)
@@ -393,7 +411,8 @@ def load_scene(path, allow_paths=()) -> Scene:
     except SceneError as e:
         raise SceneError(f"{path}: {e}", e.path) from None
     except RecursionError:
-        raise SceneError(f"{path}: body: nodes nested too deeply") from None
+        raise SceneError(f"{path}: body: nodes nested too deeply (sdfcsg reads trees up to "
+                         f"{MAX_DEPTH} levels)") from None
 
 
 def _number(v: float) -> str:
@@ -404,8 +423,15 @@ def _number(v: float) -> str:
     return repr(float(v))
 
 
+#: Nesting levels that get their own indented lines; deeper values are written on one line (the
+#: indentation of a deep chain would make the file grow with the square of its depth).
+_INDENT_LEVELS = 40
+
+
 def _to_json(obj, level: int = 0) -> str:
     """Indented JSON with lists of plain values on one line."""
+    if level >= _INDENT_LEVELS:
+        return _compact(obj)
     if isinstance(obj, dict):
         if not obj:
             return "{}"
@@ -414,9 +440,18 @@ def _to_json(obj, level: int = 0) -> str:
         return "{\n" + ",\n".join(items) + "\n" + "  " * level + "}"
     if isinstance(obj, list):
         if not any(isinstance(v, (dict, list)) for v in obj):
-            return "[" + ", ".join(_to_json(v) for v in obj) + "]"
+            return _compact(obj)
         pad = "  " * (level + 1)
         return "[\n" + ",\n".join(pad + _to_json(v, level + 1) for v in obj) + "\n" + "  " * level + "]"
+    return _compact(obj)
+
+
+def _compact(obj) -> str:
+    """JSON on one line, numbers as :func:`_number` writes them."""
+    if isinstance(obj, dict):
+        return "{" + ", ".join(f"{json.dumps(k)}: {_compact(v)}" for k, v in obj.items()) + "}"
+    if isinstance(obj, list):
+        return "[" + ", ".join(_compact(v) for v in obj) + "]"
     if isinstance(obj, float):
         return _number(obj)
     return json.dumps(obj)
@@ -425,7 +460,9 @@ def _to_json(obj, level: int = 0) -> str:
 def dumps(scene, base=None) -> str:
     """Scene file text of a :class:`Scene` or bare node (what :func:`save_scene` writes; ``base``
     as in :func:`scene_to_dict`)."""
-    return _to_json(scene_to_dict(scene, base)) + "\n"
+    d = scene_to_dict(scene, base)
+    with deep_tree():  # as deep as scene_to_dict allowed
+        return _to_json(d) + "\n"
 
 
 def save_scene(scene, path) -> None:

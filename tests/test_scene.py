@@ -315,3 +315,20 @@ def test_random_trees_round_trip(body):
     assert loaded.to_dict() == body.to_dict()
     assert sorted(loaded.node_keys()) == sorted(body.node_keys())
     _assert_same_sdf(body, loaded, _PTS)
+
+
+def test_deep_trees_save_and_load(tmp_path):
+    # A 900-deep transform chain hit Python's recursion limit in save_scene and load_scene.
+    body = sc.sphere(0.5)
+    for _ in range(900):
+        body = body.translate((1e-3, 0.0, 0.0))
+    sc.save_scene(body, tmp_path / "deep.json")
+    back = sc.load_scene(tmp_path / "deep.json").body
+    assert back.depth() == body.depth() == 901
+    assert sc.scene_to_dict(back) == sc.scene_to_dict(body)
+    # Deeper than the constructors allow, and nested JSON far deeper still: one clear error.
+    for n in (2500, 50_000):
+        text = '{"type": "translate", "offset": [0, 0, 0], "child": ' * n + '{"type": "sphere", "radius": 1}' + "}" * n
+        (tmp_path / "deeper.json").write_text('{"format": "sdfcsg-scene", "version": 1, "body": ' + text + "}")
+        with pytest.raises(sc.SceneError, match="nested too deeply|nodes deep"):
+            sc.load_scene(tmp_path / "deeper.json")
