@@ -862,12 +862,14 @@ def _mesh_methods():
     """``to_mesh``/``export`` live in :mod:`sdfcsg.mesh`; attached here so every node has them."""
 
     def to_mesh(self, edge_length: float = 0.02, **kw):
-        """Triangle mesh (``trimesh.Trimesh``) of the SDF's zero level set, sampled at ``edge_length``."""
+        """Triangle mesh (``trimesh.Trimesh``) of the SDF's zero level set, sampled at ``edge_length``;
+        ``method="exact"``: the manifold3d solid (see :func:`sdfcsg.mesh.to_mesh` for all options)."""
         from .mesh import to_mesh as _to_mesh
         return _to_mesh(self, edge_length=edge_length, **kw)
 
     def export(self, path, edge_length: float = 0.02, **kw):
-        """Write the SDF mesh to ``path``; the format follows the suffix (stl, obj, ply, glb, 3mf)."""
+        """Write the mesh (as :meth:`to_mesh`) to ``path`` atomically; the format follows the suffix
+        (stl, obj, ply, glb, 3mf; OBJ, PLY and GLB carry the albedo as vertex colours)."""
         from .mesh import export as _export
         return _export(self, path, edge_length=edge_length, **kw)
 
