@@ -65,7 +65,12 @@ Body parameters appear in ``mi.traverse`` as ``<integrator id>.<shape id>.<node 
 ``integrator.body.ball.radius``; writing them and calling ``params.update()`` changes the user's node
 in place (``body.set_params`` replaces the variables: call ``mi.traverse`` again after it).
 AOV ``depth`` is the distance along the ray from its origin (Mitsuba's perspective sensor starts
-rays on its near plane, ``near_clip`` = 0.01 by default), 0 on a miss. Hit distances are
+rays on its near plane: ``sdfcsg.Camera`` puts it at a thousandth of the distance to the scene
+unless ``near_clip`` is set; Mitsuba's own default is 0.01), 0 on a miss.
+Far from the world origin float32 coordinates are coarse: each frame floors ``eps``,
+``min_step``, ``normal_eps`` and ``shadow_bias`` by the resolution of the scene's coordinates
+(no change within about 100 units of the origin) and refuses bodies smaller than 256 of its
+steps (``PRECISION_CELLS``), e.g. a unit sphere 1e6 from the origin. Hit distances are
 re-attached with a refined implicit step, so ``mi.render`` differentiates w.r.t. those
 parameters; silhouettes (and the mask AOV) get the soft boundary term of
 :mod:`sdfcsg.visibility`, creases a pixel-wide normal for the shading's derivative,
@@ -112,6 +117,11 @@ GRAD_BOXES_FILL = 0.5
 #: 1-Lipschitz).
 NORMAL_REACH = 8.0
 
+#: Extent of an unbounded box side in _diagonal (the reach of soft shadows of half-spaces).
+UNBOUNDED_DIAGONAL = 1e5
+#: Bodies must span at least this many float32 ulps of their coordinates (see _precision_floors).
+PRECISION_CELLS = 256
+
 #: AOV name -> channel names.
 AOV_CHANNELS = {"depth": ("depth",), "normal": ("normal.X", "normal.Y", "normal.Z"), "mask": ("mask",),
                 "albedo": ("albedo.R", "albedo.G", "albedo.B"), "ao": ("ao",)}
@@ -121,10 +131,19 @@ AOV_CHANNELS = {"depth": ("depth",), "normal": ("normal.X", "normal.Y", "normal.
 # Property parsing (errors name the property)
 # ---------------------------------------------------------------------------------------------
 
-def _int_prop(props, name, default, minimum=1):
+#: Largest march step counts (``max_steps``, ``shadow_max_steps``): loop counters are 32-bit and
+#: a ray never needs more (a march that does not converge in this many steps is a graze).
+MAX_STEPS = 2**16
+#: Largest ``ao_samples``: the taps are unrolled into the kernels.
+MAX_AO_SAMPLES = 64
+
+
+def _int_prop(props, name, default, minimum=1, maximum=None):
     v = props.get(name, default)
-    if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+    if isinstance(v, bool) or not isinstance(v, int) or v < minimum or (maximum is not None and v > maximum):
         what = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+        if maximum is not None:
+            what += f" and <= {maximum}"
         raise ValueError(f"{name}: must be {what}, got {v!r}")
     return v
 
@@ -208,8 +227,9 @@ def _is_environment(emitter) -> bool:
 
 
 def _diagonal(lo, hi) -> float:
-    """Length of the box's diagonal, its extents clipped to [0, trace.BIG]."""
-    return float(np.linalg.norm(np.clip(np.asarray(hi) - np.asarray(lo), 0.0, trace.BIG)))
+    """Length of the box's diagonal, unbounded extents taken as :data:`UNBOUNDED_DIAGONAL`."""
+    ext = np.asarray(hi, dtype=np.float64) - np.asarray(lo, dtype=np.float64)
+    return float(np.linalg.norm(np.clip(np.where(np.isfinite(ext), ext, UNBOUNDED_DIAGONAL), 0.0, None)))
 
 
 def _enters(o, d, lo, hi, t_max):
@@ -230,6 +250,7 @@ class _Hit:
 #: attributes: dr.freeze traverses those on every call of a frozen frame, and the frame's inputs
 #: are passed to it explicitly (SphereTracer.frame_state).
 _FRAMES: dict = {}
+_FLOORS: dict = {}  # id(integrator) -> the frame's length floors (see SphereTracer._precision_floors)
 #: id(integrator) -> (bounds key, opaque box) of the bodies' union box in its last prepared frame.
 _UNION_BOXES: dict = {}
 #: AttachedSDF -> (bounds key, box variables) of its atoms with gradients (weak: ids are reused).
@@ -252,16 +273,18 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
 
     def __init__(self, props):
         super().__init__(props)
-        self.max_steps = _int_prop(props, "max_steps", 256)
-        self.eps = _float_prop(props, "eps", 1e-4, positive=True)
-        self.min_step = _float_prop(props, "min_step", 1e-4, positive=True)
-        self.normal_eps = _float_prop(props, "normal_eps", 1e-3, positive=True)
-        self.ao_samples = _int_prop(props, "ao_samples", 5, minimum=0)
+        self.max_steps = _int_prop(props, "max_steps", 256, maximum=MAX_STEPS)
+        # The lengths below are floored per frame by the float32 resolution of the scene's
+        # coordinates (see _precision_floors); these are the values asked for.
+        self._lengths = {"eps": _float_prop(props, "eps", 1e-4, positive=True),
+                         "min_step": _float_prop(props, "min_step", 1e-4, positive=True),
+                         "normal_eps": _float_prop(props, "normal_eps", 1e-3, positive=True),
+                         "shadow_bias": _float_prop(props, "shadow_bias", 2e-3, positive=True)}
+        self.ao_samples = _int_prop(props, "ao_samples", 5, minimum=0, maximum=MAX_AO_SAMPLES)
         self.ao_step = _float_prop(props, "ao_step", 0.05, positive=True)
         self.ao_strength = _float_prop(props, "ao_strength", 1.0, nonnegative=True)
         self.shadow_softness = _float_prop(props, "shadow_softness", 16.0, nonnegative=True)
-        self.shadow_max_steps = _int_prop(props, "shadow_max_steps", 96)
-        self.shadow_bias = _float_prop(props, "shadow_bias", 2e-3, positive=True)
+        self.shadow_max_steps = _int_prop(props, "shadow_max_steps", 96, maximum=MAX_STEPS)
         self.background = _color_prop(props, "background")
         self.aovs = _aovs_prop(props)
         self.bodies = _bodies_prop(props)  # [(shape id, key, node)]; strong refs keep the nodes alive
@@ -270,10 +293,48 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         self.shading = _bool_prop(props, "shading", True)
         self.cast = _bool_prop(props, "cast", True)
         self._frame = None  # per-frame values (boxes, evaluators), see prepare_frame()
+        _FLOORS.pop(id(self), None)  # (of a dead integrator with the same id)
         self._reach = {}  # id(PrunedSDF) -> cutoff of the AO/shadow evaluations
         self._pix = None  # during a differentiable sample(): normal stencil width / distance
         self._lanes_tiled = False  # whether sample_rays generated the lanes in 4x4 tiles
         self._derivative_only = False  # inside Mitsuba's render_backward / render_forward
+
+    # -- lengths floored by the float32 resolution of the frame ---------------------------------
+    def _length(self, name):
+        floor = _FLOORS.get(id(self))
+        return max(self._lengths[name], floor[name]) if floor is not None else self._lengths[name]
+
+    eps = property(lambda self: self._length("eps"))
+    min_step = property(lambda self: self._length("min_step"))
+    normal_eps = property(lambda self: self._length("normal_eps"))
+    shadow_bias = property(lambda self: self._length("shadow_bias"))
+
+    def _precision_floors(self, scene, union_bounds):
+        """Floors of the hit tolerance, steps, normal stencil and shadow offset for this frame:
+        far from the world origin float32 coordinates are coarse (ulp 0.008 at 1e5), and a tolerance
+        or stencil below a few ulps of them never converges or gives zero normals (a unit sphere
+        at 1e5 lost a fifth of its pixels, at 1e6 all). Raises ValueError for bodies too small for
+        float32 where they are. Scenes within ~100 units of the origin are not affected."""
+        if union_bounds is None:
+            return None
+        lo, hi = union_bounds
+        fin = np.isfinite(lo) & np.isfinite(hi)
+        sensors = scene.sensors()
+        cam = np.array(sensors[0].world_transform().translation(), dtype=np.float64).ravel() if sensors else np.zeros(3)
+        if not fin.any():
+            return None
+        mag = max(float(np.max(np.abs(np.concatenate([lo[fin], hi[fin]])))), float(np.max(np.abs(cam))))
+        ulp = float(np.spacing(np.float32(mag)))
+        size = float(np.linalg.norm(np.where(fin, hi - lo, 0.0)))
+        if size < PRECISION_CELLS * ulp:
+            raise ValueError(f"bodies: a body of size {size:.3g} at {mag:.3g} from the world origin is below the "
+                             f"resolution of float32 coordinates there ({ulp:.3g}); move the scene and the camera "
+                             "nearer to the origin")
+        near = float(np.linalg.norm(cam - np.clip(cam, np.where(fin, lo, cam), np.where(fin, hi, cam))))
+        # f is computed to about half an ulp: the tolerance must reach that, the stencil and the
+        # shadow offset must span many ulps (normals to ~3%).
+        return {"eps": 0.5 * ulp / max(near, 0.01 * size), "min_step": ulp, "normal_eps": 16.0 * ulp,
+                "shadow_bias": 4.0 * ulp}
 
     # -- Mitsuba object protocol ----------------------------------------------------------------
     def aov_names(self):
@@ -331,6 +392,11 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             if held is None or held[0] != key:
                 held = _UNION_BOXES[id(self)] = (key, trace.box_param(*union_bounds))
             union_box = held[1]
+        floors = self._precision_floors(scene, union_bounds)
+        if floors is None:
+            _FLOORS.pop(id(self), None)
+        else:
+            _FLOORS[id(self)] = floors
         ids = {pid for _, pid in bodies}
         only_proxies = all(shape_index(sh) in ids for sh in scene.shapes())
         for q in fast:

@@ -21,25 +21,25 @@ from .incremental import EditView  # noqa: E402
 from .nodes import DEFAULT_ALBEDO, DEFAULT_SEGMENTS, REGISTRY, Node, NoExactMeshError  # noqa: E402
 from .ops import Difference, Intersection, Round, Shell, Union, difference, intersection, union  # noqa: E402
 from .primitives import (  # noqa: E402
-                  Box,
-                  Capsule,
-                  Cone,
-                  Cylinder,
-                  Ellipsoid,
-                  Plane,
-                  RoundedBox,
-                  Sphere,
-                  Torus,
-                  box,
-                  capsule,
-                  cone,
-                  cylinder,
-                  ellipsoid,
-                  halfspace,
-                  plane,
-                  rounded_box,
-                  sphere,
-                  torus,
+    Box,
+    Capsule,
+    Cone,
+    Cylinder,
+    Ellipsoid,
+    Plane,
+    RoundedBox,
+    Sphere,
+    Torus,
+    box,
+    capsule,
+    cone,
+    cylinder,
+    ellipsoid,
+    halfspace,
+    plane,
+    rounded_box,
+    sphere,
+    torus,
 )
 
 # ``sc.render`` and ``sc.compare`` are the functions; their modules stay reachable with
@@ -47,6 +47,18 @@ from .primitives import (  # noqa: E402
 from .render import csg_shape, load_image, load_mitsuba_scene, param_key, render, save_image, scene_dict  # noqa: E402
 from .scene import Scene, SceneError, load_scene, save_scene, scene_from_dict, scene_to_dict  # noqa: E402
 from .transforms import Mirror, Rotate, Scale, Translate  # noqa: E402
+
+
+def _default_variant() -> None:
+    # ``mi.*`` calls made before any sdfcsg call (README snippets) need a variant: set the one
+    # sdfcsg renders with, unless the user chose one already (about 0.1-0.15 s of import time).
+    import mitsuba as mi
+
+    if mi.variant() is None:
+        mi.set_variant("llvm_ad_rgb")
+
+
+_default_variant()
 
 __version__ = "0.1.0"
 

@@ -47,7 +47,7 @@ PAD = 1e-5
 #: Items per hierarchy leaf: a box test costs about as much as a simple primitive.
 LEAF_SIZE = 8
 #: Coordinates beyond this are treated as unbounded.
-BIG = 1e5
+BIG = 1e30
 
 
 # ---------------------------------------------------------------------------------------------

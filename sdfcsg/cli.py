@@ -19,6 +19,19 @@ def _resolution(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _version(dist: str, module) -> str:
+    """A package's version: its ``__version__`` or else its installed distribution's metadata."""
+    from importlib import metadata
+
+    v = getattr(module, "__version__", None)
+    if v:
+        return str(v)
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
 def cmd_info(args) -> int:
     import drjit as dr
     import manifold3d
@@ -31,7 +44,7 @@ def cmd_info(args) -> int:
     print(f"sdfcsg     {sdfcsg.__version__}")
     print(f"drjit      {dr.__version__}")
     print(f"mitsuba    {mi.__version__}  (variant {mi.variant()})")
-    print(f"manifold3d {getattr(manifold3d, '__version__', 'unknown')}")
+    print(f"manifold3d {_version('manifold3d', manifold3d)}")
     print(f"numpy      {np.__version__}")
     print(f"libLLVM    {sdfcsg.LLVM_PATH}")
     print(f"node types {', '.join(sorted(sdfcsg.REGISTRY))}")
@@ -40,6 +53,7 @@ def cmd_info(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sdfcsg", description=__doc__.splitlines()[0])
+    p.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     sub = p.add_subparsers(dest="command", required=True)
 
     sub.add_parser("info", help="print versions, variant and the libLLVM in use").set_defaults(func=cmd_info)
@@ -91,14 +105,29 @@ def _lazy(module: str, func: str, args) -> int:
 
 
 def main(argv=None) -> int:
+    """Run the command line; every error ends in one line on stderr and a non-zero status
+    (2: bad input, 1: anything else, 130: interrupted); ``--debug`` shows the traceback."""
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, TypeError, KeyError, FileNotFoundError) as e:
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        print(f"sdfcsg {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001  (one line per error; the traceback only with --debug)
+        if args.debug:
+            raise
         # KeyError's str() is the repr of its argument; show the message itself.
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
-        print(f"sdfcsg {args.command}: error: {msg}", file=sys.stderr)
-        return 2
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+        if isinstance(e, OSError) and e.filename is not None and str(e.filename) not in msg:
+            msg = f"{e.filename}: {e.strerror or msg}"
+        bad_input = isinstance(e, (ValueError, TypeError, KeyError, OSError))
+        ours = type(e).__module__.startswith("sdfcsg")  # FitError, SceneError, ...: their message says it all
+        kind = "" if bad_input or ours else f"{type(e).__name__}: "
+        print(f"sdfcsg {args.command}: error: {kind}{msg or type(e).__name__} (--debug for the traceback)",
+              file=sys.stderr)
+        return 2 if bad_input else 1
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ silhouette term of :mod:`sdfcsg.visibility`).
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -25,7 +26,7 @@ import numpy as np
 
 from .camera import Camera
 from .nodes import Node, to_numpy
-from .scene import Scene, load_scene, save_scene, scene_from_dict, scene_to_dict
+from .scene import Scene, load_scene, node_from_dict, save_scene, scene_to_dict
 
 #: Loss names; "mask" is an alias of "silhouette".
 LOSSES = ("l1", "l2", "silhouette", "mask")
@@ -138,11 +139,24 @@ def _check_args(iterations, lr, loss, tol, patience):
 
 
 def _as_target_image(img, i, mask_loss: bool) -> np.ndarray:
-    from .render import load_image
+    """A target as linear float32 (H, W, C). 8/16-bit integer arrays are what image files hold:
+    decoded as sRGB as :func:`sdfcsg.load_image` does (a mask: scaled to [0, 1], not decoded)."""
+    from .render import load_image, srgb_decode
 
     if isinstance(img, (str, os.PathLike)):
         img = load_image(img, srgb=False if mask_loss else None)
-    a = np.asarray(img, dtype=np.float32)
+    a = np.asarray(img)
+    if a.dtype in (np.uint8, np.uint16):
+        a = a.astype(np.float32) / float(np.iinfo(a.dtype).max)
+        if not mask_loss:
+            a = srgb_decode(a)
+    elif a.dtype.kind in "iu":
+        raise ValueError(f"targets[{i}]: an image of {a.dtype} integers is ambiguous: pass linear floats, or "
+                         "uint8/uint16 values (decoded as sRGB, as image files are)")
+    elif a.dtype.kind not in "fb":
+        raise ValueError(f"targets[{i}]: expected an image array of numbers or a file path, got an array of "
+                         f"{a.dtype} ({type(img).__name__})")
+    a = np.asarray(a, dtype=np.float32)
     if a.ndim == 2:
         a = a[..., None]
     if a.ndim != 3 or a.shape[0] == 0 or a.shape[1] == 0 or a.shape[2] not in (1, 3, 4):
@@ -161,7 +175,10 @@ def _as_weight(w, i, shape) -> np.ndarray | None:
 
     if isinstance(w, (str, os.PathLike)):
         w = load_image(w, srgb=False)
-    a = np.asarray(w, dtype=np.float32)
+    a = np.asarray(w)
+    if a.dtype.kind not in "fiub":
+        raise ValueError(f"targets[{i}]: mask: expected an array of numbers or a file path, got {a.dtype}")
+    a = np.asarray(a, dtype=np.float32)
     if a.ndim == 3:
         a = a[..., 0]
     if a.shape != shape[:2]:
@@ -169,6 +186,21 @@ def _as_weight(w, i, shape) -> np.ndarray | None:
     if not np.all(np.isfinite(a)) or np.any(a < 0):
         raise ValueError(f"targets[{i}]: mask weights must be finite and >= 0")
     return a
+
+
+def _finite_target(img: np.ndarray, weight, i) -> np.ndarray:
+    """The target with non-finite values in zero-weight pixels set to 0 (they do not count);
+    elsewhere they are an error naming the target (a loss of NaN would blame a parameter)."""
+    bad = ~np.isfinite(img)
+    if not bad.any():
+        return img
+    counted = bad & (weight[..., None] > 0) if weight is not None else bad
+    if counted.any():
+        y, x, _ = np.argwhere(counted)[0]
+        raise ValueError(f"targets[{i}]: the image has {int(counted.any(axis=2).sum())} pixel(s) with non-finite "
+                         f"values (first at row {y}, column {x}: {img[y, x].tolist()}); give them zero weight "
+                         "in a mask or fix the image")
+    return np.where(bad, np.float32(0), img)
 
 
 def _views(targets, scene: Scene, mask_loss: bool) -> list[_View]:
@@ -185,13 +217,16 @@ def _views(targets, scene: Scene, mask_loss: bool) -> list[_View]:
             raise ValueError(f"targets[{i}]: needs a camera (an sdfcsg.Camera; the scene has none)")
         img = _as_target_image(t[1], i, mask_loss)
         weight = _as_weight(t[2] if len(t) == 3 else None, i, img.shape)
-        views.append(_View(cam, img, weight))
+        views.append(_View(cam, _finite_target(img, weight, i), weight))
     return views
 
 
 def _resolve_keys(body: Node, params) -> list[str]:
     if isinstance(params, str):
         params = [params]
+    if not isinstance(params, (list, tuple, set, frozenset)) or not all(isinstance(k, str) for k in params):
+        raise TypeError(f"params: expected a parameter key or a list of keys (strings like 'ball.radius'), "
+                        f"got {params!r}")
     if not params:
         raise ValueError("params: expected at least one parameter key")
     have = body.params()
@@ -332,7 +367,8 @@ def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: st
     :class:`FitError` when the loss or a gradient becomes non-finite.
     """
     from .frozen import backward_frame
-    from .render import _check_seed, _check_spp, mitsuba, param_key, render_loaded, scene_dict
+    from .nodes import PARAMS_LOCK
+    from .render import _check_seed, _check_spp, _load, mitsuba, param_key, render_loaded, scene_dict
 
     _check_args(iterations, lr, loss, tol, patience)
     if lr_final is not None and (isinstance(lr_final, bool) or not isinstance(lr_final, (int, float))
@@ -350,19 +386,23 @@ def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: st
     else:
         raise TypeError(f"body: expected an sdfcsg node or Scene, got {type(body).__name__}")
     keys = _resolve_keys(src.body, params)
-    # A copy through the scene-file dict (shared nodes stay shared): the input is never touched.
-    scene = scene_from_dict(scene_to_dict(src))
-    work = scene.body
+    # The body copied through its scene-file dict (shared nodes stay shared), the rest of the
+    # scene as it is (native shapes may hold Mitsuba objects): the input is never touched.
+    with PARAMS_LOCK:
+        work = node_from_dict(scene_to_dict(src.body)["body"])
+    scene = Scene(body=work, camera=src.camera, lights=copy.deepcopy(src.lights), background=src.background,
+                  extra_shapes=dict(src.extra_shapes))
     mask_loss = loss in ("silhouette", "mask")
     views = _views(targets, scene, mask_loss)
 
     mi = mitsuba()
     aov = "mask" if mask_loss else None
-    for v in views:
-        v.scene = mi.load_dict(scene_dict(scene, camera=v.camera, resolution=v.resolution, spp=spp, lights=lights,
-                                          background=background, aov=aov, integrator=integrator))
-        v.sp = mi.traverse(v.scene)
-    before = [render_loaded(v.scene, spp=spp, seed=seed, aov=aov) for v in views]
+    with PARAMS_LOCK:  # (new Mitsuba objects change the registry that other threads' recordings check)
+        for v in views:
+            v.scene = _load(scene_dict(scene, camera=v.camera, resolution=v.resolution, spp=spp, lights=lights,
+                                       background=background, aov=aov, integrator=integrator))
+            v.sp = mi.traverse(v.scene)
+        before = [render_loaded(v.scene, spp=spp, seed=seed, aov=aov) for v in views]
     initial = {k: _value(work.params()[k]) for k in keys}
 
     opt = dr.opt.Adam(lr=float(lr))
@@ -385,25 +425,34 @@ def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: st
         for it in bar:
             if it == 0:  # what the bar waits for before its first tick (seconds, at dozens of parts)
                 bar.set_postfix_str("first step: tracing and compiling (a new tree's kernels are cached after it)")
-            push()
             s = seed + it if vary_seed else seed
             total = 0.0
-            for v in views:
-                # render + loss + dr.backward, recorded once and replayed (sdfcsg.frozen)
-                value = backward_frame(v.scene, v.sp, _view_loss, _loss_args(loss, v, 1.0 / len(views)), spp=spp,
-                                       seed=s, decorrelate=decorrelate)
-                total += float(value.array[0])
-            _check_finite(it, total, {k: dr.grad(opt[k]) for k in keys}, initial)
-            history.append(total)
-            bar.set_postfix(loss=f"{total:.3e}")
-            if total == 0.0:  # exactly matched (same sample pattern as the target): nothing to do
-                converged = True
-                break
-            if lr_final is not None and iterations > 1:
-                opt.set_learning_rate(float(lr) * (float(lr_final) / float(lr)) ** (it / (iterations - 1)))
-            opt.step()
-            for k, val in clamp_params(work, {k: opt[k] for k in keys}).items():
-                opt[k] = type(opt[k])(dr.detach(val))
+            # A step at a time among renders and set_params of other threads (the callback outside).
+            with PARAMS_LOCK:
+                push()
+                for i, v in enumerate(views):
+                    # render + loss + dr.backward, recorded once and replayed (sdfcsg.frozen)
+                    try:
+                        value = backward_frame(v.scene, v.sp, _view_loss, _loss_args(loss, v, 1.0 / len(views)),
+                                               spp=spp, seed=s, decorrelate=decorrelate)
+                    except RuntimeError as e:
+                        if "does not depend on the input variable" not in str(e):
+                            raise
+                        raise FitError(f"params: the {'mask' if mask_loss else 'image'} of view {i} does not "
+                                       f"depend on {', '.join(map(repr, keys))} (e.g. an albedo with shading off "
+                                       "or under a mask loss): nothing to fit") from None
+                    total += float(value.array[0])
+                _check_finite(it, total, {k: dr.grad(opt[k]) for k in keys}, initial)
+                history.append(total)
+                bar.set_postfix(loss=f"{total:.3e}")
+                if total == 0.0:  # exactly matched (same sample pattern as the target): nothing to do
+                    converged = True
+                    break
+                if lr_final is not None and iterations > 1:
+                    opt.set_learning_rate(float(lr) * (float(lr_final) / float(lr)) ** (it / (iterations - 1)))
+                opt.step()
+                for k, val in clamp_params(work, {k: opt[k] for k in keys}).items():
+                    opt[k] = type(opt[k])(dr.detach(val))
             if callback is not None:
                 callback(it, total, {k: _value(opt[k]) for k in keys})
             if len(history) > 1:
@@ -416,13 +465,14 @@ def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: st
     finally:
         bar.close()
     # Leave plain (detached, opaque) values in the fitted body.
-    final = {k: dr.detach(opt[k]) for k in keys}
-    for v in views:
-        for k in keys:
-            v.sp[pkeys[k]] = type(final[k])(final[k])
-        v.sp.update()
-    work.set_params({k: _value(final[k]) for k in keys})
-    after = [render_loaded(v.scene, spp=spp, seed=seed, aov=aov) for v in views]
+    with PARAMS_LOCK:
+        final = {k: dr.detach(opt[k]) for k in keys}
+        for v in views:
+            for k in keys:
+                v.sp[pkeys[k]] = type(final[k])(final[k])
+            v.sp.update()
+        work.set_params({k: _value(final[k]) for k in keys})
+        after = [render_loaded(v.scene, spp=spp, seed=seed, aov=aov) for v in views]
     fitted = {k: _value(work.params()[k]) for k in keys}
     for v in views:  # free the Mitsuba scenes; the result keeps only numpy data
         v.scene = v.sp = v.target_t = v.weight_t = None

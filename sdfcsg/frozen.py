@@ -14,12 +14,19 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import sys
 import weakref
+
+from .nodes import PARAMS_LOCK
 
 #: Freeze frames and steps of the sdfcsg integrator (set False to trace each one in Python).
 FREEZE = True
 #: Frozen configurations kept per integrator (body structures, spp, AD status); older ones are dropped.
 FREEZE_LIMIT = 4
+#: Bodies of at least this many primitives get a one-line notice on stderr before the first
+#: frame of a new structure, whose kernels can take minutes to compile (1,000 primitives: 0.5-1
+#: minute, growing faster than linearly).
+COMPILE_NOTICE_PRIMITIVES = 300
 _FROZEN: dict = {}  # (kind, id(integrator)) -> frozen function
 _DROPPED: list = []  # frozen functions of dead integrators, freed outside any recording
 
@@ -64,6 +71,65 @@ def _key(key) -> int:
         k = _KEYS[key] = _KEY_COUNT[0]
         _KEY_COUNT[0] += 1
     return k
+
+
+_NOTICED: set = set()  # (kind, structure) pairs announced by _compile_notice
+
+
+def _compile_notice(kind: str, integ) -> None:
+    """Say on stderr that a large body's kernels are about to compile (once per structure and
+    kind of frame), so a first frame that takes minutes is not a silent hang."""
+    from .atoms import atom_count
+
+    n = sum(atom_count(body) for body, _ in integ._frame["bodies"])
+    if n < COMPILE_NOTICE_PRIMITIVES:
+        return
+    fk, nb = integ.frame_key(), len(integ._frame["bodies"])
+    key = (kind, fk[:len(fk) - nb], tuple(st for _, st in fk[len(fk) - nb:]))  # structures, not ids
+    if key in _NOTICED:
+        return
+    if len(_NOTICED) >= 4096:
+        _NOTICED.clear()
+    _NOTICED.add(key)
+    est = 45.0 * (n / 1000) ** 1.5  # seconds, roughly (measured: 1,000 primitives 29-69 s)
+    when = f"~{est:.0f} s" if est < 90 else f"~{est / 60:.0f} minutes"
+    print(f"sdfcsg: compiling the {'step' if kind == 'backward' else 'frame'} kernels of a new body structure "
+          f"({n:,} primitives): this can take {when} (once per structure)", file=sys.stderr, flush=True)
+
+
+#: What a registry mismatch of a frozen call means.
+REGISTRY_RACE = ("another thread created or freed Mitsuba objects (mi.load_dict, a dropped scene) during this "
+                 "step; load scenes through sdfcsg (render, fit) or while holding sdfcsg.nodes.PARAMS_LOCK")
+
+
+def registry_race(e: BaseException) -> bool:
+    """Whether ``e`` is Dr.Jit's "number of registry entries ... did not match" of a frozen call:
+    Mitsuba objects were made or freed in another thread while it ran."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if "registry entries" in str(e):
+            return True
+        e = e.__cause__ or e.__context__
+    return False
+
+
+def recording_error(e: BaseException, what: str) -> BaseException:
+    """The error to raise for a failed recording or frozen call ``e``: Dr.Jit's wrappers say
+    "(see above)" with nothing above; the cause is at the end of their chain. Our own checks
+    (ValueError, TypeError) come out as they are, anything else as RuntimeError naming ``what``."""
+    cause, seen = e, set()
+    while id(cause) not in seen:
+        seen.add(id(cause))
+        nxt = cause.__cause__ or cause.__context__
+        if nxt is None or "see above" not in str(cause):
+            break
+        cause = nxt
+    if isinstance(cause, (ValueError, TypeError)):
+        return cause
+    if cause is e:
+        return e
+    return RuntimeError(f"{what}: {type(cause).__name__}: {cause}")
 
 
 @contextlib.contextmanager
@@ -111,19 +177,47 @@ def render_frame(scene, spp: int = 1, seed: int = 0, params=None):
     ``set_params`` or ``mi.traverse`` included). Differentiable renders (``params`` given or
     gradients enabled on a body parameter) and other integrators use ``mi.render`` directly
     (see :func:`backward_frame` for differentiable steps).
+
+    Frames, steps and ``set_params`` hold :data:`sdfcsg.nodes.PARAMS_LOCK`, so threads rendering
+    or editing the same bodies take turns (Dr.Jit recordings cannot interleave). Scenes loaded
+    with ``mi.load_dict`` from another thread during a frame are not covered: load them through
+    ``sdfcsg.render`` or hold the lock.
     """
     from .render import mitsuba
 
     mi = mitsuba()
-    integ = scene.integrator()
-    if params is not None or not FREEZE or not hasattr(integ, "prepare_frame"):
-        return mi.render(scene, params=params, spp=spp, seed=seed)
-    with _prepared(integ, scene) as frame:
-        if _attached(frame):
-            return mi.render(scene, spp=spp, seed=seed)
-        frozen = _frozen("frame", integ, _render_frozen)
-        return _call(frozen, _key((id(scene), integ.frame_key())), scene, integ.frame_state(), mi.UInt32(seed),
-                     spp)
+    _check_loaded_frame(scene, spp)
+    with PARAMS_LOCK:  # one frame at a time; set_params waits (see sdfcsg.nodes.PARAMS_LOCK)
+        integ = scene.integrator()
+        if params is not None or not FREEZE or not hasattr(integ, "prepare_frame"):
+            return mi.render(scene, params=params, spp=spp, seed=seed)
+        with _prepared(integ, scene) as frame:
+            if _attached(frame):
+                return mi.render(scene, spp=spp, seed=seed)
+            frozen = _frozen("frame", integ, _render_frozen)
+            _compile_notice("frame", integ)
+            try:
+                return _call(frozen, _key((id(scene), integ.frame_key())), scene, integ.frame_state(),
+                             mi.UInt32(seed), spp)
+            except RuntimeError as e:
+                _drop_frozen(("frame", id(integ)))
+                _reset_films(scene)
+                if registry_race(e):  # the frame has no side effect: render it in Python
+                    return mi.render(scene, spp=spp, seed=seed)
+                err = recording_error(e, "render_frame()")
+                if err is e:
+                    raise
+                raise err from (None if isinstance(err, (ValueError, TypeError)) else e)
+
+
+def _check_loaded_frame(scene, spp) -> None:
+    """The frame-size checks of :func:`sdfcsg.render` for an already loaded scene."""
+    from .render import _check_frame, _check_spp
+
+    spp = _check_spp(spp) if spp else None
+    for sensor in scene.sensors()[:1]:
+        w, h = (int(v) for v in sensor.film().crop_size())
+        _check_frame((w, h), spp or int(sensor.sampler().sample_count()))
 
 
 def _backward_frozen(key, scene, params, state, seed, spp, loss, args, decorrelate=True):
@@ -199,24 +293,25 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0, de
     integ = scene.integrator()
     if not decorrelate and not hasattr(integ, "render_attached"):
         raise ValueError(f"decorrelate: False needs the sdfcsg integrator, the scene has {type(integ).__name__}")
-    if not FREEZE or not hasattr(integ, "prepare_frame"):  # traced in Python, as the plain calls
-        return _backward_frozen(None, scene, params, None, seed, spp, loss, args, decorrelate)
-    with _prepared(integ, scene) as frame:
-        if not _attached(frame):
-            raise ValueError("params: no body parameter has gradients enabled (dr.enable_grad(params[key]) and "
-                             "params.update() before the step)")
-        frozen = _frozen("backward", integ, _backward_frozen)
-        try:
-            value = _call(frozen, _key((id(scene), id(params), integ.frame_key())), scene, params,
-                          integ.frame_state(), mi.UInt32(seed), spp, loss, args, decorrelate)
-        except RuntimeError as e:
-            # Nothing of a failed recording is kept: the next step records afresh, on clean films.
-            _drop_frozen(("backward", id(integ)))
-            _reset_films(scene)
-            cause = e.__cause__
-            while isinstance(cause, RuntimeError) and cause.__cause__ is not None:
-                cause = cause.__cause__
-            if isinstance(cause, (ValueError, TypeError)):  # our own check, under dr.freeze's wrappers
-                raise cause from None
-            raise RuntimeError(f"backward_frame(): {cause}") from e
+    _check_loaded_frame(scene, spp)
+    with PARAMS_LOCK:
+        if not FREEZE or not hasattr(integ, "prepare_frame"):  # traced in Python, as the plain calls
+            return _backward_frozen(None, scene, params, None, seed, spp, loss, args, decorrelate)
+        with _prepared(integ, scene) as frame:
+            if not _attached(frame):
+                raise ValueError("params: no body parameter has gradients enabled (dr.enable_grad(params[key]) and "
+                                 "params.update() before the step)")
+            frozen = _frozen("backward", integ, _backward_frozen)
+            _compile_notice("backward", integ)
+            try:
+                value = _call(frozen, _key((id(scene), id(params), integ.frame_key())), scene, params,
+                              integ.frame_state(), mi.UInt32(seed), spp, loss, args, decorrelate)
+            except RuntimeError as e:
+                # Nothing of a failed recording is kept: the next step records afresh, on clean films.
+                _drop_frozen(("backward", id(integ)))
+                _reset_films(scene)
+                if registry_race(e):  # (gradients may have accumulated: not run again)
+                    raise RuntimeError(f"backward_frame(): {REGISTRY_RACE}") from e
+                err = recording_error(e, "backward_frame()")
+                raise err from (None if isinstance(err, (ValueError, TypeError)) else e)
     return value

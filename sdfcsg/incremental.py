@@ -12,7 +12,7 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from . import frozen
+from . import frozen, trace
 
 #: Boxes per incremental frame; more changed parts are merged into one box.
 SLOTS = 1
@@ -76,13 +76,14 @@ class EditView:
 
     def render(self):
         """The next frame, as a Dr.Jit tensor like ``mi.render``'s."""
-        scene, integ = self.scene, self.scene.integrator()
-        with frozen._prepared(integ, scene) as frame:
-            if self._supported(integ, frame):
-                return self._render(integ, frame)
-        self._state = self._mask = None
-        self.incremental = False
-        return frozen.render_frame(scene, spp=1, seed=self.seed)
+        with frozen.PARAMS_LOCK:  # against renders and set_params from other threads
+            scene, integ = self.scene, self.scene.integrator()
+            with frozen._prepared(integ, scene) as frame:
+                if self._supported(integ, frame):
+                    return self._render(integ, frame)
+            self._state = self._mask = None
+            self.incremental = False
+            return frozen.render_frame(scene, spp=1, seed=self.seed)
 
     # -- internals -------------------------------------------------------------------------------
     def _supported(self, integ, frame) -> bool:
@@ -123,7 +124,7 @@ class EditView:
             grown = [st["union_bounds"], frame["union_bounds"]]
         else:  # a full frame: one box around everything, nothing to keep
             part_boxes = [[_bounds(item) for item in items] for items, _ in parts]
-            slots = _slots([(-np.full(3, 1e5), np.full(3, 1e5))])
+            slots = _slots([(-np.full(3, trace.BIG), np.full(3, trace.BIG))])
             data, image, t = _blank(mi, integ, scene.sensors()[0].film())
             union = frame["union_box"]
             grown = [frame["union_bounds"]] * 2
@@ -134,8 +135,21 @@ class EditView:
 
             shadow["union_grown"] = [box_param(lo - margin, hi + margin) for lo, hi in grown]
         f = frozen._frozen("edit", integ, _edit_frozen) if frozen.FREEZE else _edit_frozen
-        img, data, image, t, mask = frozen._call(f, key, scene, integ.frame_state(), data, image, t, slots, shadow,
-                                                 mi.UInt32(self.seed))
+        if not incremental:
+            frozen._compile_notice("edit", integ)
+        try:
+            img, data, image, t, mask = frozen._call(f, key, scene, integ.frame_state(), data, image, t, slots,
+                                                     shadow, mi.UInt32(self.seed))
+        except RuntimeError as e:
+            frozen._drop_frozen(("edit", id(integ)))
+            if not frozen.registry_race(e):
+                err = frozen.recording_error(e, "EditView.render()")
+                if err is e:
+                    raise
+                raise err from (None if isinstance(err, (ValueError, TypeError)) else e)
+            # Objects made in another thread meanwhile: this frame traced in Python (no side effect).
+            img, data, image, t, mask = _edit_frozen(key, scene, integ.frame_state(), data, image, t, slots, shadow,
+                                                     mi.UInt32(self.seed))
         self._state = {"key": key, "outside": outside, "keys": keys, "kept": (kept, outside_kept),
                        "part_boxes": part_boxes, "data": data, "image": image, "t": t, "union": frame["union_box"],
                        "union_bounds": frame["union_bounds"], "margin": new_margin}
@@ -222,7 +236,7 @@ def _bounds(node):
 
     b = bound_box(node)
     if b is None:
-        return -np.full(3, 1e5), np.full(3, 1e5), 1.0, 0.0
+        return -np.full(3, trace.BIG), np.full(3, trace.BIG), 1.0, 0.0
     lo, hi, alpha, beta = b
     return np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64), float(alpha), float(beta)
 

@@ -8,6 +8,7 @@ evaluates in float32 (rendering) or float64 (finite-difference checks).
 from __future__ import annotations
 
 import math
+import threading
 from typing import Any, ClassVar, Iterator
 
 import drjit as dr
@@ -19,6 +20,7 @@ from .fastmath import fmax
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)
 DEFAULT_SEGMENTS = 128
 FLOAT32_MAX = float(np.finfo(np.float32).max)
+PARAMS_LOCK = threading.RLock()
 
 #: name -> Node subclass; serves the scene file and the CLI.
 REGISTRY: dict[str, type["Node"]] = {}
@@ -412,6 +414,10 @@ class Node:
 
         Constraints (positive radii, ...) are checked; nothing is changed if any value is bad.
         """
+        with PARAMS_LOCK:
+            self._set_params(values)
+
+    def _set_params(self, values: dict[str, Any]) -> None:
         nodes = self.node_keys()
         staged = []
         for key, value in values.items():

@@ -17,7 +17,7 @@ import numpy as np
 
 from .camera import Camera
 from .frozen import render_frame
-from .nodes import Node
+from .nodes import PARAMS_LOCK, Node
 from .scene import Scene
 
 VARIANT = "llvm_ad_rgb"
@@ -49,26 +49,52 @@ def mitsuba():
 # Argument checks
 # ---------------------------------------------------------------------------------------------
 
-def _check_resolution(resolution) -> tuple[int, int]:
+#: Largest image (pixels): the film holds 5-12 float32 channels per pixel.
+MAX_PIXELS = 2**26
+#: Most samples one frame may take (resolution x spp). Mitsuba refuses more than 2^32; this
+#: bound keeps a single frame to minutes of rendering (the CLI renders larger counts in passes).
+MAX_FRAME_SAMPLES = 2**30
+#: Most samples per pixel of one render (the CLI's passes together).
+MAX_SPP = 2**16
+
+
+def _check_resolution(resolution, name: str = "resolution") -> tuple[int, int]:
     try:
         w, h = resolution
     except (TypeError, ValueError):
-        raise ValueError(f"resolution: expected (width, height), got {resolution!r}") from None
+        raise ValueError(f"{name}: expected (width, height), got {resolution!r}") from None
     for v in (w, h):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
-            raise ValueError(f"resolution: expected two positive integers, got {resolution!r}")
-    return int(w), int(h)
+            raise ValueError(f"{name}: expected two positive integers, got {resolution!r}")
+    w, h = int(w), int(h)
+    if w * h > MAX_PIXELS:
+        raise ValueError(f"{name}: {w}x{h} is {w * h:,} pixels, more than the limit of {MAX_PIXELS:,} "
+                         "(8192x8192; the film alone would take gigabytes)")
+    return w, h
 
 
-def _check_spp(spp) -> int:
+def _check_spp(spp, name: str = "spp") -> int:
     if isinstance(spp, bool) or not isinstance(spp, (int, np.integer)) or spp <= 0:
-        raise ValueError(f"spp: expected a positive integer, got {spp!r}")
+        raise ValueError(f"{name}: expected a positive integer, got {spp!r}")
+    if spp > MAX_SPP:
+        raise ValueError(f"{name}: at most {MAX_SPP} samples per pixel, got {spp}")
     return int(spp)
 
 
+def _check_frame(resolution, spp, name: str = "spp") -> None:
+    """Refuse a frame of more than :data:`MAX_FRAME_SAMPLES` samples before anything is traced
+    (Mitsuba's own refusal comes from inside a recording, as a frozen-function error)."""
+    w, h = resolution
+    n = w * h * spp
+    if n > MAX_FRAME_SAMPLES:
+        raise ValueError(f"{name}: {w}x{h} pixels x {spp} spp = {n:,} samples in one frame, more than the limit "
+                         f"of {MAX_FRAME_SAMPLES:,}; lower spp or the resolution, or render in passes "
+                         "(as `sdfcsg render` does) and average them")
+
+
 def _check_aov(aov):
-    if aov is not None and aov not in AOVS:
-        raise ValueError(f"aov: unknown output {aov!r} (expected one of {', '.join(AOVS)})")
+    if aov is not None and (not isinstance(aov, str) or aov not in AOVS):
+        raise ValueError(f"aov: unknown output {aov!r} (expected None or one of the names {', '.join(AOVS)})")
     return aov
 
 
@@ -193,9 +219,12 @@ def scene_dict(body_or_scene, camera: Camera | None = None, resolution=DEFAULT_R
     shapes = dict(scene.extra_shapes) if shapes is None else dict(shapes)
     if not isinstance(integrator or {}, dict):
         raise TypeError(f"integrator: expected a dict of plugin parameters, got {type(integrator).__name__}")
+    resolution, spp = _check_resolution(resolution), _check_spp(spp)
+    _check_frame(resolution, spp)
+    bounds = None if None not in (camera.near_clip, camera.far_clip) else _scene_bounds(scene.body, shapes)
     d = {"type": "scene",
          INTEGRATOR_ID: integrator_dict(aov, {BODY_ID: scene.body}, background, **(integrator or {})),
-         "sensor": camera.sensor_dict(_check_resolution(resolution), _check_spp(spp)),
+         "sensor": camera.sensor_dict(resolution, spp, bounds=bounds),
          BODY_ID: csg_shape(scene.body)}
     for i, light in enumerate(lights):
         if not isinstance(light, dict) or "type" not in light:
@@ -207,6 +236,38 @@ def scene_dict(body_or_scene, camera: Camera | None = None, resolution=DEFAULT_R
         d[sid] = _mitsuba_value(shape, f"shapes.{sid}")
     del mi
     return d
+
+
+def _load(d: dict):
+    """``mi.load_dict(d)``; a plugin's own ValueError (``max_steps: must be ...``), which Mitsuba
+    wraps in a RuntimeError with its traceback, comes out as a ValueError naming the node."""
+    import re
+
+    mi = mitsuba()
+    try:
+        return mi.load_dict(d)
+    except RuntimeError as e:
+        text = str(e)
+        m = re.search(r'At dictionary node "([^"]*)".*\n(?:ValueError|TypeError): ([^\n]*)\s*$', text, re.S)
+        if m is None:
+            raise
+        raise ValueError(f"{m.group(1)}.{m.group(2)}") from None
+
+
+def _scene_bounds(body: Node, shapes: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Box around the body (its SDF bounds, infinite for a half-space) and the native shapes
+    (each loaded on its own for its bounding box), from which the camera's clip planes follow."""
+    mi = mitsuba()
+    lo, hi = (np.asarray(v, dtype=np.float64) for v in body.bounds())
+    for sid, shape in shapes.items():
+        try:
+            box = mi.load_dict(_mitsuba_value(shape, f"shapes.{sid}")).bbox()
+        except Exception:  # noqa: BLE001  (a shape that only loads in its scene: scene_dict's loading reports it)
+            continue
+        if box.valid():
+            lo = np.minimum(lo, np.array(box.min, dtype=np.float64))
+            hi = np.maximum(hi, np.array(box.max, dtype=np.float64))
+    return lo, hi
 
 
 def param_key(key: str, shape_id: str = BODY_ID, integrator_id: str = INTEGRATOR_ID) -> str:
@@ -245,13 +306,13 @@ def render(body_or_scene, camera: Camera | None = None, resolution=DEFAULT_RESOL
     C is 3 (RGB radiance) or the channel count of ``aov`` (depth: ray distance, 0 on a miss;
     normal; mask; albedo; ao). See :func:`scene_dict` for the other arguments.
     """
-    mi = mitsuba()
     seed = _check_seed(seed)
     if aov in ("depth", "mask") and isinstance(integrator or {}, dict):
         integrator = {"shading": False, **(integrator or {})}  # only the AOV is returned
-    d = scene_dict(body_or_scene, camera, resolution, spp, lights, background, shapes, aov, integrator)
-    scene = mi.load_dict(d)
-    return render_loaded(scene, spp=_check_spp(spp), seed=seed, aov=aov)
+    with PARAMS_LOCK:  # the body's parameters stay as they are from the dict to the image
+        d = scene_dict(body_or_scene, camera, resolution, spp, lights, background, shapes, aov, integrator)
+        scene = _load(d)
+        return render_loaded(scene, spp=_check_spp(spp), seed=seed, aov=aov)
 
 
 def render_loaded(scene, spp: int, seed: int = 0, aov: str | None = None, params=None) -> np.ndarray:
@@ -366,15 +427,16 @@ def cli_render(args) -> int:
 
     from .scene import load_scene
 
-    scene_obj = load_scene(args.scene)
-    resolution = args.res or DEFAULT_RESOLUTION
-    spp = _check_spp(args.spp if args.spp is not None else 16)
+    resolution = _check_resolution(args.res or DEFAULT_RESOLUTION, "--res")
+    spp = _check_spp(args.spp if args.spp is not None else 16, "--spp")
     seed = _check_seed(args.seed)
     aov = _check_aov(args.aov)
-    mi = mitsuba()
+    scene_obj = load_scene(args.scene)
     passes = [CLI_PASS_SPP] * (spp // CLI_PASS_SPP) + ([spp % CLI_PASS_SPP] if spp % CLI_PASS_SPP else [])
+    _check_frame(resolution, passes[0], "--spp")
     with tqdm(total=spp, unit="spp", desc=f"render {os.path.basename(args.scene)}", disable=None) as bar:
-        scene = mi.load_dict(scene_dict(scene_obj, resolution=resolution, spp=passes[0], aov=aov))
+        with PARAMS_LOCK:
+            scene = _load(scene_dict(scene_obj, resolution=resolution, spp=passes[0], aov=aov))
         acc = None
         for i, n in enumerate(passes):
             # Distinct seeds per pass; the same --seed reproduces the same image.

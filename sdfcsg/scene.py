@@ -236,7 +236,7 @@ def scene_from_dict(d) -> Scene:
 def _camera_from_dict(d) -> Camera:
     if not isinstance(d, dict):
         raise _err("camera", f"expected an object {{origin, target, up, fov}}, got {_kind(d)}")
-    allowed = ("origin", "target", "up", "fov")
+    allowed = tuple(Camera.__dataclass_fields__)  # the dataclass fields, in order
     for k in d:
         if k not in allowed:
             raise _err(_key_path("camera", str(k)), f"unknown field (allowed: {', '.join(allowed)})")

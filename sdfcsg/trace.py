@@ -17,8 +17,9 @@ from drjit.llvm.ad import Array3f, Bool, Float, UInt32
 
 from .fastmath import fclip, fmax, fmin
 
-#: Bounds beyond this are treated as infinite (float32 tracing loses precision far out anyway).
-BIG = 1e5
+#: Bounds beyond this are treated as infinite (float32 range; scenes far from the origin are
+#: traced with the float32 resolution there, see the sdfcsg integrator's precision floors).
+BIG = 1e30
 
 #: Tetrahedral stencil for 4-tap gradients: sum_i k_i f(p + h k_i) ~= 4 h grad f(p).
 _TETRA = ((1.0, -1.0, -1.0), (-1.0, -1.0, 1.0), (-1.0, 1.0, -1.0), (1.0, 1.0, 1.0))

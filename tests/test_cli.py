@@ -44,3 +44,42 @@ def test_key_errors_are_not_quoted(monkeypatch, capsys):
     monkeypatch.setattr(cli, "cmd_info", boom)
     assert cli.main(["info"]) == 2
     assert "error: params: 'x.y'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("error", [OSError("disk full"), IsADirectoryError(21, "Is a directory", "out"),
+                                   RuntimeError("kernel failed"), MemoryError()])
+def test_every_error_is_one_line_with_a_status(monkeypatch, capsys, error):
+    def boom(args):
+        raise error
+
+    monkeypatch.setattr(cli, "cmd_info", boom)
+    assert cli.main(["info"]) in (1, 2)
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err and "sdfcsg info: error:" in err
+    with pytest.raises(type(error)):
+        cli.main(["--debug", "info"])
+
+
+def test_fit_errors_are_one_line(monkeypatch, capsys):
+    fit = sys.modules["sdfcsg.fit"]  # (``sdfcsg.fit`` is the function)
+
+    def boom(args):
+        raise fit.FitError("iteration 3: non-finite loss nan")
+
+    monkeypatch.setattr(fit, "cli_fit", boom)
+    assert cli.main(["fit", "s.json", "--target", "t.png", "--param", "a.radius", "-o", "o.json"]) == 1
+    err = capsys.readouterr().err
+    assert "error: iteration 3: non-finite loss nan" in err and "Traceback" not in err
+
+
+def test_a_directory_as_scene_file(tmp_path, capsys):
+    assert cli.main(["render", str(tmp_path), "-o", str(tmp_path / "x.png")]) == 2
+    err = capsys.readouterr().err
+    assert str(tmp_path) in err and "Traceback" not in err
+
+
+def test_info_names_the_manifold3d_version(capsys):
+    from importlib import metadata
+
+    assert cli.main(["info"]) == 0
+    assert f"manifold3d {metadata.version('manifold3d')}" in capsys.readouterr().out

@@ -59,11 +59,67 @@ def test_bad_targets():
         fit(body, [(CAM, np.zeros((8, 8, 3)), np.ones((4, 4)))], ["ball.radius"])
 
 
-def test_nan_target_stops_with_iteration_and_parameter(sphere_target):
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+def test_non_finite_target_names_the_target(sphere_target, value):
+    # Before: a FitError at iteration 0 blaming the parameter.
     bad = sphere_target.copy()
-    bad[5, 5, 0] = np.nan
-    with pytest.raises(FitError, match=r"iteration 0.*ball\.radius"):
-        fit(sc.sphere(0.8, name="ball"), [(CAM, bad)], ["ball.radius"], iterations=3, progress=False)
+    bad[5, 7, 0] = value
+    with pytest.raises(ValueError, match=r"targets\[1\]: .*1 pixel.*row 5, column 7"):
+        fit(sc.sphere(0.8, name="ball"), [(CAM, sphere_target), (CAM, bad)], ["ball.radius"], iterations=3,
+            progress=False)
+
+
+def test_non_finite_pixels_of_zero_weight_do_not_count(sphere_target):
+    bad = sphere_target.copy()
+    bad[5, 7] = np.nan
+    weight = np.ones(bad.shape[:2], np.float32)
+    weight[5, 7] = 0.0
+    r = fit(sc.sphere(1.0, name="ball"), [(CAM, bad, weight)], ["ball.radius"], iterations=3, progress=False)
+    assert r.history[0] == 0.0  # the truth, exactly matched on every counted pixel
+
+
+def test_eight_bit_targets_are_decoded_as_srgb(sphere_target):
+    from sdfcsg.render import srgb_encode
+
+    # An 8-bit image (0..255, as an image file holds it) of the truth: its loss at the truth is
+    # the 8-bit quantization error, not 5e3 as when taken for linear light.
+    img8 = np.round(srgb_encode(sphere_target) * 255).astype(np.uint8)
+    r = fit(sc.sphere(1.0, name="ball"), [(CAM, img8)], ["ball.radius"], iterations=1, progress=False)
+    assert r.history[0] < 1e-4
+    with pytest.raises(ValueError, match=r"targets\[0\]: .*int64"):
+        fit(sc.sphere(1.0, name="ball"), [(CAM, img8.astype(np.int64))], ["ball.radius"], iterations=1)
+
+
+@pytest.mark.parametrize("target", [np.full((8, 8, 3), "a"), [["x", "y"]], {"a": 1}])
+def test_targets_that_are_not_images(target):
+    with pytest.raises(ValueError, match=r"targets\[0\]"):
+        fit(sc.sphere(1.0, name="ball"), [(CAM, target)], ["ball.radius"], iterations=1)
+
+
+@pytest.mark.parametrize("params", [42, [1, 2], None, {"ball.radius": 1}])
+def test_bad_params_name_the_argument(sphere_target, params):
+    with pytest.raises((TypeError, ValueError), match="params"):
+        fit(sc.sphere(1.0, name="ball"), [(CAM, sphere_target)], params, iterations=1)
+
+
+def test_a_parameter_without_effect_is_a_fit_error(sphere_target):
+    # Before: drjit.backward()'s "the argument does not depend on the input variable(s)".
+    with pytest.raises(FitError, match="'ball.albedo'"):
+        fit(sc.sphere(1.0, name="ball"), [(CAM, sphere_target)], ["ball.albedo"], iterations=2, progress=False,
+            integrator={"shading": False})
+
+
+def test_fit_takes_scenes_with_mitsuba_transforms(sphere_target):
+    import mitsuba as mi
+
+    floor = {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, -1.0]).scale(3.0)}
+    src = sc.Scene(body=sc.sphere(0.8, name="ball"), extra_shapes={"floor": floor})
+    target = sc.render(sc.Scene(body=sc.sphere(1.0), extra_shapes={"floor": floor}), camera=CAM, resolution=RES,
+                       spp=4)
+    r = fit(src, [(CAM, target)], ["ball.radius"], iterations=3, lr=0.05, progress=False)
+    assert r.history[-1] < r.history[0]
+    assert src.body.params()["ball.radius"][0] == pytest.approx(0.8)  # the input is untouched
+    assert src.extra_shapes == {"floor": floor}
 
 
 def test_nan_gradient_names_iteration_and_parameter(sphere_target, monkeypatch):

@@ -355,3 +355,111 @@ def test_a_step_after_a_failed_step_works(variant_llvm_ad_rgb):
     dr.backward(plain)
     np.testing.assert_allclose(np.array(value), np.array(dr.detach(plain)), rtol=1e-6)
     np.testing.assert_allclose(g, np.array(dr.grad(sp[param_key("hole.radius")])).ravel(), rtol=1e-4)
+
+
+def _threads(*targets):
+    import threading
+
+    errors = []
+
+    def run(f):
+        try:
+            f()
+        except Exception as e:  # noqa: BLE001  (reported below)
+            errors.append(e)
+
+    ts = [threading.Thread(target=run, args=(f,)) for f in targets]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join(timeout=300)
+    return errors
+
+
+def test_one_body_rendered_from_three_threads_and_edited_from_a_fourth():
+    # Before: "record(): ... registry entries mismatch" / "variable ... created before recording".
+    body = _body()
+    done = []
+
+    def renders():
+        for i in range(3):
+            sc.render(body, camera=CAM, resolution=(16, 16), spp=1, seed=i)
+        done.append(1)
+
+    def edits():
+        for i in range(20):
+            body.set_params({"ball.radius": 0.35 + 0.01 * (i % 5)})
+
+    assert _threads(renders, renders, renders, edits) == []
+    assert len(done) == 3
+    fresh = _body()
+    fresh.set_params({"ball.radius": 0.39})  # the last edit
+    assert np.array_equal(sc.render(body, camera=CAM, resolution=(16, 16), spp=1),
+                          sc.render(fresh, camera=CAM, resolution=(16, 16), spp=1))
+
+
+def test_frames_of_a_loaded_scene_and_steps_from_threads(variant_llvm_ad_rgb):
+    mi = mitsuba()
+    body = _body()
+    scene = _scene(body)
+    ref = np.array(frozen.render_frame(scene, spp=1, seed=3))
+    out = []
+
+    def frames():
+        for _ in range(4):
+            out.append(np.array(frozen.render_frame(scene, spp=1, seed=3)))
+
+    def steps():
+        with sc.nodes.PARAMS_LOCK:  # (a scene loaded with mi.load_dict in a thread: see render_frame)
+            s2 = _scene(_body())
+        sp = mi.traverse(s2)
+        target = mi.TensorXf(ref)
+        for i in range(3):
+            _step(s2, sp, param_key("ball.center"), (0.0, 0.05 * i, 0.9), target, seed=i)
+
+    def view():
+        v = sc.EditView(scene)  # (frames of the same scene, from another thread)
+        for _ in range(3):
+            v.render()
+
+    assert _threads(frames, frames, steps, view) == []
+    for img in out:
+        np.testing.assert_array_equal(img, ref)
+
+
+def test_compiling_a_large_structure_says_so_once(monkeypatch, capsys):
+    monkeypatch.setattr(frozen, "COMPILE_NOTICE_PRIMITIVES", 3)
+    big = _body() | sc.torus(0.5, 0.1, center=(0.0, 0.0, -1.2))  # a structure no other test renders
+    scene = _scene(big)
+    frozen.render_frame(scene, spp=1)
+    err = capsys.readouterr().err
+    assert err.count("compiling") == 1 and "4 primitives" in err
+    frozen.render_frame(scene, spp=1, seed=1)
+    frozen.render_frame(_scene(_body() | sc.torus(0.5, 0.1, center=(0.0, 0.0, -1.2))), spp=1)  # the same structure
+    assert "compiling" not in capsys.readouterr().err
+
+
+def test_small_bodies_compile_silently(capsys):
+    frozen.render_frame(_scene(_body() | sc.capsule((0, 0, -1.5), (0, 0.3, -1.5), 0.1)), spp=1)
+    assert "compiling" not in capsys.readouterr().err
+
+
+def test_frames_while_another_thread_loads_scenes(variant_llvm_ad_rgb):
+    # Loading makes Mitsuba objects, which a frozen frame replaying meanwhile sees as a registry
+    # mismatch: such frames are rendered in Python instead of failing.
+    mi = mitsuba()
+    scene = _scene(_body())
+    ref = np.array(frozen.render_frame(scene, spp=1, seed=1))
+    out = []
+
+    def frames():
+        for _ in range(20):
+            out.append(np.array(frozen.render_frame(scene, spp=1, seed=1)))
+
+    def loads():
+        for _ in range(10):
+            mi.load_dict({"type": "scene", "s": {"type": "sphere"}, "e": {"type": "constant"}})
+
+    assert _threads(frames, loads) == []
+    for img in out:
+        np.testing.assert_array_equal(img, ref)

@@ -41,7 +41,8 @@ def _save_failure(output_dir, name, actual, reference):
 @pytest.mark.parametrize("name, value", [("max_steps", 0), ("max_steps", 2.5), ("eps", -1.0), ("min_step", 0.0),
                                          ("ao_samples", -1), ("ao_strength", -0.5), ("shadow_softness", -1.0),
                                          ("shadow_max_steps", 0), ("aovs", "depth,colour"),
-                                         ("background", [1.0, 2.0]), ("bodies", "nokey"), ("cast", "maybe")])
+                                         ("background", [1.0, 2.0]), ("bodies", "nokey"), ("cast", "maybe"),
+                                         ("max_steps", 2**40), ("shadow_max_steps", 2**17), ("ao_samples", 10**6)])
 def test_bad_plugin_parameters_name_the_property(name, value):
     with pytest.raises(Exception, match=name):
         mi.load_dict({"type": "sdfcsg", name: value})

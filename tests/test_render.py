@@ -165,6 +165,39 @@ def test_bad_arguments_name_themselves(kw, name):
         render(sc.sphere(1.0), **kw)
 
 
+@pytest.mark.parametrize("kw, message", [
+    ({"spp": 2**31}, "spp: at most"), ({"resolution": (16, 16), "spp": 2**26}, "spp: at most"),
+    ({"resolution": (4096, 4096), "spp": 128}, r"spp: 4096x4096 pixels x 128 spp"),
+    ({"resolution": (100_000, 100_000), "spp": 1}, "resolution: 100000x100000"),
+    ({"resolution": (16, 16), "aov": ["depth"]}, "aov: unknown output"),
+    ({"resolution": (16, 16), "integrator": {"max_steps": 2**40}}, "integrator.max_steps"),
+    ({"resolution": (16, 16), "integrator": {"shadow_max_steps": 2**33}}, "integrator.shadow_max_steps"),
+])
+def test_huge_or_malformed_frames_are_refused_up_front(kw, message):
+    # Before: minutes of work, a frozen-function error without its cause, or an unhashable-list TypeError.
+    with pytest.raises(ValueError, match=message):
+        render(sc.sphere(1.0), **kw)
+
+
+def test_frame_errors_of_loaded_scenes_name_the_cause(monkeypatch):
+    import sys
+
+    from sdfcsg.frozen import render_frame
+
+    render_module = sys.modules["sdfcsg.render"]
+
+    scene = mi.load_dict(scene_dict(sc.sphere(1.0), resolution=(256, 256), spp=1))
+    with pytest.raises(ValueError, match="spp: 256x256 pixels x 32768 spp"):
+        render_frame(scene, spp=2**15)
+    # Past our own bounds, Mitsuba refuses inside the recording: its message comes out, not
+    # "record(): error encountered while recording a frozen function (see above)" alone.
+    monkeypatch.setattr(render_module, "MAX_SPP", 2**20)
+    monkeypatch.setattr(render_module, "MAX_FRAME_SAMPLES", 2**40)
+    with pytest.raises(RuntimeError, match="exceeds 2.32"):
+        render_frame(scene, spp=2**17)
+    assert render_loaded(scene, spp=1).shape == (256, 256, 3)  # still renders
+
+
 def test_bad_camera_and_body():
     with pytest.raises(ValueError, match="fov"):
         sc.Camera(fov=0)
@@ -227,3 +260,26 @@ def test_cli_render_writes_images(tmp_path):
     d = load_image(depth)
     assert d.shape == (30, 40, 1) and 3.0 < d.max() < 8.0
     assert main(["render", str(path), "-o", str(out), "--aov", "nope"]) == 2
+
+
+@pytest.mark.parametrize("flags, message", [(["--spp", str(2**31)], "--spp: at most"),
+                                            (["--res", "100000x100000"], "--res: 100000x100000")])
+def test_cli_render_refuses_huge_jobs_at_once(tmp_path, capsys, flags, message):
+    from sdfcsg.cli import main
+
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps({"format": "sdfcsg-scene", "version": 1, "body": sc.sphere(1.0).to_dict()}))
+    assert main(["render", str(path), "-o", str(tmp_path / "o.png"), *flags]) == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("before, variant", [("", "llvm_ad_rgb"), ("mi.set_variant('scalar_rgb'); ", "scalar_rgb")])
+def test_import_sets_a_variant_unless_one_is_set(before, variant):
+    import subprocess
+    import sys
+
+    code = (f"import mitsuba as mi; {before}import sdfcsg; mi.ScalarTransform4f().translate([1, 2, 3]); "
+            "print(mi.variant())")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == [variant]
