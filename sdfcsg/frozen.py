@@ -24,9 +24,9 @@ FREEZE = True
 #: Frozen configurations kept per integrator (body structures, spp, AD status); older ones are dropped.
 FREEZE_LIMIT = 4
 #: Bodies of at least this many primitives get a one-line notice on stderr before the first
-#: frame of a new structure, whose kernels can take minutes to compile (1,000 primitives: 0.5-1
-#: minute, growing faster than linearly).
-COMPILE_NOTICE_PRIMITIVES = 300
+#: frame of a new structure, whose kernels can take minutes to compile (150 primitives: about
+#: 10 s; 1,000: 0.5-1 minute; 5,000: over 10 minutes).
+COMPILE_NOTICE_PRIMITIVES = 200
 _FROZEN: dict = {}  # (kind, id(integrator)) -> frozen function
 _DROPPED: list = []  # frozen functions of dead integrators, freed outside any recording
 
@@ -91,8 +91,10 @@ def _compile_notice(kind: str, integ) -> None:
     if len(_NOTICED) >= 4096:
         _NOTICED.clear()
     _NOTICED.add(key)
-    est = 45.0 * (n / 1000) ** 1.5  # seconds, roughly (measured: 1,000 primitives 29-69 s)
-    when = f"~{est:.0f} s" if est < 90 else f"~{est / 60:.0f} minutes"
+    # Tracing and compiling the first frame: 0.03-0.08 s a primitive up to ~1,000, more beyond.
+    grow = max(1.0, n / 1000) ** 0.5
+    lo, hi = 0.03 * n * grow, 0.08 * n * grow
+    when = f"{lo:.0f}-{hi:.0f} s" if hi < 120 else f"{lo / 60:.0f}-{hi / 60:.0f} minutes"
     print(f"sdfcsg: compiling the {'step' if kind == 'backward' else 'frame'} kernels of a new body structure "
           f"({n:,} primitives): this can take {when} (once per structure)", file=sys.stderr, flush=True)
 
