@@ -10,8 +10,14 @@ from .nodes import check_scalar, check_vec3
 
 #: Derived clip planes: the near plane at this fraction of the distance to the scene's box ...
 NEAR_FRACTION = 1e-3
-#: ... and never nearer than this fraction of the far plane (a camera inside the box).
-NEAR_FAR_RATIO = 1e-7
+#: ... (a camera inside the box: this fraction of the scene's size), and never nearer than
+#: this fraction of the far plane (float32 projection).
+NEAR_INSIDE = 1e-6
+NEAR_FAR_RATIO = 1e-12
+#: Derived far plane: this many times the distance to the box's farthest corner, so that bodies
+#: edited or fitted after loading (bigger, further away) stay in view (a ray tracer has no depth
+#: buffer whose precision a far plane would spoil).
+FAR_REACH = 1e3
 #: Unbounded scene boxes (a half-space) are cut at this many times the scene's finite size.
 UNBOUNDED_REACH = 1e4
 
@@ -83,9 +89,10 @@ class Camera:
 
     def clip_range(self, lo=None, hi=None) -> tuple[float | None, float | None]:
         """``(near_clip, far_clip)`` for a scene inside the box ``[lo, hi]`` (infinite sides allowed):
-        the values set, else the far plane just past the box's farthest corner and the near
-        plane at :data:`NEAR_FRACTION` of the distance to the box (a camera inside: at
-        :data:`NEAR_FAR_RATIO` of the far plane). Without a box: the values set (None: Mitsuba's)."""
+        the values set, else the far plane at :data:`FAR_REACH` times the distance to the box's
+        farthest corner and the near plane at :data:`NEAR_FRACTION` of the distance to the box
+        (a camera inside: :data:`NEAR_INSIDE` of the scene's size). Without a box: the values set
+        (None: Mitsuba's)."""
         if lo is None or hi is None:
             return self.near_clip, self.far_clip
         o, t = np.asarray(self.origin), np.asarray(self.target)
@@ -100,13 +107,13 @@ class Camera:
         dmax = float(np.linalg.norm(np.maximum(np.abs(lo - o), np.abs(hi - o))))
         far = self.far_clip
         if far is None:
-            far = 1.01 * max(dmax, dmin) + 1e-6 * size
+            far = FAR_REACH * max(dmax, dmin, 1e-6 * size)
             if self.near_clip is not None:
                 far = max(far, 2 * self.near_clip)
         near = self.near_clip
         if near is None:
-            near = max(NEAR_FRACTION * dmin, NEAR_FAR_RATIO * far)
-            near = min(near, 0.5 * far)
+            near = NEAR_FRACTION * dmin if dmin > 0 else NEAR_INSIDE * size
+            near = min(max(near, NEAR_FAR_RATIO * far), 0.5 * far)
         return float(near), float(far)
 
     def look_at(self):

@@ -503,9 +503,10 @@ def _camera_arg(text: str, i: int) -> Camera:
     if not isinstance(d, dict):
         raise ValueError(f"--camera[{i}]: expected a JSON object like "
                          '{"origin": [4, 3, 2], "target": [0, 0, 0]}')
-    unknown = set(d) - {"origin", "target", "up", "fov"}
+    fields = tuple(Camera.__dataclass_fields__)
+    unknown = set(d) - set(fields)
     if unknown:
-        raise ValueError(f"--camera[{i}]: unknown keys {sorted(unknown)} (expected origin, target, up, fov)")
+        raise ValueError(f"--camera[{i}]: unknown keys {sorted(unknown)} (expected {', '.join(fields)})")
     try:
         return Camera(**d)
     except (TypeError, ValueError) as e:

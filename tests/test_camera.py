@@ -62,11 +62,30 @@ def test_clip_planes_round_trip_through_scene_files(tmp_path):
 def test_derived_clip_planes_hold_the_scene():
     cam = sc.Camera(origin=(4, 3, 2))
     near, far = cam.clip_range((-1, -1, -1), (1, 1, 1))
-    assert 0 < near < 3.0 < np.linalg.norm([5, 4, 3]) < far < 10
+    assert 0 < near < 0.01 * 3.0 and 100 * np.linalg.norm([5, 4, 3]) < far < 1e5
     near, far = cam.clip_range((-np.inf, -np.inf, -np.inf), (np.inf, np.inf, 0.0))  # a half-space
     assert 0 < near < 0.01 and far > 1e4
+    near, far = sc.Camera(origin=(0.5, 0, 0)).clip_range((-10, -10, -10), (10, 10, 10))  # inside the box
+    assert 0 < near < 1e-4 and far > 1e4
+    near, far = sc.Camera(origin=(4e6, 3e6, 2e6)).clip_range((-1e6, -1e6, -1e6), (1e6, 1e6, 1e6))
+    assert 1e3 < near < 3e4 and far > 1e9
     assert cam.clip_range() == (None, None)
     assert sc.Camera(origin=(4, 3, 2), far_clip=7.0).clip_range((-1, -1, -1), (1, 1, 1))[1] == 7.0
+    near, far = sc.Camera(origin=(4, 3, 2), near_clip=50.0).clip_range((-1, -1, -1), (1, 1, 1))
+    assert near == 50.0 and far > near
+
+
+def test_a_body_moved_after_loading_stays_in_view():
+    # The clip planes are derived when the scene is loaded; edits may move the body away.
+    import mitsuba as mi
+
+    from sdfcsg.render import render_loaded, scene_dict
+
+    body = sc.sphere(0.5, name="ball")
+    scene = mi.load_dict(scene_dict(body, camera=sc.Camera(origin=(4, 3, 2)), resolution=RES, spp=1, aov="mask"))
+    body.set_params({"ball.center": (-40.0, -30.0, -20.0), "ball.radius": 5.0})  # 10x further, along the view
+    img = render_loaded(scene, spp=1, aov="mask")[..., 0]
+    assert img[RES[1] // 2, RES[0] // 2] > 0
 
 
 def test_user_clip_planes_are_applied(unit_mask):
