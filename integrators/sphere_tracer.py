@@ -255,6 +255,8 @@ _FLOORS: dict = {}  # id(integrator) -> the frame's length floors (see SphereTra
 _UNION_BOXES: dict = {}
 #: AttachedSDF -> (bounds key, box variables) of its atoms with gradients (weak: ids are reused).
 _GRAD_BOXES = weakref.WeakKeyDictionary()
+#: integrator -> [body, parameter key, the variable mi.traverse was handed, its indices then].
+_TRAVERSED = weakref.WeakKeyDictionary()
 
 
 class SphereTracer(mi.ad.integrators.common.ADIntegrator):
@@ -342,11 +344,26 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
 
     def traverse(self, callback):
         # The live Dr.Jit variables of the node: SceneParameters assigns into them in place.
+        handed = _TRAVERSED[self] = []
         for shape_id, _, body in self.bodies:
             for k, v in body.params().items():
+                handed.append([body, k, v, dr.detail.collect_indices(v)])
                 callback.put(f"{shape_id}.{k}", v, mi.ParamFlags.Differentiable)
 
     def parameters_changed(self, keys):
+        # SceneParameters wrote into the variables it was handed (each write is a new index; the
+        # keys it passes here are only the last names). The node takes the written values through
+        # set_params: they are checked as any edit, and reach the node also where a set_params
+        # after mi.traverse gave it new variables.
+        written: dict = {}  # id(body) -> (body, {parameter key: variable})
+        for entry in _TRAVERSED.get(self, ()):
+            body, k, v, idx = entry
+            now = dr.detail.collect_indices(v)
+            if now != idx:
+                entry[3] = now
+                written.setdefault(id(body), (body, {}))[1][k] = v
+        for body, values in written.values():
+            body.set_params(values)
         # In-place writes leave literal constants; opaque keeps one kernel for all values.
         for _, _, body in self.bodies:
             for v in body.params().values():

@@ -51,6 +51,13 @@ def cmd_info(args) -> int:
     return 0
 
 
+def _scene_argument(parser) -> None:
+    parser.add_argument("scene", help="scene file (sdfcsg-scene JSON)")
+    parser.add_argument("--allow-path", action="append", default=[], dest="allow_paths", metavar="FOLDER",
+                        help="a folder outside the scene file's own that its file names may point into "
+                             "(repeatable)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sdfcsg", description=__doc__.splitlines()[0])
     p.add_argument("--debug", action="store_true", help="show the full traceback of an error")
@@ -59,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("info", help="print versions, variant and the libLLVM in use").set_defaults(func=cmd_info)
 
     r = sub.add_parser("render", help="render a scene file to an image")
-    r.add_argument("scene")
+    _scene_argument(r)
     r.add_argument("-o", "--output", default="out.png")
     r.add_argument("--res", type=_resolution, default=None, help="WIDTHxHEIGHT")
     r.add_argument("--spp", type=int, default=None)
@@ -68,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=lambda a: _lazy("render", "cli_render", a))
 
     f = sub.add_parser("fit", help="fit scene parameters to target images")
-    f.add_argument("scene")
+    _scene_argument(f)
     f.add_argument("--target", action="append", required=True,
                    help="target image; repeat for several views (camera from --camera or the scene)")
     f.add_argument("--camera", action="append", default=None, help="JSON camera per target")
@@ -83,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.set_defaults(func=lambda a: _lazy("fit", "cli_fit", a))
 
     m = sub.add_parser("mesh", help="export the SDF body as a mesh")
-    m.add_argument("scene")
+    _scene_argument(m)
     m.add_argument("-o", "--output", required=True)
     m.add_argument("--edge", type=float, default=0.02)
     m.add_argument("--method", choices=("marching_cubes", "exact"), default="marching_cubes",
@@ -91,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.set_defaults(func=lambda a: _lazy("mesh", "cli_mesh", a))
 
     c = sub.add_parser("compare", help="SDF versus exact mesh-boolean agreement report")
-    c.add_argument("scene")
+    _scene_argument(c)
     c.add_argument("--points", type=int, default=100_000)
     c.add_argument("--sheet", default=None, help="write an image sheet (SDF | mesh | difference)")
     c.add_argument("--seed", type=int, default=0)

@@ -515,7 +515,7 @@ def _camera_arg(text: str, i: int) -> Camera:
 
 def cli_fit(args) -> int:
     """``sdfcsg fit scene.json --target a.png [--target b.png] --param key ... -o fitted.json [--report dir]``."""
-    scene = load_scene(args.scene)
+    scene = load_scene(args.scene, allow_paths=args.allow_paths)
     if args.camera:
         if len(args.camera) != len(args.target):
             raise ValueError(f"--camera: give one per --target ({len(args.target)} targets, "

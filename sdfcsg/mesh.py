@@ -345,7 +345,7 @@ def cli_mesh(args) -> int:
     """``sdfcsg mesh scene.json -o body.stl --edge 0.01 [--method exact]``."""
     from .scene import load_scene
 
-    scene = load_scene(args.scene)
+    scene = load_scene(args.scene, allow_paths=args.allow_paths)
     method = getattr(args, "method", None) or "marching_cubes"
     mesh = export(getattr(scene, "body", scene), args.output, edge_length=args.edge, method=method)
     print(f"{args.output}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, "

@@ -452,7 +452,7 @@ def cli_render(args) -> int:
     spp = _check_spp(args.spp if args.spp is not None else 16, "--spp")
     seed = _check_seed(args.seed)
     aov = _check_aov(args.aov)
-    scene_obj = load_scene(args.scene)
+    scene_obj = load_scene(args.scene, allow_paths=args.allow_paths)
     passes = [CLI_PASS_SPP] * (spp // CLI_PASS_SPP) + ([spp % CLI_PASS_SPP] if spp % CLI_PASS_SPP else [])
     _check_frame(resolution, passes[0], "--spp")
     with tqdm(total=spp, unit="spp", desc=f"render {os.path.basename(args.scene)}", disable=None) as bar:

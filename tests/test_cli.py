@@ -83,3 +83,22 @@ def test_info_names_the_manifold3d_version(capsys):
 
     assert cli.main(["info"]) == 0
     assert f"manifold3d {metadata.version('manifold3d')}" in capsys.readouterr().out
+
+
+def test_allow_path_widens_where_a_scene_may_reference_files(tmp_path, capsys):
+    scenes, meshes = tmp_path / "scenes", tmp_path / "meshes"
+    scenes.mkdir()
+    meshes.mkdir()
+    (meshes / "tri.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+        "element face 1\nproperty list uchar int vertex_indices\nend_header\n-1 -1 -1\n1 -1 -1\n0 1 -1\n3 0 1 2\n")
+    scene = scenes / "scene.json"
+    scene.write_text('{"format": "sdfcsg-scene", "version": 1, "body": {"type": "sphere", "radius": 0.5},'
+                     ' "shapes": {"mesh": {"type": "ply", "filename": "../meshes/tri.ply"}}}')
+    out = tmp_path / "out.png"
+    assert cli.main(["render", str(scene), "-o", str(out), "--res", "8x8", "--spp", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "shapes.mesh.filename" in err and "--allow-path" in err and not out.exists()
+    assert cli.main(["render", str(scene), "-o", str(out), "--res", "8x8", "--spp", "1",
+                     "--allow-path", str(meshes)]) == 0
+    assert out.exists()

@@ -624,3 +624,24 @@ def test_atom_boxes_are_used_only_where_they_can_skip_work(monkeypatch):
     assert boxes([]) is None
     monkeypatch.setattr(sphere_tracer, "GRAD_BOXES", 0)
     assert boxes(["ball.center"]) is None
+
+
+def test_scene_parameters_reach_the_body_after_set_params():
+    # mi.traverse hands out the node's variables; a set_params afterwards gives the node new ones,
+    # and params[k] = v; params.update() wrote into the old ones: silently lost, no gradients.
+    body = sc.sphere(0.5, name="ball") | sc.box(0.4, center=(0.8, 0, 0), name="cube")
+    scene = sc.load_mitsuba_scene(sc.scene_dict(body, resolution=(16, 16), spp=1))
+    params = mi.traverse(scene)
+    body.set_params({"ball.radius": 0.6, "cube.center": (0.9, 0.0, 0.0)})
+    k = sc.param_key("ball.radius")
+    params[k] = mi.Float(0.8)
+    dr.enable_grad(params[k])
+    params.update()
+    radius = body.params()["ball.radius"]
+    assert radius[0] == pytest.approx(0.8) and dr.grad_enabled(radius)
+    # The parameter not written through params keeps its set_params value.
+    np.testing.assert_allclose(np.array(body.params()["cube.center"]).ravel(), [0.9, 0.0, 0.0])
+    # Values written through params are checked as set_params checks them.
+    params[sc.param_key("cube.size")] = mi.Array3f(-1.0, 1.0, 1.0)
+    with pytest.raises(ValueError, match="cube.size"):
+        params.update()
