@@ -104,13 +104,19 @@ REGISTRY_RACE = ("another thread created or freed Mitsuba objects (mi.load_dict,
                  "step; load scenes through sdfcsg (render, fit) or while holding sdfcsg.nodes.PARAMS_LOCK")
 
 
+#: Dr.Jit's messages for inputs of a frozen call that differ from its recording's: the registry's
+#: entries, their variables or their layout (seen when another thread loads a scene meanwhile).
+_RACE_MESSAGES = ("registry entries", "number of variables to assign", "different input layout")
+
+
 def registry_race(e: BaseException) -> bool:
-    """Whether ``e`` is Dr.Jit's "number of registry entries ... did not match" of a frozen call:
+    """Whether ``e`` is one of Dr.Jit's input mismatches of a frozen call (:data:`_RACE_MESSAGES`):
     Mitsuba objects were made or freed in another thread while it ran."""
     seen = set()
     while e is not None and id(e) not in seen:
         seen.add(id(e))
-        if "registry entries" in str(e):
+        text = str(e)
+        if any(m in text for m in _RACE_MESSAGES):
             return True
         e = e.__cause__ or e.__context__
     return False

@@ -244,7 +244,7 @@ def test_cli_mesh(tmp_path, monkeypatch, capsys):
     body = EXACT_BODIES["box_minus_cylinder"][0]()
     seen = []
 
-    def fake_load(path):
+    def fake_load(path, allow_paths=()):
         seen.append(path)
         return Scene(body=body)
 
