@@ -410,16 +410,22 @@ def test_one_body_rendered_from_three_threads_and_edited_from_a_fourth():
                           sc.render(fresh, camera=CAM, resolution=(16, 16), spp=1))
 
 
-def test_frames_of_a_loaded_scene_and_steps_from_threads(variant_llvm_ad_rgb):
-    mi = mitsuba()
-    body = _body()
-    scene = _scene(body)
-    ref = np.array(frozen.render_frame(scene, spp=1, seed=3))
+def _repeated_frames(scene, n, seed):
+    """(the scene's frame, a thread function rendering it ``n`` more times, the list it fills)."""
+    ref = np.array(frozen.render_frame(scene, spp=1, seed=seed))
     out = []
 
     def frames():
-        for _ in range(4):
-            out.append(np.array(frozen.render_frame(scene, spp=1, seed=3)))
+        for _ in range(n):
+            out.append(np.array(frozen.render_frame(scene, spp=1, seed=seed)))
+
+    return ref, frames, out
+
+
+def test_frames_of_a_loaded_scene_and_steps_from_threads(variant_llvm_ad_rgb):
+    mi = mitsuba()
+    scene = _scene(_body())
+    ref, frames, out = _repeated_frames(scene, 4, seed=3)
 
     def steps():
         with sc.nodes.PARAMS_LOCK:  # (a scene loaded with mi.load_dict in a thread: see render_frame)
@@ -463,12 +469,7 @@ def test_frames_while_another_thread_loads_scenes(variant_llvm_ad_rgb):
     # run here also hung once: not supported.)
     mi = mitsuba()
     scene = _scene(_body())
-    ref = np.array(frozen.render_frame(scene, spp=1, seed=1))
-    out = []
-
-    def frames():
-        for _ in range(20):
-            out.append(np.array(frozen.render_frame(scene, spp=1, seed=1)))
+    ref, frames, out = _repeated_frames(scene, 20, seed=1)
 
     def loads():
         for _ in range(10):
