@@ -62,8 +62,9 @@ emitters are sampled once per path; environment emitters light the surface as ``
 shapes cast hard shadows (native shadow rays); AO comes from the CSG bodies only.
 
 Body parameters appear in ``mi.traverse`` as ``<integrator id>.<shape id>.<node key>``, e.g.
-``integrator.body.ball.radius``; writing them and calling ``params.update()`` changes the user's node
-in place (``body.set_params`` replaces the variables: call ``mi.traverse`` again after it).
+``integrator.body.ball.radius``; writing them and calling ``params.update()`` edits the user's node
+through ``set_params`` (the values are checked, and reach the node also after a ``body.set_params``
+gave it new variables).
 AOV ``depth`` is the distance along the ray from its origin (Mitsuba's perspective sensor starts
 rays on its near plane: ``sdfcsg.Camera`` puts it at a thousandth of the distance to the scene
 unless ``near_clip`` is set; Mitsuba's own default is 0.01), 0 on a miss.
