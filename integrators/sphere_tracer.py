@@ -62,9 +62,8 @@ emitters are sampled once per path; environment emitters light the surface as ``
 shapes cast hard shadows (native shadow rays); AO comes from the CSG bodies only.
 
 Body parameters appear in ``mi.traverse`` as ``<integrator id>.<shape id>.<node key>``, e.g.
-``integrator.body.ball.radius``; writing them and calling ``params.update()`` edits the user's node
-through ``set_params`` (the values are checked, and reach the node also after a ``body.set_params``
-gave it new variables).
+``integrator.body.ball.radius``; writing them and calling ``params.update()`` changes the user's node
+in place (also after a ``body.set_params`` gave it new variables: those take the written values).
 AOV ``depth`` is the distance along the ray from its origin (Mitsuba's perspective sensor starts
 rays on its near plane: ``sdfcsg.Camera`` puts it at a thousandth of the distance to the scene
 unless ``near_clip`` is set; Mitsuba's own default is 0.01), 0 on a miss.
@@ -353,16 +352,19 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
 
     def parameters_changed(self, keys):
         # SceneParameters wrote into the variables it was handed (each write is a new index; the
-        # keys it passes here are only the last names). The node takes the written values through
-        # set_params: they are checked as any edit, and reach the node also where a set_params
-        # after mi.traverse gave it new variables.
+        # keys it passes here are only the last names). Where a set_params after mi.traverse gave
+        # the node new variables, the node takes the written values through set_params. (The
+        # node's own variables are not re-checked: reading an optimizer's values here would cost
+        # every step a kernel of its own.)
         written: dict = {}  # id(body) -> (body, {parameter key: variable})
+        current: dict = {}  # id(body) -> body.params(), read once per body
         for entry in _TRAVERSED.get(self, ()):
             body, k, v, idx = entry
             now = dr.detail.collect_indices(v)
             if now != idx:
                 entry[3] = now
-                written.setdefault(id(body), (body, {}))[1][k] = v
+                if current.setdefault(id(body), body.params()).get(k) is not v:
+                    written.setdefault(id(body), (body, {}))[1][k] = v
         for body, values in written.values():
             body.set_params(values)
         # In-place writes leave literal constants; opaque keeps one kernel for all values.

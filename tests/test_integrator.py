@@ -641,7 +641,7 @@ def test_scene_parameters_reach_the_body_after_set_params():
     assert radius[0] == pytest.approx(0.8) and dr.grad_enabled(radius)
     # The parameter not written through params keeps its set_params value.
     np.testing.assert_allclose(np.array(body.params()["cube.center"]).ravel(), [0.9, 0.0, 0.0])
-    # Values written through params are checked as set_params checks them.
-    params[sc.param_key("cube.size")] = mi.Array3f(-1.0, 1.0, 1.0)
-    with pytest.raises(ValueError, match="cube.size"):
+    # A value that set_params would refuse is refused here too.
+    params[sc.param_key("cube.center")] = mi.Array3f(1e30, 0.0, 0.0)
+    with pytest.raises(ValueError, match="cube.center"):
         params.update()
