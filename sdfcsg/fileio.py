@@ -65,6 +65,11 @@ def remove_stale_temps(path) -> list[str]:
     """
     folder, base, ext = _split(os.fspath(path))
     pat, host, now = _temp_pattern(base, ext), _host_tag(), time.time()
+    # Earlier sdfcsg versions' names, judged by age alone: save_scene's ".<name>.<pid>.<n>.tmp"
+    # (no host in it), and mesh export's and the compare sheet's mkstemp ".sdfcsg-<random><ext>".
+    legacy = [re.compile(rf"\.{re.escape(base)}\.\d+\.\d+\.tmp")]
+    if ext:
+        legacy.append(re.compile(rf"\.sdfcsg-[a-z0-9_]{{8}}{re.escape(ext)}"))
     removed = []
     try:
         entries = list(os.scandir(folder))
@@ -72,13 +77,15 @@ def remove_stale_temps(path) -> list[str]:
         return removed
     for e in entries:
         m = pat.fullmatch(e.name)
-        if m is None or int(m["pid"]) == os.getpid():
+        if m is not None and int(m["pid"]) == os.getpid():
+            continue
+        if m is None and not any(p.fullmatch(e.name) for p in legacy):
             continue
         try:
             st = e.stat(follow_symlinks=False)
             if not stat.S_ISREG(st.st_mode):
                 continue
-            dead = m["host"] == host and not _pid_alive(int(m["pid"]))
+            dead = m is not None and m["host"] == host and not _pid_alive(int(m["pid"]))
             if dead or now - st.st_mtime > STALE_AGE_S:
                 os.unlink(e.path)
                 removed.append(e.path)

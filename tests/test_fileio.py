@@ -146,6 +146,20 @@ def test_old_temp_removed_even_if_its_process_id_runs(tmp_path):
         child.wait(30)
 
 
+def test_earlier_versions_temps_removed_by_age(tmp_path):
+    # save_scene wrote ".<name>.<pid>.<n>.tmp", mesh export and the compare sheet mkstemp's
+    # ".sdfcsg-<8 chars><ext>": no host to judge the process by, so only old ones go.
+    old = time.time() - fileio.STALE_AGE_S - 60
+    names = {"stale": [".scene.json.4242.0.tmp", ".sdfcsg-ab12_x9z.json"],
+             "kept": [".scene.json.4243.1.tmp", ".sdfcsg-k3j2h1g0.stl", ".other.json.4242.0.tmp", "notes.tmp"]}
+    for name in names["stale"] + names["kept"]:
+        (tmp_path / name).write_text("partial")
+        if name in names["stale"] or name.startswith((".sdfcsg-k3", ".other", "notes")):
+            os.utime(tmp_path / name, (old, old))  # old, but another target's, extension or naming
+    fileio.write_atomic(tmp_path / "scene.json", "{}")
+    assert sorted(others(tmp_path)) == sorted(names["kept"] + ["scene.json"])
+
+
 # -- every writer of sdfcsg ---------------------------------------------------------------------
 
 def _save_scene(path):
