@@ -208,7 +208,9 @@ def render_mesh_depth(scene, camera: Camera, resolution, spp: int, seed: int = 0
     import drjit as dr
     mi = _mi()
     w, h = (int(v) for v in resolution)
-    sensor = mi.load_dict(camera.sensor_dict((w, h), spp=spp))
+    box = scene.bbox()  # clip planes as sdfcsg.render derives them (depth counts from the near plane)
+    bounds = (np.array(box.min, dtype=np.float64), np.array(box.max, dtype=np.float64)) if box.valid() else None
+    sensor = mi.load_dict(camera.sensor_dict((w, h), spp=spp, bounds=bounds))
     sampler = mi.load_dict({"type": "independent", "sample_count": spp})
     sampler.seed(seed, w * h * spp)
     pix = dr.arange(mi.UInt32, w * h * spp) // spp

@@ -161,6 +161,18 @@ def test_mesh_depth_render_of_sphere():
     assert cov.mean() == pytest.approx(np.pi * rr**2 / 4, rel=0.05)
 
 
+def test_mesh_depth_counts_from_the_same_near_plane_as_render():
+    # Depth runs from the near plane: the mesh renderer used Mitsuba's default (0.01) while
+    # sdfcsg.render derives one from the scene's bounds, an offset in every depth comparison.
+    body = sc.box(1.0)
+    cam = sc.Camera(origin=(4.0, 0.3, 0.2), target=(0, 0, 0), fov=30)
+    sdf = sc.render(body, camera=cam, resolution=(17, 17), spp=1, aov="depth")[..., 0]
+    mesh, cov = render_mesh_depth(mitsuba_scene(manifold_to_trimesh(body.to_manifold())), cam, (17, 17), spp=1)
+    inside = (cov == 1.0) & (sdf > 0)
+    assert inside.sum() > 50
+    assert np.abs(sdf[inside] - mesh[inside]).max() < 1e-3
+
+
 def test_view_cameras_frame_the_box():
     lo, hi = np.array([-1.0, -0.5, -0.2]), np.array([1.0, 0.5, 0.2])
     cams = view_cameras(lo, hi, 3)
