@@ -89,6 +89,7 @@ import mitsuba as mi
 import numpy as np
 
 from sdfcsg import atoms, trace, visibility
+from sdfcsg.nodes import cached
 
 from .csg_shape import BOUNDS_PAD, lookup_body, proxies_in, shape_index
 
@@ -251,6 +252,7 @@ class _Hit:
 #: are passed to it explicitly (SphereTracer.frame_state).
 _FRAMES: dict = {}
 _FLOORS: dict = {}  # id(integrator) -> the frame's length floors (see SphereTracer._precision_floors)
+_CAMERAS: dict = {}  # id(integrator) -> its sensor's position, while the sensor's transform is the same
 #: id(integrator) -> (bounds key, opaque box) of the bodies' union box in its last prepared frame.
 _UNION_BOXES: dict = {}
 #: AttachedSDF -> (bounds key, box variables) of its atoms with gradients (weak: ids are reused).
@@ -296,6 +298,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         self.cast = _bool_prop(props, "cast", True)
         self._frame = None  # per-frame values (boxes, evaluators), see prepare_frame()
         _FLOORS.pop(id(self), None)  # (of a dead integrator with the same id)
+        _CAMERAS.pop(id(self), None)
         self._reach = {}  # id(PrunedSDF) -> cutoff of the AO/shadow evaluations
         self._pix = None  # during a differentiable sample(): normal stencil width / distance
         self._lanes_tiled = False  # whether sample_rays generated the lanes in 4x4 tiles
@@ -322,7 +325,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         lo, hi = union_bounds
         fin = np.isfinite(lo) & np.isfinite(hi)
         sensors = scene.sensors()
-        cam = np.array(sensors[0].world_transform().translation(), dtype=np.float64).ravel() if sensors else np.zeros(3)
+        cam = self._camera_position(sensors[0]) if sensors else np.zeros(3)
         if not fin.any():
             return None
         mag = max(float(np.max(np.abs(np.concatenate([lo[fin], hi[fin]])))), float(np.max(np.abs(cam))))
@@ -337,6 +340,13 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         # shadow offset must span many ulps (normals to ~3%).
         return {"eps": 0.5 * ulp / max(near, 0.01 * size), "min_step": ulp, "normal_eps": 16.0 * ulp,
                 "shadow_bias": 4.0 * ulp}
+
+    def _camera_position(self, sensor) -> np.ndarray:
+        # Reading the sensor's (unevaluated) transform costs a kernel: once per transform, not
+        # per frame (kept until its variables change, see sdfcsg.nodes.cached).
+        m = sensor.world_transform().matrix
+        return cached(_CAMERAS, id(self), (m,),
+                      lambda: np.array(m, dtype=np.float64).reshape(4, 4)[:3, 3].copy())
 
     # -- Mitsuba object protocol ----------------------------------------------------------------
     def aov_names(self):

@@ -645,3 +645,24 @@ def test_scene_parameters_reach_the_body_after_set_params():
     params[sc.param_key("cube.center")] = mi.Array3f(1e30, 0.0, 0.0)
     with pytest.raises(ValueError, match="cube.center"):
         params.update()
+
+
+def test_preparing_a_frame_launches_no_kernel():
+    # The frame's precision floors read the camera position; reading the sensor's transform
+    # (an unevaluated variable) each frame added a kernel to every frame and fit step.
+    body = sc.sphere(0.5, name="ball") | sc.box(0.4, center=(0.8, 0, 0), name="cube")
+    scene = load_mitsuba_scene(scene_dict(body, resolution=(16, 16), spp=1))
+    integ = scene.integrator()
+    render_loaded(scene, spp=1)
+    body.set_params({"ball.radius": 0.45})
+    dr.eval(body.params()["ball.radius"])
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()
+        integ.prepare_frame(scene)
+        integ.frame_state()
+        kernels = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+        integ._frame = None
+    assert kernels == []
