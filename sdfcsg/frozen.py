@@ -109,30 +109,28 @@ REGISTRY_RACE = ("another thread created or freed Mitsuba objects (mi.load_dict,
 _RACE_MESSAGES = ("registry entries", "number of variables to assign", "different input layout")
 
 
-def registry_race(e: BaseException) -> bool:
-    """Whether ``e`` is one of Dr.Jit's input mismatches of a frozen call (:data:`_RACE_MESSAGES`):
-    Mitsuba objects were made or freed in another thread while it ran."""
+def _chain(e: BaseException):
+    """``e`` and the errors it was raised from (``__cause__``, else ``__context__``), in order."""
     seen = set()
     while e is not None and id(e) not in seen:
         seen.add(id(e))
-        text = str(e)
-        if any(m in text for m in _RACE_MESSAGES):
-            return True
+        yield e
         e = e.__cause__ or e.__context__
-    return False
+
+
+def registry_race(e: BaseException) -> bool:
+    """Whether ``e`` is one of Dr.Jit's input mismatches of a frozen call (:data:`_RACE_MESSAGES`):
+    Mitsuba objects were made or freed in another thread while it ran."""
+    return any(m in str(x) for x in _chain(e) for m in _RACE_MESSAGES)
 
 
 def recording_error(e: BaseException, what: str) -> BaseException:
     """The error to raise for a failed recording or frozen call ``e``: Dr.Jit's wrappers say
     "(see above)" with nothing above; the cause is at the end of their chain. Our own checks
     (ValueError, TypeError) come out as they are, anything else as RuntimeError naming ``what``."""
-    cause, seen = e, set()
-    while id(cause) not in seen:
-        seen.add(id(cause))
-        nxt = cause.__cause__ or cause.__context__
-        if nxt is None or "see above" not in str(cause):
+    for cause in _chain(e):
+        if "see above" not in str(cause):
             break
-        cause = nxt
     if isinstance(cause, (ValueError, TypeError)):
         return cause
     if cause is e:

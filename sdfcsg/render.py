@@ -161,10 +161,10 @@ def _native_shape(shape: dict, path: str, sid: str):
     """A checked native shape, loaded on its own (the camera's clip planes need its box). A file
     Mitsuba cannot read is named by its JSON path; Mitsuba's message is not shown, since it can
     quote the file's contents."""
-    refs = list(file_refs(shape, path))
     try:
         return mitsuba().load_dict({**_mitsuba_value(shape), "id": sid})
     except RuntimeError:
+        refs = list(file_refs(shape, path))
         if not refs:
             raise
         names = ", ".join(f"{p} ({os.path.basename(r)!r})" for p, r in refs)

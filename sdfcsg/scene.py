@@ -45,6 +45,7 @@ from .scene_checks import (  # noqa: F401
     FileRef,
     SceneError,
     _err,
+    _inside,
     _key_path,
     _kind,
     check_lights,
@@ -277,8 +278,7 @@ def _plain(obj, path: str, base: str | None = None):
     """JSON-ready copy (tuples/numpy -> lists/floats, Mitsuba transforms -> 4x4 lists, checked file
     names relative to ``base`` where they lie inside it); SceneError with the path for anything else."""
     if isinstance(obj, FileRef):
-        inside = base is not None and os.path.commonpath([obj, base]) == base
-        return os.path.relpath(obj, base) if inside else str(obj)
+        return os.path.relpath(obj, base) if base is not None and _inside(obj, base) else str(obj)
     if isinstance(obj, (bool, str)) or obj is None:
         return obj
     if "Transform" in type(obj).__name__ and hasattr(obj, "matrix"):
