@@ -1,0 +1,845 @@
+"""The editor's renderer: one worker thread that owns Dr.Jit and streams JPEG frames.
+
+Every Dr.Jit and Mitsuba call of the editor happens on the :class:`Viewer`'s worker thread: it
+builds the body from the submitted scene-file dict, keeps the loaded Mitsuba scene and an
+:class:`sdfcsg.EditView` while the structure and the lights stay the same (then a parameter
+edit is only ``body.set_params``), renders the first frame after a change at 1 spp and, at
+rest, refines it progressively up to ``max_spp``. Other threads only hand it work (latest
+wins) and get frames through ``on_frame`` and results through futures.
+
+>>> viewer = Viewer(on_frame=lambda f: (send(f), viewer.ack(f.id)))
+>>> viewer.submit(model.document(), model.version, model.structure, model.values())
+>>> path = viewer.pick(0.5, 0.5).result()
+>>> viewer.close()
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import io
+import json
+import math
+import os
+import tempfile
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Largest frame side (pixels): larger viewports are letterboxed by the page.
+MAX_RESOLUTION = 2048
+#: Samples per refinement pass at rest (a fixed count keeps one frozen recording for all passes).
+REFINE_SPP = 4
+JPEG_QUALITY = 85
+#: An interactive camera change counts as at rest (refinement starts) after this many seconds
+#: without another input, in case the page's last "interactive: false" message is lost.
+REST_SECONDS = 0.3
+#: Samples along a picking ray in the body's box, then per refinement round around the hit.
+PICK_SAMPLES = 2048
+PICK_REFINE = 64
+PICK_ROUNDS = 4
+#: Mesh formats of :meth:`Viewer.export`.
+EXPORT_FORMATS = ("stl", "obj", "ply", "glb", "3mf")
+#: AOVs the viewer can show (None: the shaded image).
+VIEW_AOVS = (None, "normal", "depth", "ao", "mask", "albedo")
+#: Largest fit target side and number of target views.
+MAX_FIT_TARGETS = 8
+
+
+@dataclass
+class Frame:
+    """One rendered frame. ``version``: the document version it shows; ``spp``: samples averaged
+    so far; ``render_ms``: time from taking the change to the image (edit, reload, render; not
+    the JPEG encoding); ``compiled``: this frame needed a new scene (a new kernel); ``final``:
+    refinement reached ``max_spp``; ``inputs``: the last input sequence number it reflects;
+    ``error``: the message of a submitted document or change that was refused (the frame then
+    shows the previous state), else None."""
+
+    id: int
+    version: int
+    spp: int
+    width: int
+    height: int
+    aov: str | None
+    jpeg: bytes
+    render_ms: float
+    compiled: bool
+    final: bool
+    inputs: int
+    error: str | None = None
+
+
+class ViewerClosed(RuntimeError):
+    """The viewer was closed before the work ran."""
+
+
+def _check_int(v, name: str, lo: int = 0, hi: int | None = None) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo or (hi is not None and v > hi):
+        rng = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
+        raise ValueError(f"{name}: expected an integer {rng}, got {v!r}")
+    return int(v)
+
+
+def _check_float(v, name: str, lo: float, hi: float) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name}: expected a number in [{lo}, {hi}], got {v!r}")
+    v = float(v)
+    if not (math.isfinite(v) and lo <= v <= hi):
+        raise ValueError(f"{name}: expected a number in [{lo}, {hi}], got {v!r}")
+    return v
+
+
+def _camera_dict(camera) -> dict:
+    """A checked camera dict (``origin``/``target``/``up``/``fov``, clip planes optional), as the
+    scene file's ``camera`` (its messages: ``camera.fov: ...``)."""
+    from ..scene import _camera_from_dict
+
+    return _camera_from_dict(camera).to_dict()
+
+
+def _plain_json(obj):
+    """``obj`` with non-finite floats as None and tuples as lists (strict JSON)."""
+    if isinstance(obj, dict):
+        return {str(k): _plain_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain_json(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+class _FitStopped(Exception):
+    pass
+
+
+class Viewer:
+    """Frames of an edited scene from one worker thread that owns Dr.Jit (see the module doc).
+
+    ``on_frame(frame)`` is called from the worker with each :class:`Frame`; one frame is in
+    flight at a time: the next comes only after :meth:`ack` of this one. ``resolution``:
+    ``(width, height)``, multiples of 4; ``max_spp``: samples per pixel refinement stops at;
+    ``base``, ``allow_paths``: where file names in submitted documents may point (as
+    :func:`sdfcsg.scene_from_dict`). Exceptions of the work never end the worker: a refused
+    document is reported in ``status["error"]`` and on the next frame (``Frame.error``), and
+    the previous scene keeps rendering; errors of jobs go to their futures.
+    """
+
+    def __init__(self, on_frame, resolution=(512, 384), max_spp: int = 64, base=None, allow_paths=()):
+        if not callable(on_frame):
+            raise TypeError(f"on_frame: expected a function of the frame, got {type(on_frame).__name__}")
+        self._on_frame = on_frame
+        self._res = self._check_resolution(*self._pair(resolution))
+        self.max_spp = _check_int(max_spp, "max_spp", 1, 4096)
+        self.base = base
+        self.allow_paths = tuple(allow_paths)
+        self._cond = threading.Condition()
+        # Shared with the other threads (under _cond): what the worker is to do next.
+        self._pending_doc = None  # (doc, version, structure, values, inputs), latest wins
+        self._pending_camera = None  # (camera dict, interactive, inputs)
+        self._aov = None
+        self._camera: dict | None = None  # the latest camera asked for (or the document's)
+        self._interactive = False
+        self._last_input = 0.0
+        self._in_flight: int | None = None
+        self._jobs: deque = deque()
+        self._closed = False
+        self._fit_stop = threading.Event()
+        self._status = {"compiling": False, "job": None, "spp": 0, "error": None}
+        # Worker-only state.
+        self._scene = None  # sdfcsg Scene of the current document
+        self._mi_scene = None
+        self._view = None  # its EditView
+        self._params = None  # mi.traverse of the Mitsuba scene
+        self._structure = None
+        self._outside = None  # lights, background and shapes of the loaded document
+        self._values: dict = {}  # parameter values the body holds, by key
+        self._version = -1
+        self._inputs = 0
+        self._loaded = None  # (aov, resolution) of the loaded scene
+        self._acc = None  # the image so far (float64, H x W x C) and its samples
+        self._acc_spp = 0
+        self._failed = False  # the last render failed: wait for a change before trying again
+        self._stale = False  # changes applied by a job that no frame shows yet
+        self._stale_compiled = False
+        self._refused = None  # (aov, resolution) whose load failed: not tried again
+        self._pending_scene = None  # (scene, version, structure, outside, values) being loaded
+        self._last_doc = None  # the last document applied (set again after a fit)
+        self._frame_id = 0
+        self._thread = threading.Thread(target=self._run, name="sdfcsg-viewer", daemon=True)
+        self._thread.start()
+
+    # -- the API other threads call -----------------------------------------------------------
+    @staticmethod
+    def _pair(resolution):
+        try:
+            w, h = resolution
+        except (TypeError, ValueError):
+            raise ValueError(f"resolution: expected (width, height), got {resolution!r}") from None
+        return w, h
+
+    @staticmethod
+    def _check_resolution(width, height) -> tuple[int, int]:
+        w = _check_int(width, "width", 4, MAX_RESOLUTION)
+        h = _check_int(height, "height", 4, MAX_RESOLUTION)
+        if w % 4 or h % 4:
+            raise ValueError(f"resolution: width and height must be multiples of 4, got {w}x{h}")
+        return w, h
+
+    def submit(self, doc: dict, version: int, structure: int, values: dict, inputs: int = 0) -> None:
+        """Show the scene-file dict ``doc`` (``version``/``structure``/``values`` as the model's).
+
+        Latest wins: a document not yet taken by the worker is replaced. While ``structure``
+        and the lights are the same as the shown one's, the worker only sets the changed
+        ``values`` (fast path); otherwise it builds and loads a new scene. The first document's
+        camera is the initial camera."""
+        if not isinstance(doc, dict):
+            raise TypeError(f"doc: expected a scene-file dict, got {type(doc).__name__}")
+        if not isinstance(values, dict):
+            raise TypeError(f"values: expected a dict of parameter values by key, got {type(values).__name__}")
+        version = _check_int(version, "version")
+        structure = _check_int(structure, "structure", -2**62)
+        inputs = _check_int(inputs, "inputs")
+        with self._cond:
+            self._pending_doc = (doc, version, structure, dict(values), inputs)
+            self._last_input = time.monotonic()
+            self._cond.notify_all()
+
+    @property
+    def camera(self) -> dict | None:
+        """The current camera dict (``origin``, ``target``, ``up``, ``fov``); None before the
+        first document."""
+        with self._cond:
+            return None if self._camera is None else dict(self._camera)
+
+    def set_camera(self, camera: dict, interactive: bool = False, inputs: int = 0) -> None:
+        """View from ``camera`` (checked here: ValueError naming the field); ``interactive``: more
+        changes follow (a drag), so no refinement until it ends. No reload: the sensor's
+        transform, field of view and clip planes are written through ``mi.traverse``."""
+        cam = _camera_dict(camera)
+        if not isinstance(interactive, bool):
+            raise ValueError(f"interactive: expected true or false, got {interactive!r}")
+        inputs = _check_int(inputs, "inputs")
+        with self._cond:
+            self._pending_camera = (cam, interactive, inputs)
+            self._camera = cam
+            self._interactive = interactive
+            self._last_input = time.monotonic()
+            self._cond.notify_all()
+
+    def set_aov(self, aov: str | None) -> None:
+        """Show the shaded image (None) or an AOV: ``"normal"``, ``"depth"``, ``"ao"`` (also
+        ``"mask"``, ``"albedo"``). A new AOV loads a new scene."""
+        if aov not in VIEW_AOVS or not (aov is None or isinstance(aov, str)):
+            raise ValueError(f"aov: expected null or one of {', '.join(a for a in VIEW_AOVS if a)}, got {aov!r}")
+        with self._cond:
+            self._aov = aov
+            self._last_input = time.monotonic()
+            self._cond.notify_all()
+
+    def set_resolution(self, width: int, height: int) -> None:
+        """Frame size: multiples of 4 up to :data:`MAX_RESOLUTION`; a new size loads a new scene."""
+        res = self._check_resolution(width, height)
+        with self._cond:
+            self._res = res
+            self._last_input = time.monotonic()
+            self._cond.notify_all()
+
+    def ack(self, frame_id: int) -> None:
+        """The frame ``frame_id`` (or a later one) was shown: the next may come."""
+        frame_id = _check_int(frame_id, "frame", 0, 2**62)
+        with self._cond:
+            if self._in_flight is not None and frame_id >= self._in_flight:
+                self._in_flight = None
+                self._cond.notify_all()
+
+    @property
+    def status(self) -> dict:
+        """``{"compiling": bool, "job": str | None, "spp": int, "error": None | {"message",
+        "key", "version"}}``: a new scene is being built, the job running, samples of the last
+        frame, the last refused change."""
+        with self._cond:
+            return {**self._status}
+
+    def job(self, fn, *args, name: str = "job") -> concurrent.futures.Future:
+        """Run ``fn(*args)`` on the worker thread (after the frame it is rendering); its result
+        or exception in the future."""
+        if not callable(fn):
+            raise TypeError(f"fn: expected a function, got {type(fn).__name__}")
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        with self._cond:
+            if self._closed:
+                fut.set_exception(ViewerClosed("the viewer is closed"))
+                return fut
+            self._jobs.append((fn, args, fut, name))
+            self._cond.notify_all()
+        return fut
+
+    def pick(self, x: float, y: float) -> concurrent.futures.Future:
+        """The tree path (list of child indices, see the editor brief) of the primitive occurrence
+        whose surface is at ``(x, y)`` of the image (each in [0, 1], from the top left), or
+        None where the ray hits nothing; as a future."""
+        x = _check_float(x, "x", 0.0, 1.0)
+        y = _check_float(y, "y", 0.0, 1.0)
+        return self.job(self._pick, x, y, name="pick")
+
+    def export(self, fmt: str, edge_length: float) -> concurrent.futures.Future:
+        """The current body's mesh (``Node.export``) as the bytes of a ``fmt`` file (stl, obj,
+        ply, glb, 3mf), sampled at ``edge_length``; as a future."""
+        if not isinstance(fmt, str) or fmt.lower() not in EXPORT_FORMATS:
+            raise ValueError(f"format: expected one of {', '.join(EXPORT_FORMATS)}, got {fmt!r}")
+        edge = _check_float(edge_length, "edge_length", 0.0, 1e6)
+        if edge <= 0:
+            raise ValueError(f"edge_length: must be > 0, got {edge_length!r}")
+        return self.job(self._export, fmt.lower(), edge, name="export")
+
+    def screenshot(self) -> concurrent.futures.Future:
+        """PNG bytes of the current view as refined so far; as a future."""
+        return self.job(self._screenshot, name="screenshot")
+
+    def compare(self) -> concurrent.futures.Future:
+        """``sc.compare`` of the current body: its figures (JSON-ready, non-finite numbers as
+        None) and ``"sheet_png"``: the image sheet's bytes; as a future."""
+        return self.job(self._compare, name="compare")
+
+    def fit(self, targets, keys, iterations: int = 100, lr: float = 0.02,
+            on_progress=None) -> concurrent.futures.Future:
+        """Fit the parameters ``keys`` of the current body to ``targets`` (``[(camera dict or None,
+        H x W x 3 linear float image)]``; None: the document's camera) with ``sc.fit``.
+
+        Frames keep coming during the fit, showing the fit's current values;
+        ``on_progress(iteration, loss, values)`` is called from the worker after each step;
+        :meth:`stop_fit` ends it. Result: ``{"values": the values of the lowest loss seen, by
+        key, "loss": [loss per iteration], "stopped": bool}``. The document is not changed (apply
+        the values as one edit)."""
+        if not isinstance(targets, (list, tuple)) or not 1 <= len(targets) <= MAX_FIT_TARGETS:
+            raise ValueError(f"targets: expected a list of 1 to {MAX_FIT_TARGETS} (camera, image) pairs")
+        checked = []
+        for i, t in enumerate(targets):
+            if not isinstance(t, (list, tuple)) or len(t) != 2:
+                raise ValueError(f"targets[{i}]: expected a (camera, image) pair")
+            cam = None if t[0] is None else _camera_dict(t[0])
+            img = np.asarray(t[1])
+            if (img.ndim != 3 or img.shape[2] != 3 or not 4 <= img.shape[0] <= MAX_RESOLUTION
+                    or not 4 <= img.shape[1] <= MAX_RESOLUTION or not np.issubdtype(img.dtype, np.number)):
+                raise ValueError(f"targets[{i}].image: expected an H x W x 3 image of 4 to {MAX_RESOLUTION} pixels a "
+                                 f"side, got shape {img.shape}")
+            checked.append((cam, np.array(img, dtype=np.float32)))
+        if not isinstance(keys, (list, tuple)) or not keys or not all(isinstance(k, str) for k in keys):
+            raise ValueError("keys: expected a non-empty list of parameter keys")
+        iterations = _check_int(iterations, "iterations", 1, 10000)
+        lr = _check_float(lr, "lr", 0.0, 1e3)
+        if on_progress is not None and not callable(on_progress):
+            raise TypeError("on_progress: expected a function or None")
+        self._fit_stop.clear()
+        return self.job(self._fit, checked, list(keys), iterations, lr, on_progress, name="fit")
+
+    def stop_fit(self) -> None:
+        """End the running fit after its current step (its result keeps the best values)."""
+        self._fit_stop.set()
+
+    def close(self, timeout: float | None = 30.0) -> None:
+        """Stop the worker (after its current step), fail the jobs not started, join the thread."""
+        with self._cond:
+            self._closed = True
+            jobs, self._jobs = list(self._jobs), deque()
+            self._cond.notify_all()
+        self._fit_stop.set()
+        for _, _, fut, _ in jobs:
+            if fut.set_running_or_notify_cancel():
+                fut.set_exception(ViewerClosed("the viewer was closed before this ran"))
+        if threading.current_thread() is not self._thread:
+            self._thread.join(timeout)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- the worker ------------------------------------------------------------------------------
+    def _run(self) -> None:
+        while True:
+            task = None
+            with self._cond:
+                while task is None:
+                    if self._closed:
+                        return
+                    if self._jobs:
+                        task = self._jobs.popleft()
+                        self._status["job"] = task[3]
+                        break
+                    wait = None
+                    if self._in_flight is None:
+                        if self._changes_pending():
+                            task = "frame"
+                            break
+                        if self._can_refine():
+                            rest = self._last_input + REST_SECONDS - time.monotonic()
+                            if not self._interactive or rest <= 0:
+                                task = "frame"
+                                break
+                            wait = rest
+                    self._cond.wait(wait)
+            if task == "frame":
+                try:
+                    self._step()
+                except Exception as e:  # never end the worker: say so and wait for the next change
+                    self._failed = True
+                    self._set_error(e, None)
+            else:
+                fn, args, fut, _ = task
+                if fut.set_running_or_notify_cancel():
+                    try:
+                        fut.set_result(fn(*args))
+                    except BaseException as e:  # (a job's own error belongs to its future)
+                        fut.set_exception(e)
+                with self._cond:
+                    self._status["job"] = None
+
+    def _changes_pending(self) -> bool:
+        want = (self._aov, self._res)
+        return (self._pending_doc is not None or self._pending_camera is not None or self._stale
+                or (self._scene is not None and self._loaded != want and want != self._refused))
+
+    def _can_refine(self) -> bool:
+        return self._view is not None and not self._failed and 0 < self._acc_spp < self.max_spp
+
+    def _set_error(self, e: BaseException | None, version) -> None:
+        with self._cond:
+            self._status["error"] = None if e is None else {
+                "message": str(e) or type(e).__name__, "key": getattr(e, "path", None) or getattr(e, "key", None),
+                "version": version}
+
+    def _take(self):
+        """Pending changes, taken from the shared state."""
+        with self._cond:
+            doc, cam = self._pending_doc, self._pending_camera
+            self._pending_doc = self._pending_camera = None
+            want = (self._aov, self._res)
+        return doc, cam, want
+
+    def _apply(self):
+        """Apply the pending changes without rendering: ``(changed, compiled, error)``."""
+        doc, cam, want = self._take()
+        changed = compiled = False
+        error = None
+        new_scene = None
+        if doc is not None:
+            d, version, structure, values, inputs = doc
+            try:
+                new_scene, changed = self._apply_doc(d, version, structure, values)
+                self._last_doc = doc
+            except Exception as e:  # a refused document: the shown one stays
+                error = e
+                self._set_error(e, version)
+            self._inputs = max(self._inputs, inputs)
+        if cam is not None:
+            self._inputs = max(self._inputs, cam[2])
+            changed = True
+            if new_scene is None and self._params is not None and self._loaded == want:
+                self._write_camera(cam[0])
+        reload = new_scene is not None or (self._scene is not None and self._loaded != want
+                                           and want != self._refused)
+        if reload:
+            try:
+                self._load(new_scene or self._scene, want)
+                compiled = changed = True
+                self._refused = None
+                if new_scene is not None:
+                    self._set_error(None, None)
+            except Exception as e:  # the shown scene stays; this size/AOV is not tried again
+                error = e
+                self._pending_scene = None
+                self._set_error(e, None if doc is None else doc[1])
+                if new_scene is None:
+                    self._refused = want
+        elif doc is not None and error is None:
+            self._set_error(None, None)
+        if changed:
+            self._failed = False
+        return changed, compiled, error
+
+    def _apply_doc(self, doc, version, structure, values):
+        """Set the document: ``(None, whether a value changed)`` after setting the changed values
+        on the shown body, or ``(a new sdfcsg.Scene to load, True)`` where its structure or its
+        lights differ."""
+        from ..scene import scene_from_dict
+
+        outside = json.dumps({k: doc.get(k) for k in ("lights", "background", "shapes")}, sort_keys=True)
+        if self._scene is not None and structure == self._structure and outside == self._outside:
+            changed = {k: v for k, v in values.items() if self._values.get(k) != v}
+            if changed:
+                try:
+                    self._scene.body.set_params(changed)
+                except KeyError:  # the keys are another structure's after all: build it
+                    changed = None
+            if changed is not None:
+                self._values.update(changed)
+                self._version = version
+                return None, bool(changed)
+        scene = scene_from_dict(doc, self.base, self.allow_paths)
+        with self._cond:
+            if self._camera is None:
+                self._camera = (scene.camera.to_dict() if scene.camera is not None else _camera_dict({}))
+        self._pending_scene = (scene, version, structure, outside, values)
+        return scene, True
+
+    def _load(self, scene, want) -> None:
+        """Load ``scene`` (a new one from :meth:`_apply_doc` or the shown one at a new AOV or
+        size) with the current camera; the shown scene stays until this succeeded."""
+        from ..camera import Camera
+        from ..incremental import EditView
+        from ..nodes import PARAMS_LOCK
+        from ..render import _load, mitsuba, scene_dict
+
+        mi = mitsuba()
+        aov, res = want
+        with self._cond:
+            self._status["compiling"] = True
+            cam = Camera(**self._camera)
+        try:
+            integ = {"shading": False} if aov in ("depth", "mask") else None
+            with PARAMS_LOCK:  # (loads change the registry that frozen calls check)
+                ms = _load(scene_dict(scene, camera=cam, resolution=res, spp=1, aov=aov, integrator=integ))
+            view = EditView(ms)
+            params = mi.traverse(ms)
+        except Exception:
+            with self._cond:
+                self._status["compiling"] = False
+            raise
+        if scene is not self._scene:
+            _, version, structure, outside, values = self._pending_scene
+            self._scene, self._structure, self._outside, self._version = scene, structure, outside, version
+            self._values = dict(values)
+        self._pending_scene = None
+        self._mi_scene, self._view, self._params = ms, view, params
+        with self._cond:
+            self._loaded = want
+
+    def _write_camera(self, cam: dict) -> None:
+        """The camera through ``mi.traverse`` of the loaded sensor (no reload)."""
+        from ..camera import Camera
+        from ..render import _scene_bounds
+
+        c = Camera(**cam)
+        p = self._params
+        p["sensor.to_world"] = c.look_at()
+        p["sensor.x_fov"] = c.fov
+        near, far = c.clip_range(*_scene_bounds(self._scene.body, {}))
+        p["sensor.near_clip"] = near
+        p["sensor.far_clip"] = far
+        p.update()
+
+    def _step(self) -> None:
+        """One frame: the pending changes at 1 spp through the EditView, else a refinement pass."""
+        from ..frozen import render_frame
+
+        t0 = time.perf_counter()
+        changed, compiled, error = self._apply()
+        if self._stale:
+            changed, compiled = True, compiled or self._stale_compiled
+            self._stale = self._stale_compiled = False
+        if self._view is None:
+            with self._cond:
+                self._status["compiling"] = False
+            return
+        aov = self._loaded[0]
+        if changed or self._acc is None:
+            img = self._image(self._view.render(), aov)
+            self._acc, self._acc_spp = img.astype(np.float64), 1
+        elif error is None:
+            # Passes of REFINE_SPP (one recording); the first replaces the 1-spp frame, so the
+            # count reaches max_spp in whole passes.
+            n = 0 if self._acc_spp == 1 and self.max_spp >= REFINE_SPP else self._acc_spp
+            k = min(REFINE_SPP, self.max_spp - n)
+            img = self._image(render_frame(self._mi_scene, spp=k, seed=1 + n), aov)  # (seed 0: the 1-spp frame)
+            self._acc = img.astype(np.float64) if n == 0 else (self._acc * n + img * k) / (n + k)
+            self._acc_spp = n + k
+        render_ms = 1e3 * (time.perf_counter() - t0)
+        with self._cond:
+            self._status["compiling"] = False
+            self._status["spp"] = self._acc_spp
+        self._emit(render_ms, compiled, None if error is None else str(error))
+
+    def _image(self, tensor, aov) -> np.ndarray:
+        from ..render import AOVS
+
+        arr = np.array(tensor, dtype=np.float32)
+        return arr[..., 3:3 + AOVS[aov]] if aov else arr[..., :3]
+
+    def _display(self) -> np.ndarray:
+        """The image so far as H x W x 3 8-bit sRGB (AOVs as ``aov_for_display`` maps them)."""
+        from ..render import aov_for_display, srgb_encode
+
+        shown, srgb = aov_for_display(self._acc.astype(np.float32), self._loaded[0])
+        shown = srgb_encode(shown) if srgb else np.clip(shown, 0.0, 1.0)
+        u8 = np.round(shown * 255.0).astype(np.uint8)
+        if u8.shape[2] == 1:
+            u8 = np.repeat(u8, 3, axis=2)
+        return np.ascontiguousarray(u8[..., :3])
+
+    def _emit(self, render_ms: float, compiled: bool, error: str | None) -> None:
+        from PIL import Image
+
+        buf = io.BytesIO()
+        Image.fromarray(self._display(), "RGB").save(buf, "JPEG", quality=JPEG_QUALITY)
+        h, w = self._acc.shape[:2]
+        self._frame_id += 1
+        frame = Frame(id=self._frame_id, version=self._version, spp=self._acc_spp, width=w, height=h,
+                      aov=self._loaded[0], jpeg=buf.getvalue(), render_ms=render_ms, compiled=compiled,
+                      final=self._acc_spp >= self.max_spp, inputs=self._inputs, error=error)
+        with self._cond:
+            self._in_flight = frame.id  # before on_frame, which may ack at once
+        try:
+            self._on_frame(frame)
+        except Exception as e:  # not delivered: no ack will come
+            with self._cond:
+                if self._in_flight == frame.id:
+                    self._in_flight = None
+            self._set_error(RuntimeError(f"on_frame: {type(e).__name__}: {e}"), None)
+
+    def _sync(self) -> None:
+        """Before a job: the pending document and camera applied (the next frame shows them)."""
+        changed, compiled, _ = self._apply()
+        if changed:
+            self._stale = True
+            self._stale_compiled = self._stale_compiled or compiled
+        if self._scene is None:
+            raise RuntimeError("no scene yet: submit a document first")
+
+    # -- jobs ------------------------------------------------------------------------------------
+    def _pick(self, x: float, y: float):
+        from ..render import mitsuba
+
+        self._sync()
+        if self._mi_scene is None:
+            raise RuntimeError("no scene loaded yet")
+        mi = mitsuba()
+        sensor = self._mi_scene.sensors()[0]
+        ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f(x, y), mi.Point2f(0.5, 0.5))
+        o = np.array(ray.o, dtype=np.float64).ravel()
+        d = np.array(ray.d, dtype=np.float64).ravel()
+        d /= np.linalg.norm(d)
+        return pick_path(self._scene.body, o, d, float(np.array(ray.maxt).ravel()[0]))
+
+    def _export(self, fmt: str, edge: float) -> bytes:
+        self._sync()
+        with tempfile.TemporaryDirectory(prefix="sdfcsg-export-") as tmp:
+            path = os.path.join(tmp, "body." + fmt)
+            self._scene.body.export(path, edge_length=edge)
+            with open(path, "rb") as f:
+                return f.read()
+
+    def _screenshot(self) -> bytes:
+        from PIL import Image
+
+        self._sync()
+        if self._stale or self._acc is None:  # (the next frame renders it again, at 1 spp)
+            if self._view is None:
+                raise RuntimeError("no scene loaded yet")
+            self._acc = self._image(self._view.render(), self._loaded[0]).astype(np.float64)
+            self._acc_spp = 1
+        buf = io.BytesIO()
+        Image.fromarray(self._display(), "RGB").save(buf, "PNG")
+        return buf.getvalue()
+
+    def _compare(self) -> dict:
+        from ..compare import compare
+
+        self._sync()
+        with tempfile.TemporaryDirectory(prefix="sdfcsg-compare-") as tmp:
+            sheet = os.path.join(tmp, "sheet.png")
+            report = compare(self._scene.body, sheet=sheet)
+            out = _plain_json(report.to_dict())
+            out.pop("sheet", None)
+            if os.path.exists(sheet):
+                with open(sheet, "rb") as f:
+                    out["sheet_png"] = f.read()
+            else:
+                out["sheet_png"] = None
+        return out
+
+    def _fit(self, targets, keys, iterations, lr, on_progress) -> dict:
+        from ..camera import Camera
+        from ..fit import fit
+        from ..scene import Scene
+
+        self._sync()
+        body = self._scene.body
+        params = body.params()
+        for k in keys:
+            if k not in params:
+                raise KeyError(f"{k!r}: no such parameter (have {sorted(params)})")
+        start = {k: self._values.get(k) for k in keys}
+        from ..fit import _value
+
+        start = {k: (v if v is not None else _value(params[k])) for k, v in start.items()}
+        scene = Scene(body=body, camera=self._scene.camera, lights=self._scene.lights,
+                      background=self._scene.background, extra_shapes=dict(self._scene.extra_shapes))
+        views = [(None if cam is None else Camera(**cam), img) for cam, img in targets]
+        history: list[float] = []
+        best = {"loss": math.inf, "values": dict(start)}
+        prev = [dict(start)]
+
+        def callback(it, loss, values):
+            history.append(float(loss))
+            if loss < best["loss"]:  # ``loss`` is that of the values before this step
+                best["loss"], best["values"] = float(loss), dict(prev[0])
+            prev[0] = dict(values)
+            if on_progress is not None:
+                try:
+                    on_progress(it, float(loss), dict(values))
+                except Exception as e:
+                    self._set_error(RuntimeError(f"on_progress: {type(e).__name__}: {e}"), None)
+            self._fit_frame(values)
+            if self._fit_stop.is_set() or self._closed:
+                raise _FitStopped()
+
+        stopped = False
+        try:
+            fit(scene, views, keys, iterations=iterations, lr=lr, progress=False, callback=callback)
+        except _FitStopped:
+            stopped = True
+        finally:
+            self._restore_values()
+        if not history:
+            best["values"] = dict(start)
+        return {"values": best["values"], "loss": history, "stopped": stopped}
+
+    def _fit_frame(self, values) -> None:
+        """A frame of the viewer's body with the fit's current values, unless one is in flight."""
+        with self._cond:
+            busy = self._in_flight is not None
+            cam = self._pending_camera
+            self._pending_camera = None
+        if cam is not None and self._params is not None:
+            self._inputs = max(self._inputs, cam[2])
+            self._write_camera(cam[0])
+        if busy:
+            return
+        t0 = time.perf_counter()
+        self._scene.body.set_params(values)
+        self._values.update(values)
+        img = self._image(self._view.render(), self._loaded[0])
+        self._acc, self._acc_spp = img.astype(np.float64), 1
+        self._emit(1e3 * (time.perf_counter() - t0), False, None)
+
+    def _restore_values(self) -> None:
+        """After a fit: the document's values back on the body (the next frame shows them)."""
+        self._values = {k: None for k in self._values}  # every value differs: all set again
+        with self._cond:
+            if self._pending_doc is None and self._last_doc is not None:
+                self._pending_doc = self._last_doc
+            self._cond.notify_all()
+
+
+def _atom_paths(body):
+    """``[(atom, tree path, maps on the way)]`` in the order of :func:`sdfcsg.atoms.atoms`."""
+    from ..atoms import is_map, is_selector
+
+    out = []
+    stack = [(body, [], [])]
+    while stack:
+        node, path, maps = stack.pop()
+        if is_selector(node):
+            for j in reversed(range(len(node.children))):
+                stack.append((node.children[j], path + [j], maps))
+        elif is_map(node):
+            stack.append((node.children[0], path + [0], maps + [node]))
+        else:
+            out.append((node, path, maps))
+    return out
+
+
+def _points(p):
+    from drjit.llvm.ad import Array3f64
+
+    p = np.atleast_2d(np.asarray(p, dtype=np.float64))
+    return Array3f64(np.ascontiguousarray(p.T))
+
+
+def _ray_box(o, d, lo, hi) -> tuple[float, float]:
+    """Entry and exit distances of the ray ``o + t d`` through the box (may be empty: t0 > t1)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        a, b = (lo - o) * inv, (hi - o) * inv
+    a = np.where(np.isnan(a), -np.inf, a)
+    b = np.where(np.isnan(b), np.inf, b)
+    t0 = float(np.max(np.minimum(a, b)))
+    t1 = float(np.min(np.maximum(a, b)))
+    return max(t0, 0.0), t1
+
+
+def ray_hit(body, o, d, t_max: float = math.inf):
+    """Distance along the ray ``o + t d`` (``d`` unit) to the body's first surface, or None:
+    :data:`PICK_SAMPLES` samples of ``body.sdf`` in the body's box, the first sign change refined
+    by rounds of :data:`PICK_REFINE` samples around it."""
+    lo, hi = (np.asarray(v, dtype=np.float64) for v in body.bounds())
+    if np.any(lo > hi):
+        return None
+    # Unbounded bodies (a half-space) are searched to a reach of the finite part or the camera.
+    fin = np.isfinite(lo) & np.isfinite(hi)
+    size = float(np.linalg.norm(np.where(fin, hi - lo, 0.0)))
+    reach = 100.0 * max(size, float(np.linalg.norm(o - np.clip(o, np.where(fin, lo, o), np.where(fin, hi, o)))), 1.0)
+    t0, t1 = _ray_box(o, d, lo, hi)
+    t1 = min(t1, t_max, t0 + reach)
+    if not t0 < t1:
+        return None
+    ts = np.linspace(t0, t1, PICK_SAMPLES)
+    f = np.asarray(body.sdf(o + ts[:, None] * d))
+    inside = f <= 0
+    if inside[0]:
+        return float(ts[0])
+    idx = np.flatnonzero(inside)
+    if not len(idx):
+        return None
+    a, b = ts[idx[0] - 1], ts[idx[0]]
+    for _ in range(PICK_ROUNDS):
+        ts = np.linspace(a, b, PICK_REFINE)
+        inside = np.asarray(body.sdf(o + ts[:, None] * d)) <= 0
+        j = int(np.argmax(inside)) if inside.any() else len(ts) - 1
+        a, b = ts[max(j - 1, 0)], ts[j]
+    return float(0.5 * (a + b))
+
+
+def resolve_atom(node, p, path: list) -> list:
+    """The tree path (below ``path``, the path of ``node``) of the primitive occurrence that owns
+    the point ``p`` (numpy, in ``node``'s frame): the atom ``sdfcsg.atoms.indexed_eval`` selects,
+    and inside a smooth boolean the child with the smallest ``|distance|``."""
+    from ..atoms import indexed_eval, is_map, is_selector
+    from ..ops import Boolean
+    from ..transforms import Transform
+
+    while True:
+        if is_selector(node) or is_map(node):
+            _, idx, _ = indexed_eval(node, _points(p))
+            i = int(np.asarray(idx).ravel()[0])
+            atoms = _atom_paths(node)
+            if not 0 <= i < len(atoms):
+                return path
+            atom, sub, maps = atoms[i]
+            q = _points(p)
+            for m in maps:
+                if isinstance(m, Transform):
+                    q = m._inverse(q)
+            p = np.asarray(q, dtype=np.float64).reshape(3, -1)[:, 0]
+            node, path = atom, path + sub
+        elif isinstance(node, Boolean) and node.smooth and node.children:
+            dist = [abs(float(np.asarray(c.sdf(p[None, :])).ravel()[0])) for c in node.children]
+            j = int(np.argmin(dist))
+            node, path = node.children[j], path + [j]
+        else:
+            return path
+
+
+def pick_path(body, o, d, t_max: float = math.inf):
+    """The tree path of the primitive occurrence whose surface the ray ``o + t d`` meets first,
+    or None (see :func:`ray_hit` and :func:`resolve_atom`)."""
+    t = ray_hit(body, np.asarray(o, dtype=np.float64), np.asarray(d, dtype=np.float64), t_max)
+    if t is None:
+        return None
+    return resolve_atom(body, np.asarray(o) + t * np.asarray(d), [])
