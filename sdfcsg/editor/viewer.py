@@ -33,8 +33,11 @@ MAX_RESOLUTION = 2048
 #: Samples per refinement pass at rest (a fixed count keeps one frozen recording for all passes).
 REFINE_SPP = 4
 JPEG_QUALITY = 85
-#: An interactive camera change counts as at rest (refinement starts) after this many seconds
-#: without another input, in case the page's last "interactive: false" message is lost.
+#: Refinement starts this many seconds after the last input (a slider drag sends edits every
+#: few tens of ms: a refinement pass between two would delay the second by a pass) ...
+REFINE_DELAY = 0.1
+#: ... and after this many after an interactive camera change, in case the page's last
+#: "interactive: false" message is lost.
 REST_SECONDS = 0.3
 #: Samples along a picking ray in the body's box, then per refinement round around the hit.
 PICK_SAMPLES = 2048
@@ -378,8 +381,9 @@ class Viewer:
                             task = "frame"
                             break
                         if self._can_refine():
-                            rest = self._last_input + REST_SECONDS - time.monotonic()
-                            if not self._interactive or rest <= 0:
+                            delay = REST_SECONDS if self._interactive else REFINE_DELAY
+                            rest = self._last_input + delay - time.monotonic()
+                            if rest <= 0:
                                 task = "frame"
                                 break
                             wait = rest
