@@ -115,6 +115,21 @@ def _plain_json(obj):
     return obj
 
 
+_LUT_SIZE = 1 << 14
+_LUT: list = []
+
+
+def _srgb_lut() -> np.ndarray:
+    """8-bit ``srgb_encode`` of :data:`_LUT_SIZE` steps of [0, 1]: a table look-up per pixel
+    instead of a power (about 10 ms a 512x384 frame here; a step is 0.2 of an 8-bit level at
+    most, at the steep start of the curve)."""
+    if not _LUT:
+        from ..render import srgb_encode
+
+        _LUT.append(np.round(srgb_encode(np.linspace(0.0, 1.0, _LUT_SIZE)) * 255.0).astype(np.uint8))
+    return _LUT[0]
+
+
 class _FitStopped(Exception):
     pass
 
@@ -163,7 +178,7 @@ class Viewer:
         self._version = -1
         self._inputs = 0
         self._loaded = None  # (aov, resolution) of the loaded scene
-        self._acc = None  # the image so far (float64, H x W x C) and its samples
+        self._acc = None  # the image so far (float32, H x W x C) and its samples
         self._acc_spp = 0
         self._failed = False  # the last render failed: wait for a change before trying again
         self._stale = False  # changes applied by a job that no frame shows yet
@@ -171,6 +186,7 @@ class Viewer:
         self._refused = None  # (aov, resolution) whose load failed: not tried again
         self._pending_scene = None  # (scene, version, structure, outside, values) being loaded
         self._last_doc = None  # the last document applied (set again after a fit)
+        self._took = False  # the last _apply took a document or a camera
         self._frame_id = 0
         self._thread = threading.Thread(target=self._run, name="sdfcsg-viewer", daemon=True)
         self._thread.start()
@@ -429,6 +445,7 @@ class Viewer:
     def _apply(self):
         """Apply the pending changes without rendering: ``(changed, compiled, error)``."""
         doc, cam, want = self._take()
+        self._took = doc is not None or cam is not None
         changed = compiled = False
         error = None
         new_scene = None
@@ -554,19 +571,23 @@ class Viewer:
         aov = self._loaded[0]
         if changed or self._acc is None:
             img = self._image(self._view.render(), aov)
-            self._acc, self._acc_spp = img.astype(np.float64), 1
+            self._acc, self._acc_spp = img, 1
+        elif error is None and self._took:
+            pass  # a change that changed nothing (the same values): the image so far, new version
         elif error is None:
             # Passes of REFINE_SPP (one recording); the first replaces the 1-spp frame, so the
             # count reaches max_spp in whole passes.
             n = 0 if self._acc_spp == 1 and self.max_spp >= REFINE_SPP else self._acc_spp
             k = min(REFINE_SPP, self.max_spp - n)
             img = self._image(render_frame(self._mi_scene, spp=k, seed=1 + n), aov)  # (seed 0: the 1-spp frame)
-            self._acc = img.astype(np.float64) if n == 0 else (self._acc * n + img * k) / (n + k)
+            self._acc = img if n == 0 else (self._acc * n + img * k) / (n + k)
             self._acc_spp = n + k
         render_ms = 1e3 * (time.perf_counter() - t0)
         with self._cond:
             self._status["compiling"] = False
             self._status["spp"] = self._acc_spp
+            if changed:  # the refinement delay counts from the change's frame (a slow frame is no pause)
+                self._last_input = max(self._last_input, time.monotonic())
         self._emit(render_ms, compiled, None if error is None else str(error))
 
     def _image(self, tensor, aov) -> np.ndarray:
@@ -577,11 +598,11 @@ class Viewer:
 
     def _display(self) -> np.ndarray:
         """The image so far as H x W x 3 8-bit sRGB (AOVs as ``aov_for_display`` maps them)."""
-        from ..render import aov_for_display, srgb_encode
+        from ..render import aov_for_display
 
-        shown, srgb = aov_for_display(self._acc.astype(np.float32), self._loaded[0])
-        shown = srgb_encode(shown) if srgb else np.clip(shown, 0.0, 1.0)
-        u8 = np.round(shown * 255.0).astype(np.uint8)
+        shown, srgb = aov_for_display(self._acc, self._loaded[0])
+        idx = (np.clip(shown, 0.0, 1.0) * (_LUT_SIZE - 1) + 0.5).astype(np.uint16)
+        u8 = _srgb_lut()[idx] if srgb else np.round(idx * (255.0 / (_LUT_SIZE - 1))).astype(np.uint8)
         if u8.shape[2] == 1:
             u8 = np.repeat(u8, 3, axis=2)
         return np.ascontiguousarray(u8[..., :3])
@@ -645,7 +666,7 @@ class Viewer:
         if self._stale or self._acc is None:  # (the next frame renders it again, at 1 spp)
             if self._view is None:
                 raise RuntimeError("no scene loaded yet")
-            self._acc = self._image(self._view.render(), self._loaded[0]).astype(np.float64)
+            self._acc = self._image(self._view.render(), self._loaded[0])
             self._acc_spp = 1
         buf = io.BytesIO()
         Image.fromarray(self._display(), "RGB").save(buf, "PNG")
@@ -729,7 +750,7 @@ class Viewer:
         self._scene.body.set_params(values)
         self._values.update(values)
         img = self._image(self._view.render(), self._loaded[0])
-        self._acc, self._acc_spp = img.astype(np.float64), 1
+        self._acc, self._acc_spp = img, 1
         self._emit(1e3 * (time.perf_counter() - t0), False, None)
 
     def _restore_values(self) -> None:
