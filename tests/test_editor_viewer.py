@@ -443,3 +443,39 @@ def test_close_joins_the_worker():
     assert not any(t.name == "sdfcsg-viewer" and t.is_alive() for t in threading.enumerate())
     with pytest.raises(ViewerClosed):
         v.pick(0.5, 0.5).result(timeout=5)
+
+
+def test_light_edits_without_reload(make_viewer):
+    sky = {"type": "constant", "radiance": 0.25}
+    sun = {"type": "directional", "direction": [-0.4, -0.3, -0.8], "irradiance": 3.0}
+    doc = holes_doc()
+    doc["lights"] = [sky, sun]
+    v, sink, doc, first = started(make_viewer, doc=doc)
+    values = values_of(doc, v)
+    doc2 = copy.deepcopy(doc)
+    doc2["lights"] = [{**sky, "radiance": 0.5}, {**sun, "direction": [0.5, 0.2, -0.8], "irradiance": 2.0}]
+    n = sink.count()
+    v.submit(doc2, 2, 1, values)
+    f = sink.wait(lambda f: f.version == 2, start=n)
+    assert not f.compiled and f.spp == 1
+    assert np.abs(decode(f) - decode(first)).max() > 30
+    # A reload (another AOV and back) with the same lights gives the same image.
+    n = sink.count()
+    v.set_aov("depth")
+    sink.wait(lambda f: f.aov == "depth", start=n)
+    n = sink.count()
+    v.set_aov(None)
+    g = sink.wait(lambda f: f.aov is None and f.compiled, start=n)
+    assert np.abs(decode(g) - decode(f)).mean() < 1.0
+    # Another number of lights: a new scene.
+    doc3 = copy.deepcopy(doc2)
+    doc3["lights"] = doc2["lights"][:1]
+    n = sink.count()
+    v.submit(doc3, 3, 1, values)
+    assert sink.wait(lambda f: f.version == 3, start=n).compiled
+    # A bad light: refused, named.
+    doc4 = copy.deepcopy(doc2)
+    doc4["lights"][0]["radiance"] = -1.0
+    n = sink.count()
+    v.submit(doc4, 4, 1, values)
+    assert "lights[0]" in sink.wait(lambda f: f.error is not None, start=n).error

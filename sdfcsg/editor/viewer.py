@@ -173,7 +173,8 @@ class Viewer:
         self._view = None  # its EditView
         self._params = None  # mi.traverse of the Mitsuba scene
         self._structure = None
-        self._outside = None  # lights, background and shapes of the loaded document
+        self._outside = None  # background and shapes of the loaded document (JSON text)
+        self._lights = None  # its lights (as in the document)
         self._values: dict = {}  # parameter values the body holds, by key
         self._version = -1
         self._inputs = 0
@@ -489,24 +490,34 @@ class Viewer:
         on the shown body, or ``(a new sdfcsg.Scene to load, True)`` where its structure or its
         lights differ."""
         from ..scene import scene_from_dict
+        from ..scene_checks import check_lights
 
-        outside = json.dumps({k: doc.get(k) for k in ("lights", "background", "shapes")}, sort_keys=True)
+        outside = json.dumps({k: doc.get(k) for k in ("background", "shapes")}, sort_keys=True)
+        lights = doc.get("lights")
         if self._scene is not None and structure == self._structure and outside == self._outside:
-            changed = {k: v for k, v in values.items() if self._values.get(k) != v}
-            if changed:
-                try:
-                    self._scene.body.set_params(changed)
-                except KeyError:  # the keys are another structure's after all: build it
-                    changed = None
-            if changed is not None:
-                self._values.update(changed)
-                self._version = version
-                return None, bool(changed)
+            writes = {} if lights == self._lights else _light_writes(self._lights, lights, self._params)
+            if writes is not None:
+                checked = check_lights(lights, "lights") if writes else None  # (raises before any change)
+                changed = {k: v for k, v in values.items() if self._values.get(k) != v}
+                if changed:
+                    try:
+                        self._scene.body.set_params(changed)
+                    except KeyError:  # the keys are another structure's after all: build it
+                        changed = None
+                if changed is not None:
+                    if writes:
+                        for k, v in writes.items():
+                            self._params[k] = v
+                        self._params.update()
+                        self._scene.lights, self._lights = checked, json.loads(json.dumps(lights))
+                    self._values.update(changed)
+                    self._version = version
+                    return None, bool(changed) or bool(writes)
         scene = scene_from_dict(doc, self.base, self.allow_paths)
         with self._cond:
             if self._camera is None:
                 self._camera = (scene.camera.to_dict() if scene.camera is not None else _camera_dict({}))
-        self._pending_scene = (scene, version, structure, outside, values)
+        self._pending_scene = (scene, version, structure, outside, values, json.loads(json.dumps(lights)))
         return scene, True
 
     def _load(self, scene, want) -> None:
@@ -533,8 +544,9 @@ class Viewer:
                 self._status["compiling"] = False
             raise
         if scene is not self._scene:
-            _, version, structure, outside, values = self._pending_scene
+            _, version, structure, outside, values, lights = self._pending_scene
             self._scene, self._structure, self._outside, self._version = scene, structure, outside, version
+            self._lights = lights
             self._values = dict(values)
         self._pending_scene = None
         self._mi_scene, self._view, self._params = ms, view, params
@@ -760,6 +772,55 @@ class Viewer:
             if self._pending_doc is None and self._last_doc is not None:
                 self._pending_doc = self._last_doc
             self._cond.notify_all()
+
+
+def _light_colour(v):
+    """An emitter's radiance/irradiance in a document (a number, ``[r, g, b]`` or an ``rgb``
+    dict) as 3 floats, or None for other forms (a texture: reload)."""
+    if isinstance(v, dict):
+        if set(v) != {"type", "value"} or v["type"] != "rgb":
+            return None
+        v = v["value"]
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        return [float(v)] * 3
+    if isinstance(v, list) and len(v) == 3 and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v):
+        return [float(c) for c in v]
+    return None
+
+
+def _light_writes(old, new, params):
+    """``{mi.traverse key: value}`` that turn the loaded lights ``old`` into ``new`` (the same
+    lights with other intensities or directions), or None where the scene must be reloaded."""
+    import mitsuba as mi
+
+    if not isinstance(old, list) or not isinstance(new, list) or len(old) != len(new) or params is None:
+        return None
+    writes = {}
+    for i, (a, b) in enumerate(zip(old, new)):
+        if a == b:
+            continue
+        if not isinstance(b, dict) or set(a) != set(b) or a.get("type") != b.get("type") or a.get("id") != b.get("id"):
+            return None
+        lid = a.get("id", f"light{i}")
+        for k in a:
+            if a[k] == b[k]:
+                continue
+            if k in ("radiance", "irradiance", "intensity"):
+                c = _light_colour(b[k])
+                if c is None or _light_colour(a[k]) is None:
+                    return None
+                writes[f"{lid}.{k}.value"] = c
+            elif k == "direction" and a["type"] == "directional":
+                d = np.asarray(b[k], dtype=np.float64) if isinstance(b[k], list) and len(b[k]) == 3 else None
+                if d is None or not np.all(np.isfinite(d)) or not np.linalg.norm(d) > 0:
+                    return None  # (the reload's checks name the problem)
+                up = [0.0, 0.0, 1.0] if abs(d[2]) < 0.9 * np.linalg.norm(d) else [0.0, 1.0, 0.0]
+                writes[f"{lid}.to_world"] = mi.ScalarTransform4f().look_at(origin=[0, 0, 0], target=d.tolist(), up=up)
+            else:
+                return None
+    if any(k not in params for k in writes):
+        return None
+    return writes
 
 
 def _atom_paths(body):
