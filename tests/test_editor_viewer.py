@@ -137,7 +137,8 @@ def test_parameter_edit_takes_the_fast_path(make_viewer):
 
 
 def test_structural_edit_reloads(make_viewer):
-    v, sink, doc, first = started(make_viewer)
+    statuses = []
+    v, sink, doc, first = started(make_viewer, on_status=statuses.append)
     doc2 = copy.deepcopy(doc)
     doc2["body"] = {"type": "union", "children": [doc["body"], {"type": "sphere", "name": "sphere1", "radius": 0.5,
                                                                "center": [0.0, 0.0, 1.3]}]}
@@ -146,6 +147,11 @@ def test_structural_edit_reloads(make_viewer):
     f = sink.wait(lambda f: f.version == 2, start=n)
     assert f.compiled and f.spp == 1
     assert np.abs(decode(f) - decode(first)).max() > 30
+    # The status went busy for the new kernels and back; jobs show by name.
+    flags = [st["compiling"] for st in statuses]
+    assert flags.count(True) >= 2 and not flags[-1]
+    assert v.status["compiling"] is False
+    assert any(st["job"] == "job" for st in statuses)  # (values_of ran as a job)
 
 
 def test_latest_wins_with_one_frame_in_flight(make_viewer):
@@ -338,7 +344,7 @@ def _fit_setup(make_viewer):
     body = sc.sphere(0.6, center=(0.0, 0.0, 0.0), name="ball")
     doc = sc.scene_to_dict(sc.Scene(body=body, camera=sc.Camera(**cam)))
     v, sink, doc, first = started(make_viewer, doc=doc)
-    sink.first = first
+    sink.before = sink.wait(lambda f: f.final)
     truth = sc.Scene(body=sc.sphere(0.75, name="ball"), camera=sc.Camera(**cam))
     # The target from the known value, on the worker (all Dr.Jit work is the viewer's).
     target = v.job(sc.render, truth, None, RES, 4).result(timeout=120)
@@ -347,7 +353,6 @@ def _fit_setup(make_viewer):
 
 def test_fit_moves_toward_the_target(make_viewer):
     v, sink, cam, target = _fit_setup(make_viewer)
-    first = sink.first
     seen = []
     n = sink.count()
     res = v.fit([(None, target)], ["ball.radius"], iterations=40, lr=0.02,
@@ -357,9 +362,9 @@ def test_fit_moves_toward_the_target(make_viewer):
     assert len(res["loss"]) == len(seen) and min(res["loss"]) < res["loss"][0]
     assert not res["stopped"]
     assert sink.count() > n  # frames during the fit
-    # After the fit the viewer shows the document again (radius 0.6): its first image.
-    f = sink.wait(lambda f: f.spp == 1, start=sink.count())
-    assert np.abs(decode(f) - decode(first)).mean() < 1.0
+    # After the fit the viewer shows the document again (radius 0.6), refined as before it.
+    f = sink.wait(lambda f: f.final, start=n)
+    assert np.abs(decode(f) - decode(sink.before)).mean() < 1.0
 
 
 def test_stop_fit_keeps_the_best_values(make_viewer):

@@ -138,7 +138,9 @@ class Viewer:
     """Frames of an edited scene from one worker thread that owns Dr.Jit (see the module doc).
 
     ``on_frame(frame)`` is called from the worker with each :class:`Frame`; one frame is in
-    flight at a time: the next comes only after :meth:`ack` of this one. ``resolution``:
+    flight at a time: the next comes only after :meth:`ack` of this one. ``on_status(status)``
+    (optional) is called from the worker with :attr:`status` whenever it changes (a compile
+    starts or ends, a job, an error), so a page can show a busy mark. ``resolution``:
     ``(width, height)``, multiples of 4; ``max_spp``: samples per pixel refinement stops at;
     ``base``, ``allow_paths``: where file names in submitted documents may point (as
     :func:`sdfcsg.scene_from_dict`). Exceptions of the work never end the worker: a refused
@@ -146,10 +148,14 @@ class Viewer:
     the previous scene keeps rendering; errors of jobs go to their futures.
     """
 
-    def __init__(self, on_frame, resolution=(512, 384), max_spp: int = 64, base=None, allow_paths=()):
+    def __init__(self, on_frame, resolution=(512, 384), max_spp: int = 64, base=None, allow_paths=(),
+                 on_status=None):
         if not callable(on_frame):
             raise TypeError(f"on_frame: expected a function of the frame, got {type(on_frame).__name__}")
+        if on_status is not None and not callable(on_status):
+            raise TypeError(f"on_status: expected a function of the status or None, got {type(on_status).__name__}")
         self._on_frame = on_frame
+        self._on_status = on_status
         self._res = self._check_resolution(*self._pair(resolution))
         self.max_spp = _check_int(max_spp, "max_spp", 1, 4096)
         self.base = base
@@ -390,7 +396,6 @@ class Viewer:
                         return
                     if self._jobs:
                         task = self._jobs.popleft()
-                        self._status["job"] = task[3]
                         break
                     wait = None
                     if self._in_flight is None:
@@ -412,14 +417,14 @@ class Viewer:
                     self._failed = True
                     self._set_error(e, None)
             else:
-                fn, args, fut, _ = task
+                fn, args, fut, name = task
                 if fut.set_running_or_notify_cancel():
+                    self._set_status(job=name)
                     try:
                         fut.set_result(fn(*args))
                     except BaseException as e:  # (a job's own error belongs to its future)
                         fut.set_exception(e)
-                with self._cond:
-                    self._status["job"] = None
+                    self._set_status(job=None, compiling=False)
 
     def _changes_pending(self) -> bool:
         want = (self._aov, self._res)
@@ -429,11 +434,22 @@ class Viewer:
     def _can_refine(self) -> bool:
         return self._view is not None and not self._failed and 0 < self._acc_spp < self.max_spp
 
-    def _set_error(self, e: BaseException | None, version) -> None:
+    def _set_status(self, **changes) -> None:
         with self._cond:
-            self._status["error"] = None if e is None else {
-                "message": str(e) or type(e).__name__, "key": getattr(e, "path", None) or getattr(e, "key", None),
-                "version": version}
+            if all(self._status.get(k) == v for k, v in changes.items()):
+                return
+            self._status.update(changes)
+            status = dict(self._status)
+        if self._on_status is not None:
+            try:
+                self._on_status(status)
+            except Exception:  # (a listener's failure is not the renderer's)
+                pass
+
+    def _set_error(self, e: BaseException | None, version) -> None:
+        self._set_status(error=None if e is None else {
+            "message": str(e) or type(e).__name__, "key": getattr(e, "path", None) or getattr(e, "key", None),
+            "version": version})
 
     def _take(self):
         """Pending changes, taken from the shared state."""
@@ -454,7 +470,8 @@ class Viewer:
             d, version, structure, values, inputs = doc
             try:
                 new_scene, changed = self._apply_doc(d, version, structure, values)
-                self._last_doc = doc
+                if new_scene is None:
+                    self._last_doc = doc
             except Exception as e:  # a refused document: the shown one stays
                 error = e
                 self._set_error(e, version)
@@ -472,6 +489,7 @@ class Viewer:
                 compiled = changed = True
                 self._refused = None
                 if new_scene is not None:
+                    self._last_doc = doc
                     self._set_error(None, None)
             except Exception as e:  # the shown scene stays; this size/AOV is not tried again
                 error = e
@@ -479,6 +497,8 @@ class Viewer:
                 self._set_error(e, None if doc is None else doc[1])
                 if new_scene is None:
                     self._refused = want
+                elif cam is not None and self._params is not None and self._loaded == want:
+                    self._write_camera(cam[0])  # (the shown scene, at the new camera)
         elif doc is not None and error is None:
             self._set_error(None, None)
         if changed:
@@ -531,8 +551,8 @@ class Viewer:
         mi = mitsuba()
         aov, res = want
         with self._cond:
-            self._status["compiling"] = True
             cam = Camera(**self._camera)
+        self._set_status(compiling=True)  # (the kernels compile at the first frame)
         try:
             integ = {"shading": False} if aov in ("depth", "mask") else None
             with PARAMS_LOCK:  # (loads change the registry that frozen calls check)
@@ -540,8 +560,7 @@ class Viewer:
             view = EditView(ms)
             params = mi.traverse(ms)
         except Exception:
-            with self._cond:
-                self._status["compiling"] = False
+            self._set_status(compiling=False)
             raise
         if scene is not self._scene:
             _, version, structure, outside, values, lights = self._pending_scene
@@ -577,8 +596,7 @@ class Viewer:
             changed, compiled = True, compiled or self._stale_compiled
             self._stale = self._stale_compiled = False
         if self._view is None:
-            with self._cond:
-                self._status["compiling"] = False
+            self._set_status(compiling=False)
             return
         aov = self._loaded[0]
         if changed or self._acc is None:
@@ -595,9 +613,8 @@ class Viewer:
             self._acc = img if n == 0 else (self._acc * n + img * k) / (n + k)
             self._acc_spp = n + k
         render_ms = 1e3 * (time.perf_counter() - t0)
+        self._set_status(compiling=False, spp=self._acc_spp)
         with self._cond:
-            self._status["compiling"] = False
-            self._status["spp"] = self._acc_spp
             if changed:  # the refinement delay counts from the change's frame (a slow frame is no pause)
                 self._last_input = max(self._last_input, time.monotonic())
         self._emit(render_ms, compiled, None if error is None else str(error))
