@@ -48,7 +48,7 @@ EXPORT_FORMATS = ("stl", "obj", "ply", "glb", "3mf")
 #: AOVs the viewer can show (None: the shaded image).
 VIEW_AOVS = (None, "normal", "depth", "ao", "mask", "albedo")
 #: Largest fit target side and number of target views.
-MAX_FIT_TARGETS = 8
+MAX_FIT_TARGETS = 16
 
 
 @dataclass
@@ -356,7 +356,7 @@ class Viewer:
             checked.append((cam, np.array(img, dtype=np.float32)))
         if not isinstance(keys, (list, tuple)) or not keys or not all(isinstance(k, str) for k in keys):
             raise ValueError("keys: expected a non-empty list of parameter keys")
-        iterations = _check_int(iterations, "iterations", 1, 10000)
+        iterations = _check_int(iterations, "iterations", 1, 100_000)
         lr = _check_float(lr, "lr", 0.0, 1e3)
         if on_progress is not None and not callable(on_progress):
             raise TypeError("on_progress: expected a function or None")
