@@ -94,11 +94,50 @@ def test_readme_python_runs(prog, tmp_path):
         _fail(f"README.md python blocks at lines {[line for line, _ in prog]}", r)
 
 
+#: Commands that serve until interrupted (the editor): started, checked, then stopped with Ctrl+C.
+SERVES = re.compile(r"^(\.venv/bin/)?sdfcsg edit\b")
+
+
+def _serve(line, cmd, cwd):
+    """Run a serving command as written: it must print its URL, serve the page there, and stop
+    cleanly on SIGINT (the README's Ctrl+C)."""
+    import select
+    import signal
+    import time
+    import urllib.request
+
+    env = {**_env(), "BROWSER": "true"}  # (webbrowser runs $BROWSER: no window in the test)
+    p = subprocess.Popen(cmd, shell=True, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                         text=True, start_new_session=True)
+    seen, url, deadline = [], None, time.monotonic() + 120
+    try:
+        while url is None and time.monotonic() < deadline and p.poll() is None:
+            if select.select([p.stdout], [], [], 1.0)[0]:
+                text = p.stdout.readline()
+                seen.append(text)
+                m = re.search(r"http://\S+token=\S+", text)
+                url = m.group(0) if m else None
+        assert url, f"README.md:{line}: {cmd!r} printed no URL:\n{''.join(seen)[-2000:]}"
+        with urllib.request.urlopen(url, timeout=30) as r:
+            assert r.status == 200 and b"viewport" in r.read()
+    finally:
+        os.killpg(p.pid, signal.SIGINT)
+        try:
+            rc = p.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            raise
+    assert rc in (0, 130, -signal.SIGINT), f"README.md:{line}: {cmd!r} exited {rc} on Ctrl+C"
+
+
 @pytest.mark.slow
 def test_readme_commands_run(tmp_path):
     os.symlink(os.path.join(ROOT, "examples"), tmp_path / "examples")
     os.symlink(sys.prefix, tmp_path / ".venv")
     for line, cmd in commands():
+        if SERVES.match(cmd):
+            _serve(line, cmd, tmp_path)
+            continue
         r = subprocess.run(cmd, shell=True, cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=600)
         if r.returncode:
             _fail(f"README.md:{line}: {cmd!r}", r)
