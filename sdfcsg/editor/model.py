@@ -242,8 +242,9 @@ class EditorModel:
         self._wrote_sidecar = False
         self.autosave_error: str | None = None
         self._tree_cache: tuple | None = None
-        self._install(scene_to_dict(scene, base=self.folder), scene)
-        self._file_doc = _copy(self._doc) if self.path and os.path.exists(self.path) else None
+        with deep_tree():
+            self._install(scene_to_dict(scene, base=self.folder), scene)
+            self._file_doc = _copy(self._doc) if self.path and os.path.exists(self.path) else None
         self._pending = self._read_sidecar()
 
     # -- public state -------------------------------------------------------------------------
@@ -355,7 +356,8 @@ class EditorModel:
         old_sidecar = self.sidecar_path
         self.path = target
         self._saved_serial = self._top_serial()
-        self._file_doc = _copy(self._doc)
+        with deep_tree(self._scene.body):
+            self._file_doc = _copy(self._doc)
         for sp in {old_sidecar, self.sidecar_path} - {None}:
             self._remove_sidecar(sp)
         self._autosaved_version = None
@@ -944,7 +946,7 @@ class EditorModel:
         if self._pending is None:
             raise EditError("restore: there is no autosaved work to restore", "op")
         pending = self._pending
-        out = self._commit(_copy(pending["doc"]), None, None)
+        out = self._commit(pending["doc"], None, None)  # (the loader does not change it)
         self._pending = None
         return out
 
@@ -974,10 +976,10 @@ class EditorModel:
         target = os.path.join(self.folder, name)
         folder = os.path.realpath(self.folder)
         real = os.path.realpath(target)
-        if os.path.dirname(real) != folder and not real.startswith(folder.rstrip(os.sep) + os.sep):
+        current = self.path is not None and os.path.realpath(self.path) == real
+        if not current and not real.startswith(folder.rstrip(os.sep) + os.sep):
             raise EditError(f"name: {name!r} is a link leading out of the scene's folder", "name")
         if os.path.lexists(target):
-            current = self.path is not None and os.path.realpath(self.path) == real
             if os.path.isdir(real):
                 raise EditError(f"name: {name!r} is a folder", "name")
             if not current and os.path.exists(real):
@@ -1015,10 +1017,11 @@ class EditorModel:
                 scene = scene_from_dict(data, base=self.folder, allow_paths=self.allow_paths)
                 doc = scene_to_dict(scene, base=self.folder)
                 _index(doc, scene.body)
+                same = doc == self._doc
         except (OSError, ValueError, TypeError, RecursionError) as e:
             self.recovery_error = f"{os.path.basename(sp)}: {e}"[:500]
             return None
-        if doc == self._doc:
+        if same:
             return None
         saved = datetime.datetime.fromtimestamp(st.st_mtime, datetime.timezone.utc).isoformat(timespec="seconds")
         return {"doc": doc, "sidecar": os.path.basename(sp), "saved": saved}
