@@ -160,6 +160,11 @@ def test_state_of_selection(holes):
     assert holes.state()["params"] == []
 
 
+def test_state_json(holes):
+    holes.apply({"op": "select", "path": [1, 0]})
+    assert json.loads(holes.state_json(type="state")) == {"type": "state", **holes.state()}
+
+
 def test_values_and_document_are_copies(holes):
     v = holes.values()
     v["ball.radius"] = 5.0
@@ -846,5 +851,5 @@ def test_deep_tree(tmp_path):
     assert math.isclose(m.values()["translate1199.offset"][0], 0.001)
     m.apply({"op": "set", "key": "core.radius", "value": 0.2})
     assert m.autosave() and EditorModel(m.path).recovery() is not None
-    json.dumps(m.state())
+    assert json.loads(m.state_json(type="state"))["type"] == "state"
     m.save()

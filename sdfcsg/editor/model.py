@@ -276,6 +276,13 @@ class EditorModel:
         with deep_tree(self._scene.body):
             return self._state()
 
+    def state_json(self, **extra) -> str:
+        """``json.dumps({**extra, **state()})``, run where a deep tree's nesting needs it (the
+        tree of a 2,000-deep body is nested as deep: plain ``json.dumps`` overflows Python's
+        default recursion limit)."""
+        with deep_tree(self._scene.body):
+            return json.dumps({**extra, **self._state()})
+
     def _state(self) -> dict:
         params, fields, main = self._selected_params()
         return {
