@@ -851,5 +851,7 @@ def test_deep_tree(tmp_path):
     assert math.isclose(m.values()["translate1199.offset"][0], 0.001)
     m.apply({"op": "set", "key": "core.radius", "value": 0.2})
     assert m.autosave() and EditorModel(m.path).recovery() is not None
-    assert json.loads(m.state_json(type="state"))["type"] == "state"
+    text = m.state_json(type="state")
+    with sc.nodes.deep_tree():
+        assert json.loads(text)["type"] == "state"
     m.save()
