@@ -822,6 +822,19 @@ def test_unusable_sidecars_are_ignored(holes, tmp_path):
     assert m.autosave() is None and "ball" not in outside.read_text()  # never written through a link
 
 
+def test_recovery_of_a_scene_never_saved(tmp_path):
+    p = str(tmp_path / "draft.json")
+    m = EditorModel(p)
+    m.apply({"op": "add", "type": "cone", "parent": None})
+    assert m.autosave() == str(tmp_path / ".draft.json.autosave.json")
+    again = EditorModel(p)
+    assert again.recovery() is not None
+    again.apply({"op": "restore"})
+    assert again.document() == m.document()
+    again.save()
+    assert os.path.exists(p) and not os.path.exists(m.sidecar_path)
+
+
 def test_sidecar_names_no_path_without_file(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     m = EditorModel()

@@ -798,7 +798,7 @@ class EditorModel:
         target = chain[-1]
         center, size = _box_center_size(nodes[-1])
         if kind in BOOLEANS:
-            k = self._checked(check_scalar, op.get("k", 0.0), "k", nonnegative=True)
+            k = self._checked(check_scalar, op.get("k", 0.0), "k", nonnegative=True, length=True)
             beside = center + np.array([0.5 * size, 0.0, 0.0])
             other = self._new_primitive(op.get("with", "sphere"), beside, self._taken(), "with")
             new = {"type": kind, "children": [target, other]}
@@ -1017,7 +1017,9 @@ class EditorModel:
             self.recovery_error = f"{os.path.basename(sp)}: not a regular file of at most {MAX_SIDECAR_BYTES} bytes"
             return None
         try:
-            with open(sp, "rb") as f:
+            # O_NOFOLLOW: a link put there after the lstat above is not followed either.
+            fd = os.open(sp, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
+            with os.fdopen(fd, "rb") as f:
                 raw = f.read(MAX_SIDECAR_BYTES + 1)
             with deep_tree():
                 data = json.loads(raw.decode("utf-8"))
