@@ -293,6 +293,8 @@ def test_a_refused_value_inside_a_drag_keeps_the_step(holes):
 
 def test_bad_group_refused(holes):
     refused(holes, {"op": "set", "key": "ball.radius", "value": 0.5, "group": ["g"]}, "group")
+    refused(holes, {"op": "set", "key": "ball.radius", "value": 0.5, "group": 10**5000}, "group")
+    refused(holes, {"op": "set", "key": "ball.radius", "value": 0.5, "group": True}, "group")
     refused(holes, {"op": "set", "key": "ball.radius", "value": 0.5, "group": "g" * 10**5}, "group")
 
 

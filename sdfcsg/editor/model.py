@@ -299,8 +299,28 @@ class EditorModel:
 
     # -- ops ----------------------------------------------------------------------------------
     def apply(self, op: dict) -> dict:
-        """Apply one edit op (see the module docstring and the brief); returns
-        ``{"structural": bool}``. A refused op raises :class:`EditError`; nothing changed."""
+        """Apply one edit op; returns ``{"structural": bool}`` (whether the tree's structure
+        changed). A refused op raises :class:`EditError` naming the field; nothing changed.
+
+        Ops (every one an undo step unless noted; paths are tree paths):
+
+        - ``{"op": "set", "key": "ball.radius", "value": 0.9, "group": "drag-17"}``: consecutive
+          sets with the same non-null ``group`` are one undo step (a slider drag).
+        - ``{"op": "set_values", "values": {key: value, ...}}``: many parameters, one step.
+        - ``{"op": "set_field", "path", "field", "value"}``: a non-parameter field (a rotate's
+          or mirror's ``axis``; a boolean's ``k``: 0 makes it hard, > 0 smooth).
+        - ``{"op": "add", "type": <primitive>, "parent": path | null}``: a new primitive at the
+          selection's centre (or the origin), unioned with the root or appended to a union or
+          intersection; selects it.
+        - ``{"op": "wrap", "path", "type", "k": 0.0, "with": "sphere"}``: the node in a boolean
+          (with a new primitive ``with`` beside it), a transform or a modifier; selects it.
+        - ``{"op": "delete", "path"}``, ``{"op": "duplicate", "path"}``,
+          ``{"op": "move", "path", "parent", "index"}``, ``{"op": "rename", "path", "name"}``.
+        - ``{"op": "lights", "env", "direction", "irradiance"}``: any of them.
+        - ``{"op": "select", "path": path | null}``: no document change, no undo step.
+        - ``{"op": "restore"}``: the autosaved work found on opening, as one step;
+          ``{"op": "discard_recovery"}``: forget it (no document change).
+        """
         if not isinstance(op, dict):
             raise EditError(f"op: expected an object {{\"op\": ...}}, got {_kind(op)}", "op")
         name = op.get("op")
@@ -308,9 +328,9 @@ class EditorModel:
             shown = repr(name)[:60] if isinstance(name, str) else _kind(name)
             raise EditError(f"op: unknown op {shown} (known: {', '.join(OPS)})", "op")
         group = op.get("group") if name == "set" else None
-        if group is not None and not (isinstance(group, (str, int)) and not isinstance(group, bool)
-                                      and len(str(group)) <= MAX_KEY_CHARS):
-            raise EditError(f"group: expected a short string or null, got {_kind(group)}", "group")
+        if group is not None and not ((isinstance(group, str) and len(group) <= MAX_KEY_CHARS) or
+                                      (type(group) is int and abs(group) < 2**63)):
+            raise EditError(f"group: expected a short string, an integer or null, got {_kind(group)}", "group")
         with deep_tree(self._scene.body):
             out = getattr(self, f"_op_{name}")(op)
         if name != "select":
@@ -318,23 +338,22 @@ class EditorModel:
         return out
 
     def undo(self) -> bool:
-        """Undo the last edit; False when there is none."""
+        """Undo the last edit; False when there is none. EditError (nothing changed) where the
+        earlier document no longer loads (a mesh file it names was removed meanwhile)."""
         if not self._undo:
             return False
-        entry = self._undo.pop()
-        self._revert(entry, "old")
-        self._redo.append(entry)
+        self._revert(self._undo[-1], "old")
+        self._redo.append(self._undo.pop())
         self._group = None
         self.version += 1
         return True
 
     def redo(self) -> bool:
-        """Redo the last undone edit; False when there is none."""
+        """Redo the last undone edit; False when there is none (EditError as :meth:`undo`)."""
         if not self._redo:
             return False
-        entry = self._redo.pop()
-        self._revert(entry, "new")
-        self._undo.append(entry)
+        self._revert(self._redo[-1], "new")
+        self._undo.append(self._redo.pop())
         self._group = None
         self.version += 1
         return True
@@ -457,7 +476,10 @@ class EditorModel:
         else:
             doc = entry[side]
             with deep_tree():
-                scene = scene_from_dict(doc, base=self.folder, allow_paths=self.allow_paths)
+                try:
+                    scene = scene_from_dict(doc, base=self.folder, allow_paths=self.allow_paths)
+                except SceneError as e:
+                    raise EditError(str(e), None) from None
                 self._install(doc, scene, entry[f"{side}_structure"])
             self.selection = self._valid_selection(entry[f"{side}_selection"])
 
