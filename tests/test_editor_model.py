@@ -870,3 +870,18 @@ def test_deep_tree(tmp_path):
     with sc.nodes.deep_tree():
         assert json.loads(text)["type"] == "state"
     m.save()
+
+
+def test_undo_refused_when_a_referenced_file_went_away(tmp_path):
+    (tmp_path / "m.ply").write_text("ply\nformat ascii 1.0\nend_header\n")
+    p = write_scene(tmp_path, sc.sphere(name="s"), extra_shapes={"floor": {"type": "ply", "filename": "m.ply"}})
+    m = EditorModel(p)
+    assert m.document()["shapes"]["floor"]["filename"] == "m.ply"
+    m.apply({"op": "add", "type": "box", "parent": None})
+    os.rename(tmp_path / "m.ply", tmp_path / "gone.ply")
+    before = snapshot(m)
+    with pytest.raises(EditError, match="m.ply"):
+        m.undo()
+    assert snapshot(m) == before and m.state()["can_undo"]
+    os.rename(tmp_path / "gone.ply", tmp_path / "m.ply")
+    assert m.undo() and m.document()["body"]["type"] == "sphere"
