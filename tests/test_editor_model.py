@@ -874,7 +874,8 @@ def test_deep_tree(tmp_path):
 
 def test_undo_refused_when_a_referenced_file_went_away(tmp_path):
     (tmp_path / "m.ply").write_text("ply\nformat ascii 1.0\nend_header\n")
-    p = write_scene(tmp_path, sc.sphere(name="s"), extra_shapes={"floor": {"type": "ply", "filename": "m.ply"}})
+    floor = {"type": "ply", "filename": str(tmp_path / "m.ply")}
+    p = write_scene(tmp_path, sc.sphere(name="s"), extra_shapes={"floor": floor})
     m = EditorModel(p)
     assert m.document()["shapes"]["floor"]["filename"] == "m.ply"
     m.apply({"op": "add", "type": "box", "parent": None})
