@@ -306,6 +306,13 @@ def test_set_values_is_one_step(holes):
     assert holes.values()["ball.radius"] == 1.0 and holes.values()["hole.radius"] == 0.4
 
 
+def test_set_values_takes_numpy_values(holes):
+    holes.apply({"op": "set_values", "values": {"ball.radius": np.float32(0.75),
+                                                "ball.center": np.array([0.1, 0.0, 0.0], dtype=np.float32)}})
+    assert holes.values()["ball.radius"] == 0.75 and holes.values()["ball.center"] == [0.1, 0.0, 0.0]
+    refused(holes, {"op": "set", "key": "ball.center", "value": np.zeros((3, 3))}, "ball.center")
+
+
 def test_set_values_all_or_nothing(holes):
     refused(holes, {"op": "set_values", "values": {"ball.radius": 0.8, "hole.radius": -1.0}}, "hole.radius")
     refused(holes, {"op": "set_values", "values": {"ball.radius": 0.8, "x.y": 1.0}}, "x.y")

@@ -148,7 +148,12 @@ def _check_path(value, field: str = "path") -> list[int]:
 
 
 def _number_or_vec(value, key: str):
-    """Type and size check before the node's own checks (a list of 10^6 numbers is refused at once)."""
+    """Type and size check before the node's own checks (a list of 10^6 numbers is refused at
+    once). Numpy scalars and 3-arrays (a fit's results) are taken as plain numbers."""
+    if isinstance(value, np.ndarray) and value.ndim <= 1 and value.size <= 3:
+        value = value.tolist()
+    elif isinstance(value, (np.integer, np.floating)):
+        value = value.item()
     if isinstance(value, (list, tuple)):
         if len(value) != 3:
             raise EditError(f"{key}: expected a number or 3 numbers, got a list of {len(value)}", key)
