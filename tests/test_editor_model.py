@@ -893,3 +893,47 @@ def test_undo_refused_when_a_referenced_file_went_away(tmp_path):
     assert snapshot(m) == before and m.state()["can_undo"]
     os.rename(tmp_path / "gone.ply", tmp_path / "m.ply")
     assert m.undo() and m.document()["body"]["type"] == "sphere"
+
+
+def test_every_primitive_and_wrapper_has_sane_panel_entries(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    m = EditorModel()
+    catalogue = m.state()["catalogue"]
+    for kind in catalogue["primitives"]:
+        m.apply({"op": "select", "path": None})
+        m.apply({"op": "add", "type": kind, "parent": None})
+        st = m.state()
+        keys = [p["key"] for p in st["params"]]
+        assert st["main"] in keys and f"{kind}1.center" in keys and f"{kind}1.albedo" in keys
+    for kind in catalogue["booleans"] + catalogue["transforms"] + catalogue["modifiers"]:
+        m.apply({"op": "wrap", "path": [1], "type": kind, "k": 0.05})
+        st = m.state()
+        assert st["tree"]["children"][1]["type"] == kind and m.selection == [1]
+        assert st["main"] is None or st["main"] in [p["key"] for p in st["params"]]
+    for key, value in m.values().items():
+        prefix = key.rpartition(".")[0]
+        path = next(t["path"] for t in _items(m.state()["tree"]) if t["key"] == prefix)
+        m.apply({"op": "select", "path": path})
+        entry = next(p for p in m.state()["params"] if p["key"] == key)
+        assert entry["value"] == value
+        if entry["kind"] == "scalar":
+            assert entry["min"] <= value <= entry["max"] and entry["step"] > 0
+            rules = sc.REGISTRY[next(t["type"] for t in _items(m.state()["tree"]) if t["key"] == prefix)] \
+                .constraints.get(entry["name"], {})
+            if rules.get("positive"):
+                assert entry["min"] > 0
+            if rules.get("nonnegative"):
+                assert entry["min"] >= 0
+    sc.scene_from_dict(m.document())
+
+
+def _items(tree):
+    yield tree
+    for c in tree["children"]:
+        yield from _items(c)
+
+
+def test_edit_error_is_a_value_error():
+    e = EditError("ball.radius: must be > 0, got -1.0", "ball.radius")
+    assert isinstance(e, ValueError) and e.key == "ball.radius" and str(e).startswith("ball.radius")
+    assert EditError("x").key is None
