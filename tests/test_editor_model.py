@@ -165,6 +165,23 @@ def test_state_json(holes):
     assert json.loads(holes.state_json(type="state")) == {"type": "state", **holes.state()}
 
 
+def test_gizmo(parts):
+    assert parts.state()["gizmo"] is None
+    parts.apply({"op": "select", "path": [1]})
+    g = parts.state()["gizmo"]
+    assert g["key"] == "move.offset" and np.allclose(g["origin"], [1.1, 2, 3]) and np.allclose(g["matrix"], np.eye(3))
+    parts.apply({"op": "select", "path": [1, 0]})
+    assert parts.state()["gizmo"]["key"] == "b.center"
+    parts.apply({"op": "wrap", "path": [1], "type": "rotate"})
+    parts.apply({"op": "set", "key": "rotate0.angle", "value": 90.0})
+    parts.apply({"op": "select", "path": [1, 0, 0]})
+    g = parts.state()["gizmo"]
+    assert g["key"] == "b.center" and np.allclose(g["origin"], [-2.0, 1.1, 3.0], atol=1e-6)
+    assert np.allclose(np.array(g["matrix"]) @ [1, 0, 0], [0, 1, 0], atol=1e-6)
+    parts.apply({"op": "select", "path": []})
+    assert parts.state()["gizmo"]["key"] is None
+
+
 def test_values_and_document_are_copies(holes):
     v = holes.values()
     v["ball.radius"] = 5.0

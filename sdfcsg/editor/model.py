@@ -300,7 +300,24 @@ class EditorModel:
             "catalogue": _copy(CATALOGUE),
             "lights": self._lights_state(),
             "recovery": self.recovery(),
+            "gizmo": self._gizmo(),
         }
+
+    def _gizmo(self) -> dict | None:
+        """Where the selected node is and which parameter moves it: ``{"key": "ball.center" |
+        "move.offset" | None, "origin": world centre of its box, "matrix": 3x3 rows with
+        world = matrix @ local + t}`` (a drag of d in the world changes the key by
+        ``inverse(matrix) @ d``); None without a selection."""
+        if self.selection is None:
+            return None
+        _, nodes = self._resolve(self.selection)
+        node = nodes[-1]
+        M, t = _frame(nodes[:-1])
+        center, _ = _box_center_size(node)
+        key = self._key_of[id(node)]
+        pname = "center" if isinstance(node, Primitive) else "offset" if isinstance(node, Translate) else None
+        return {"key": f"{key}.{pname}" if pname else None,
+                "origin": [float(x) for x in M @ center + t], "matrix": [[float(x) for x in r] for r in M]}
 
     # -- ops ----------------------------------------------------------------------------------
     def apply(self, op: dict) -> dict:
