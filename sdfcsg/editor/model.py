@@ -191,7 +191,7 @@ def _box_center_size(node) -> tuple[np.ndarray, float]:
     if isinstance(node, Primitive):
         center = np.asarray(node.value("center"), dtype=np.float64)
     ok = np.isfinite(lo) & np.isfinite(hi) & (lo <= hi)
-    center = np.where(ok, 0.5 * (lo + hi), center)
+    center[ok] = 0.5 * (lo[ok] + hi[ok])  # (unbounded axes, a half-space's: its own centre)
     ext = (hi - lo)[ok]
     size = float(ext.max()) if ext.size else 1.0
     return center, size if math.isfinite(size) and size > 0 else 1.0
