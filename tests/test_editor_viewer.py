@@ -484,3 +484,37 @@ def test_light_edits_without_reload(make_viewer):
     n = sink.count()
     v.submit(doc4, 4, 1, values)
     assert "lights[0]" in sink.wait(lambda f: f.error is not None, start=n).error
+
+
+def test_documents_of_the_editor_model(make_viewer):
+    from sdfcsg.editor.model import EditorModel
+
+    m = EditorModel("examples/holes.json")
+    v, sink = make_viewer()
+
+    def show(inputs):
+        n = sink.count()
+        v.submit(m.document(), m.version, m.structure, m.values(), inputs=inputs)
+        return sink.wait(lambda f: f.inputs == inputs, start=n)
+
+    first = show(1)
+    assert first.compiled
+    m.apply({"op": "set", "key": "ball.radius", "value": 0.9})
+    edited = show(2)
+    assert not edited.compiled and np.abs(decode(edited) - decode(first)).max() > 30
+    m.apply({"op": "add", "type": "sphere", "parent": None})
+    assert show(3).compiled
+    m.undo()
+    undone = show(4)
+    assert undone.compiled and np.abs(decode(undone) - decode(edited)).mean() < 1.0
+    m.apply({"op": "lights", "env": 0.5})
+    show(5)
+    m.apply({"op": "lights", "env": 0.1})
+    assert not show(6).compiled
+    # A picked path is one the model selects: the ball at the image centre.
+    path = v.pick(0.5, 0.5).result(timeout=60)
+    m.apply({"op": "select", "path": path})
+    node = m.state()["tree"]
+    for i in path:
+        node = node["children"][i]
+    assert node["label"] == "ball"
