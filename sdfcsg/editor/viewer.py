@@ -30,8 +30,11 @@ import numpy as np
 
 #: Largest frame side (pixels): larger viewports are letterboxed by the page.
 MAX_RESOLUTION = 2048
-#: Samples per refinement pass at rest (a fixed count keeps one frozen recording for all passes).
+#: Samples per refinement pass at rest (few distinct counts: each is a frozen recording) ...
 REFINE_SPP = 4
+#: ... halved (down to 2: each frame costs its encoding too) while a pass takes longer than
+#: this, since a change waits for the pass under way (a kernel cannot be interrupted).
+PASS_BUDGET_MS = 40.0
 JPEG_QUALITY = 85
 #: Refinement starts this many seconds after the last input (a slider drag sends edits every
 #: few tens of ms: a refinement pass between two would delay the second by a pass) ...
@@ -195,6 +198,7 @@ class Viewer:
         self._last_doc = None  # the last document applied (set again after a fit)
         self._took = False  # the last _apply took a document or a camera
         self._frame_id = 0
+        self._pass_spp = REFINE_SPP  # samples of the next refinement pass (see PASS_BUDGET_MS)
         self._thread = threading.Thread(target=self._run, name="sdfcsg-viewer", daemon=True)
         self._thread.start()
 
@@ -569,6 +573,7 @@ class Viewer:
             self._values = dict(values)
         self._pending_scene = None
         self._mi_scene, self._view, self._params = ms, view, params
+        self._pass_spp = REFINE_SPP
         with self._cond:
             self._loaded = want
 
@@ -607,9 +612,14 @@ class Viewer:
         elif error is None:
             # Passes of REFINE_SPP (one recording); the first replaces the 1-spp frame, so the
             # count reaches max_spp in whole passes.
-            n = 0 if self._acc_spp == 1 and self.max_spp >= REFINE_SPP else self._acc_spp
-            k = min(REFINE_SPP, self.max_spp - n)
+            n = self._acc_spp
+            if n == 1 and self._pass_spp == REFINE_SPP and self.max_spp >= REFINE_SPP:
+                n = 0  # replaced by the first pass: whole passes to max_spp
+            k = min(self._pass_spp, self.max_spp - n)
+            t1 = time.perf_counter()
             img = self._image(render_frame(self._mi_scene, spp=k, seed=1 + n), aov)  # (seed 0: the 1-spp frame)
+            if 1e3 * (time.perf_counter() - t1) > PASS_BUDGET_MS and k == self._pass_spp > 2:
+                self._pass_spp //= 2
             self._acc = img if n == 0 else (self._acc * n + img * k) / (n + k)
             self._acc_spp = n + k
         render_ms = 1e3 * (time.perf_counter() - t0)
