@@ -199,6 +199,7 @@ class Viewer:
         self._took = False  # the last _apply took a document or a camera
         self._frame_id = 0
         self._pass_spp = REFINE_SPP  # samples of the next refinement pass (see PASS_BUDGET_MS)
+        self._passes: set = set()  # pass sample counts run (recorded) on the loaded scene
         self._thread = threading.Thread(target=self._run, name="sdfcsg-viewer", daemon=True)
         self._thread.start()
 
@@ -573,7 +574,7 @@ class Viewer:
             self._values = dict(values)
         self._pending_scene = None
         self._mi_scene, self._view, self._params = ms, view, params
-        self._pass_spp = REFINE_SPP
+        self._pass_spp, self._passes = REFINE_SPP, set()
         with self._cond:
             self._loaded = want
 
@@ -618,8 +619,10 @@ class Viewer:
             k = min(self._pass_spp, self.max_spp - n)
             t1 = time.perf_counter()
             img = self._image(render_frame(self._mi_scene, spp=k, seed=1 + n), aov)  # (seed 0: the 1-spp frame)
-            if 1e3 * (time.perf_counter() - t1) > PASS_BUDGET_MS and k == self._pass_spp > 2:
+            slow = 1e3 * (time.perf_counter() - t1) > PASS_BUDGET_MS
+            if slow and k == self._pass_spp > 2 and k in self._passes:  # (a first pass records)
                 self._pass_spp //= 2
+            self._passes.add(k)
             self._acc = img if n == 0 else (self._acc * n + img * k) / (n + k)
             self._acc_spp = n + k
         render_ms = 1e3 * (time.perf_counter() - t0)
