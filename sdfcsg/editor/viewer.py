@@ -611,8 +611,7 @@ class Viewer:
         elif error is None and self._took:
             pass  # a change that changed nothing (the same values): the image so far, new version
         elif error is None:
-            # Passes of REFINE_SPP (one recording); the first replaces the 1-spp frame, so the
-            # count reaches max_spp in whole passes.
+            # Passes of _pass_spp samples, new seeds each, averaged with the image so far.
             n = self._acc_spp
             if n == 1 and self._pass_spp == REFINE_SPP and self.max_spp >= REFINE_SPP:
                 n = 0  # replaced by the first pass: whole passes to max_spp
@@ -732,7 +731,7 @@ class Viewer:
 
     def _fit(self, targets, keys, iterations, lr, on_progress) -> dict:
         from ..camera import Camera
-        from ..fit import fit
+        from ..fit import _value, fit
         from ..scene import Scene
 
         self._sync()
@@ -741,10 +740,7 @@ class Viewer:
         for k in keys:
             if k not in params:
                 raise KeyError(f"{k!r}: no such parameter (have {sorted(params)})")
-        start = {k: self._values.get(k) for k in keys}
-        from ..fit import _value
-
-        start = {k: (v if v is not None else _value(params[k])) for k, v in start.items()}
+        start = {k: (self._values[k] if self._values.get(k) is not None else _value(params[k])) for k in keys}
         scene = Scene(body=body, camera=self._scene.camera, lights=self._scene.lights,
                       background=self._scene.background, extra_shapes=dict(self._scene.extra_shapes))
         views = [(None if cam is None else Camera(**cam), img) for cam, img in targets]
@@ -762,7 +758,10 @@ class Viewer:
                     on_progress(it, float(loss), dict(values))
                 except Exception as e:
                     self._set_error(RuntimeError(f"on_progress: {type(e).__name__}: {e}"), None)
-            self._fit_frame(values)
+            try:
+                self._fit_frame(values)
+            except Exception as e:  # (a frame that failed is no reason to end the fit)
+                self._set_error(e, None)
             if self._fit_stop.is_set() or self._closed:
                 raise _FitStopped()
 
