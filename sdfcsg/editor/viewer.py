@@ -421,15 +421,26 @@ class Viewer:
                 except Exception as e:  # never end the worker: say so and wait for the next change
                     self._failed = True
                     self._set_error(e, None)
+                    self._set_status(compiling=False)
             else:
                 fn, args, fut, name = task
                 if fut.set_running_or_notify_cancel():
                     self._set_status(job=name)
                     try:
-                        fut.set_result(fn(*args))
+                        with self._deep(any_tree=True):  # (a job may load a new document first)
+                            fut.set_result(fn(*args))
                     except BaseException as e:  # (a job's own error belongs to its future)
                         fut.set_exception(e)
                     self._set_status(job=None, compiling=False)
+
+    def _deep(self, body=None, any_tree: bool = False):
+        """``deep_tree`` of ``body`` or the shown body (``any_tree``: of any depth): walks of
+        deep trees need a raised recursion limit (the node entry points raise it themselves,
+        EditView and the atom walks do not)."""
+        from ..nodes import deep_tree
+
+        body = body if body is not None else (self._scene.body if self._scene is not None else None)
+        return deep_tree(body) if body is not None and not any_tree else deep_tree()
 
     def _changes_pending(self) -> bool:
         want = (self._aov, self._res)
@@ -560,7 +571,7 @@ class Viewer:
         self._set_status(compiling=True)  # (the kernels compile at the first frame)
         try:
             integ = {"shading": False} if aov in ("depth", "mask") else None
-            with PARAMS_LOCK:  # (loads change the registry that frozen calls check)
+            with self._deep(scene.body), PARAMS_LOCK:  # (loads change the registry that frozen calls check)
                 ms = _load(scene_dict(scene, camera=cam, resolution=res, spp=1, aov=aov, integrator=integ))
             view = EditView(ms)
             params = mi.traverse(ms)
@@ -594,7 +605,6 @@ class Viewer:
 
     def _step(self) -> None:
         """One frame: the pending changes at 1 spp through the EditView, else a refinement pass."""
-        from ..frozen import render_frame
 
         t0 = time.perf_counter()
         changed, compiled, error = self._apply()
@@ -604,6 +614,19 @@ class Viewer:
         if self._view is None:
             self._set_status(compiling=False)
             return
+        with self._deep():
+            self._render(changed, error)
+        render_ms = 1e3 * (time.perf_counter() - t0)
+        self._set_status(compiling=False, spp=self._acc_spp)
+        with self._cond:
+            if changed:  # the refinement delay counts from the change's frame (a slow frame is no pause)
+                self._last_input = max(self._last_input, time.monotonic())
+        self._emit(render_ms, compiled, None if error is None else str(error))
+
+    def _render(self, changed: bool, error) -> None:
+        """The image after a change at 1 spp, else the next refinement pass (into ``_acc``)."""
+        from ..frozen import render_frame
+
         aov = self._loaded[0]
         if changed or self._acc is None:
             img = self._image(self._view.render(), aov)
@@ -624,12 +647,6 @@ class Viewer:
             self._passes.add(k)
             self._acc = img if n == 0 else (self._acc * n + img * k) / (n + k)
             self._acc_spp = n + k
-        render_ms = 1e3 * (time.perf_counter() - t0)
-        self._set_status(compiling=False, spp=self._acc_spp)
-        with self._cond:
-            if changed:  # the refinement delay counts from the change's frame (a slow frame is no pause)
-                self._last_input = max(self._last_input, time.monotonic())
-        self._emit(render_ms, compiled, None if error is None else str(error))
 
     def _image(self, tensor, aov) -> np.ndarray:
         from ..render import AOVS
