@@ -520,11 +520,12 @@ def test_documents_of_the_editor_model(make_viewer):
     assert node["label"] == "ball"
 
 
+@pytest.mark.slow  # (about 20 s: the kernels of a 1,000-deep tree)
 def test_deep_trees(make_viewer):
     d = {"type": "sphere", "name": "ball", "radius": 0.5}
-    for _ in range(400):  # (deeper than Python's default recursion limit allows the walks)
+    for _ in range(1000):  # (deeper than Python's default recursion limit allows the walks)
         d = {"type": "translate", "offset": [0.0, 0.0, 0.0001], "child": d}
     doc = {"format": "sdfcsg-scene", "version": 1, "body": d}
     v, sink, doc, first = started(make_viewer, doc=doc)
     assert first.error is None and decode(first).std() > 5
-    assert v.pick(0.5, 0.5).result(timeout=120) == [0] * 400
+    assert v.pick(0.5, 0.5).result(timeout=120) == [0] * 1000
