@@ -231,6 +231,15 @@ def test_refinement_to_max_spp_and_restart_on_change(make_viewer):
     f = sink.wait(lambda f: f.version == 2, start=n)
     assert f.spp == 1 and not f.final
     assert sink.wait(lambda f: f.version == 2 and f.final, start=n).spp == 12
+    # The incremental frame after the passes is the full frame of the same state (a reload).
+    n = sink.count()
+    v.set_aov("depth")
+    sink.wait(lambda f: f.aov == "depth", start=n)
+    n = sink.count()
+    v.set_aov(None)
+    g = sink.wait(lambda f: f.aov is None, start=n)
+    assert g.compiled and g.spp == 1
+    assert np.abs(decode(g) - decode(f)).mean() < 1.0
     # Refined frames average new samples: less noise than the 1-spp frame of the same state.
     assert np.abs(decode(final) - decode(first)).max() > 0
 
