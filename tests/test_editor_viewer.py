@@ -70,6 +70,20 @@ class Sink:
             return len(self.frames)
 
 
+def fresh(v, doc, values=None) -> np.ndarray:
+    """A fresh 1-spp render of ``doc`` (with ``values``) at the viewer's camera, 8-bit sRGB, as
+    the viewer's full frames are (rendered on its worker)."""
+    from sdfcsg.render import srgb_encode
+
+    def render():
+        scene = sc.scene_from_dict(doc)
+        if values:
+            scene.body.set_params(values)
+        img = sc.render(scene, camera=sc.Camera(**v.camera), resolution=RES, spp=1, seed=0)
+        return np.round(srgb_encode(img) * 255.0)
+    return v.job(render).result(timeout=120)
+
+
 def decode(frame) -> np.ndarray:
     img = Image.open(io.BytesIO(frame.jpeg))
     assert img.format == "JPEG"
@@ -210,6 +224,7 @@ def test_aovs(make_viewer):
     n = sink.count()
     v.set_aov(None)
     f = sink.wait(lambda f: f.aov is None and f.spp == 1, start=n)
+    assert not f.compiled  # (the shaded scene was kept)
     assert np.abs(decode(f) - shaded).mean() < 1.0
     for bad in ("bogus", 3, ["depth"]):
         with pytest.raises(ValueError, match="aov"):
@@ -231,15 +246,10 @@ def test_refinement_to_max_spp_and_restart_on_change(make_viewer):
     f = sink.wait(lambda f: f.version == 2, start=n)
     assert f.spp == 1 and not f.final
     assert sink.wait(lambda f: f.version == 2 and f.final, start=n).spp == 12
-    # The incremental frame after the passes is the full frame of the same state (a reload).
-    n = sink.count()
-    v.set_aov("depth")
-    sink.wait(lambda f: f.aov == "depth", start=n)
-    n = sink.count()
-    v.set_aov(None)
-    g = sink.wait(lambda f: f.aov is None, start=n)
-    assert g.compiled and g.spp == 1
-    assert np.abs(decode(g) - decode(f)).mean() < 1.0
+    # The incremental frame after the passes is a fresh render of the same state (up to the
+    # JPEG's error, as the first frame's against its fresh render).
+    jpeg_error = np.abs(fresh(v, doc, values_of(doc, v)) - decode(first)).mean()
+    assert np.abs(fresh(v, doc, values) - decode(f)).mean() < jpeg_error + 1.0
     # Refined frames average new samples: less noise than the 1-spp frame of the same state.
     assert np.abs(decode(final) - decode(first)).max() > 0
 
@@ -473,14 +483,10 @@ def test_light_edits_without_reload(make_viewer):
     f = sink.wait(lambda f: f.version == 2, start=n)
     assert not f.compiled and f.spp == 1
     assert np.abs(decode(f) - decode(first)).max() > 30
-    # A reload (another AOV and back) with the same lights gives the same image.
-    n = sink.count()
-    v.set_aov("depth")
-    sink.wait(lambda f: f.aov == "depth", start=n)
-    n = sink.count()
-    v.set_aov(None)
-    g = sink.wait(lambda f: f.aov is None and f.compiled, start=n)
-    assert np.abs(decode(g) - decode(f)).mean() < 1.0
+    # The image of a fresh render with those lights (up to the JPEG's error, as the first
+    # frame's against its fresh render).
+    jpeg_error = np.abs(fresh(v, doc) - decode(first)).mean()
+    assert np.abs(fresh(v, doc2) - decode(f)).mean() < jpeg_error + 1.0
     # Another number of lights: a new scene.
     doc3 = copy.deepcopy(doc2)
     doc3["lights"] = doc2["lights"][:1]
@@ -514,12 +520,16 @@ def test_documents_of_the_editor_model(make_viewer):
     m.apply({"op": "add", "type": "sphere", "parent": None})
     assert show(3).compiled
     m.undo()
-    undone = show(4)
-    assert undone.compiled and np.abs(decode(undone) - decode(edited)).mean() < 1.0
+    undone = show(4)  # (the scene loaded before the add, kept: no new load)
+    assert not undone.compiled and np.abs(decode(undone) - decode(edited)).mean() < 1.0
+    m.redo()
+    assert not show(5).compiled
+    m.undo()
+    show(6)
     m.apply({"op": "lights", "env": 0.5})
-    show(5)
+    show(7)
     m.apply({"op": "lights", "env": 0.1})
-    assert not show(6).compiled
+    assert not show(8).compiled
     # A picked path is one the model selects: the ball at the image centre.
     path = v.pick(0.5, 0.5).result(timeout=60)
     m.apply({"op": "select", "path": path})

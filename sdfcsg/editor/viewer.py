@@ -23,7 +23,7 @@ import os
 import tempfile
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,6 +50,9 @@ PICK_ROUNDS = 4
 EXPORT_FORMATS = ("stl", "obj", "ply", "glb", "3mf")
 #: AOVs the viewer can show (None: the shaded image).
 VIEW_AOVS = (None, "normal", "depth", "ao", "mask", "albedo")
+#: Loaded scenes kept besides the shown one (by structure, lights, AOV and size): an undo of a
+#: structural edit or a switch back to an AOV shows a kept scene again without a new load.
+SHELF = 3
 #: Largest fit target side and number of target views.
 MAX_FIT_TARGETS = 16
 
@@ -194,7 +197,8 @@ class Viewer:
         self._stale = False  # changes applied by a job that no frame shows yet
         self._stale_compiled = False
         self._refused = None  # (aov, resolution) whose load failed: not tried again
-        self._pending_scene = None  # (scene, version, structure, outside, values) being loaded
+        self._pending_scene = None  # (scene, version, structure, outside, values, lights) being loaded
+        self._shelf: OrderedDict = OrderedDict()  # key -> state of a loaded scene not shown (see SHELF)
         self._last_doc = None  # the last document applied (set again after a fit)
         self._took = False  # the last _apply took a document or a camera
         self._frame_id = 0
@@ -501,8 +505,8 @@ class Viewer:
                                            and want != self._refused)
         if reload:
             try:
-                self._load(new_scene or self._scene, want)
-                compiled = changed = True
+                compiled = self._load(new_scene or self._scene, want)
+                changed = True
                 self._refused = None
                 if new_scene is not None:
                     self._last_doc = doc
@@ -556,9 +560,68 @@ class Viewer:
         self._pending_scene = (scene, version, structure, outside, values, json.loads(json.dumps(lights)))
         return scene, True
 
-    def _load(self, scene, want) -> None:
-        """Load ``scene`` (a new one from :meth:`_apply_doc` or the shown one at a new AOV or
-        size) with the current camera; the shown scene stays until this succeeded."""
+    _STATE = ("_scene", "_structure", "_outside", "_lights", "_values", "_mi_scene", "_view", "_params",
+              "_loaded", "_pass_spp", "_passes")
+
+    @staticmethod
+    def _shelf_key(structure, outside, lights, loaded):
+        return structure, outside, json.dumps(lights, sort_keys=True), loaded
+
+    def _load(self, scene, want) -> bool:
+        """Show ``scene`` (a new one from :meth:`_apply_doc` or the shown one at a new AOV or
+        size) with the current camera: a kept scene of the same structure, lights, AOV and size
+        with the new values (returns False), else a new load (True). The shown scene stays until
+        this succeeded."""
+        new_doc = scene is not self._scene
+        if not new_doc:
+            target = (self._structure, self._outside, self._lights, dict(self._values))
+        else:
+            _, _, structure, outside, values, lights = self._pending_scene
+            target = (structure, outside, lights, dict(values))
+        key = self._shelf_key(*target[:3], want)
+        kept = self._shelf.get(key)
+        # The same body at another AOV or size: its values are the shown ones.
+        shared = not new_doc and kept is not None and kept["_scene"] is self._scene
+        if kept is not None and (shared or target[3]):
+            del self._shelf[key]
+            old = {k: getattr(self, k) for k in self._STATE}
+            try:
+                for k, v in kept.items():
+                    setattr(self, k, v)
+                if shared:
+                    self._values = old["_values"]
+                else:  # (all of them: which changed since it was shown is not known)
+                    self._scene.body.set_params(target[3])
+                    self._values = dict(target[3])
+                with self._cond:
+                    cam = dict(self._camera)
+                self._write_camera(cam)
+            except Exception:
+                for k, v in old.items():
+                    setattr(self, k, v)
+                self._shelve(kept)
+                raise
+            self._shelve(old)  # (the shown one)
+            if new_doc:
+                self._version = self._pending_scene[1]
+            self._pending_scene = None
+            with self._cond:
+                self._loaded = want
+            return False
+        self._fresh_load(scene, want)
+        return True
+
+    def _shelve(self, state: dict) -> None:
+        """Keep a loaded scene's state on the shelf (the oldest beyond :data:`SHELF` is dropped)."""
+        if state["_mi_scene"] is None:
+            return
+        key = self._shelf_key(state["_structure"], state["_outside"], state["_lights"], state["_loaded"])
+        self._shelf[key] = state
+        self._shelf.move_to_end(key)
+        while len(self._shelf) > SHELF:
+            self._shelf.popitem(last=False)
+
+    def _fresh_load(self, scene, want) -> None:
         from ..camera import Camera
         from ..incremental import EditView
         from ..nodes import PARAMS_LOCK
@@ -578,6 +641,7 @@ class Viewer:
         except Exception:
             self._set_status(compiling=False)
             raise
+        self._shelve({k: getattr(self, k) for k in self._STATE})
         if scene is not self._scene:
             _, version, structure, outside, values, lights = self._pending_scene
             self._scene, self._structure, self._outside, self._version = scene, structure, outside, version
