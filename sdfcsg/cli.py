@@ -1,4 +1,4 @@
-"""Command line interface: ``sdfcsg info | render | fit | mesh | compare``.
+"""Command line interface: ``sdfcsg info | render | fit | mesh | compare | edit``.
 
 Each subcommand's work lives in the module of its concern; this file only parses arguments.
 """
@@ -103,6 +103,17 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--sheet", default=None, help="write an image sheet (SDF | mesh | difference)")
     c.add_argument("--seed", type=int, default=0)
     c.set_defaults(func=lambda a: _lazy("compare", "cli_compare", a))
+
+    e = sub.add_parser("edit", help="edit a scene in the browser with live frames (a local server)")
+    e.add_argument("scene", nargs="?", default=None,
+                   help="scene file to edit (a new file name starts a new scene; none: a new scene, Save as names it)")
+    e.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
+    e.add_argument("--port", type=int, default=0, help="port (default 0: a free one)")
+    e.add_argument("--no-browser", action="store_true", help="only print the URL, do not open a browser")
+    e.add_argument("--allow-path", action="append", default=[], dest="allow_paths", metavar="FOLDER",
+                   help="a folder outside the scene file's own that its file names may point into (repeatable)")
+    e.add_argument("--res", type=_resolution, default=None, help="viewport WIDTHxHEIGHT (default 512x384)")
+    e.set_defaults(func=lambda a: _lazy("editor.server", "cli_edit", a))
     return p
 
 
