@@ -117,6 +117,7 @@ class _Client:
         self.inputs: collections.deque = collections.deque()  # (global input number, this client's seq)
         self.seen_seq = 0
         self.closed = False
+        self.has_camera = False
 
     def put(self, msg: dict) -> None:
         if self.closed:
@@ -254,8 +255,17 @@ class EditorApp:
             self._ack_viewer(frame.id)  # nobody to show it to: do not hold the renderer back
             return
         for c in live:
+            if not c.has_camera:
+                self._send_camera(c)
             c.frame = frame  # latest wins: a frame not yet sent is replaced
             c.wake.set()
+
+    def _send_camera(self, c: _Client) -> None:
+        # The page's orbit starts from the viewer's camera, known once the first document loaded.
+        camera = self.viewer.camera
+        if camera:
+            c.put({"type": "camera", **dict(camera)})
+            c.has_camera = True
 
     def _ack_viewer(self, frame_id: int) -> None:
         if self.acked != frame_id:
@@ -295,8 +305,7 @@ class EditorApp:
         c = _Client(ws)
         self.clients.append(c)
         c.put(self.state_msg())
-        with contextlib.suppress(Exception):
-            c.put({"type": "camera", **dict(self.viewer.camera)})
+        self._send_camera(c)
         if self.last_status is not None:
             c.put({"type": "status", **self.last_status})
         if self.last_frame is not None:
@@ -549,7 +558,8 @@ class EditorApp:
             cam = t.get("camera", "view")
             if cam not in ("view", "scene"):
                 raise MessageError("targets", f"camera: expected \"view\" or \"scene\", got {_show(cam)}")
-            tl.append((dict(self.viewer.camera) if cam == "view" else None, self.uploads[t["image"]]))
+            view = self.viewer.camera if cam == "view" else None
+            tl.append((dict(view) if view else None, self.uploads[t["image"]]))
         loop = self.loop
 
         def progress(iteration, loss, values=None):
@@ -598,6 +608,11 @@ class EditorApp:
                      headers={"Cache-Control": "no-store", "Referrer-Policy": "no-referrer"})
         r.set_cookie(self.cookie_name(), self.token, httponly=True, samesite="strict", path="/")
         return r
+
+    async def favicon(self, request):
+        from starlette.responses import Response
+
+        return Response(status_code=204)  # no icon; saves a 404 in the console
 
     async def static_file(self, request):
         from starlette.responses import PlainTextResponse, Response
@@ -717,6 +732,7 @@ def create_app(model, viewer, token: str, host: str | None = None, port: int | N
 
     app = Starlette(routes=[
         Route("/", ed.index),
+        Route("/favicon.ico", ed.favicon),
         Route("/static/{name}", ed.static_file),
         Route("/download/{id}", ed.download),
         Route("/upload", ed.upload, methods=["POST"]),
@@ -770,7 +786,7 @@ def serve(path=None, host="127.0.0.1", port=0, open_browser=True, allow_paths=()
             print(f"sdfcsg edit: warning: listening on {host}: anyone with the URL can edit {model.path or 'the scene'}",
                   file=sys.stderr)
         config = uvicorn.Config(app, log_level="warning", ws_max_size=MAX_MESSAGE + 1024, lifespan="on",
-                                ws="websockets" if _has("websockets") else "auto")
+                                ws="websockets-sansio" if _has("websockets") else "auto")
         server = uvicorn.Server(config)
         if open_browser:
             import threading

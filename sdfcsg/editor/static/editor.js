@@ -93,6 +93,7 @@ function displayed(h) {
   $("st-spp").textContent = `${h.spp} spp${h.final ? "" : "…"}`;
   $("st-frame").textContent = `frame ${Number(h.render_ms).toFixed(1)} ms`;
   if (h.aov !== undefined) $("aov").value = h.aov || "shaded";
+  if (h.error) setMsg(h.error);
 }
 
 function fitCanvas() {
@@ -395,6 +396,7 @@ function onStatus(m) {
 const fieldErrors = new Map(); // key -> message
 function onError(m) {
   ed.errors.push(m);
+  if (m.seq !== null && m.seq !== undefined) pendingInputs.delete(m.seq); // refused: no frame will show it
   const key = m.key;
   const slot = key ? document.querySelector(`[data-err-for="${CSS.escape(key)}"]`) : null;
   if (slot) { slot.textContent = m.message; fieldErrors.set(key, m.message); return; }
