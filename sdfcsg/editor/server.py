@@ -554,7 +554,8 @@ class EditorApp:
         tl = []
         for t in targets:
             if not isinstance(t, dict) or not isinstance(t.get("image"), str) or t["image"] not in self.uploads:
-                raise MessageError("targets", f"no uploaded image {_show(t.get('image') if isinstance(t, dict) else t)}")
+                shown = _show(t.get("image") if isinstance(t, dict) else t)
+                raise MessageError("targets", f"no uploaded image {shown}")
             cam = t.get("camera", "view")
             if cam not in ("view", "scene"):
                 raise MessageError("targets", f"camera: expected \"view\" or \"scene\", got {_show(cam)}")
@@ -766,6 +767,8 @@ def serve(path=None, host="127.0.0.1", port=0, open_browser=True, allow_paths=()
     from .model import EditorModel
     from .viewer import Viewer
 
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise ValueError(f"--port: expected 0 to 65535, got {port!r}")
     model = EditorModel(path, allow_paths=tuple(allow_paths))
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
@@ -783,8 +786,8 @@ def serve(path=None, host="127.0.0.1", port=0, open_browser=True, allow_paths=()
         url = f"http://{shown}:{port}/?token={token}"
         print(f"sdfcsg edit: {url}", flush=True)
         if host not in ("127.0.0.1", "localhost", "::1"):
-            print(f"sdfcsg edit: warning: listening on {host}: anyone with the URL can edit {model.path or 'the scene'}",
-                  file=sys.stderr)
+            print(f"sdfcsg edit: warning: listening on {host}: anyone with the URL can edit "
+                  f"{model.path or 'the scene'}", file=sys.stderr)
         config = uvicorn.Config(app, log_level="warning", ws_max_size=MAX_MESSAGE + 1024, lifespan="on",
                                 ws="websockets-sansio" if _has("websockets") else "auto")
         server = uvicorn.Server(config)

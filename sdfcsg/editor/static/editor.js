@@ -235,7 +235,7 @@ canvas.addEventListener("pointerup", (e) => {
   if (d.button !== 0) return;
   const r = canvas.getBoundingClientRect();
   const x = (e.clientX - r.left - imgRect.x) / imgRect.w, y = (e.clientY - r.top - imgRect.y) / imgRect.h;
-  if (x >= 0 && x <= 1 && y >= 0 && y <= 1) send("pick", { x, y }, "pick");
+  if (x >= 0 && x <= 1 && y >= 0 && y <= 1) send("pick", { x, y });
 });
 
 let wheelTimer = null;
