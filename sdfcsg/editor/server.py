@@ -774,6 +774,7 @@ def serve(path=None, host="127.0.0.1", port=0, open_browser=True, allow_paths=()
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind((host, port))
+    sock.listen(128)  # connections wait in the backlog from now on, before uvicorn takes over
     port = sock.getsockname()[1]
     token = secrets.token_urlsafe(32)
     relay = _FrameRelay()

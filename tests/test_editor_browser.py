@@ -1,0 +1,259 @@
+"""The editor end to end: ``sdfcsg edit`` in a subprocess, the page in Debian's chromium driven by
+Playwright (sync API). Opens the page, waits for a frame, orbits, picks a primitive, edits a
+parameter through its field (the viewport image changes), adds a primitive, undoes, saves and
+exports a watertight mesh.
+
+``SDFCSG_UPDATE_SCREENSHOT=1`` also writes the editor's picture for the README to
+examples/images/editor.png (and an edit sequence, editor_edit_*.png)."""
+
+import io
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+CHROMIUM = "/usr/lib/chromium/chromium"
+CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                 "--disable-background-networking", "--disable-component-update", "--no-first-run"]
+
+
+def chromium_path() -> str | None:
+    """The browser binary of Debian's chromium package (as ``dpkg -L chromium`` lists it)."""
+    if os.path.exists(CHROMIUM):
+        return CHROMIUM
+    try:
+        files = subprocess.run(["dpkg", "-L", "chromium"], capture_output=True, text=True, timeout=20).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    for line in files.splitlines():
+        if line.endswith("/chromium") and "/lib/" in line and os.access(line, os.X_OK):
+            return line
+    return None
+
+
+def start_editor(scene, *extra, timeout=120):
+    """``sdfcsg edit scene --no-browser`` in a subprocess; returns (process, url)."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "sdfcsg.cli", "edit", str(scene), "--no-browser", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
+    t0 = time.monotonic()
+    lines = []
+    while time.monotonic() - t0 < timeout:
+        line = proc.stdout.readline()
+        if not line:
+            if proc.poll() is not None:
+                break
+            continue
+        lines.append(line)
+        m = re.search(r"sdfcsg edit: (http://\S+)", line)
+        if m:
+            return proc, m.group(1)
+    proc.kill()
+    raise AssertionError("the editor did not start:\n" + "".join(lines))
+
+
+def stop_editor(proc):
+    proc.terminate()
+    try:
+        proc.wait(20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    sync_api = pytest.importorskip("playwright.sync_api")
+    exe = chromium_path()
+    if exe is None:
+        pytest.skip("Debian's chromium is not installed (apt-get install chromium)")
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def scene_file(tmp_path):
+    p = tmp_path / "holes.json"
+    shutil.copy(os.path.join(ROOT, "examples", "holes.json"), p)
+    return p
+
+
+@pytest.fixture
+def editor_page(browser, scene_file):
+    proc, url = start_editor(scene_file)
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800}, accept_downloads=True)
+    page = ctx.new_page()
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    try:
+        page.goto(url)
+        yield page, url
+    finally:
+        ctx.close()
+        stop_editor(proc)
+    assert errors == [], errors
+
+
+def viewport_image(page) -> np.ndarray:
+    from PIL import Image
+
+    png = page.get_by_role("img", name="viewport").screenshot()
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.float32)
+
+
+def state(page) -> dict:
+    return page.evaluate("window.sdfcsgEditor.state")
+
+
+def wait_frame_of_version(page, version, timeout=120_000):
+    page.wait_for_function(f"window.sdfcsgEditor.lastFrame && window.sdfcsgEditor.lastFrame.version >= {version}",
+                           timeout=timeout)
+
+
+def wait_frames_after(page, n, timeout=60_000):
+    page.wait_for_function(f"window.sdfcsgEditor.frames > {n}", timeout=timeout)
+
+
+def drag(page, x0, y0, dx, dy, steps=12, button="left"):
+    page.mouse.move(x0, y0)
+    page.mouse.down(button=button)
+    for i in range(1, steps + 1):
+        page.mouse.move(x0 + dx * i / steps, y0 + dy * i / steps)
+        page.wait_for_timeout(15)
+    page.mouse.up(button=button)
+
+
+def tree_names(page) -> list[str]:
+    return page.get_by_role("treeitem").evaluate_all("els => els.map(e => e.getAttribute('aria-label'))")
+
+
+def test_editor_end_to_end(editor_page, scene_file, tmp_path):
+    page, url = editor_page
+    page.wait_for_function("window.sdfcsgEditor.frames > 0 && window.sdfcsgEditor.state", timeout=120_000)
+    vp = page.get_by_role("img", name="viewport")
+    box = vp.bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    assert state(page)["file"] == "holes.json"
+    # Let refinement settle so that "changed" below means the view, not more samples.
+    page.wait_for_function("window.sdfcsgEditor.lastFrame.final", timeout=120_000)
+    img0 = viewport_image(page)
+
+    # Orbit: the view turns (new frames), then back to where it was.
+    n = page.evaluate("window.sdfcsgEditor.frames")
+    drag(page, cx, cy, 120, 0)
+    wait_frames_after(page, n)
+    page.wait_for_timeout(300)
+    img_orbit = viewport_image(page)
+    assert np.abs(img_orbit - img0).mean() > 2.0
+    drag(page, cx, cy, -120, 0)
+    page.wait_for_function("window.sdfcsgEditor.lastFrame.final", timeout=120_000)
+
+    # Pick: the ball is in the middle of the initial view.
+    page.mouse.click(cx, cy)
+    page.wait_for_function("window.sdfcsgEditor.state.selection !== null", timeout=60_000)
+    selected = page.locator("li[role=treeitem][aria-selected=true]")
+    assert selected.get_attribute("aria-label") == "ball"
+    radius = page.get_by_label("ball.radius", exact=True)
+    assert float(radius.input_value()) == pytest.approx(1.0)
+    # Vector parameters are three fields named by component.
+    assert float(page.get_by_label("ball.center.x", exact=True).input_value()) == 0.0
+
+    # A refused value: the project's message beside the field, nothing changed.
+    v0 = state(page)["version"]
+    radius.fill("-1")
+    radius.press("Enter")
+    alert = page.locator('[data-err-for="ball.radius"]')
+    alert.wait_for(state="visible")
+    page.wait_for_function("document.querySelector('[data-err-for=\"ball.radius\"]').textContent.length > 0")
+    assert "must be > 0" in alert.text_content()
+    assert state(page)["version"] == v0
+
+    # An edit through the field: a new frame that shows it.
+    page.wait_for_function("window.sdfcsgEditor.lastFrame.final", timeout=120_000)
+    before = viewport_image(page)
+    radius.fill("0.75")
+    radius.press("Enter")
+    page.wait_for_function("window.sdfcsgEditor.state.version > %d" % v0, timeout=60_000)
+    v1 = state(page)["version"]
+    wait_frame_of_version(page, v1)
+    page.wait_for_timeout(300)
+    after = viewport_image(page)
+    assert np.abs(after - before).mean() > 1.0
+    assert alert.text_content() == ""
+    if os.environ.get("SDFCSG_UPDATE_SCREENSHOT"):
+        out = os.path.join(ROOT, "examples", "images")
+        os.makedirs(out, exist_ok=True)
+        vp.screenshot(path=os.path.join(out, "editor_edit_1.png"))
+
+    # Add a primitive: a new tree item, a new frame (a new kernel), then undo.
+    names0 = tree_names(page)
+    page.get_by_label("primitive type").select_option("sphere")
+    page.get_by_role("button", name="Add primitive", exact=True).click()
+    page.wait_for_function(f"window.sdfcsgEditor.state.version > {v1}", timeout=60_000)
+    v2 = state(page)["version"]
+    names1 = tree_names(page)
+    added = [x for x in names1 if x not in names0]
+    assert [x for x in added if x.startswith("sphere")] != []  # (the root may be wrapped in a new union)
+    wait_frame_of_version(page, v2)
+    page.get_by_role("button", name="Undo", exact=True).click()
+    page.wait_for_function(f"window.sdfcsgEditor.state.version > {v2}", timeout=60_000)
+    assert tree_names(page) == names0
+    assert state(page)["can_redo"]
+
+    # Save: the file holds the edit.
+    page.get_by_role("button", name="Save", exact=True).click()
+    page.wait_for_function("window.sdfcsgEditor.state.dirty === false", timeout=60_000)
+    doc = json.loads(scene_file.read_text())
+    ball = doc["body"]["children"][0]["children"][0]["children"][0]["children"][0]
+    assert ball["name"] == "ball" and ball["radius"] == pytest.approx(0.75)
+
+    if os.environ.get("SDFCSG_UPDATE_SCREENSHOT"):
+        page.wait_for_function("window.sdfcsgEditor.lastFrame.final", timeout=120_000)
+        page.screenshot(path=os.path.join(ROOT, "examples", "images", "editor.png"))
+
+    # Export mesh: a download of a watertight STL.
+    trimesh = pytest.importorskip("trimesh")
+    page.get_by_label("mesh format").select_option("stl")
+    page.get_by_label("edge length").fill("0.05")
+    with page.expect_download(timeout=120_000) as dl:
+        page.get_by_role("button", name="Export mesh", exact=True).click()
+    path = tmp_path / "out.stl"
+    dl.value.save_as(path)
+    mesh = trimesh.load(path, force="mesh")
+    assert len(mesh.faces) > 100 and mesh.is_watertight
+
+
+def test_keyboard_undo_and_names_of_the_contract(editor_page):
+    page, _ = editor_page
+    page.wait_for_function("window.sdfcsgEditor.frames > 0 && window.sdfcsgEditor.state", timeout=120_000)
+    for name in ("Save", "Undo", "Redo", "Export mesh", "Screenshot", "Add primitive", "Compare with exact mesh",
+                 "Fit", "Stop"):
+        assert page.get_by_role("button", name=name, exact=True).count() == 1, name
+    for name in ("ball", "cube", "hole"):
+        assert page.get_by_role("treeitem", name=name, exact=True).count() >= 1, name
+    page.get_by_role("treeitem", name="cube", exact=True).locator(".item").first.click()
+    page.wait_for_function("window.sdfcsgEditor.state.selection !== null")
+    for comp in "xyz":
+        assert page.get_by_label(f"cube.size.{comp}", exact=True).count() == 1
+    field = page.get_by_label("cube.size.x", exact=True)
+    field.fill("1.2")
+    field.press("Enter")
+    page.wait_for_function("window.sdfcsgEditor.state.version === 1")
+    page.get_by_role("img", name="viewport").focus()
+    page.keyboard.press("Control+z")
+    page.wait_for_function("window.sdfcsgEditor.state.version === 2 && !window.sdfcsgEditor.state.can_undo")
+    assert float(field.input_value()) == pytest.approx(1.6)
+    page.keyboard.press("Control+Shift+z")
+    page.wait_for_function("window.sdfcsgEditor.state.version === 3")
+    assert float(field.input_value()) == pytest.approx(1.2)
