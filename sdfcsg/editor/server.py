@@ -773,6 +773,7 @@ def serve(path=None, host="127.0.0.1", port=0, open_browser=True, allow_paths=()
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # accepted sockets inherit it (Linux)
     sock.bind((host, port))
     sock.listen(128)  # connections wait in the backlog from now on, before uvicorn takes over
     port = sock.getsockname()[1]

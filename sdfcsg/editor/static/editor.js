@@ -59,6 +59,7 @@ function onFrame(buf) {
   // One frame in flight: the server sends the next only after our ack, so at most one waits here.
   if (decoding) { queued = buf; return; }
   decoding = true;
+  const tRecv = performance.now();
   const dv = new DataView(buf);
   const n = dv.getUint32(0, true);
   const header = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 4, n)));
@@ -67,7 +68,7 @@ function onFrame(buf) {
     if (bitmap) bitmap.close();
     bitmap = bmp;
     draw();
-    displayed(header);
+    displayed(header, tRecv);
   }).catch(() => {}).finally(() => {
     send("ack", { frame: header.id });
     decoding = false;
@@ -75,7 +76,7 @@ function onFrame(buf) {
   });
 }
 
-function displayed(h) {
+function displayed(h, tRecv) {
   const t = performance.now();
   ed.frames += 1;
   ed.lastFrame = h;
@@ -83,7 +84,8 @@ function displayed(h) {
   for (const [s, inp] of pendingInputs) {
     if (s > h.inputs) continue;
     pendingInputs.delete(s);
-    const m = { seq: s, kind: inp.kind, ms: t - inp.t, compiled: !!h.compiled, spp: h.spp, frame: h.id, t };
+    const m = { seq: s, kind: inp.kind, ms: t - inp.t, compiled: !!h.compiled, spp: h.spp, frame: h.id, t,
+      render_ms: h.render_ms, decode_ms: t - tRecv };
     ed.measures.push(m);
     if (ed.measures.length > 5000) ed.measures.shift();
     performance.measure("sdfcsg:" + inp.kind, { start: inp.t, end: t, detail: m });
@@ -870,4 +872,5 @@ function drawLoss() {
   g.stroke();
 }
 
+ed.send = send; // for scripts: the same path as the page's own controls
 connect();

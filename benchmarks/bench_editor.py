@@ -1,0 +1,228 @@
+"""The editor's latencies, measured in the page: ``sdfcsg edit`` in a subprocess, Debian's chromium
+driven by Playwright, times taken from the page's own performance marks (input event ->
+the frame that reflects it drawn on the viewport canvas).
+
+    python benchmarks/bench_editor.py [--write-results | --json PATH] [--quick]
+
+Measured (targets of issue 19 side by side):
+
+* parameter edit, N=8 (``bench_perf.make_body``), 512x384: a primitive's centre typed into its
+  field (change event) -> first frame showing it; median and 95th percentile;
+* orbit drag at N=8 and N=64: mouse moves at about 60 Hz for a few seconds, frames displayed per
+  second during the drag;
+* structural edit: "Add primitive" to the N=8 scene -> its first frame (a new kernel); the first
+  add of the process and the median of the later ones (add, undo, add... the same kernels);
+* ``sdfcsg edit examples/holes.json`` -> first frame in an already open browser.
+
+Results go to ``benchmarks/output/results.json`` under ``"editor"`` (``--write-results``: the
+tracked ``benchmarks/results.json``, other keys kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+# isort: off
+import sdfcsg as sc  # first: picks libLLVM before drjit loads
+# isort: on
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+sys.path.insert(0, HERE)
+from bench_perf import make_body, results_path, write_results  # noqa: E402
+
+CHROMIUM = "/usr/lib/chromium/chromium"
+CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                 "--disable-background-networking", "--disable-component-update", "--no-first-run"]
+TARGETS = {"edit_median_ms": 50.0, "edit_p95_ms": 100.0, "orbit_fps_n8": 20.0, "orbit_fps_n64": 10.0,
+           "add_first_frame_ms": 300.0, "open_to_first_frame_s": 2.0}
+HIGHER_IS_BETTER = {"orbit_fps_n8", "orbit_fps_n64"}
+
+
+def start(scene: str, res: str = "512x384"):
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, *(os.environ.get("BENCH_EDITOR_CMD") or "-m sdfcsg.cli edit").split(), scene, *([] if os.environ.get("BENCH_EDITOR_CMD") else ["--no-browser", "--res", res])],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    out = []
+    while True:
+        line = proc.stdout.readline()
+        if not line:
+            raise RuntimeError("sdfcsg edit did not start:\n" + "".join(out))
+        out.append(line)
+        m = re.search(r"sdfcsg edit: (http://\S+)", line)
+        if m:
+            return proc, m.group(1), t0
+
+
+def stop(proc) -> None:
+    proc.terminate()
+    try:
+        proc.wait(20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def open_page(browser, url):
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.goto(url)
+    page.wait_for_function("window.sdfcsgEditor && window.sdfcsgEditor.frames > 0 && window.sdfcsgEditor.state",
+                           timeout=300_000)
+    return page
+
+
+def settle(page, timeout=300_000) -> None:
+    page.wait_for_function("window.sdfcsgEditor.lastFrame && window.sdfcsgEditor.lastFrame.final", timeout=timeout)
+
+
+def first_primitive_path(page):
+    return page.evaluate("""() => {
+        const prims = window.sdfcsgEditor.state.catalogue.primitives;
+        const walk = (n) => prims.includes(n.type) ? n.path : (n.children || []).map(walk).find(p => p);
+        return walk(window.sdfcsgEditor.state.tree);
+    }""")
+
+
+def measures(page, kind: str, since: float) -> list[dict]:
+    return page.evaluate("([k, t]) => window.sdfcsgEditor.measures.filter(m => m.kind === k && m.t > t)", [kind, since])
+
+
+def now(page) -> float:
+    return page.evaluate("performance.now()")
+
+
+def bench_edit(page, repeats: int, rest: bool = False) -> dict:
+    page.evaluate("(p) => window.sdfcsgEditor.send('select', {path: p})", first_primitive_path(page))
+    page.wait_for_function("window.sdfcsgEditor.state.selection !== null")
+    key = page.evaluate("window.sdfcsgEditor.state.params.find(p => p.name === 'center').key")
+    field = page.get_by_label(f"{key}.x", exact=True)
+    x0 = float(field.input_value())
+    settle(page)
+    t_start = now(page)
+    for i in range(repeats):
+        done = len(measures(page, "edit", t_start))
+        field.fill(f"{x0 + (0.02 if i % 2 == 0 else 0.0):.4f}")
+        field.press("Enter")
+        page.wait_for_function(f"([t, n]) => window.sdfcsgEditor.measures.filter(m => m.kind === 'edit' && m.t > t)"
+                               f".length > n", arg=[t_start, done], timeout=60_000)
+        if rest:
+            settle(page)  # refinement finished: the renderer is idle when the edit comes
+        else:
+            page.wait_for_timeout(60)  # the next edit soon after the frame, while refinement runs
+    ms = sorted(m["ms"] for m in measures(page, "edit", t_start))
+    p95 = ms[min(len(ms) - 1, int(round(0.95 * (len(ms) - 1))))]
+    return {"key": key, "edits": len(ms), "edit_median_ms": statistics.median(ms), "edit_p95_ms": p95}
+
+
+def bench_orbit(page, seconds: float) -> float:
+    box = page.get_by_role("img", name="viewport").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    settle(page)
+    page.mouse.move(cx, cy)
+    page.mouse.down()
+    t0 = now(page)
+    f0 = page.evaluate("window.sdfcsgEditor.frames")
+    i = 0
+    while now(page) - t0 < seconds * 1000:
+        i += 1
+        page.mouse.move(cx + 150 * ((i % 120) / 60 - 1), cy + 10 * ((i // 120) % 2))
+        page.wait_for_timeout(16)
+    t1 = now(page)
+    f1 = page.evaluate("window.sdfcsgEditor.frames")
+    page.mouse.up()
+    return (f1 - f0) / ((t1 - t0) / 1000)
+
+
+def bench_add(page, repeats: int) -> dict:
+    settle(page)
+    page.evaluate("window.sdfcsgEditor.send('select', {path: null})")
+    out = []
+    for _ in range(repeats):
+        t = now(page)
+        v = page.evaluate("window.sdfcsgEditor.state.version")
+        page.get_by_label("primitive type").select_option("sphere")
+        page.get_by_role("button", name="Add primitive", exact=True).click()
+        page.wait_for_function("([t]) => window.sdfcsgEditor.measures.some(m => m.kind === 'add' && m.t > t)",
+                               arg=[t], timeout=300_000)
+        out.append(measures(page, "add", t)[0]["ms"])
+        settle(page)
+        page.get_by_role("button", name="Undo", exact=True).click()
+        page.wait_for_function(f"window.sdfcsgEditor.state.version > {v + 1}")
+        settle(page)
+    return {"add_first_frame_ms": out[0], "add_later_median_ms": statistics.median(out[1:]) if len(out) > 1 else None}
+
+
+def report(res: dict) -> None:
+    print(f"\neditor benchmark ({res['machine']})")
+    print(f"{'measure':28s} {'measured':>10s} {'target':>10s}  verdict")
+    for k, target in TARGETS.items():
+        v = res.get(k)
+        if v is None:
+            continue
+        unit = "fps" if k in HIGHER_IS_BETTER else ("s" if k.endswith("_s") else "ms")
+        if k in HIGHER_IS_BETTER:
+            verdict = "met" if v >= target else f"missed: {target / v:.1f}x too slow ({target - v:.1f} fps short)"
+        else:
+            verdict = "met" if v <= target else f"missed by {v - target:.3g} {unit} ({v / target:.1f}x)"
+        print(f"{k:28s} {v:10.3g} {target:10.3g}  {unit:4s} {verdict}")
+    if res.get("add_later_median_ms") is not None:
+        print(f"{'add_later_median_ms':28s} {res['add_later_median_ms']:10.3g}  (kernels of an add seen before)")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    where = ap.add_mutually_exclusive_group()
+    where.add_argument("--json", default=None, help="results file (default: benchmarks/output/results.json)")
+    where.add_argument("--write-results", action="store_true", help="write the tracked benchmarks/results.json")
+    ap.add_argument("--quick", action="store_true", help="few repeats (a smoke run)")
+    a = ap.parse_args(argv)
+    from playwright.sync_api import sync_playwright
+
+    flags = open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else ""
+    res = {"machine": f"{os.cpu_count()} cores, {'AVX-512' if ' avx512f' in flags else 'AVX2' if ' avx2' in flags else 'no AVX2'}"
+                      ", chromium headless (software compositing)",
+           "resolution": "512x384", "targets": TARGETS}
+    repeats = 6 if a.quick else 30
+    seconds = 1.5 if a.quick else 4.0
+    with tempfile.TemporaryDirectory() as tmp, sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            # Opening a scene: command start -> first frame drawn (the browser is already running).
+            proc, url, t0 = start(os.path.join(ROOT, "examples", "holes.json"))
+            try:
+                page = open_page(browser, url)
+                res["open_to_first_frame_s"] = time.perf_counter() - t0
+                page.close()
+            finally:
+                stop(proc)
+            for n in (8, 64):
+                path = os.path.join(tmp, f"n{n}.json")
+                sc.save_scene(sc.Scene(make_body(n)), path)
+                proc, url, _ = start(path)
+                try:
+                    page = open_page(browser, url)
+                    if n == 8:
+                        res.update(bench_edit(page, repeats))
+                        res.update(bench_add(page, 2 if a.quick else 4))
+                    res[f"orbit_fps_n{n}"] = bench_orbit(page, seconds)
+                    page.close()
+                finally:
+                    stop(proc)
+        finally:
+            browser.close()
+    report(res)
+    path = write_results({"editor": res}, results_path(a.json, a.write_results), keep_others=True,
+                         own=frozenset(("editor",)))
+    print(f"\nwrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
