@@ -7,9 +7,12 @@ the frame that reflects it drawn on the viewport canvas).
 Measured (targets of issue 19 side by side):
 
 * parameter edit, N=8 (``bench_perf.make_body``), 512x384: a primitive's centre typed into its
-  field (change event) -> first frame showing it; median and 95th percentile;
-* orbit drag at N=8 and N=64: mouse moves at about 60 Hz for a few seconds, frames displayed per
-  second during the drag;
+  field (change event) -> first frame showing it; median and 95th percentile; ``edit_*``: each
+  edit once the image has refined (the renderer idle, as when a value is typed), ``edit_busy_*``:
+  the next edit 60 ms after the previous frame, while refinement passes run;
+* orbit drag at N=8 and N=64: pointer events made in the page once per animation frame (about
+  60 Hz, as a mouse gives them) for a few seconds, after a short warm-up drag; frames displayed
+  per second during the drag;
 * structural edit: "Add primitive" to the N=8 scene -> its first frame (a new kernel); the first
   add of the process and the median of the later ones (add, undo, add... the same kernels);
 * ``sdfcsg edit examples/holes.json`` -> first frame in an already open browser.
@@ -41,7 +44,8 @@ from bench_perf import make_body, results_path, write_results  # noqa: E402
 CHROMIUM = "/usr/lib/chromium/chromium"
 CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
                  "--disable-background-networking", "--disable-component-update", "--no-first-run"]
-TARGETS = {"edit_median_ms": 50.0, "edit_p95_ms": 100.0, "orbit_fps_n8": 20.0, "orbit_fps_n64": 10.0,
+TARGETS = {"edit_median_ms": 50.0, "edit_p95_ms": 100.0, "edit_busy_median_ms": 50.0, "edit_busy_p95_ms": 100.0,
+           "orbit_fps_n8": 20.0, "orbit_fps_n64": 10.0,
            "add_first_frame_ms": 300.0, "open_to_first_frame_s": 2.0}
 HIGHER_IS_BETTER = {"orbit_fps_n8", "orbit_fps_n64"}
 
@@ -118,26 +122,44 @@ def bench_edit(page, repeats: int, rest: bool = False) -> dict:
             page.wait_for_timeout(60)  # the next edit soon after the frame, while refinement runs
     ms = sorted(m["ms"] for m in measures(page, "edit", t_start))
     p95 = ms[min(len(ms) - 1, int(round(0.95 * (len(ms) - 1))))]
-    return {"key": key, "edits": len(ms), "edit_median_ms": statistics.median(ms), "edit_p95_ms": p95}
+    pre = "edit_" if rest else "edit_busy_"
+    return {pre + "key": key, pre + "count": len(ms), pre + "median_ms": statistics.median(ms), pre + "p95_ms": p95}
 
 
-def bench_orbit(page, seconds: float) -> float:
-    box = page.get_by_role("img", name="viewport").bounding_box()
-    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+ORBIT_JS = """([seconds]) => new Promise((done) => {
+    // Pointer events at the display's rate (one per animation frame, as a mouse drag gives them),
+    // made in the page: a Playwright round trip per move would limit the input to ~15 Hz here.
+    const c = document.getElementById("viewport"), r = c.getBoundingClientRect();
+    const x0 = r.left + r.width / 2, y0 = r.top + r.height / 2;
+    const ev = (type, x, y) => c.dispatchEvent(new PointerEvent(type, {clientX: x, clientY: y, button: 0,
+        buttons: type === "pointerup" ? 0 : 1, pointerId: 7, bubbles: true}));
+    ev("pointerdown", x0, y0);
+    const t0 = performance.now(), f0 = window.sdfcsgEditor.frames;
+    let i = 0;
+    const step = () => {
+        const t = performance.now();
+        if (t - t0 >= seconds * 1000) {
+            const f1 = window.sdfcsgEditor.frames;
+            ev("pointerup", x0, y0);
+            done({frames: f1 - f0, seconds: (t - t0) / 1000, moves: i});
+            return;
+        }
+        i += 1;
+        ev("pointermove", x0 + 150 * Math.sin(i / 40), y0 + 20 * Math.sin(i / 97));
+        requestAnimationFrame(step);
+    };
+    requestAnimationFrame(step);
+})"""
+
+
+def bench_orbit(page, seconds: float) -> dict:
+    """Displayed frames per second while orbiting (after a short warm-up drag: its first frame
+    may build the full-frame kernel)."""
     settle(page)
-    page.mouse.move(cx, cy)
-    page.mouse.down()
-    t0 = now(page)
-    f0 = page.evaluate("window.sdfcsgEditor.frames")
-    i = 0
-    while now(page) - t0 < seconds * 1000:
-        i += 1
-        page.mouse.move(cx + 150 * ((i % 120) / 60 - 1), cy + 10 * ((i // 120) % 2))
-        page.wait_for_timeout(16)
-    t1 = now(page)
-    f1 = page.evaluate("window.sdfcsgEditor.frames")
-    page.mouse.up()
-    return (f1 - f0) / ((t1 - t0) / 1000)
+    page.evaluate(ORBIT_JS, [0.5])
+    settle(page)
+    r = page.evaluate(ORBIT_JS, [seconds])
+    return {"fps": r["frames"] / r["seconds"], "input_hz": r["moves"] / r["seconds"]}
 
 
 def bench_add(page, repeats: int) -> dict:
@@ -209,9 +231,12 @@ def main(argv=None) -> int:
                 try:
                     page = open_page(browser, url)
                     if n == 8:
-                        res.update(bench_edit(page, repeats))
+                        res.update(bench_edit(page, repeats, rest=True))
+                        res.update(bench_edit(page, repeats, rest=False))
                         res.update(bench_add(page, 2 if a.quick else 4))
-                    res[f"orbit_fps_n{n}"] = bench_orbit(page, seconds)
+                    orb = bench_orbit(page, seconds)
+                    res[f"orbit_fps_n{n}"] = orb["fps"]
+                    res[f"orbit_input_hz_n{n}"] = orb["input_hz"]
                     page.close()
                 finally:
                     stop(proc)

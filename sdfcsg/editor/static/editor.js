@@ -56,23 +56,27 @@ let decoding = false;
 let queued = null;
 
 function onFrame(buf) {
-  // One frame in flight: the server sends the next only after our ack, so at most one waits here.
-  if (decoding) { queued = buf; return; }
-  decoding = true;
-  const tRecv = performance.now();
+  // Ack on arrival: the renderer starts the next frame while this one decodes (still one frame in
+  // flight on the wire); a frame that arrives while one decodes waits, newest wins.
   const dv = new DataView(buf);
   const n = dv.getUint32(0, true);
   const header = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 4, n)));
-  const blob = new Blob([new Uint8Array(buf, 4 + n)], { type: "image/jpeg" });
-  createImageBitmap(blob).then((bmp) => {
+  send("ack", { frame: header.id });
+  const item = { header, jpeg: new Uint8Array(buf, 4 + n), tRecv: performance.now() };
+  if (decoding) { queued = item; return; }
+  decodeFrame(item);
+}
+
+function decodeFrame({ header, jpeg, tRecv }) {
+  decoding = true;
+  createImageBitmap(new Blob([jpeg], { type: "image/jpeg" })).then((bmp) => {
     if (bitmap) bitmap.close();
     bitmap = bmp;
     draw();
     displayed(header, tRecv);
   }).catch(() => {}).finally(() => {
-    send("ack", { frame: header.id });
     decoding = false;
-    if (queued) { const q = queued; queued = null; onFrame(q); }
+    if (queued) { const q = queued; queued = null; decodeFrame(q); }
   });
 }
 
@@ -216,7 +220,7 @@ canvas.addEventListener("pointerdown", (e) => {
   if (!cam) return;
   const mode = e.button === 2 || e.shiftKey || e.button === 1 ? "pan" : "orbit";
   drag = { mode, x: e.clientX, y: e.clientY, x0: e.clientX, y0: e.clientY, moved: false, button: e.button };
-  canvas.setPointerCapture(e.pointerId);
+  try { canvas.setPointerCapture(e.pointerId); } catch { /* a synthetic pointer (scripts) has none */ }
 });
 canvas.addEventListener("pointermove", (e) => {
   if (grab) { grabMove(e); return; }
@@ -337,7 +341,7 @@ svg.addEventListener("pointerdown", (e) => {
   if (!axis || !cp) return;
   e.preventDefault(); e.stopPropagation();
   gizmoDrag = { axis, key: cp.key, start: currentValue(cp), x: e.clientX, y: e.clientY, group: `gizmo-${++groupId}` };
-  e.target.setPointerCapture(e.pointerId);
+  try { e.target.setPointerCapture(e.pointerId); } catch { /* synthetic pointer */ }
 });
 svg.addEventListener("pointermove", (e) => {
   if (!gizmoDrag) return;
