@@ -52,7 +52,7 @@ HIGHER_IS_BETTER = {"orbit_fps_n8", "orbit_fps_n64"}
 
 def start(scene: str, res: str = "512x384"):
     t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, *(os.environ.get("BENCH_EDITOR_CMD") or "-m sdfcsg.cli edit").split(), scene, *([] if os.environ.get("BENCH_EDITOR_CMD") else ["--no-browser", "--res", res])],
+    proc = subprocess.Popen([sys.executable, "-m", "sdfcsg.cli", "edit", scene, "--no-browser", "--res", res],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
     out = []
@@ -114,8 +114,8 @@ def bench_edit(page, repeats: int, rest: bool = False) -> dict:
         done = len(measures(page, "edit", t_start))
         field.fill(f"{x0 + (0.02 if i % 2 == 0 else 0.0):.4f}")
         field.press("Enter")
-        page.wait_for_function(f"([t, n]) => window.sdfcsgEditor.measures.filter(m => m.kind === 'edit' && m.t > t)"
-                               f".length > n", arg=[t_start, done], timeout=60_000)
+        page.wait_for_function("([t, n]) => window.sdfcsgEditor.measures.filter(m => m.kind === 'edit' && m.t > t)"
+                               ".length > n", arg=[t_start, done], timeout=60_000)
         if rest:
             settle(page)  # refinement finished: the renderer is idle when the edit comes
         else:
@@ -208,8 +208,8 @@ def main(argv=None) -> int:
     from playwright.sync_api import sync_playwright
 
     flags = open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else ""
-    res = {"machine": f"{os.cpu_count()} cores, {'AVX-512' if ' avx512f' in flags else 'AVX2' if ' avx2' in flags else 'no AVX2'}"
-                      ", chromium headless (software compositing)",
+    simd = "AVX-512" if " avx512f" in flags else "AVX2" if " avx2" in flags else "no AVX2"
+    res = {"machine": f"{os.cpu_count()} cores, {simd}, chromium headless (software compositing)",
            "resolution": "512x384", "targets": TARGETS}
     repeats = 6 if a.quick else 30
     seconds = 1.5 if a.quick else 4.0
