@@ -274,35 +274,42 @@ function mainParam() {
 function currentValue(p) { return localValues.has(p.key) ? localValues.get(p.key) : p.value; }
 const localValues = new Map(); // values sent during a drag, before the state confirms them
 
+// The gizmo's elements are made once and moved: an element replaced under the pointer would lose
+// its pointer capture (and the drag) at the next frame.
+const gizmoParts = (() => {
+  const mk = (tag, attrs) => {
+    const el = document.createElementNS(SVGNS, tag);
+    for (const [k, v] of Object.entries(attrs)) el.setAttribute(k, v);
+    svg.append(el);
+    return el;
+  };
+  const axes = [["x", [1, 0, 0], "#e0584f"], ["y", [0, 1, 0], "#6cc04a"], ["z", [0, 0, 1], "#4f8de0"]].map(([name, dir, color]) => {
+    const line = mk("line", { stroke: color, "stroke-width": "2" });
+    const handle = mk("circle", { r: "6", fill: color, class: "handle" });
+    handle.dataset.axis = name;
+    return { name, dir, line, handle };
+  });
+  const center = mk("circle", { r: "8", fill: "#ffffff55", stroke: "#fff", class: "handle" });
+  center.dataset.axis = "view";
+  return { axes, center };
+})();
+
 function drawGizmo() {
-  svg.replaceChildren();
   const cp = centerParam();
-  if (!cp || !cam || !bitmap) return;
-  const c = currentValue(cp);
-  const pc = project(c);
+  const c = cp && cam && bitmap ? currentValue(cp) : null;
+  const pc = c ? project(c) : null;
+  svg.style.display = pc ? "" : "none";
   if (!pc) return;
   const b = basis();
   const z = dot(sub(c, cam.origin), b.fwd);
   const len = (60 * 2 * z * b.tanh) / Math.max(1, imgRect.w); // about 60 px long
-  const axes = [["x", [1, 0, 0], "#e0584f"], ["y", [0, 1, 0], "#6cc04a"], ["z", [0, 0, 1], "#4f8de0"]];
-  for (const [name, dir, color] of axes) {
-    const pe = project(add(c, mul(dir, len)));
-    if (!pe) continue;
-    const line = document.createElementNS(SVGNS, "line");
-    line.setAttribute("x1", pc[0]); line.setAttribute("y1", pc[1]);
-    line.setAttribute("x2", pe[0]); line.setAttribute("y2", pe[1]);
-    line.setAttribute("stroke", color); line.setAttribute("stroke-width", "2");
-    svg.append(line);
-    const h = document.createElementNS(SVGNS, "circle");
-    h.setAttribute("cx", pe[0]); h.setAttribute("cy", pe[1]); h.setAttribute("r", "6");
-    h.setAttribute("fill", color); h.setAttribute("class", "handle"); h.dataset.axis = name;
-    svg.append(h);
+  for (const a of gizmoParts.axes) {
+    const pe = project(add(c, mul(a.dir, len))) || pc;
+    a.line.setAttribute("x1", pc[0]); a.line.setAttribute("y1", pc[1]);
+    a.line.setAttribute("x2", pe[0]); a.line.setAttribute("y2", pe[1]);
+    a.handle.setAttribute("cx", pe[0]); a.handle.setAttribute("cy", pe[1]);
   }
-  const h = document.createElementNS(SVGNS, "circle");
-  h.setAttribute("cx", pc[0]); h.setAttribute("cy", pc[1]); h.setAttribute("r", "8");
-  h.setAttribute("fill", "#ffffff55"); h.setAttribute("stroke", "#fff"); h.setAttribute("class", "handle");
-  h.dataset.axis = "view";
-  svg.append(h);
+  gizmoParts.center.setAttribute("cx", pc[0]); gizmoParts.center.setAttribute("cy", pc[1]);
 }
 
 function viewDelta(dx, dy, c) { // CSS pixel motion -> world motion in the view plane at c's depth
