@@ -4,7 +4,8 @@ parameter through its field (the viewport image changes), adds a primitive, undo
 exports a watertight mesh.
 
 ``SDFCSG_UPDATE_SCREENSHOT=1`` also writes the editor's picture for the README to
-examples/images/editor.png (and an edit sequence, editor_edit_*.png)."""
+examples/images/editor.png and an animated edit (radius changed, a sphere added) to
+examples/images/editor_edit.gif."""
 
 import io
 import json
@@ -138,6 +139,14 @@ def tree_names(page) -> list[str]:
     return page.get_by_role("treeitem").evaluate_all("els => els.map(e => e.getAttribute('aria-label'))")
 
 
+def write_gif(pngs: list[bytes], path: str) -> None:
+    from PIL import Image
+
+    frames = [Image.open(io.BytesIO(b)).convert("RGB").quantize(128) for b in pngs]
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=900, loop=0)
+
+
 def test_editor_end_to_end(editor_page, scene_file, tmp_path):
     page, url = editor_page
     page.wait_for_function("window.sdfcsgEditor.frames > 0 && window.sdfcsgEditor.state", timeout=120_000)
@@ -148,6 +157,8 @@ def test_editor_end_to_end(editor_page, scene_file, tmp_path):
     # Let refinement settle so that "changed" below means the view, not more samples.
     page.wait_for_function("window.sdfcsgEditor.lastFrame.final", timeout=120_000)
     img0 = viewport_image(page)
+    update = bool(os.environ.get("SDFCSG_UPDATE_SCREENSHOT"))
+    gif = [vp.screenshot()] if update else []
 
     # Orbit: the view turns (new frames), then back to where it was.
     n = page.evaluate("window.sdfcsgEditor.frames")
@@ -191,10 +202,9 @@ def test_editor_end_to_end(editor_page, scene_file, tmp_path):
     after = viewport_image(page)
     assert np.abs(after - before).mean() > 1.0
     assert alert.text_content() == ""
-    if os.environ.get("SDFCSG_UPDATE_SCREENSHOT"):
-        out = os.path.join(ROOT, "examples", "images")
-        os.makedirs(out, exist_ok=True)
-        vp.screenshot(path=os.path.join(out, "editor_edit_1.png"))
+    if update:
+        page.wait_for_function("window.sdfcsgEditor.lastFrame.final", timeout=120_000)
+        gif.append(vp.screenshot())
 
     # Add a primitive: a new tree item, a new frame (a new kernel), then undo.
     names0 = tree_names(page)
@@ -206,6 +216,10 @@ def test_editor_end_to_end(editor_page, scene_file, tmp_path):
     added = [x for x in names1 if x not in names0]
     assert [x for x in added if x.startswith("sphere")] != []  # (the root may be wrapped in a new union)
     wait_frame_of_version(page, v2)
+    if update:
+        page.wait_for_function("window.sdfcsgEditor.lastFrame.final", timeout=120_000)
+        gif.append(vp.screenshot())
+        write_gif(gif, os.path.join(ROOT, "examples", "images", "editor_edit.gif"))
     page.get_by_role("button", name="Undo", exact=True).click()
     page.wait_for_function(f"window.sdfcsgEditor.state.version > {v2}", timeout=60_000)
     assert tree_names(page) == names0
@@ -218,7 +232,9 @@ def test_editor_end_to_end(editor_page, scene_file, tmp_path):
     ball = doc["body"]["children"][0]["children"][0]["children"][0]["children"][0]
     assert ball["name"] == "ball" and ball["radius"] == pytest.approx(0.75)
 
-    if os.environ.get("SDFCSG_UPDATE_SCREENSHOT"):
+    if update:
+        page.get_by_role("treeitem", name="ball", exact=True).locator(".item").first.click()
+        page.wait_for_function("window.sdfcsgEditor.state.selection !== null")
         page.wait_for_function("window.sdfcsgEditor.lastFrame.final", timeout=120_000)
         page.screenshot(path=os.path.join(ROOT, "examples", "images", "editor.png"))
 
@@ -257,3 +273,72 @@ def test_keyboard_undo_and_names_of_the_contract(editor_page):
     page.keyboard.press("Control+Shift+z")
     page.wait_for_function("window.sdfcsgEditor.state.version === 3")
     assert float(field.input_value()) == pytest.approx(1.2)
+
+
+def test_tree_operations_and_gizmo_drag(editor_page):
+    page, _ = editor_page
+    page.wait_for_function("window.sdfcsgEditor.frames > 0 && window.sdfcsgEditor.state", timeout=120_000)
+
+    def version():
+        return state(page)["version"]
+
+    def click_item(name):
+        page.get_by_role("treeitem", name=name, exact=True).first.locator(".item").first.click()
+        page.wait_for_function(f"document.querySelector('li[role=treeitem][aria-selected=true]')"
+                               f"?.getAttribute('aria-label') === {json.dumps(name)}")
+
+    def after(v):
+        page.wait_for_function(f"window.sdfcsgEditor.state.version > {v}", timeout=60_000)
+
+    click_item("ball")
+    v = version()
+    page.get_by_label("wrap type").select_option("union")
+    page.get_by_role("button", name="Wrap", exact=True).click()
+    after(v)
+    v = version()
+    page.get_by_label("new name").fill("blob")
+    page.get_by_role("button", name="Rename", exact=True).click()
+    after(v)
+    assert page.get_by_role("treeitem", name="blob", exact=True).count() == 1
+    # A bad name: the model's message, nothing changed.
+    v = version()
+    page.get_by_label("new name").fill("cube")
+    page.get_by_role("button", name="Rename", exact=True).click()
+    page.wait_for_function("document.getElementById('tree-err').textContent.length > 0")
+    assert version() == v
+
+    # Move the cube into the new union by drag and drop; undo restores the tree.
+    names0 = tree_names(page)
+    page.get_by_role("treeitem", name="cube", exact=True).drag_to(
+        page.get_by_role("treeitem", name="blob", exact=True).locator(".item").first)
+    after(v)
+    blob = page.get_by_role("treeitem", name="blob", exact=True)
+    assert blob.get_by_role("treeitem", name="cube", exact=True).count() == 1
+    v = version()
+    page.get_by_role("button", name="Undo", exact=True).click()
+    after(v)
+    assert tree_names(page) == names0
+
+    click_item("ball")
+    v = version()
+    page.get_by_role("button", name="Duplicate", exact=True).click()
+    after(v)
+    assert len(tree_names(page)) > len(names0)
+    v = version()
+    page.get_by_role("button", name="Delete", exact=True).click()
+    after(v)
+
+    # Gizmo: dragging the x handle moves the selection along x, one undo step for the drag.
+    click_item("cube")
+    page.wait_for_function("window.sdfcsgEditor.lastFrame.final", timeout=120_000)
+    v = version()
+    handle = page.locator("#gizmo circle[data-axis=x]").bounding_box()
+    drag(page, handle["x"] + handle["width"] / 2, handle["y"] + handle["height"] / 2, -40, 20)
+    after(v)
+    page.wait_for_timeout(300)
+    center = next(p for p in state(page)["params"] if p["key"] == "cube.center")["value"]
+    assert center[0] != 0.0 and center[1] == 0.0 and center[2] == 0.0
+    v = version()
+    page.get_by_role("button", name="Undo", exact=True).click()
+    after(v)
+    assert next(p for p in state(page)["params"] if p["key"] == "cube.center")["value"] == [0.0, 0.0, 0.0]
