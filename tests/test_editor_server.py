@@ -513,3 +513,15 @@ def test_fit_runs_reports_progress_and_ends_as_one_undoable_edit(editor):
         ws.send_text(json.dumps({"op": "undo", "seq": 3}))
         next_msg(ws, "state")
         assert model.values()["ball.radius"] == pytest.approx(1.0)
+
+
+def test_edit_command_reports_a_bad_scene_in_one_line(tmp_path, capsys):
+    from sdfcsg.cli import main
+
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"format": "sdfcsg-scene", "version": 1, "body": {"type": "sphere", "radius": -1}}))
+    assert main(["edit", str(bad), "--no-browser"]) == 2
+    err = capsys.readouterr().err
+    assert "sdfcsg edit: error:" in err and "radius" in err and "must be > 0" in err
+    assert main(["edit", str(bad), "--no-browser", "--port", "70000"]) == 2
+    assert "--port" in capsys.readouterr().err

@@ -767,6 +767,9 @@ def serve(path=None, host="127.0.0.1", port=0, open_browser=True, allow_paths=()
     from .model import EditorModel
     from .viewer import Viewer
 
+    if not (_has("websockets") or _has("wsproto")):
+        # uvicorn would serve the page and then refuse every websocket upgrade with a log line.
+        raise RuntimeError("sdfcsg edit needs a websocket implementation for uvicorn: pip install websockets")
     if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
         raise ValueError(f"--port: expected 0 to 65535, got {port!r}")
     model = EditorModel(path, allow_paths=tuple(allow_paths))
@@ -791,7 +794,7 @@ def serve(path=None, host="127.0.0.1", port=0, open_browser=True, allow_paths=()
             print(f"sdfcsg edit: warning: listening on {host}: anyone with the URL can edit "
                   f"{model.path or 'the scene'}", file=sys.stderr)
         config = uvicorn.Config(app, log_level="warning", ws_max_size=MAX_MESSAGE + 1024, lifespan="on",
-                                ws="websockets-sansio" if _has("websockets") else "auto")
+                                ws="websockets-sansio" if _has("websockets") else "wsproto")
         server = uvicorn.Server(config)
         if open_browser:
             import threading

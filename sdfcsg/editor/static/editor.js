@@ -404,6 +404,7 @@ function onStatus(m) {
   $("st-compiling").hidden = !busy;
   $("busy").hidden = !busy;
   $("st-job").textContent = m.job ? `${m.job}…` : "";
+  if (m.error && m.error.message) setMsg(`renderer: ${m.error.message}`);
 }
 
 const fieldErrors = new Map(); // key -> message
