@@ -355,6 +355,14 @@ def test_websocket_refuses_without_token_origin_or_host(editor, token, origin, h
     assert model.version == 0 and viewer.submits == []
 
 
+def test_wildcard_bind_accepts_address_literals_only(scene_file):
+    app = create_app(EditorModel(str(scene_file)), FakeViewer(), TOKEN, host="0.0.0.0", port=PORT)
+    with TestClient(app, base_url=ORIGIN) as client:
+        ok = client.get(f"/?token={TOKEN}", headers={"host": f"192.168.1.20:{PORT}"})
+        assert ok.status_code == 200
+        assert client.get(f"/?token={TOKEN}", headers={"host": f"rebound.example:{PORT}"}).status_code == 403
+
+
 def test_websocket_accepts_the_cookie(editor):
     client, *_ = editor
     client.get(f"/?token={TOKEN}")

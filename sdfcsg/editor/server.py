@@ -171,7 +171,9 @@ class EditorApp:
         allowed = {"127.0.0.1", "localhost", "::1"}
         if self.host:
             allowed.add(self.host.strip("[]").lower())
-        if name not in allowed:
+        if name not in allowed and not (self.host in ("0.0.0.0", "::") and _is_ip(name)):
+            # A name the page was not served under could be DNS-rebound to us; an address
+            # literal cannot (and a wildcard bind is reached by this machine's addresses).
             return False
         if self.port is not None:
             return port == str(self.port) or (not port and self.port == 80)
@@ -812,6 +814,16 @@ def serve(path=None, host="127.0.0.1", port=0, open_browser=True, allow_paths=()
             model.autosave()
         sock.close()
     return 0
+
+
+def _is_ip(name: str) -> bool:
+    import ipaddress
+
+    try:
+        ipaddress.ip_address(name)
+    except ValueError:
+        return False
+    return True
 
 
 def _has(module: str) -> bool:
