@@ -165,6 +165,23 @@ def test_state_json(holes):
     assert json.loads(holes.state_json(type="state")) == {"type": "state", **holes.state()}
 
 
+def test_gizmo(parts):
+    assert parts.state()["gizmo"] is None
+    parts.apply({"op": "select", "path": [1]})
+    g = parts.state()["gizmo"]
+    assert g["key"] == "move.offset" and np.allclose(g["origin"], [1.1, 2, 3]) and np.allclose(g["matrix"], np.eye(3))
+    parts.apply({"op": "select", "path": [1, 0]})
+    assert parts.state()["gizmo"]["key"] == "b.center"
+    parts.apply({"op": "wrap", "path": [1], "type": "rotate"})
+    parts.apply({"op": "set", "key": "rotate0.angle", "value": 90.0})
+    parts.apply({"op": "select", "path": [1, 0, 0]})
+    g = parts.state()["gizmo"]
+    assert g["key"] == "b.center" and np.allclose(g["origin"], [-2.0, 1.1, 3.0], atol=1e-6)
+    assert np.allclose(np.array(g["matrix"]) @ [1, 0, 0], [0, 1, 0], atol=1e-6)
+    parts.apply({"op": "select", "path": []})
+    assert parts.state()["gizmo"]["key"] is None
+
+
 def test_values_and_document_are_copies(holes):
     v = holes.values()
     v["ball.radius"] = 5.0
@@ -293,6 +310,8 @@ def test_a_refused_value_inside_a_drag_keeps_the_step(holes):
 
 def test_bad_group_refused(holes):
     refused(holes, {"op": "set", "key": "ball.radius", "value": 0.5, "group": ["g"]}, "group")
+    refused(holes, {"op": "set", "key": "ball.radius", "value": 0.5, "group": 10**5000}, "group")
+    refused(holes, {"op": "set", "key": "ball.radius", "value": 0.5, "group": True}, "group")
     refused(holes, {"op": "set", "key": "ball.radius", "value": 0.5, "group": "g" * 10**5}, "group")
 
 
@@ -302,6 +321,13 @@ def test_set_values_is_one_step(holes):
     assert {k: holes.values()[k] for k in vals} == vals and holes.version == 1
     holes.undo()
     assert holes.values()["ball.radius"] == 1.0 and holes.values()["hole.radius"] == 0.4
+
+
+def test_set_values_takes_numpy_values(holes):
+    holes.apply({"op": "set_values", "values": {"ball.radius": np.float32(0.75),
+                                                "ball.center": np.array([0.1, 0.0, 0.0], dtype=np.float32)}})
+    assert holes.values()["ball.radius"] == 0.75 and holes.values()["ball.center"] == [0.1, 0.0, 0.0]
+    refused(holes, {"op": "set", "key": "ball.center", "value": np.zeros((3, 3))}, "ball.center")
 
 
 def test_set_values_all_or_nothing(holes):
@@ -822,6 +848,19 @@ def test_unusable_sidecars_are_ignored(holes, tmp_path):
     assert m.autosave() is None and "ball" not in outside.read_text()  # never written through a link
 
 
+def test_recovery_of_a_scene_never_saved(tmp_path):
+    p = str(tmp_path / "draft.json")
+    m = EditorModel(p)
+    m.apply({"op": "add", "type": "cone", "parent": None})
+    assert m.autosave() == str(tmp_path / ".draft.json.autosave.json")
+    again = EditorModel(p)
+    assert again.recovery() is not None
+    again.apply({"op": "restore"})
+    assert again.document() == m.document()
+    again.save()
+    assert os.path.exists(p) and not os.path.exists(m.sidecar_path)
+
+
 def test_sidecar_names_no_path_without_file(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     m = EditorModel()
@@ -855,3 +894,63 @@ def test_deep_tree(tmp_path):
     with sc.nodes.deep_tree():
         assert json.loads(text)["type"] == "state"
     m.save()
+
+
+def test_undo_refused_when_a_referenced_file_went_away(tmp_path):
+    (tmp_path / "m.ply").write_text("ply\nformat ascii 1.0\nend_header\n")
+    floor = {"type": "ply", "filename": str(tmp_path / "m.ply")}
+    p = write_scene(tmp_path, sc.sphere(name="s"), extra_shapes={"floor": floor})
+    m = EditorModel(p)
+    assert m.document()["shapes"]["floor"]["filename"] == "m.ply"
+    m.apply({"op": "add", "type": "box", "parent": None})
+    os.rename(tmp_path / "m.ply", tmp_path / "gone.ply")
+    before = snapshot(m)
+    with pytest.raises(EditError, match="m.ply"):
+        m.undo()
+    assert snapshot(m) == before and m.state()["can_undo"]
+    os.rename(tmp_path / "gone.ply", tmp_path / "m.ply")
+    assert m.undo() and m.document()["body"]["type"] == "sphere"
+
+
+def test_every_primitive_and_wrapper_has_sane_panel_entries(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    m = EditorModel()
+    catalogue = m.state()["catalogue"]
+    for kind in catalogue["primitives"]:
+        m.apply({"op": "select", "path": None})
+        m.apply({"op": "add", "type": kind, "parent": None})
+        st = m.state()
+        keys = [p["key"] for p in st["params"]]
+        assert st["main"] in keys and f"{kind}1.center" in keys and f"{kind}1.albedo" in keys
+    for kind in catalogue["booleans"] + catalogue["transforms"] + catalogue["modifiers"]:
+        m.apply({"op": "wrap", "path": [1], "type": kind, "k": 0.05})
+        st = m.state()
+        assert st["tree"]["children"][1]["type"] == kind and m.selection == [1]
+        assert st["main"] is None or st["main"] in [p["key"] for p in st["params"]]
+    for key, value in m.values().items():
+        prefix = key.rpartition(".")[0]
+        path = next(t["path"] for t in _items(m.state()["tree"]) if t["key"] == prefix)
+        m.apply({"op": "select", "path": path})
+        entry = next(p for p in m.state()["params"] if p["key"] == key)
+        assert entry["value"] == value
+        if entry["kind"] == "scalar":
+            assert entry["min"] <= value <= entry["max"] and entry["step"] > 0
+            rules = sc.REGISTRY[next(t["type"] for t in _items(m.state()["tree"]) if t["key"] == prefix)] \
+                .constraints.get(entry["name"], {})
+            if rules.get("positive"):
+                assert entry["min"] > 0
+            if rules.get("nonnegative"):
+                assert entry["min"] >= 0
+    sc.scene_from_dict(m.document())
+
+
+def _items(tree):
+    yield tree
+    for c in tree["children"]:
+        yield from _items(c)
+
+
+def test_edit_error_is_a_value_error():
+    e = EditError("ball.radius: must be > 0, got -1.0", "ball.radius")
+    assert isinstance(e, ValueError) and e.key == "ball.radius" and str(e).startswith("ball.radius")
+    assert EditError("x").key is None

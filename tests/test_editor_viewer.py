@@ -137,7 +137,8 @@ def test_parameter_edit_takes_the_fast_path(make_viewer):
 
 
 def test_structural_edit_reloads(make_viewer):
-    v, sink, doc, first = started(make_viewer)
+    statuses = []
+    v, sink, doc, first = started(make_viewer, on_status=statuses.append)
     doc2 = copy.deepcopy(doc)
     doc2["body"] = {"type": "union", "children": [doc["body"], {"type": "sphere", "name": "sphere1", "radius": 0.5,
                                                                "center": [0.0, 0.0, 1.3]}]}
@@ -146,6 +147,11 @@ def test_structural_edit_reloads(make_viewer):
     f = sink.wait(lambda f: f.version == 2, start=n)
     assert f.compiled and f.spp == 1
     assert np.abs(decode(f) - decode(first)).max() > 30
+    # The status went busy for the new kernels and back; jobs show by name.
+    flags = [st["compiling"] for st in statuses]
+    assert flags.count(True) >= 2 and not flags[-1]
+    assert v.status["compiling"] is False
+    assert any(st["job"] == "job" for st in statuses)  # (values_of ran as a job)
 
 
 def test_latest_wins_with_one_frame_in_flight(make_viewer):
@@ -338,7 +344,7 @@ def _fit_setup(make_viewer):
     body = sc.sphere(0.6, center=(0.0, 0.0, 0.0), name="ball")
     doc = sc.scene_to_dict(sc.Scene(body=body, camera=sc.Camera(**cam)))
     v, sink, doc, first = started(make_viewer, doc=doc)
-    sink.first = first
+    sink.before = sink.wait(lambda f: f.final)
     truth = sc.Scene(body=sc.sphere(0.75, name="ball"), camera=sc.Camera(**cam))
     # The target from the known value, on the worker (all Dr.Jit work is the viewer's).
     target = v.job(sc.render, truth, None, RES, 4).result(timeout=120)
@@ -347,7 +353,6 @@ def _fit_setup(make_viewer):
 
 def test_fit_moves_toward_the_target(make_viewer):
     v, sink, cam, target = _fit_setup(make_viewer)
-    first = sink.first
     seen = []
     n = sink.count()
     res = v.fit([(None, target)], ["ball.radius"], iterations=40, lr=0.02,
@@ -357,9 +362,9 @@ def test_fit_moves_toward_the_target(make_viewer):
     assert len(res["loss"]) == len(seen) and min(res["loss"]) < res["loss"][0]
     assert not res["stopped"]
     assert sink.count() > n  # frames during the fit
-    # After the fit the viewer shows the document again (radius 0.6): its first image.
-    f = sink.wait(lambda f: f.spp == 1, start=sink.count())
-    assert np.abs(decode(f) - decode(first)).mean() < 1.0
+    # After the fit the viewer shows the document again (radius 0.6), refined as before it.
+    f = sink.wait(lambda f: f.final, start=n)
+    assert np.abs(decode(f) - decode(sink.before)).mean() < 1.0
 
 
 def test_stop_fit_keeps_the_best_values(make_viewer):
@@ -443,3 +448,73 @@ def test_close_joins_the_worker():
     assert not any(t.name == "sdfcsg-viewer" and t.is_alive() for t in threading.enumerate())
     with pytest.raises(ViewerClosed):
         v.pick(0.5, 0.5).result(timeout=5)
+
+
+def test_light_edits_without_reload(make_viewer):
+    sky = {"type": "constant", "radiance": 0.25}
+    sun = {"type": "directional", "direction": [-0.4, -0.3, -0.8], "irradiance": 3.0}
+    doc = holes_doc()
+    doc["lights"] = [sky, sun]
+    v, sink, doc, first = started(make_viewer, doc=doc)
+    values = values_of(doc, v)
+    doc2 = copy.deepcopy(doc)
+    doc2["lights"] = [{**sky, "radiance": 0.5}, {**sun, "direction": [0.5, 0.2, -0.8], "irradiance": 2.0}]
+    n = sink.count()
+    v.submit(doc2, 2, 1, values)
+    f = sink.wait(lambda f: f.version == 2, start=n)
+    assert not f.compiled and f.spp == 1
+    assert np.abs(decode(f) - decode(first)).max() > 30
+    # A reload (another AOV and back) with the same lights gives the same image.
+    n = sink.count()
+    v.set_aov("depth")
+    sink.wait(lambda f: f.aov == "depth", start=n)
+    n = sink.count()
+    v.set_aov(None)
+    g = sink.wait(lambda f: f.aov is None and f.compiled, start=n)
+    assert np.abs(decode(g) - decode(f)).mean() < 1.0
+    # Another number of lights: a new scene.
+    doc3 = copy.deepcopy(doc2)
+    doc3["lights"] = doc2["lights"][:1]
+    n = sink.count()
+    v.submit(doc3, 3, 1, values)
+    assert sink.wait(lambda f: f.version == 3, start=n).compiled
+    # A bad light: refused, named.
+    doc4 = copy.deepcopy(doc2)
+    doc4["lights"][0]["radiance"] = -1.0
+    n = sink.count()
+    v.submit(doc4, 4, 1, values)
+    assert "lights[0]" in sink.wait(lambda f: f.error is not None, start=n).error
+
+
+def test_documents_of_the_editor_model(make_viewer):
+    from sdfcsg.editor.model import EditorModel
+
+    m = EditorModel("examples/holes.json")
+    v, sink = make_viewer()
+
+    def show(inputs):
+        n = sink.count()
+        v.submit(m.document(), m.version, m.structure, m.values(), inputs=inputs)
+        return sink.wait(lambda f: f.inputs == inputs, start=n)
+
+    first = show(1)
+    assert first.compiled
+    m.apply({"op": "set", "key": "ball.radius", "value": 0.9})
+    edited = show(2)
+    assert not edited.compiled and np.abs(decode(edited) - decode(first)).max() > 30
+    m.apply({"op": "add", "type": "sphere", "parent": None})
+    assert show(3).compiled
+    m.undo()
+    undone = show(4)
+    assert undone.compiled and np.abs(decode(undone) - decode(edited)).mean() < 1.0
+    m.apply({"op": "lights", "env": 0.5})
+    show(5)
+    m.apply({"op": "lights", "env": 0.1})
+    assert not show(6).compiled
+    # A picked path is one the model selects: the ball at the image centre.
+    path = v.pick(0.5, 0.5).result(timeout=60)
+    m.apply({"op": "select", "path": path})
+    node = m.state()["tree"]
+    for i in path:
+        node = node["children"][i]
+    assert node["label"] == "ball"

@@ -148,7 +148,12 @@ def _check_path(value, field: str = "path") -> list[int]:
 
 
 def _number_or_vec(value, key: str):
-    """Type and size check before the node's own checks (a list of 10^6 numbers is refused at once)."""
+    """Type and size check before the node's own checks (a list of 10^6 numbers is refused at
+    once). Numpy scalars and 3-arrays (a fit's results) are taken as plain numbers."""
+    if isinstance(value, np.ndarray) and value.ndim <= 1 and value.size <= 3:
+        value = value.tolist()
+    elif isinstance(value, (np.integer, np.floating)):
+        value = value.item()
     if isinstance(value, (list, tuple)):
         if len(value) != 3:
             raise EditError(f"{key}: expected a number or 3 numbers, got a list of {len(value)}", key)
@@ -186,7 +191,7 @@ def _box_center_size(node) -> tuple[np.ndarray, float]:
     if isinstance(node, Primitive):
         center = np.asarray(node.value("center"), dtype=np.float64)
     ok = np.isfinite(lo) & np.isfinite(hi) & (lo <= hi)
-    center = np.where(ok, 0.5 * (lo + hi), center)
+    center[ok] = 0.5 * (lo[ok] + hi[ok])  # (unbounded axes, a half-space's: its own centre)
     ext = (hi - lo)[ok]
     size = float(ext.max()) if ext.size else 1.0
     return center, size if math.isfinite(size) and size > 0 else 1.0
@@ -295,12 +300,49 @@ class EditorModel:
             "catalogue": _copy(CATALOGUE),
             "lights": self._lights_state(),
             "recovery": self.recovery(),
+            "gizmo": self._gizmo(),
         }
+
+    def _gizmo(self) -> dict | None:
+        """Where the selected node is and which parameter moves it: ``{"key": "ball.center" |
+        "move.offset" | None, "origin": world centre of its box, "matrix": 3x3 rows with
+        world = matrix @ local + t}`` (a drag of d in the world changes the key by
+        ``inverse(matrix) @ d``); None without a selection."""
+        if self.selection is None:
+            return None
+        _, nodes = self._resolve(self.selection)
+        node = nodes[-1]
+        M, t = _frame(nodes[:-1])
+        center, _ = _box_center_size(node)
+        key = self._key_of[id(node)]
+        pname = "center" if isinstance(node, Primitive) else "offset" if isinstance(node, Translate) else None
+        return {"key": f"{key}.{pname}" if pname else None,
+                "origin": [float(x) for x in M @ center + t], "matrix": [[float(x) for x in r] for r in M]}
 
     # -- ops ----------------------------------------------------------------------------------
     def apply(self, op: dict) -> dict:
-        """Apply one edit op (see the module docstring and the brief); returns
-        ``{"structural": bool}``. A refused op raises :class:`EditError`; nothing changed."""
+        """Apply one edit op; returns ``{"structural": bool}`` (whether the tree's structure
+        changed). A refused op raises :class:`EditError` naming the field; nothing changed.
+
+        Ops (every one an undo step unless noted; paths are tree paths):
+
+        - ``{"op": "set", "key": "ball.radius", "value": 0.9, "group": "drag-17"}``: consecutive
+          sets with the same non-null ``group`` are one undo step (a slider drag).
+        - ``{"op": "set_values", "values": {key: value, ...}}``: many parameters, one step.
+        - ``{"op": "set_field", "path", "field", "value"}``: a non-parameter field (a rotate's
+          or mirror's ``axis``; a boolean's ``k``: 0 makes it hard, > 0 smooth).
+        - ``{"op": "add", "type": <primitive>, "parent": path | null}``: a new primitive at the
+          selection's centre (or the origin), unioned with the root or appended to a union or
+          intersection; selects it.
+        - ``{"op": "wrap", "path", "type", "k": 0.0, "with": "sphere"}``: the node in a boolean
+          (with a new primitive ``with`` beside it), a transform or a modifier; selects it.
+        - ``{"op": "delete", "path"}``, ``{"op": "duplicate", "path"}``,
+          ``{"op": "move", "path", "parent", "index"}``, ``{"op": "rename", "path", "name"}``.
+        - ``{"op": "lights", "env", "direction", "irradiance"}``: any of them.
+        - ``{"op": "select", "path": path | null}``: no document change, no undo step.
+        - ``{"op": "restore"}``: the autosaved work found on opening, as one step;
+          ``{"op": "discard_recovery"}``: forget it (no document change).
+        """
         if not isinstance(op, dict):
             raise EditError(f"op: expected an object {{\"op\": ...}}, got {_kind(op)}", "op")
         name = op.get("op")
@@ -308,9 +350,9 @@ class EditorModel:
             shown = repr(name)[:60] if isinstance(name, str) else _kind(name)
             raise EditError(f"op: unknown op {shown} (known: {', '.join(OPS)})", "op")
         group = op.get("group") if name == "set" else None
-        if group is not None and not (isinstance(group, (str, int)) and not isinstance(group, bool)
-                                      and len(str(group)) <= MAX_KEY_CHARS):
-            raise EditError(f"group: expected a short string or null, got {_kind(group)}", "group")
+        if group is not None and not ((isinstance(group, str) and len(group) <= MAX_KEY_CHARS) or
+                                      (type(group) is int and abs(group) < 2**63)):
+            raise EditError(f"group: expected a short string, an integer or null, got {_kind(group)}", "group")
         with deep_tree(self._scene.body):
             out = getattr(self, f"_op_{name}")(op)
         if name != "select":
@@ -318,23 +360,22 @@ class EditorModel:
         return out
 
     def undo(self) -> bool:
-        """Undo the last edit; False when there is none."""
+        """Undo the last edit; False when there is none. EditError (nothing changed) where the
+        earlier document no longer loads (a mesh file it names was removed meanwhile)."""
         if not self._undo:
             return False
-        entry = self._undo.pop()
-        self._revert(entry, "old")
-        self._redo.append(entry)
+        self._revert(self._undo[-1], "old")
+        self._redo.append(self._undo.pop())
         self._group = None
         self.version += 1
         return True
 
     def redo(self) -> bool:
-        """Redo the last undone edit; False when there is none."""
+        """Redo the last undone edit; False when there is none (EditError as :meth:`undo`)."""
         if not self._redo:
             return False
-        entry = self._redo.pop()
-        self._revert(entry, "new")
-        self._undo.append(entry)
+        self._revert(self._redo[-1], "new")
+        self._undo.append(self._redo.pop())
         self._group = None
         self.version += 1
         return True
@@ -457,7 +498,10 @@ class EditorModel:
         else:
             doc = entry[side]
             with deep_tree():
-                scene = scene_from_dict(doc, base=self.folder, allow_paths=self.allow_paths)
+                try:
+                    scene = scene_from_dict(doc, base=self.folder, allow_paths=self.allow_paths)
+                except SceneError as e:
+                    raise EditError(str(e), None) from None
                 self._install(doc, scene, entry[f"{side}_structure"])
             self.selection = self._valid_selection(entry[f"{side}_selection"])
 
@@ -798,7 +842,7 @@ class EditorModel:
         target = chain[-1]
         center, size = _box_center_size(nodes[-1])
         if kind in BOOLEANS:
-            k = self._checked(check_scalar, op.get("k", 0.0), "k", nonnegative=True)
+            k = self._checked(check_scalar, op.get("k", 0.0), "k", nonnegative=True, length=True)
             beside = center + np.array([0.5 * size, 0.0, 0.0])
             other = self._new_primitive(op.get("with", "sphere"), beside, self._taken(), "with")
             new = {"type": kind, "children": [target, other]}
@@ -1017,7 +1061,9 @@ class EditorModel:
             self.recovery_error = f"{os.path.basename(sp)}: not a regular file of at most {MAX_SIDECAR_BYTES} bytes"
             return None
         try:
-            with open(sp, "rb") as f:
+            # O_NOFOLLOW: a link put there after the lstat above is not followed either.
+            fd = os.open(sp, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
+            with os.fdopen(fd, "rb") as f:
                 raw = f.read(MAX_SIDECAR_BYTES + 1)
             with deep_tree():
                 data = json.loads(raw.decode("utf-8"))

@@ -30,8 +30,11 @@ import numpy as np
 
 #: Largest frame side (pixels): larger viewports are letterboxed by the page.
 MAX_RESOLUTION = 2048
-#: Samples per refinement pass at rest (a fixed count keeps one frozen recording for all passes).
+#: Samples per refinement pass at rest (few distinct counts: each is a frozen recording) ...
 REFINE_SPP = 4
+#: ... halved (down to 2: each frame costs its encoding too) while a pass takes longer than
+#: this, since a change waits for the pass under way (a kernel cannot be interrupted).
+PASS_BUDGET_MS = 40.0
 JPEG_QUALITY = 85
 #: Refinement starts this many seconds after the last input (a slider drag sends edits every
 #: few tens of ms: a refinement pass between two would delay the second by a pass) ...
@@ -48,7 +51,7 @@ EXPORT_FORMATS = ("stl", "obj", "ply", "glb", "3mf")
 #: AOVs the viewer can show (None: the shaded image).
 VIEW_AOVS = (None, "normal", "depth", "ao", "mask", "albedo")
 #: Largest fit target side and number of target views.
-MAX_FIT_TARGETS = 8
+MAX_FIT_TARGETS = 16
 
 
 @dataclass
@@ -138,7 +141,9 @@ class Viewer:
     """Frames of an edited scene from one worker thread that owns Dr.Jit (see the module doc).
 
     ``on_frame(frame)`` is called from the worker with each :class:`Frame`; one frame is in
-    flight at a time: the next comes only after :meth:`ack` of this one. ``resolution``:
+    flight at a time: the next comes only after :meth:`ack` of this one. ``on_status(status)``
+    (optional) is called from the worker with :attr:`status` whenever it changes (a compile
+    starts or ends, a job, an error), so a page can show a busy mark. ``resolution``:
     ``(width, height)``, multiples of 4; ``max_spp``: samples per pixel refinement stops at;
     ``base``, ``allow_paths``: where file names in submitted documents may point (as
     :func:`sdfcsg.scene_from_dict`). Exceptions of the work never end the worker: a refused
@@ -146,10 +151,14 @@ class Viewer:
     the previous scene keeps rendering; errors of jobs go to their futures.
     """
 
-    def __init__(self, on_frame, resolution=(512, 384), max_spp: int = 64, base=None, allow_paths=()):
+    def __init__(self, on_frame, resolution=(512, 384), max_spp: int = 64, base=None, allow_paths=(),
+                 on_status=None):
         if not callable(on_frame):
             raise TypeError(f"on_frame: expected a function of the frame, got {type(on_frame).__name__}")
+        if on_status is not None and not callable(on_status):
+            raise TypeError(f"on_status: expected a function of the status or None, got {type(on_status).__name__}")
         self._on_frame = on_frame
+        self._on_status = on_status
         self._res = self._check_resolution(*self._pair(resolution))
         self.max_spp = _check_int(max_spp, "max_spp", 1, 4096)
         self.base = base
@@ -173,7 +182,8 @@ class Viewer:
         self._view = None  # its EditView
         self._params = None  # mi.traverse of the Mitsuba scene
         self._structure = None
-        self._outside = None  # lights, background and shapes of the loaded document
+        self._outside = None  # background and shapes of the loaded document (JSON text)
+        self._lights = None  # its lights (as in the document)
         self._values: dict = {}  # parameter values the body holds, by key
         self._version = -1
         self._inputs = 0
@@ -188,6 +198,7 @@ class Viewer:
         self._last_doc = None  # the last document applied (set again after a fit)
         self._took = False  # the last _apply took a document or a camera
         self._frame_id = 0
+        self._pass_spp = REFINE_SPP  # samples of the next refinement pass (see PASS_BUDGET_MS)
         self._thread = threading.Thread(target=self._run, name="sdfcsg-viewer", daemon=True)
         self._thread.start()
 
@@ -349,7 +360,7 @@ class Viewer:
             checked.append((cam, np.array(img, dtype=np.float32)))
         if not isinstance(keys, (list, tuple)) or not keys or not all(isinstance(k, str) for k in keys):
             raise ValueError("keys: expected a non-empty list of parameter keys")
-        iterations = _check_int(iterations, "iterations", 1, 10000)
+        iterations = _check_int(iterations, "iterations", 1, 100_000)
         lr = _check_float(lr, "lr", 0.0, 1e3)
         if on_progress is not None and not callable(on_progress):
             raise TypeError("on_progress: expected a function or None")
@@ -389,7 +400,6 @@ class Viewer:
                         return
                     if self._jobs:
                         task = self._jobs.popleft()
-                        self._status["job"] = task[3]
                         break
                     wait = None
                     if self._in_flight is None:
@@ -411,14 +421,14 @@ class Viewer:
                     self._failed = True
                     self._set_error(e, None)
             else:
-                fn, args, fut, _ = task
+                fn, args, fut, name = task
                 if fut.set_running_or_notify_cancel():
+                    self._set_status(job=name)
                     try:
                         fut.set_result(fn(*args))
                     except BaseException as e:  # (a job's own error belongs to its future)
                         fut.set_exception(e)
-                with self._cond:
-                    self._status["job"] = None
+                    self._set_status(job=None, compiling=False)
 
     def _changes_pending(self) -> bool:
         want = (self._aov, self._res)
@@ -428,11 +438,22 @@ class Viewer:
     def _can_refine(self) -> bool:
         return self._view is not None and not self._failed and 0 < self._acc_spp < self.max_spp
 
-    def _set_error(self, e: BaseException | None, version) -> None:
+    def _set_status(self, **changes) -> None:
         with self._cond:
-            self._status["error"] = None if e is None else {
-                "message": str(e) or type(e).__name__, "key": getattr(e, "path", None) or getattr(e, "key", None),
-                "version": version}
+            if all(self._status.get(k) == v for k, v in changes.items()):
+                return
+            self._status.update(changes)
+            status = dict(self._status)
+        if self._on_status is not None:
+            try:
+                self._on_status(status)
+            except Exception:  # (a listener's failure is not the renderer's)
+                pass
+
+    def _set_error(self, e: BaseException | None, version) -> None:
+        self._set_status(error=None if e is None else {
+            "message": str(e) or type(e).__name__, "key": getattr(e, "path", None) or getattr(e, "key", None),
+            "version": version})
 
     def _take(self):
         """Pending changes, taken from the shared state."""
@@ -453,7 +474,8 @@ class Viewer:
             d, version, structure, values, inputs = doc
             try:
                 new_scene, changed = self._apply_doc(d, version, structure, values)
-                self._last_doc = doc
+                if new_scene is None:
+                    self._last_doc = doc
             except Exception as e:  # a refused document: the shown one stays
                 error = e
                 self._set_error(e, version)
@@ -471,6 +493,7 @@ class Viewer:
                 compiled = changed = True
                 self._refused = None
                 if new_scene is not None:
+                    self._last_doc = doc
                     self._set_error(None, None)
             except Exception as e:  # the shown scene stays; this size/AOV is not tried again
                 error = e
@@ -478,6 +501,8 @@ class Viewer:
                 self._set_error(e, None if doc is None else doc[1])
                 if new_scene is None:
                     self._refused = want
+                elif cam is not None and self._params is not None and self._loaded == want:
+                    self._write_camera(cam[0])  # (the shown scene, at the new camera)
         elif doc is not None and error is None:
             self._set_error(None, None)
         if changed:
@@ -489,24 +514,34 @@ class Viewer:
         on the shown body, or ``(a new sdfcsg.Scene to load, True)`` where its structure or its
         lights differ."""
         from ..scene import scene_from_dict
+        from ..scene_checks import check_lights
 
-        outside = json.dumps({k: doc.get(k) for k in ("lights", "background", "shapes")}, sort_keys=True)
+        outside = json.dumps({k: doc.get(k) for k in ("background", "shapes")}, sort_keys=True)
+        lights = doc.get("lights")
         if self._scene is not None and structure == self._structure and outside == self._outside:
-            changed = {k: v for k, v in values.items() if self._values.get(k) != v}
-            if changed:
-                try:
-                    self._scene.body.set_params(changed)
-                except KeyError:  # the keys are another structure's after all: build it
-                    changed = None
-            if changed is not None:
-                self._values.update(changed)
-                self._version = version
-                return None, bool(changed)
+            writes = {} if lights == self._lights else _light_writes(self._lights, lights, self._params)
+            if writes is not None:
+                checked = check_lights(lights, "lights") if writes else None  # (raises before any change)
+                changed = {k: v for k, v in values.items() if self._values.get(k) != v}
+                if changed:
+                    try:
+                        self._scene.body.set_params(changed)
+                    except KeyError:  # the keys are another structure's after all: build it
+                        changed = None
+                if changed is not None:
+                    if writes:
+                        for k, v in writes.items():
+                            self._params[k] = v
+                        self._params.update()
+                        self._scene.lights, self._lights = checked, json.loads(json.dumps(lights))
+                    self._values.update(changed)
+                    self._version = version
+                    return None, bool(changed) or bool(writes)
         scene = scene_from_dict(doc, self.base, self.allow_paths)
         with self._cond:
             if self._camera is None:
                 self._camera = (scene.camera.to_dict() if scene.camera is not None else _camera_dict({}))
-        self._pending_scene = (scene, version, structure, outside, values)
+        self._pending_scene = (scene, version, structure, outside, values, json.loads(json.dumps(lights)))
         return scene, True
 
     def _load(self, scene, want) -> None:
@@ -520,8 +555,8 @@ class Viewer:
         mi = mitsuba()
         aov, res = want
         with self._cond:
-            self._status["compiling"] = True
             cam = Camera(**self._camera)
+        self._set_status(compiling=True)  # (the kernels compile at the first frame)
         try:
             integ = {"shading": False} if aov in ("depth", "mask") else None
             with PARAMS_LOCK:  # (loads change the registry that frozen calls check)
@@ -529,15 +564,16 @@ class Viewer:
             view = EditView(ms)
             params = mi.traverse(ms)
         except Exception:
-            with self._cond:
-                self._status["compiling"] = False
+            self._set_status(compiling=False)
             raise
         if scene is not self._scene:
-            _, version, structure, outside, values = self._pending_scene
+            _, version, structure, outside, values, lights = self._pending_scene
             self._scene, self._structure, self._outside, self._version = scene, structure, outside, version
+            self._lights = lights
             self._values = dict(values)
         self._pending_scene = None
         self._mi_scene, self._view, self._params = ms, view, params
+        self._pass_spp = REFINE_SPP
         with self._cond:
             self._loaded = want
 
@@ -565,8 +601,7 @@ class Viewer:
             changed, compiled = True, compiled or self._stale_compiled
             self._stale = self._stale_compiled = False
         if self._view is None:
-            with self._cond:
-                self._status["compiling"] = False
+            self._set_status(compiling=False)
             return
         aov = self._loaded[0]
         if changed or self._acc is None:
@@ -577,15 +612,19 @@ class Viewer:
         elif error is None:
             # Passes of REFINE_SPP (one recording); the first replaces the 1-spp frame, so the
             # count reaches max_spp in whole passes.
-            n = 0 if self._acc_spp == 1 and self.max_spp >= REFINE_SPP else self._acc_spp
-            k = min(REFINE_SPP, self.max_spp - n)
+            n = self._acc_spp
+            if n == 1 and self._pass_spp == REFINE_SPP and self.max_spp >= REFINE_SPP:
+                n = 0  # replaced by the first pass: whole passes to max_spp
+            k = min(self._pass_spp, self.max_spp - n)
+            t1 = time.perf_counter()
             img = self._image(render_frame(self._mi_scene, spp=k, seed=1 + n), aov)  # (seed 0: the 1-spp frame)
+            if 1e3 * (time.perf_counter() - t1) > PASS_BUDGET_MS and k == self._pass_spp > 2:
+                self._pass_spp //= 2
             self._acc = img if n == 0 else (self._acc * n + img * k) / (n + k)
             self._acc_spp = n + k
         render_ms = 1e3 * (time.perf_counter() - t0)
+        self._set_status(compiling=False, spp=self._acc_spp)
         with self._cond:
-            self._status["compiling"] = False
-            self._status["spp"] = self._acc_spp
             if changed:  # the refinement delay counts from the change's frame (a slow frame is no pause)
                 self._last_input = max(self._last_input, time.monotonic())
         self._emit(render_ms, compiled, None if error is None else str(error))
@@ -760,6 +799,55 @@ class Viewer:
             if self._pending_doc is None and self._last_doc is not None:
                 self._pending_doc = self._last_doc
             self._cond.notify_all()
+
+
+def _light_colour(v):
+    """An emitter's radiance/irradiance in a document (a number, ``[r, g, b]`` or an ``rgb``
+    dict) as 3 floats, or None for other forms (a texture: reload)."""
+    if isinstance(v, dict):
+        if set(v) != {"type", "value"} or v["type"] != "rgb":
+            return None
+        v = v["value"]
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        return [float(v)] * 3
+    if isinstance(v, list) and len(v) == 3 and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v):
+        return [float(c) for c in v]
+    return None
+
+
+def _light_writes(old, new, params):
+    """``{mi.traverse key: value}`` that turn the loaded lights ``old`` into ``new`` (the same
+    lights with other intensities or directions), or None where the scene must be reloaded."""
+    import mitsuba as mi
+
+    if not isinstance(old, list) or not isinstance(new, list) or len(old) != len(new) or params is None:
+        return None
+    writes = {}
+    for i, (a, b) in enumerate(zip(old, new)):
+        if a == b:
+            continue
+        if not isinstance(b, dict) or set(a) != set(b) or a.get("type") != b.get("type") or a.get("id") != b.get("id"):
+            return None
+        lid = a.get("id", f"light{i}")
+        for k in a:
+            if a[k] == b[k]:
+                continue
+            if k in ("radiance", "irradiance", "intensity"):
+                c = _light_colour(b[k])
+                if c is None or _light_colour(a[k]) is None:
+                    return None
+                writes[f"{lid}.{k}.value"] = c
+            elif k == "direction" and a["type"] == "directional":
+                d = np.asarray(b[k], dtype=np.float64) if isinstance(b[k], list) and len(b[k]) == 3 else None
+                if d is None or not np.all(np.isfinite(d)) or not np.linalg.norm(d) > 0:
+                    return None  # (the reload's checks name the problem)
+                up = [0.0, 0.0, 1.0] if abs(d[2]) < 0.9 * np.linalg.norm(d) else [0.0, 1.0, 0.0]
+                writes[f"{lid}.to_world"] = mi.ScalarTransform4f().look_at(origin=[0, 0, 0], target=d.tolist(), up=up)
+            else:
+                return None
+    if any(k not in params for k in writes):
+        return None
+    return writes
 
 
 def _atom_paths(body):
