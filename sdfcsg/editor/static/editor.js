@@ -261,10 +261,36 @@ const svg = $("gizmo");
 const SVGNS = "http://www.w3.org/2000/svg";
 let gizmoDrag = null, grab = null, groupId = 0;
 
-function centerParam() {
+const mat = (M, v) => M.map((r) => dot(r, v));
+function inv3(m) {
+  const [a, b, c] = m[0], [d, e, f] = m[1], [g, h, i] = m[2];
+  const A = e * i - f * h, B = f * g - d * i, C = d * h - e * g;
+  const det = a * A + b * B + c * C;
+  if (Math.abs(det) < 1e-12) return null;
+  return [[A / det, (c * h - b * i) / det, (b * f - c * e) / det],
+          [B / det, (a * i - c * g) / det, (c * d - a * f) / det],
+          [C / det, (b * g - a * h) / det, (a * e - b * d) / det]];
+}
+const I3 = [[1, 0, 0], [0, 1, 0], [0, 0, 1]];
+
+// What the translate gizmo moves: the model's state.gizmo (world centre of the selection, the
+// world-from-local matrix of the transforms above it, and the key a drag edits).
+function gizmoInfo() {
   const st = ed.state;
   if (!st || !st.params) return null;
-  return st.params.find((p) => p.kind === "vec3" && p.name === "center") || null;
+  const g = st.gizmo;
+  if (g && g.key) {
+    const p = st.params.find((q) => q.key === g.key);
+    const Minv = g.matrix ? inv3(g.matrix) : I3;
+    if (p && Minv) return { key: g.key, param: p, origin: g.origin, M: g.matrix || I3, Minv };
+    return null;
+  }
+  const p = st.params.find((q) => q.kind === "vec3" && q.name === "center");
+  return p ? { key: p.key, param: p, origin: p.value, M: I3, Minv: I3 } : null;
+}
+function gizmoOrigin(gi) { // follows a drag the state has not confirmed yet
+  if (!localValues.has(gi.key)) return gi.origin;
+  return add(gi.origin, mat(gi.M, sub(localValues.get(gi.key), gi.param.value)));
 }
 function mainParam() {
   const st = ed.state;
@@ -295,8 +321,8 @@ const gizmoParts = (() => {
 })();
 
 function drawGizmo() {
-  const cp = centerParam();
-  const c = cp && cam && bitmap ? currentValue(cp) : null;
+  const gi = gizmoInfo();
+  const c = gi && cam && bitmap ? gizmoOrigin(gi) : null;
   const pc = c ? project(c) : null;
   svg.style.display = pc ? "" : "none";
   if (!pc) return;
@@ -319,14 +345,24 @@ function viewDelta(dx, dy, c) { // CSS pixel motion -> world motion in the view 
   return add(mul(b.right, dx * perPx), mul(b.up, -dy * perPx));
 }
 
-function moveCenter(start, axis, dx, dy) {
-  if (axis === "view") return add(start, viewDelta(dx, dy, start));
+// A pointer motion (dx, dy) from the drag's start -> the new value of the dragged key: the world
+// motion (in the view plane, or along a world axis) mapped into the node's own frame.
+function worldDelta(origin, axis, dx, dy) {
+  if (axis === "view") return viewDelta(dx, dy, origin);
   const dir = { x: [1, 0, 0], y: [0, 1, 0], z: [0, 0, 1] }[axis];
-  const p0 = project(start), p1 = project(add(start, dir));
-  if (!p0 || !p1) return start;
+  const p0 = project(origin), p1 = project(add(origin, dir));
+  if (!p0 || !p1) return [0, 0, 0];
   const sx = p1[0] - p0[0], sy = p1[1] - p0[1];
-  const t = (dx * sx + dy * sy) / Math.max(1e-9, sx * sx + sy * sy);
-  return add(start, mul(dir, t));
+  return mul(dir, (dx * sx + dy * sy) / Math.max(1e-9, sx * sx + sy * sy));
+}
+function dragValue(g, dx, dy) {
+  return add(g.start, mat(g.Minv, worldDelta(g.origin, g.axis, dx, dy))).map((v) => Number(v.toPrecision(7)));
+}
+function startDrag(axis, x, y, prefix) {
+  const gi = gizmoInfo();
+  if (!gi || !cam) return null;
+  return { axis, key: gi.key, start: currentValue(gi.param), origin: gizmoOrigin(gi), Minv: gi.Minv, x, y,
+           group: `${prefix}-${++groupId}` };
 }
 
 let setQueued = null;
@@ -344,16 +380,16 @@ function sendSet(key, value, group) {
 
 svg.addEventListener("pointerdown", (e) => {
   const axis = e.target.dataset && e.target.dataset.axis;
-  const cp = centerParam();
-  if (!axis || !cp) return;
+  const g = axis ? startDrag(axis, e.clientX, e.clientY, "gizmo") : null;
+  if (!g) return;
   e.preventDefault(); e.stopPropagation();
-  gizmoDrag = { axis, key: cp.key, start: currentValue(cp), x: e.clientX, y: e.clientY, group: `gizmo-${++groupId}` };
+  gizmoDrag = g;
   try { e.target.setPointerCapture(e.pointerId); } catch { /* synthetic pointer */ }
 });
 svg.addEventListener("pointermove", (e) => {
   if (!gizmoDrag) return;
   const g = gizmoDrag;
-  sendSet(g.key, moveCenter(g.start, g.axis, e.clientX - g.x, e.clientY - g.y), g.group);
+  sendSet(g.key, dragValue(g, e.clientX - g.x, e.clientY - g.y), g.group);
 });
 svg.addEventListener("pointerup", () => { gizmoDrag = null; });
 svg.addEventListener("wheel", (e) => {
@@ -362,25 +398,32 @@ svg.addEventListener("wheel", (e) => {
 
 let mainGroup = null, mainTimer = null;
 function scaleMain(deltaY) {
+  // The main parameter: a size is scaled (a vector uniformly), an angle turned.
   const p = mainParam();
-  if (!p || p.kind !== "scalar") return;
+  if (!p || (p.kind !== "scalar" && p.kind !== "vec3")) return;
   if (!mainGroup) mainGroup = `main-${++groupId}`;
-  let v = currentValue(p) * Math.exp(-deltaY * 0.001);
-  if (p.min !== undefined && p.min !== null) v = Math.max(v, p.min);
-  sendSet(p.key, Number(v.toPrecision(6)), mainGroup);
+  const cur = currentValue(p);
+  let v;
+  if (p.kind === "vec3") v = cur.map((x) => Number((x * Math.exp(-deltaY * 0.001)).toPrecision(6)));
+  else if (p.name === "angle") v = Number((cur - deltaY * 0.05).toPrecision(6));
+  else {
+    v = cur * Math.exp(-deltaY * 0.001);
+    if (p.min !== undefined && p.min !== null) v = Math.max(v, p.min);
+    v = Number(v.toPrecision(6));
+  }
+  sendSet(p.key, v, mainGroup);
   clearTimeout(mainTimer);
   mainTimer = setTimeout(() => { mainGroup = null; }, 600); // a pause ends the undo step
 }
 
 function startGrab() {
-  const cp = centerParam();
-  if (!cp || !cam) return;
-  grab = { key: cp.key, start: currentValue(cp), x: null, y: null, group: `grab-${++groupId}` };
+  grab = startDrag("view", null, null, "grab");
+  if (!grab) return;
   setMsg("grab: move the mouse, click to place, Esc to cancel");
 }
 function grabMove(e) {
   if (grab.x === null) { grab.x = e.clientX; grab.y = e.clientY; return; }
-  sendSet(grab.key, moveCenter(grab.start, "view", e.clientX - grab.x, e.clientY - grab.y), grab.group);
+  sendSet(grab.key, dragValue(grab, e.clientX - grab.x, e.clientY - grab.y), grab.group);
 }
 
 // ---------------------------------------------------------------- messages from the server
