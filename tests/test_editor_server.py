@@ -449,6 +449,31 @@ def test_camera_is_relayed_to_the_viewer_and_the_other_tabs(editor):
     assert model.version == 0  # the camera is not a document change
 
 
+def test_a_flood_of_jobs_queues_one_of_each_kind(editor):
+    client, model, viewer, _ = editor
+    pending = concurrent.futures.Future()
+    calls = []
+
+    def slow_export(fmt, edge_length):
+        calls.append(fmt)
+        return pending
+
+    viewer.export = slow_export
+    with connect(client) as ws:
+        next_msg(ws, "state")
+        for i in range(50):
+            ws.send_text(json.dumps({"op": "export", "format": "stl", "edge_length": 0.05, "seq": i}))
+        for _ in range(49):
+            assert "already running" in next_msg(ws, "error")["message"]
+        assert calls == ["stl"]
+        pending.set_result(b"solid x\nendsolid x\n")
+        assert next_msg(ws, "result")["op"] == "export"
+        ws.send_text(json.dumps({"op": "export", "format": "obj", "edge_length": 0.05, "seq": 99}))
+        ws.send_text(json.dumps({"op": "hello"}))
+        next_msg(ws, "state")
+        assert calls == ["stl", "obj"]
+
+
 def test_pick_selects_the_occurrence(editor):
     client, model, viewer, _ = editor
     viewer.pick_result = [0, 0, 0, 1]

@@ -118,6 +118,7 @@ class _Client:
         self.seen_seq = 0
         self.closed = False
         self.has_camera = False
+        self.jobs: set[str] = set()  # worker jobs this client is waiting for (one of each kind)
 
     def put(self, msg: dict) -> None:
         if self.closed:
@@ -451,19 +452,19 @@ class EditorApp:
         elif op == "pick":
             x = _number(msg, "x", 0.0, 1.0)
             y = _number(msg, "y", 0.0, 1.0)
-            self._spawn(self._pick(c, seq, x, y))
+            self._spawn(self._pick(c, seq, x, y), c, "pick")
         elif op == "frame_all":
-            self._spawn(self._frame_all(c, seq))
+            self._spawn(self._frame_all(c, seq), c, "frame_all")
         elif op == "export":
             fmt = msg.get("format", "stl")
             if not isinstance(fmt, str) or fmt.lower() not in EXPORT_FORMATS:
                 raise MessageError("format", f"expected one of {', '.join(EXPORT_FORMATS)}, got {_show(fmt)}")
             edge = _number(msg, "edge_length", 1e-3, 10.0, default=0.02)
-            self._spawn(self._export(c, seq, fmt.lower(), edge))
+            self._spawn(self._export(c, seq, fmt.lower(), edge), c, "export")
         elif op == "screenshot":
-            self._spawn(self._screenshot(c, seq))
+            self._spawn(self._screenshot(c, seq), c, "screenshot")
         elif op == "compare":
-            self._spawn(self._compare(c, seq))
+            self._spawn(self._compare(c, seq), c, "compare")
         elif op == "fit_start":
             self._fit_start(c, seq, msg)
         elif op == "fit_stop":
@@ -471,8 +472,15 @@ class EditorApp:
 
     # -- long jobs on the worker ------------------------------------------------------------------------
 
-    def _spawn(self, coro) -> None:
+    def _spawn(self, coro, c: _Client | None = None, op: str | None = None) -> None:
+        if c is not None:
+            if op in c.jobs:
+                coro.close()
+                raise MessageError("op", f"{op} is already running")
+            c.jobs.add(op)
         task = asyncio.ensure_future(coro)
+        if c is not None:
+            task.add_done_callback(lambda t: c.jobs.discard(op))
         self.tasks.append(task)
         task.add_done_callback(lambda t: t in self.tasks and self.tasks.remove(t))
 

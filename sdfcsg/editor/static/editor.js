@@ -457,7 +457,7 @@ function onError(m) {
   const key = m.key;
   const slot = key ? document.querySelector(`[data-err-for="${CSS.escape(key)}"]`) : null;
   if (slot) { slot.textContent = m.message; fieldErrors.set(key, m.message); return; }
-  if (["name", "path", "type", "parent", "index", "with", "k", "op"].includes(key) || !key) {
+  if (["name", "path", "type", "parent", "index", "with", "k"].includes(key) || (!key && !m.op)) {
     if (m.op === "fit") { $("fit-err").textContent = m.message; return; }
     $("tree-err").textContent = m.message;
   }
