@@ -15,7 +15,10 @@ Measured (targets of issue 19 side by side):
   per second during the drag;
 * structural edit: "Add primitive" to the N=8 scene -> its first frame (a new kernel); the first
   add of the process and the median of the later ones (add, undo, add... the same kernels);
-* ``sdfcsg edit examples/holes.json`` -> first frame in an already open browser.
+* ``sdfcsg edit examples/holes.json`` -> first frame in an already open browser: with an empty
+  Dr.Jit kernel cache (``open_cold``, a first run) and the second run on that cache.
+
+Every ``sdfcsg edit`` here runs on a kernel cache of its own, new at the start of the benchmark.
 
 Results go to ``benchmarks/output/results.json`` under ``"editor"`` (``--write-results``: the
 tracked ``benchmarks/results.json``, other keys kept).
@@ -46,15 +49,31 @@ CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-d
                  "--disable-background-networking", "--disable-component-update", "--no-first-run"]
 TARGETS = {"edit_median_ms": 50.0, "edit_p95_ms": 100.0, "edit_busy_median_ms": 50.0, "edit_busy_p95_ms": 100.0,
            "orbit_fps_n8": 20.0, "orbit_fps_n64": 10.0,
-           "add_first_frame_ms": 300.0, "open_to_first_frame_s": 2.0}
+           "add_first_frame_ms": 300.0, "open_to_first_frame_s": 2.0, "open_cold_to_first_frame_s": 2.0}
 HIGHER_IS_BETTER = {"orbit_fps_n8", "orbit_fps_n64"}
+#: Why a target can be missed (printed next to a miss).
+NOTES = {
+    "edit_busy": "the edit waits for the refinement pass under way (one kernel launch of several spp, not "
+                 "interruptible) and for that pass's frame to reach the page",
+    "edit": "the frame needs the 1-spp EditView render, the JPEG encoding and the page's decode; on 2 shared "
+            "cores chromium's software compositing competes with the renderer",
+    "orbit": "each frame re-traces every pixel at 1 spp and the next frame waits for the page's ack; the "
+             "renderer's frame time sets the rate",
+    "add": "a new tree is a new kernel: an LLVM compile of the scene on an empty kernel cache (issue 19 notes "
+           "another issue removes that cost)",
+    "open": "process start, imports, Mitsuba's variant, the scene's first kernel compile",
+}
 
 
-def start(scene: str, res: str = "512x384"):
+def start(scene: str, res: str = "512x384", cache: str | None = None):
+    """``sdfcsg edit`` in a subprocess; ``cache``: its Dr.Jit kernel cache folder (``DRJIT_CACHE_DIR``,
+    as bench_perf's *first*): a fresh one makes every kernel a first compile."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    if cache:
+        env["DRJIT_CACHE_DIR"] = cache
     t0 = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", "sdfcsg.cli", "edit", scene, "--no-browser", "--res", res],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT, env=env)
     out = []
     while True:
         line = proc.stdout.readline()
@@ -194,6 +213,10 @@ def report(res: dict) -> None:
         else:
             verdict = "met" if v <= target else f"missed by {v - target:.3g} {unit} ({v / target:.1f}x)"
         print(f"{k:28s} {v:10.3g} {target:10.3g}  {unit:4s} {verdict}")
+        if verdict != "met":
+            note = NOTES["edit_busy" if k.startswith("edit_busy") else k.split("_")[0]]
+            res.setdefault("notes", {})[k] = note
+            print(f"{'':28s} why: {note}")
     if res.get("add_later_median_ms") is not None:
         print(f"{'add_later_median_ms':28s} {res['add_later_median_ms']:10.3g}  (kernels of an add seen before)")
 
@@ -216,18 +239,22 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp, sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
-            # Opening a scene: command start -> first frame drawn (the browser is already running).
-            proc, url, t0 = start(os.path.join(ROOT, "examples", "holes.json"))
-            try:
-                page = open_page(browser, url)
-                res["open_to_first_frame_s"] = time.perf_counter() - t0
-                page.close()
-            finally:
-                stop(proc)
+            # Opening a scene: command start -> first frame drawn (the browser is already running);
+            # cold: an empty kernel cache (a first run), then warm: the second run on that cache.
+            cache = os.path.join(tmp, "drjit-cache")
+            for which in ("open_cold_to_first_frame_s", "open_to_first_frame_s"):
+                proc, url, t0 = start(os.path.join(ROOT, "examples", "holes.json"), cache=cache)
+                try:
+                    page = open_page(browser, url)
+                    res[which] = time.perf_counter() - t0
+                    page.close()
+                finally:
+                    stop(proc)
             for n in (8, 64):
                 path = os.path.join(tmp, f"n{n}.json")
                 sc.save_scene(sc.Scene(make_body(n)), path)
-                proc, url, _ = start(path)
+                # A fresh kernel cache: the added primitive's kernel is a first compile, as for a user.
+                proc, url, _ = start(path, cache=os.path.join(tmp, f"drjit-cache-{n}"))
                 try:
                     page = open_page(browser, url)
                     if n == 8:
@@ -242,6 +269,7 @@ def main(argv=None) -> int:
                     stop(proc)
         finally:
             browser.close()
+    res = {k: (float(f"{v:.4g}") if isinstance(v, float) else v) for k, v in res.items()}
     report(res)
     path = write_results({"editor": res}, results_path(a.json, a.write_results), keep_others=True,
                          own=frozenset(("editor",)))

@@ -10,6 +10,20 @@ before use, and a bad message gets an ``error`` reply, never a crash.
 The event loop owns the model (every model call runs on it) and never waits on the viewer's
 worker thread: viewer futures are awaited through :func:`asyncio.wrap_future` and the worker's
 callbacks come back with :meth:`asyncio.AbstractEventLoop.call_soon_threadsafe`.
+
+Protocol. Client -> server: ``{"op": ..., "seq": n, ...}`` with the model's ops (``set``,
+``set_field``, ``add``, ``wrap``, ``delete``, ``duplicate``, ``move``, ``rename``, ``select``,
+``lights``, ``set_values``, ``restore``, ``discard_recovery``) and ``undo``, ``redo``, ``save``,
+``save_as`` {name}, ``camera`` {origin, target, up, fov, interactive}, ``aov`` {aov: shaded |
+normal | depth | ao}, ``resize`` {width, height}, ``pick`` {x, y}, ``ack`` {frame}, ``export``
+{format, edge_length}, ``screenshot``, ``compare``, ``frame_all``, ``fit_start`` {keys,
+iterations, lr, targets: [{image: upload id, camera: "view" | "scene"}]}, ``fit_stop``, ``hello``
+(the state again). Server -> client: ``{"type": "state", ...}`` to every tab after each change,
+``{"type": "camera", ...}`` (another tab moved the view), ``{"type": "error", "seq", "key",
+"message"}`` to the sender, ``{"type": "status", ...}`` (the viewer's), ``{"type": "result", "op",
+...}`` (downloads as ``/download/<id>`` urls), ``{"type": "fit", "iteration", "loss"}``, and binary
+frames whose header's ``inputs`` is the receiving tab's last ``seq`` the frame reflects. Target
+images for a fit are uploaded by ``POST /upload`` (the body is the image file).
 """
 
 from __future__ import annotations
