@@ -319,6 +319,33 @@ def test_tree_operations_and_gizmo_drag(editor_page):
     after(v)
     assert tree_names(page) == names0
 
+    # The same move by cut and paste (keyboard), and its undo.
+    click_item("cube")
+    page.get_by_role("img", name="viewport").focus()
+    page.keyboard.press("Control+x")
+    click_item("blob")
+    v = version()
+    page.get_by_role("img", name="viewport").focus()
+    page.keyboard.press("Control+v")
+    after(v)
+    assert blob.get_by_role("treeitem", name="cube", exact=True).count() == 1
+    v = version()
+    page.keyboard.press("Control+z")
+    after(v)
+    assert tree_names(page) == names0
+
+    # Lights: a refused value beside its field.
+    v = version()
+    env = page.get_by_label("lights.env", exact=True)
+    env.fill("-1")
+    env.press("Enter")
+    page.wait_for_function("document.querySelector('[data-err-for=\"lights.env\"]').textContent.length > 0")
+    assert "must be >= 0" in page.locator('[data-err-for="lights.env"]').text_content() and version() == v
+    env.fill("0.5")
+    env.press("Enter")
+    after(v)
+    assert state(page)["lights"]["env"] == pytest.approx(0.5)
+
     click_item("ball")
     v = version()
     page.get_by_role("button", name="Duplicate", exact=True).click()

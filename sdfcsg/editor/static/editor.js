@@ -454,7 +454,8 @@ const fieldErrors = new Map(); // key -> message
 function onError(m) {
   ed.errors.push(m);
   if (m.seq !== null && m.seq !== undefined) pendingInputs.delete(m.seq); // refused: no frame will show it
-  const key = m.key;
+  // The lights' fields are named env / direction / irradiance in the model's messages.
+  const key = ["env", "direction", "irradiance"].includes(m.key) ? `lights.${m.key}` : m.key;
   const slot = key ? document.querySelector(`[data-err-for="${CSS.escape(key)}"]`) : null;
   if (slot) { slot.textContent = m.message; fieldErrors.set(key, m.message); return; }
   if (["name", "path", "type", "parent", "index", "with", "k"].includes(key) || (!key && !m.op)) {
