@@ -558,3 +558,42 @@ def test_edit_command_reports_a_bad_scene_in_one_line(tmp_path, capsys):
     assert "sdfcsg edit: error:" in err and "radius" in err and "must be > 0" in err
     assert main(["edit", str(bad), "--no-browser", "--port", "70000"]) == 2
     assert "--port" in capsys.readouterr().err
+
+
+def test_the_real_server_refuses_foreign_pages_and_survives_oversized_messages(scene_file):
+    """``sdfcsg edit`` under uvicorn: a wrong Origin or token gets HTTP 403 at the handshake; a
+    message over the size limit ends that connection only; the next tab is served."""
+    import subprocess
+    import sys
+
+    ws_client = pytest.importorskip("websockets.sync.client")
+    from websockets.exceptions import ConnectionClosed, InvalidStatus
+
+    proc = subprocess.Popen([sys.executable, "-m", "sdfcsg.cli", "edit", str(scene_file), "--no-browser"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        line = ""
+        for _ in range(200):
+            line = proc.stdout.readline()
+            if "sdfcsg edit: http://" in line or not line:
+                break
+        url = line.split("sdfcsg edit: ")[1].strip()
+        host, token = url.split("//")[1].split("/")[0], url.split("token=")[1]
+        good = f"ws://{host}/ws?token={token}"
+        for uri, origin in [(good, "http://evil.example"), (f"ws://{host}/ws?token=nope", f"http://{host}")]:
+            with pytest.raises(InvalidStatus) as e:
+                ws_client.connect(uri, origin=origin, open_timeout=20)
+            assert e.value.response.status_code == 403
+        with ws_client.connect(good, origin=f"http://{host}", open_timeout=20, max_size=None) as ws:
+            assert json.loads(ws.recv(timeout=30))["type"] == "state"
+            ws.send("x" * (4 << 20))
+            with pytest.raises(ConnectionClosed):
+                for _ in range(1000):
+                    ws.recv(timeout=30)
+        with ws_client.connect(good, origin=f"http://{host}", open_timeout=20, max_size=None) as ws:
+            ws.send(json.dumps({"op": "hello"}))
+            assert json.loads(ws.recv(timeout=30))["type"] == "state"
+    finally:
+        proc.terminate()
+        proc.wait(20)
