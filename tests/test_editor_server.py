@@ -317,6 +317,7 @@ def test_page_and_static_files_need_the_token(editor):
     assert client.get("/?token=wrong").status_code == 403
     r = client.get(f"/?token={TOKEN}")
     assert r.status_code == 200 and 'aria-label="viewport"' in r.text
+    assert "frame-ancestors 'none'" in r.headers["content-security-policy"]
     cookie = r.headers["set-cookie"].lower()
     assert "httponly" in cookie and "samesite=strict" in cookie
     # The cookie now carries the token for the page's own files.

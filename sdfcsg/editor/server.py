@@ -629,8 +629,12 @@ class EditorApp:
 
         if (bad := self._refuse(request)) is not None:
             return bad
-        r = Response(self.static["index.html"], media_type=STATIC_FILES["index.html"],
-                     headers={"Cache-Control": "no-store", "Referrer-Policy": "no-referrer"})
+        r = Response(self.static["index.html"], media_type=STATIC_FILES["index.html"], headers={
+            "Cache-Control": "no-store", "Referrer-Policy": "no-referrer", "X-Frame-Options": "DENY",
+            # Connections to this server only; no other site may frame the page. (Scripts stay
+            # unrestricted: test and benchmark drivers evaluate code in the page.)
+            "Content-Security-Policy": "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; "
+                                       "form-action 'none'"})
         r.set_cookie(self.cookie_name(), self.token, httponly=True, samesite="strict", path="/")
         return r
 
