@@ -372,3 +372,74 @@ def test_tree_operations_and_gizmo_drag(editor_page):
     page.get_by_role("button", name="Undo", exact=True).click()
     after(v)
     assert next(p for p in state(page)["params"] if p["key"] == "cube.center")["value"] == [0.0, 0.0, 0.0]
+
+
+def test_screenshot_compare_fit_and_recovery(browser, scene_file, tmp_path):
+    from PIL import Image
+
+    proc, url = start_editor(scene_file)
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800}, accept_downloads=True)
+    page = ctx.new_page()
+    try:
+        page.goto(url)
+        page.wait_for_function("window.sdfcsgEditor.frames > 0 && window.sdfcsgEditor.state", timeout=120_000)
+        page.wait_for_function("window.sdfcsgEditor.lastFrame.final", timeout=120_000)
+        # Screenshot: a PNG download of the view, used as the fit's target below.
+        with page.expect_download(timeout=60_000) as dl:
+            page.get_by_role("button", name="Screenshot", exact=True).click()
+        target = tmp_path / "target.png"
+        dl.value.save_as(target)
+        assert Image.open(target).size == (512, 384)
+
+        page.get_by_role("button", name="Compare with exact mesh", exact=True).click()
+        page.locator("#compare-out img").wait_for(timeout=300_000)
+        assert "sign_agreement" in page.locator("#compare-out").inner_text()
+
+        # Fit the ball's radius back to the target after an edit: a live loss curve, then Stop
+        # keeps the best values as one undoable edit.
+        page.get_by_role("treeitem", name="ball", exact=True).locator(".item").first.click()
+        page.wait_for_function("window.sdfcsgEditor.state.selection !== null")
+        radius = page.get_by_label("ball.radius", exact=True)
+        radius.fill("0.9")
+        radius.press("Enter")
+        page.wait_for_function("window.sdfcsgEditor.state.version === 1")
+        page.get_by_label("target images").set_input_files(str(target))
+        page.locator("#fit-targets li").wait_for()
+        page.get_by_label("fit ball.radius", exact=True).check()
+        page.get_by_label("iterations").fill("200")
+        page.get_by_role("button", name="Fit", exact=True).click()
+        page.wait_for_function("window.sdfcsgEditor.fit.length >= 3", timeout=300_000)
+        losses = page.evaluate("window.sdfcsgEditor.fit.map(p => p[1])")
+        assert all(x >= 0 for x in losses)
+        page.get_by_role("button", name="Stop", exact=True).click()
+        page.wait_for_function("window.sdfcsgEditor.results.some(r => r.op === 'fit')", timeout=300_000)
+        page.wait_for_function("window.sdfcsgEditor.state.version === 2")
+        fitted = float(radius.input_value())
+        assert fitted != pytest.approx(0.9, abs=1e-6)
+        page.get_by_role("button", name="Undo", exact=True).click()
+        page.wait_for_function("window.sdfcsgEditor.state.version === 3")
+        assert float(radius.input_value()) == pytest.approx(0.9)
+        # Unsaved work goes to the sidecar (autosave every few seconds).
+        sidecar = scene_file.parent / ".holes.json.autosave.json"
+        page.wait_for_timeout(4000)
+        assert sidecar.exists()
+    finally:
+        ctx.close()
+        stop_editor(proc)
+    # Reopening offers the autosaved work; Restore brings it back as one undoable edit.
+    proc, url = start_editor(scene_file)
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    page = ctx.new_page()
+    try:
+        page.goto(url)
+        page.wait_for_function("window.sdfcsgEditor.state", timeout=120_000)
+        page.get_by_role("button", name="Restore", exact=True).wait_for()
+        page.get_by_role("button", name="Restore", exact=True).click()
+        page.wait_for_function("window.sdfcsgEditor.state.version === 1 && window.sdfcsgEditor.state.dirty")
+        page.get_by_role("treeitem", name="ball", exact=True).locator(".item").first.click()
+        page.wait_for_function("window.sdfcsgEditor.state.selection !== null")
+        assert float(page.get_by_label("ball.radius", exact=True).input_value()) == pytest.approx(0.9)
+        assert page.locator("#recovery").is_hidden()
+    finally:
+        ctx.close()
+        stop_editor(proc)
