@@ -19,7 +19,10 @@ let retry = 500;
 function connect() {
   ws = new WebSocket(`ws://${location.host}/ws` + (token ? `?token=${encodeURIComponent(token)}` : ""));
   ws.binaryType = "arraybuffer";
-  ws.onopen = () => { retry = 500; ed.connected = true; $("st-conn").textContent = "connected"; sendResize(); };
+  ws.onopen = () => {
+    retry = 500; ed.connected = true; $("st-conn").textContent = "connected";
+    if ($("resolution").value) sendResize(); // a size chosen before a reconnect
+  };
   ws.onclose = () => {
     ed.connected = false;
     $("st-conn").textContent = "disconnected: retrying";
@@ -82,6 +85,7 @@ function decodeFrame({ header, jpeg, tRecv }) {
 
 function displayed(h, tRecv) {
   const t = performance.now();
+  if (!serverRes) serverRes = `${h.width}x${h.height}`;
   ed.frames += 1;
   ed.lastFrame = h;
   performance.mark("sdfcsg:frame", { detail: h });
@@ -126,8 +130,9 @@ function draw() {
 }
 new ResizeObserver(() => draw()).observe(canvas);
 
+let serverRes = null; // the first frame's size: the resolution the server was started with
 function sendResize() {
-  const v = $("resolution").value;
+  const v = $("resolution").value || serverRes;
   if (!v) return;
   const [w, h] = v.split("x").map(Number);
   send("resize", { width: w, height: h });
