@@ -598,3 +598,16 @@ def test_the_real_server_refuses_foreign_pages_and_survives_oversized_messages(s
     finally:
         proc.terminate()
         proc.wait(20)
+
+
+def test_a_new_scene_is_saved_under_a_name_in_the_working_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    model = EditorModel(None)
+    app = create_app(model, FakeViewer(), TOKEN, host="127.0.0.1", port=PORT)
+    with TestClient(app, base_url=ORIGIN) as client, connect(client) as ws:
+        assert next_msg(ws, "state")["file"] is None
+        ws.send_text(json.dumps({"op": "save", "seq": 1}))
+        assert next_msg(ws, "error")["key"] == "name"  # the page then asks for a name
+        ws.send_text(json.dumps({"op": "save_as", "name": "new.json", "seq": 2}))
+        assert next_msg(ws, "state")["file"] == "new.json"
+    assert json.loads((tmp_path / "new.json").read_text())["body"]["type"] == "sphere"
