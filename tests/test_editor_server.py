@@ -611,3 +611,32 @@ def test_a_new_scene_is_saved_under_a_name_in_the_working_folder(tmp_path, monke
         ws.send_text(json.dumps({"op": "save_as", "name": "new.json", "seq": 2}))
         assert next_msg(ws, "state")["file"] == "new.json"
     assert json.loads((tmp_path / "new.json").read_text())["body"]["type"] == "sphere"
+
+
+def test_a_diverging_fit_sends_valid_json(editor):
+    client, model, viewer, _ = editor
+
+    def fit(targets, keys, iterations=100, lr=0.02, on_progress=None):
+        on_progress(0, float("nan"), {})
+        f = concurrent.futures.Future()
+        f.set_result({"values": {}, "loss": [float("nan"), float("inf")]})
+        return f
+
+    viewer.fit = fit
+    buf = io.BytesIO()
+    Image.new("RGB", (4, 4)).save(buf, "PNG")
+    uid = client.post(f"/upload?token={TOKEN}", content=buf.getvalue()).json()["id"]
+
+    def strict(text):
+        return json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in a message"))
+
+    with connect(client) as ws:
+        next_msg(ws, "state")
+        ws.send_text(json.dumps({"op": "fit_start", "keys": ["ball.radius"], "targets": [{"image": uid}], "seq": 1}))
+        seen = []
+        while not any(m.get("type") == "result" for m in seen):
+            m = ws.receive()
+            if m.get("text") is not None:
+                seen.append(strict(m["text"]))
+        assert {"type": "fit", "iteration": 0, "loss": None} in seen
+        assert seen[-1]["loss"] == [None, None]

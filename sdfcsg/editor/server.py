@@ -40,7 +40,6 @@ import os
 import secrets
 import socket
 import sys
-import time
 from importlib import resources
 
 log = logging.getLogger("sdfcsg.editor")
@@ -296,12 +295,12 @@ class EditorApp:
             await c.wake.wait()
             c.wake.clear()
             while c.outbox and not c.closed:
-                await ws.send_text(json.dumps(c.outbox.popleft()))
+                await ws.send_text(_dumps(c.outbox.popleft()))
             if c.frame is not None and c.in_flight is None and not c.closed:
                 frame, c.frame = c.frame, None
                 header = _frame_header(frame)
                 header["inputs"] = c.seq_for(int(getattr(frame, "inputs", 0) or 0))
-                h = json.dumps(header).encode()
+                h = _dumps(header).encode()
                 c.in_flight = frame.id
                 await ws.send_bytes(len(h).to_bytes(4, "little") + h + frame.jpeg)
 
@@ -611,12 +610,12 @@ class EditorApp:
                 c.put({"type": "error", "seq": seq, "key": getattr(e, "key", None), "message": str(e)})
                 return
             self.changed(None, None, v0)
-        loss = [float(x) for x in res.get("loss", [])]
+        loss = _json_ready(list(res.get("loss", [])))
         c.put({"type": "result", "op": "fit", "seq": seq, "loss": loss, "values": _json_ready(values)})
 
     # -- HTTP -------------------------------------------------------------------------------------------
 
-    def _refuse(self, request, post: bool = False):
+    def _refuse(self, request):
         from starlette.responses import PlainTextResponse
 
         if not self.host_ok(request.headers) or not self.token_ok(request) or not self.origin_ok(
@@ -667,7 +666,7 @@ class EditorApp:
     async def upload(self, request):
         from starlette.responses import JSONResponse
 
-        if (bad := self._refuse(request, post=True)) is not None:
+        if (bad := self._refuse(request)) is not None:
             return bad
         size = request.headers.get("content-length")
         if size is not None and (not size.isdigit() or int(size) > MAX_UPLOAD):
@@ -709,6 +708,14 @@ def _decode_image(data: bytes):
     except Exception as e:  # noqa: BLE001  (Pillow raises many kinds for broken data)
         raise ValueError(f"upload: not an image Pillow can read ({type(e).__name__})") from None
     return srgb_decode(rgb).astype(np.float32)
+
+
+def _dumps(msg) -> str:
+    """JSON text the page can parse: NaN and infinities (a diverging fit's loss) become null."""
+    try:
+        return json.dumps(msg, allow_nan=False)
+    except (ValueError, TypeError):
+        return json.dumps(_json_ready(msg), allow_nan=False)
 
 
 def _json_ready(obj, depth: int = 0):
@@ -831,9 +838,7 @@ def serve(path=None, host="127.0.0.1", port=0, open_browser=True, allow_paths=()
             threading.Timer(0.3, lambda: webbrowser.open(url)).start()
         if ready is not None:
             ready(url)
-        t0 = time.monotonic()
         server.run(sockets=[sock])
-        log.debug("served %.1f s", time.monotonic() - t0)
     finally:
         viewer.close()
         with contextlib.suppress(Exception):

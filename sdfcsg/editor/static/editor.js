@@ -488,7 +488,10 @@ function onResult(m) {
   else if (m.op === "save" || m.op === "save_as") { setMsg(`saved ${m.file}`); $("saveas-box").hidden = true; }
   else if (m.op === "compare") showCompare(m);
   else if (m.op === "frame_all") frameAll(m.center, m.radius);
-  else if (m.op === "fit") setMsg(`fit done: loss ${m.loss.length ? m.loss[m.loss.length - 1].toPrecision(3) : "-"}`);
+  else if (m.op === "fit") {
+    const last = (m.loss || []).filter((x) => typeof x === "number").pop();
+    setMsg(`fit done: loss ${last !== undefined ? last.toPrecision(3) : "-"}`);
+  }
 }
 
 function frameAll(center, radius) {
