@@ -829,7 +829,7 @@ def serve(path=None, host="127.0.0.1", port=0, open_browser=True, allow_paths=()
             print(f"sdfcsg edit: warning: listening on {host}: anyone with the URL can edit "
                   f"{model.path or 'the scene'}", file=sys.stderr)
         config = uvicorn.Config(app, log_level="warning", ws_max_size=MAX_MESSAGE + 1024, lifespan="on",
-                                ws="websockets-sansio" if _has("websockets") else "wsproto")
+                                ws=_ws_protocol())
         server = uvicorn.Server(config)
         if open_browser:
             import threading
@@ -845,6 +845,16 @@ def serve(path=None, host="127.0.0.1", port=0, open_browser=True, allow_paths=()
             model.autosave()
         sock.close()
     return 0
+
+
+def _ws_protocol() -> str:
+    """uvicorn's websocket implementation: websockets (its sans-I/O one where this uvicorn has it)
+    or wsproto."""
+    from uvicorn.config import WS_PROTOCOLS
+
+    if _has("websockets"):
+        return "websockets-sansio" if "websockets-sansio" in WS_PROTOCOLS else "websockets"
+    return "wsproto"
 
 
 def _is_ip(name: str) -> bool:
