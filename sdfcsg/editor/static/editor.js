@@ -435,7 +435,7 @@ function grabMove(e) {
 
 function onMessage(m) {
   switch (m.type) {
-    case "state": onState(m); break;
+    case "state": { const t = performance.now(); onState(m); ed.stateMs = performance.now() - t; break; }
     case "camera": if (!drag && !gizmoDrag) { cam = { origin: m.origin, target: m.target, up: m.up, fov: m.fov }; if (!initialCam) initialCam = structuredClone(cam); drawGizmo(); } break;
     case "status": onStatus(m); break;
     case "error": onError(m); break;
@@ -531,7 +531,7 @@ function showCompare(m) {
 
 // ---------------------------------------------------------------- state: tree and panels
 
-let lastCatalogue = "", panelSig = "";
+let lastCatalogue = "", panelSig = "", treeSig = "";
 function onState(st) {
   ed.state = st;
   localValues.clear();
@@ -541,11 +541,12 @@ function onState(st) {
   $("redo").disabled = !st.can_redo;
   const cat = JSON.stringify(st.catalogue || {});
   if (cat !== lastCatalogue) { lastCatalogue = cat; fillCatalogue(st.catalogue || {}); }
-  renderTree(st);
+  // Value edits (a drag: one state per frame) leave the tree and the panel's layout as they are.
+  const tsig = JSON.stringify([st.tree, st.selection, cutPath]);
+  if (tsig !== treeSig) { treeSig = tsig; renderTree(st); }
   const sig = JSON.stringify([st.selection, st.structure, (st.params || []).map((p) => p.key), (st.fields || []).map((f) => f.key)]);
-  if (sig !== panelSig) { panelSig = sig; buildPanel(st); } else updatePanel(st);
+  if (sig !== panelSig) { panelSig = sig; buildPanel(st); renderFitKeys(); } else updatePanel(st);
   renderLights(st.lights || {});
-  renderFitKeys();
   const rec = st.recovery;
   $("recovery").hidden = !rec;
   if (rec) $("recovery-text").textContent = `Unsaved work from ${rec.saved || "an earlier session"} was found (${rec.sidecar || "autosave"}).`;
