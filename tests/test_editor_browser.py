@@ -41,9 +41,9 @@ def chromium_path() -> str | None:
     return None
 
 
-def start_editor(scene, *extra, timeout=120):
+def start_editor(scene, *extra, timeout=120, env=None):
     """``sdfcsg edit scene --no-browser`` in a subprocess; returns (process, url)."""
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
     proc = subprocess.Popen([sys.executable, "-m", "sdfcsg.cli", "edit", str(scene), "--no-browser", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
     t0 = time.monotonic()
@@ -442,4 +442,50 @@ def test_screenshot_compare_fit_and_recovery(browser, scene_file, tmp_path):
         assert page.locator("#recovery").is_hidden()
     finally:
         ctx.close()
+        stop_editor(proc)
+
+
+def test_the_page_takes_input_and_shows_a_busy_mark_while_a_kernel_compiles(browser, tmp_path):
+    import sdfcsg as sc
+
+    rng = np.random.default_rng(7)
+    body = sc.union(*[sc.sphere(0.18, center=tuple(float(x) for x in rng.uniform(-1, 1, 3))) for _ in range(48)])
+    scene = tmp_path / "many.json"
+    sc.save_scene(sc.Scene(body), scene)
+    # An empty kernel cache: the added primitive's kernel is a real compile.
+    proc, url = start_editor(scene, env={"DRJIT_CACHE_DIR": str(tmp_path / "kernels")})
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    try:
+        page.goto(url)
+        page.wait_for_function("window.sdfcsgEditor.frames > 0 && window.sdfcsgEditor.state", timeout=300_000)
+        page.wait_for_function("window.sdfcsgEditor.lastFrame.final", timeout=300_000)
+        page.evaluate("""() => {
+            window.__busy = [];
+            const el = document.getElementById("busy");
+            new MutationObserver(() => window.__busy.push([!el.hidden, window.sdfcsgEditor.sent]))
+                .observe(el, {attributes: true});
+            // A drag that goes on through the compile: pointer events every animation frame.
+            const c = document.getElementById("viewport"), r = c.getBoundingClientRect();
+            const ev = (type, x) => c.dispatchEvent(new PointerEvent(type, {clientX: x, clientY: r.top + 100,
+                button: 0, buttons: 1, pointerId: 3, bubbles: true}));
+            ev("pointerdown", r.left + 100);
+            let i = 0;
+            window.__dragging = true;
+            const step = () => { if (!window.__dragging) return; ev("pointermove", r.left + 100 + (i++ % 200));
+                                 requestAnimationFrame(step); };
+            requestAnimationFrame(step);
+        }""")
+        v = state(page)["version"]
+        page.get_by_role("button", name="Add primitive", exact=True).click()
+        page.wait_for_function(f"window.sdfcsgEditor.lastFrame.version > {v}", timeout=300_000)
+        page.wait_for_function("window.__busy.length >= 2 && !window.__busy[window.__busy.length - 1][0]",
+                               timeout=60_000)
+        page.evaluate("window.__dragging = false")
+        marks = page.evaluate("window.__busy")
+        shown = next(m for m in marks if m[0])
+        hidden = next(m for m in marks[marks.index(shown):] if not m[0])
+        assert hidden[1] > shown[1]  # messages went out while the kernel compiled
+        assert page.locator("#busy").is_hidden()
+    finally:
+        page.close()
         stop_editor(proc)

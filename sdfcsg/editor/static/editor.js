@@ -46,6 +46,7 @@ function send(op, fields = {}, kind = null) {
     if (pendingInputs.size > 500) pendingInputs.delete(pendingInputs.keys().next().value);
   }
   ws.send(JSON.stringify({ op, seq: s, ...fields }));
+  ed.sent = s;
   return s;
 }
 
