@@ -640,3 +640,23 @@ def test_a_diverging_fit_sends_valid_json(editor):
                 seen.append(strict(m["text"]))
         assert {"type": "fit", "iteration": 0, "loss": None} in seen
         assert seen[-1]["loss"] == [None, None]
+
+
+def test_frame_all_bounds_are_the_bodys_and_finite_with_a_half_space():
+    from sdfcsg.editor.server import _body_bounds
+
+    doc = json.load(open(HOLES))
+    b = _body_bounds(doc)  # the cube (side 1.6) bounds the ball-and-cube intersection
+    assert b["center"] == pytest.approx([0, 0, 0]) and b["radius"] == pytest.approx(0.8 * 3 ** 0.5, rel=1e-3)
+    doc["body"] = {"type": "union", "children": [doc["body"], {"type": "plane", "normal": [0, 0, 1], "offset": -1.0}]}
+    b = _body_bounds(doc)
+    assert all(np.isfinite(b["center"])) and 0 < b["radius"] < 10
+
+
+def test_frame_all_replies_with_the_bounds(editor):
+    client, *_ = editor
+    with connect(client) as ws:
+        next_msg(ws, "state")
+        ws.send_text(json.dumps({"op": "frame_all", "seq": 4}))
+        res = next_msg(ws, "result")
+        assert res["op"] == "frame_all" and res["seq"] == 4 and res["radius"] == 1.0

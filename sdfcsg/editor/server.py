@@ -743,7 +743,9 @@ def _body_bounds(doc: dict) -> dict:
     import sdfcsg as sc
 
     lo, hi = (np.asarray(v, dtype=float) for v in sc.scene_from_dict(doc).body.bounds())
-    lo, hi = np.clip(lo, -1e6, 1e6), np.clip(hi, -1e6, 1e6)  # half-spaces are unbounded
+    # A half-space is unbounded: frame the finite part (an axis without one spans [-1, 1]).
+    big = ~(np.isfinite(lo) & np.isfinite(hi)) | (hi - lo > 1e6)
+    lo, hi = np.where(big, -1.0, lo), np.where(big, 1.0, hi)
     return {"center": ((lo + hi) / 2).tolist(), "radius": float(np.linalg.norm(hi - lo) / 2) or 1.0}
 
 
