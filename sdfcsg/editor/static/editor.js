@@ -133,11 +133,25 @@ new ResizeObserver(() => draw()).observe(canvas);
 
 let serverRes = null; // the first frame's size: the resolution the server was started with
 function sendResize() {
-  const v = $("resolution").value || serverRes;
+  let v = $("resolution").value || serverRes;
+  if (v === "window") {
+    // The viewport's own pixels (multiples of 4, at most 2048 a side): no scaling, no letterbox.
+    const r = canvas.getBoundingClientRect(), dpr = window.devicePixelRatio || 1;
+    const w = Math.min(2048, Math.max(16, Math.floor((r.width * dpr) / 4) * 4));
+    const h = Math.min(2048, Math.max(16, Math.floor((r.height * dpr) / 4) * 4));
+    v = `${w}x${h}`;
+  }
   if (!v) return;
   const [w, h] = v.split("x").map(Number);
+  if (ed.lastFrame && ed.lastFrame.width === w && ed.lastFrame.height === h) return;
   send("resize", { width: w, height: h });
 }
+let resizeTimer = null;
+window.addEventListener("resize", () => {
+  if ($("resolution").value !== "window") return;
+  clearTimeout(resizeTimer);
+  resizeTimer = setTimeout(sendResize, 300); // a new size reloads the scene: once the window settles
+});
 
 // ---------------------------------------------------------------- camera (orbit state lives here)
 
