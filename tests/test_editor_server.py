@@ -660,3 +660,16 @@ def test_frame_all_replies_with_the_bounds(editor):
         ws.send_text(json.dumps({"op": "frame_all", "seq": 4}))
         res = next_msg(ws, "result")
         assert res["op"] == "frame_all" and res["seq"] == 4 and res["radius"] == 1.0
+
+
+def test_viewer_status_reaches_every_tab(editor):
+    client, model, viewer, app = editor
+    with connect(client) as a, connect(client) as b:
+        next_msg(a, "state")
+        next_msg(b, "state")
+        app.on_status({"compiling": True, "job": None, "spp": 1, "error": None})  # as from the worker
+        for ws in (a, b):
+            m = next_msg(ws, "status")
+            while not m["compiling"]:
+                m = next_msg(ws, "status")
+            assert m["job"] is None

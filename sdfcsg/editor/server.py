@@ -237,15 +237,25 @@ class EditorApp:
                 log.warning("autosave failed: %s", e)
 
     async def _status_loop(self) -> None:
+        # A poll as well as the viewer's on_status callback: a viewer without one is still shown.
         while True:
             await asyncio.sleep(STATUS_S)
             try:
-                status = dict(self.viewer.status)
+                self._status_changed(dict(self.viewer.status))
             except Exception:  # noqa: BLE001
                 continue
-            if status != self.last_status:
-                self.last_status = status
-                self.broadcast({"type": "status", **status})
+
+    def on_status(self, status) -> None:
+        """The viewer's status callback (worker thread): the compiling mark shows at once."""
+        loop = self.loop
+        if loop is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._status_changed, dict(status))
+
+    def _status_changed(self, status: dict) -> None:
+        if status != self.last_status:
+            self.last_status = status
+            self.broadcast({"type": "status", **status})
 
     # -- sending ----------------------------------------------------------------------------------------
 
@@ -781,14 +791,14 @@ def create_app(model, viewer, token: str, host: str | None = None, port: int | N
 
 
 class _FrameRelay:
-    """Forwards the viewer's frames to the app, which exists only after the viewer started."""
+    """Forwards the viewer's callbacks (frames, status) to the app, made after the viewer."""
 
     def __init__(self):
         self.target = None
 
-    def __call__(self, frame):
+    def __call__(self, item):
         if self.target is not None:
-            self.target(frame)
+            self.target(item)
 
 
 def serve(path=None, host="127.0.0.1", port=0, open_browser=True, allow_paths=(), resolution=(512, 384),
@@ -818,11 +828,13 @@ def serve(path=None, host="127.0.0.1", port=0, open_browser=True, allow_paths=()
     sock.listen(128)  # connections wait in the backlog from now on, before uvicorn takes over
     port = sock.getsockname()[1]
     token = secrets.token_urlsafe(32)
-    relay = _FrameRelay()
-    viewer = Viewer(relay, resolution=tuple(resolution), base=model.folder, allow_paths=tuple(allow_paths))
+    relay, status_relay = _FrameRelay(), _FrameRelay()
+    viewer = Viewer(relay, resolution=tuple(resolution), base=model.folder, allow_paths=tuple(allow_paths),
+                    on_status=status_relay)
     try:
         app = create_app(model, viewer, token, host=host, port=port)
         relay.target = app.state.editor.on_frame
+        status_relay.target = app.state.editor.on_status
         viewer.submit(model.document(), model.version, model.structure, model.values())
         shown = f"[{host}]" if ":" in host else host
         url = f"http://{shown}:{port}/?token={token}"
