@@ -255,8 +255,8 @@ def test_keyboard_undo_and_names_of_the_contract(editor_page):
     page.wait_for_function("window.sdfcsgEditor.frames > 0 && window.sdfcsgEditor.state", timeout=120_000)
     for name in ("Save", "Undo", "Redo", "Export mesh", "Screenshot", "Add primitive", "Compare with exact mesh",
                  "Fit", "Stop"):
-        # Unique even as a substring match (Playwright's default), so scripts need no exact=True.
-        assert page.get_by_role("button", name=name).count() == 1, name
+        assert page.get_by_role("button", name=name, exact=True).count() == 1, name
+    assert page.get_by_role("button", name="Save as…", exact=True).count() == 1
     for name in ("ball", "cube"):
         assert page.get_by_role("treeitem", name=name, exact=True).count() == 1, name
     assert page.get_by_role("treeitem", name="hole", exact=True).count() == 3  # a shared node, three uses

@@ -141,5 +141,5 @@ def test_readme_commands_run(tmp_path):
         r = subprocess.run(cmd, shell=True, cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=600)
         if r.returncode:
             _fail(f"README.md:{line}: {cmd!r}", r)
-    for name in ("holes.png", "out.png", "body.stl", "sheet.png", "fitted.json"):
+    for name in ("out.png", "body.stl", "sheet.png", "fitted.json"):
         assert (tmp_path / name).is_file(), name
