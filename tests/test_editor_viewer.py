@@ -330,6 +330,10 @@ def test_export_watertight_in_each_format(make_viewer):
     for bad in (("exe", 0.1), (".stl", 0.1), (3, 0.1), ("stl", -1), ("stl", 0), ("stl", math.inf), ("stl", "0.1")):
         with pytest.raises(ValueError):
             v.export(*bad)
+    with pytest.raises(ValueError, match="^export stl: body 'difference' is empty"):
+        v.export("stl", 1e4).result(timeout=60)
+    with pytest.raises(ValueError, match="max_samples"):
+        v.export("stl", 1e-6).result(timeout=60)
 
 
 def test_export_follows_the_latest_document(make_viewer):

@@ -777,7 +777,10 @@ class Viewer:
         self._sync()
         with tempfile.TemporaryDirectory(prefix="sdfcsg-export-") as tmp:
             path = os.path.join(tmp, "body." + fmt)
-            self._scene.body.export(path, edge_length=edge)
+            try:
+                self._scene.body.export(path, edge_length=edge)
+            except ValueError as e:  # (its message names the file: here a temporary one)
+                raise ValueError(str(e).replace(path, f"export {fmt}")) from None
             with open(path, "rb") as f:
                 return f.read()
 
