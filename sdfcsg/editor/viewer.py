@@ -2,10 +2,13 @@
 
 Every Dr.Jit and Mitsuba call of the editor happens on the :class:`Viewer`'s worker thread: it
 builds the body from the submitted scene-file dict, keeps the loaded Mitsuba scene and an
-:class:`sdfcsg.EditView` while the structure and the lights stay the same (then a parameter
-edit is only ``body.set_params``), renders the first frame after a change at 1 spp and, at
-rest, refines it progressively up to ``max_spp``. Other threads only hand it work (latest
-wins) and get frames through ``on_frame`` and results through futures.
+:class:`sdfcsg.EditView` while the structure stays the same (then a parameter edit is only
+``body.set_params``; camera changes, light intensities and the directional light's direction
+are written through ``mi.traverse``), renders the first frame after a change at 1 spp and, at
+rest, refines it progressively up to ``max_spp``. A new structure, other lights, AOV or frame
+size load a new scene (a new kernel); the last few loaded scenes are kept, so an undo of a
+structural edit shows its kept scene again. Other threads only hand it work (latest wins) and
+get frames through ``on_frame`` and results through futures.
 
 >>> viewer = Viewer(on_frame=lambda f: (send(f), viewer.ack(f.id)))
 >>> viewer.submit(model.document(), model.version, model.structure, model.values())
