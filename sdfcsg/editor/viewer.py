@@ -147,7 +147,8 @@ class Viewer:
     """Frames of an edited scene from one worker thread that owns Dr.Jit (see the module doc).
 
     ``on_frame(frame)`` is called from the worker with each :class:`Frame`; one frame is in
-    flight at a time: the next comes only after :meth:`ack` of this one. ``on_status(status)``
+    flight at a time: the next comes only after :meth:`ack` of this one (a change that comes
+    meanwhile is rendered at once, and its frame sent at the ack). ``on_status(status)``
     (optional) is called from the worker with :attr:`status` whenever it changes (a compile
     starts or ends, a job, an error), so a page can show a busy mark. ``resolution``:
     ``(width, height)``, multiples of 4; ``max_spp``: samples per pixel refinement stops at;
@@ -178,6 +179,7 @@ class Viewer:
         self._interactive = False
         self._last_input = 0.0
         self._in_flight: int | None = None
+        self._held: Frame | None = None  # rendered while one was in flight: sent at its ack
         self._jobs: deque = deque()
         self._closed = False
         self._fit_stop = threading.Event()
@@ -406,14 +408,17 @@ class Viewer:
                 while task is None:
                     if self._closed:
                         return
+                    if self._in_flight is None and self._held is not None:
+                        task = "send"
+                        break
                     if self._jobs:
                         task = self._jobs.popleft()
                         break
                     wait = None
-                    if self._in_flight is None:
-                        if self._changes_pending():
-                            task = "frame"
-                            break
+                    if self._changes_pending():  # (while one is in flight too: held until its ack)
+                        task = "frame"
+                        break
+                    if self._in_flight is None and self._held is None:
                         if self._can_refine():
                             delay = REST_SECONDS if self._interactive else REFINE_DELAY
                             rest = self._last_input + delay - time.monotonic()
@@ -422,7 +427,11 @@ class Viewer:
                                 break
                             wait = rest
                     self._cond.wait(wait)
-            if task == "frame":
+            if task == "send":
+                with self._cond:
+                    frame, self._held = self._held, None
+                self._deliver(frame)
+            elif task == "frame":
                 try:
                     self._step()
                 except Exception as e:  # never end the worker: say so and wait for the next change
@@ -738,11 +747,24 @@ class Viewer:
         buf = io.BytesIO()
         Image.fromarray(self._display(), "RGB").save(buf, "JPEG", quality=JPEG_QUALITY)
         h, w = self._acc.shape[:2]
-        self._frame_id += 1
-        frame = Frame(id=self._frame_id, version=self._version, spp=self._acc_spp, width=w, height=h,
+        frame = Frame(id=0, version=self._version, spp=self._acc_spp, width=w, height=h,
                       aov=self._loaded[0], jpeg=buf.getvalue(), render_ms=render_ms, compiled=compiled,
                       final=self._acc_spp >= self.max_spp, inputs=self._inputs, error=error)
         with self._cond:
+            if self._in_flight is not None:  # the newest frame waits for the ack (a held one is replaced)
+                if self._held is not None:
+                    frame.compiled = frame.compiled or self._held.compiled
+                    frame.error = frame.error or self._held.error
+                self._held = frame
+                return
+            self._held = None
+        self._deliver(frame)
+
+    def _deliver(self, frame: Frame) -> None:
+        """``on_frame(frame)`` with the next id; it is in flight until its ack."""
+        with self._cond:
+            self._frame_id += 1
+            frame.id = self._frame_id
             self._in_flight = frame.id  # before on_frame, which may ack at once
         try:
             self._on_frame(frame)
