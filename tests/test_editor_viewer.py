@@ -334,6 +334,9 @@ def test_export_watertight_in_each_format(make_viewer):
         v.export("stl", 1e4).result(timeout=60)
     with pytest.raises(ValueError, match="max_samples"):
         v.export("stl", 1e-6).result(timeout=60)
+    # A grid the library would mesh (5e8 samples, minutes and gigabytes) is refused for the page.
+    with pytest.raises(ValueError, match="max_samples"):
+        v.export("stl", 0.002).result(timeout=60)
 
 
 def test_export_follows_the_latest_document(make_viewer):
@@ -352,6 +355,15 @@ def test_compare_figures_and_sheet(make_viewer):
     assert out["sign_agreement"] > 0.99 and out["volume_rel_err"] < 0.05
     assert out["sheet_png"][:8] == b"\x89PNG\r\n\x1a\n"
     json.dumps({k: val for k, val in out.items() if k != "sheet_png"}, allow_nan=False)  # JSON-ready
+
+
+def test_compare_grid_follows_the_body_scale(make_viewer):
+    # At 0.02 a radius-40 ball would be a 4,000^3 grid; the page's compare samples it as the unit one.
+    doc = sc.scene_to_dict(sc.Scene(body=sc.sphere(40.0, name="ball"),
+                                    camera=sc.Camera(origin=(160, 120, 80), target=(0, 0, 0))))
+    v, sink, doc, first = started(make_viewer, doc=doc)
+    out = v.compare().result(timeout=300)
+    assert out["edge_length"] == pytest.approx(0.8) and out["volume_rel_err"] < 0.05
 
 
 def test_screenshot_png(make_viewer):

@@ -51,6 +51,12 @@ PICK_REFINE = 64
 PICK_ROUNDS = 4
 #: Mesh formats of :meth:`Viewer.export`.
 EXPORT_FORMATS = ("stl", "obj", "ply", "glb", "3mf")
+#: Largest sampling grid of an export from the page (256 MiB of float32): a small edge on a big
+#: body is refused with the mesher's own message instead of holding the worker for minutes.
+EXPORT_MAX_SAMPLES = 1 << 26
+#: The compare job's grid edge as a share of the body's largest extent (about `sdfcsg compare`'s
+#: 0.02 for the unit-scale examples), so its meshes have a bounded size at any scale.
+COMPARE_EDGE_FRACTION = 0.01
 #: AOVs the viewer can show (None: the shaded image).
 VIEW_AOVS = (None, "normal", "depth", "ao", "mask", "albedo")
 #: Loaded scenes kept besides the shown one (by structure, lights, AOV and size): an undo of a
@@ -803,7 +809,7 @@ class Viewer:
         with tempfile.TemporaryDirectory(prefix="sdfcsg-export-") as tmp:
             path = os.path.join(tmp, "body." + fmt)
             try:
-                self._scene.body.export(path, edge_length=edge)
+                self._scene.body.export(path, edge_length=edge, max_samples=EXPORT_MAX_SAMPLES)
             except ValueError as e:  # (its message names the file: here a temporary one)
                 raise ValueError(str(e).replace(path, f"export {fmt}")) from None
             with open(path, "rb") as f:
@@ -828,7 +834,10 @@ class Viewer:
         self._sync()
         with tempfile.TemporaryDirectory(prefix="sdfcsg-compare-") as tmp:
             sheet = os.path.join(tmp, "sheet.png")
-            report = compare(self._scene.body, sheet=sheet)
+            body = self._scene.body
+            lo, hi = (np.asarray(v, dtype=np.float64) for v in body.bounds())
+            extent = float(np.max(hi - lo)) if np.all(np.isfinite(hi - lo)) and np.all(hi > lo) else 2.0
+            report = compare(body, sheet=sheet, edge_length=COMPARE_EDGE_FRACTION * extent)
             out = _plain_json(report.to_dict())
             out.pop("sheet", None)
             if os.path.exists(sheet):
