@@ -385,16 +385,37 @@ def test_add_to_root_and_to_a_boolean(holes, parts):
     assert parts.selection == [3] and node_at(parts.document(), [3])["type"] == "cone"
 
 
-def test_add_places_at_the_selection(parts):
-    parts.apply({"op": "select", "path": [1, 0]})  # box b at (0.1, 0, 0) inside translate (1, 2, 3)
-    parts.apply({"op": "add", "type": "sphere", "parent": None})
-    new = node_at(parts.document(), parts.selection)
-    assert np.allclose(new["center"], [1.1, 2.0, 3.0])
-    parts.apply({"op": "add", "type": "sphere", "parent": []})
-    assert np.allclose(node_at(parts.document(), parts.selection)["center"], [1.1, 2.0, 3.0])
+def _world_box(model, path):
+    """The world box of the node at ``path`` (its bounds through the transforms above it)."""
+    body = sc.scene_from_dict(model.document()).body
+    chain, node = [], body
+    for i in path:
+        chain.append(node)
+        node = node.children[i]
+    lo, hi = node.bounds()
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    for t in reversed(chain):
+        if isinstance(t, sc.Translate):
+            corners = corners + np.asarray(t.to_dict()["offset"])
+    return corners.min(axis=0), corners.max(axis=0)
+
+
+def test_add_places_beside_the_selection(parts):
+    # box b at (0.1, 0, 0) inside translate (1, 2, 3): the new sphere touches its box on the +x side.
+    parts.apply({"op": "select", "path": [1, 0]})
+    blo, bhi = _world_box(parts, [1, 0])
+    for parent in (None, []):
+        parts.apply({"op": "select", "path": [1, 0]})
+        parts.apply({"op": "add", "type": "sphere", "parent": parent})
+        slo, shi = _world_box(parts, parts.selection)
+        assert slo[0] == pytest.approx(bhi[0], abs=1e-6)
+        assert np.allclose(0.5 * (slo + shi)[1:], 0.5 * (blo + bhi)[1:])
+    # Without a selection: beside the whole body.
     parts.apply({"op": "select", "path": None})
+    lo, hi = sc.scene_from_dict(parts.document()).body.bounds()
     parts.apply({"op": "add", "type": "capsule", "parent": None})
-    assert node_at(parts.document(), parts.selection)["center"] == [0.0, 0.0, 0.0]
+    clo, chi = _world_box(parts, parts.selection)
+    assert clo[0] == pytest.approx(hi[0], abs=1e-6) and np.allclose(0.5 * (clo + chi)[1:], 0.5 * (lo + hi)[1:])
 
 
 @pytest.mark.parametrize("op,key", [({"type": "union"}, "type"), ({"type": "nope"}, "type"), ({"type": 3}, "type"),

@@ -197,6 +197,27 @@ def _box_center_size(node) -> tuple[np.ndarray, float]:
     return center, size if math.isfinite(size) and size > 0 else 1.0
 
 
+def _beside(nodes, type_name) -> np.ndarray:
+    """Where a new primitive of ``type_name`` (default size) goes: touching the world box of the
+    last of ``nodes`` (a chain from the root) on its +x side, centred on it in y and z, so that it
+    shows beside the selection instead of inside it; the origin for an unbounded selection."""
+    cls = REGISTRY.get(type_name) if isinstance(type_name, str) else None
+    if cls is None or not issubclass(cls, Primitive):
+        return np.zeros(3)  # (the type is refused, naming it, by _new_primitive)
+    lo, hi = (np.asarray(v, dtype=np.float64) for v in nodes[-1].bounds())
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo <= hi)):
+        return np.zeros(3)
+    M, t = _frame(nodes[:-1])
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    world = corners @ M.T + t
+    wlo, whi = world.min(axis=0), world.max(axis=0)
+    nlo, nhi = cls().bounds()
+    half = float(0.5 * (nhi[0] - nlo[0])) if np.isfinite(nhi[0] - nlo[0]) else 0.5
+    center = 0.5 * (wlo + whi)
+    center[0] = whi[0] + half
+    return center
+
+
 # ---------------------------------------------------------------------------------------------
 # The model
 # ---------------------------------------------------------------------------------------------
@@ -801,11 +822,9 @@ class EditorModel:
         taken = self._taken()
         if self.selection is not None:
             _, snodes = self._resolve(self.selection)
-            c, _ = _box_center_size(snodes[-1])
-            M, t = _frame(snodes[:-1])
-            world = M @ c + t
         else:
-            world = np.zeros(3)
+            snodes = [self._scene.body]
+        world = _beside(snodes, op.get("type"))
         if parent is None:
             root = work["body"]
             new = self._new_primitive(op.get("type"), world, taken, "type")
