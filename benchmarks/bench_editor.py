@@ -221,13 +221,33 @@ def report(res: dict) -> None:
         print(f"{'add_later_median_ms':28s} {res['add_later_median_ms']:10.3g}  (kernels of an add seen before)")
 
 
+def markdown(res: dict) -> str:
+    """The results as the markdown table of benchmarks/README.md (``--table`` prints it)."""
+    rows = [f"Editor, {res['resolution']}, {res['machine']}:", "", "| measure | measured | target |", "|---|---|---|"]
+    for k, target in TARGETS.items():
+        if res.get(k) is not None:
+            unit = "fps" if k in HIGHER_IS_BETTER else ("s" if k.endswith("_s") else "ms")
+            rows.append(f"| `{k}` | {res[k]:.3g} {unit} | {target:.3g} {unit} |")
+    if res.get("add_later_median_ms") is not None:
+        rows.append(f"| `add_later_median_ms` (kernels seen before) | {res['add_later_median_ms']:.3g} ms | - |")
+    return "\n".join(rows)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     where = ap.add_mutually_exclusive_group()
     where.add_argument("--json", default=None, help="results file (default: benchmarks/output/results.json)")
     where.add_argument("--write-results", action="store_true", help="write the tracked benchmarks/results.json")
     ap.add_argument("--quick", action="store_true", help="few repeats (a smoke run)")
+    ap.add_argument("--table", action="store_true",
+                    help="print the markdown table of the tracked results.json (measures nothing)")
     a = ap.parse_args(argv)
+    if a.table:
+        import json
+
+        with open(results_path(tracked=True)) as f:
+            print(markdown(json.load(f)["editor"]))
+        return 0
     from playwright.sync_api import sync_playwright
 
     flags = open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else ""
