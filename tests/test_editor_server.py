@@ -4,7 +4,6 @@ uploads and downloads, and malformed messages. The viewer is a small stand-in (n
 tests are about the server and the real EditorModel behind it."""
 
 import concurrent.futures
-import dataclasses
 import io
 import json
 import os
@@ -22,6 +21,7 @@ from starlette.websockets import WebSocketDisconnect  # noqa: E402
 
 from sdfcsg.editor.model import EditorModel  # noqa: E402
 from sdfcsg.editor.server import create_app  # noqa: E402
+from sdfcsg.editor.viewer import Frame  # noqa: E402
 
 HOLES = os.path.join(os.path.dirname(__file__), "..", "examples", "holes.json")
 TOKEN = "test-token-0123456789"
@@ -33,21 +33,6 @@ def _jpeg(color=(128, 64, 32)) -> bytes:
     buf = io.BytesIO()
     Image.new("RGB", (8, 6), color).save(buf, "JPEG")
     return buf.getvalue()
-
-
-@dataclasses.dataclass
-class FakeFrame:
-    id: int
-    version: int
-    spp: int
-    width: int
-    height: int
-    aov: str | None
-    jpeg: bytes
-    render_ms: float
-    compiled: bool
-    final: bool
-    inputs: int
 
 
 class FakeViewer:
@@ -120,9 +105,9 @@ class FakeViewer:
     def stop_fit(self):
         self.fit_stopped.set()
 
-    def frame(self, inputs=0, color=(128, 64, 32)) -> FakeFrame:
+    def frame(self, inputs=0, color=(128, 64, 32)) -> Frame:
         self.frame_id += 1
-        return FakeFrame(self.frame_id, 0, 1, 8, 6, None, _jpeg(color), 1.0, False, False, inputs)
+        return Frame(self.frame_id, 0, 1, 8, 6, None, _jpeg(color), 1.0, False, False, inputs)
 
 
 @pytest.fixture
