@@ -42,24 +42,43 @@ def chromium_path() -> str | None:
 
 
 def start_editor(scene, *extra, timeout=120, env=None):
-    """``sdfcsg edit scene --no-browser`` in a subprocess; returns (process, url)."""
+    """``sdfcsg edit scene --no-browser`` in a subprocess; returns (process, url). Its output is
+    read on a thread into ``proc.output`` (a pipe nobody reads would block the editor once full)
+    and shown when a test fails (see :func:`editor_output`)."""
+    import queue
+    import threading
+
     env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
     proc = subprocess.Popen([sys.executable, "-m", "sdfcsg.cli", "edit", str(scene), "--no-browser", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
-    t0 = time.monotonic()
-    lines = []
-    while time.monotonic() - t0 < timeout:
-        line = proc.stdout.readline()
-        if not line:
-            if proc.poll() is not None:
-                break
-            continue
-        lines.append(line)
+    proc.output = []
+    lines = queue.Queue()
+
+    def drain():
+        for line in proc.stdout:
+            proc.output.append(line)
+            lines.put(line)
+        lines.put(None)
+
+    threading.Thread(target=drain, daemon=True).start()
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            line = lines.get(timeout=max(0.0, deadline - time.monotonic()))
+        except queue.Empty:
+            break
+        if line is None:
+            break
         m = re.search(r"sdfcsg edit: (http://\S+)", line)
         if m:
             return proc, m.group(1)
     proc.kill()
-    raise AssertionError("the editor did not start:\n" + "".join(lines))
+    raise AssertionError("the editor did not start:\n" + "".join(proc.output))
+
+
+def editor_output(proc) -> str:
+    """The editor's output so far (its last 60 lines), for failure messages."""
+    return "".join(proc.output[-60:])
 
 
 def stop_editor(proc):
@@ -103,6 +122,7 @@ def editor_page(browser, scene_file):
     finally:
         ctx.close()
         stop_editor(proc)
+        print("editor output:\n" + editor_output(proc))  # (pytest shows it for a failed test)
     assert errors == [], errors
 
 

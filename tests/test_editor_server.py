@@ -422,6 +422,21 @@ def test_frames_are_binary_with_a_header_and_one_is_in_flight(editor):
         assert viewer.acks == [header["id"]]
 
 
+def test_a_frame_finished_before_the_server_runs_is_not_lost(scene_file):
+    # serve() submits the document before uvicorn starts the app: a fast first frame arrives
+    # while there is no event loop yet; the viewer renders nothing more until it is acked.
+    model, viewer = EditorModel(str(scene_file)), FakeViewer()
+    app = create_app(model, viewer, TOKEN, host="127.0.0.1", port=PORT)
+    app.state.editor.on_frame(viewer.frame())
+    with TestClient(app, base_url=ORIGIN) as client, connect(client) as ws:
+        header, _ = next_frame(ws)
+        assert header["id"] == 1
+        ws.send_text(json.dumps({"op": "ack", "frame": 1}))
+        ws.send_text(json.dumps({"op": "hello"}))
+        next_msg(ws, "state")
+        assert viewer.acks == [1]
+
+
 def test_camera_is_relayed_to_the_viewer_and_the_other_tabs(editor):
     client, model, viewer, _ = editor
     cam = {"origin": [5.0, 0.0, 1.0], "target": [0.0, 0.0, 0.0], "up": [0.0, 0.0, 1.0], "fov": 35.0}

@@ -40,6 +40,7 @@ import os
 import secrets
 import socket
 import sys
+import threading
 from importlib import resources
 
 log = logging.getLogger("sdfcsg.editor")
@@ -166,6 +167,10 @@ class EditorApp:
         self.fit_future = None
         self.tasks: list[asyncio.Task] = []
         self.last_status = None
+        # A frame the viewer finished before the event loop ran (serve() submits the document
+        # first): kept for startup(), since the viewer renders nothing more until it is acked.
+        self._early_frame = None
+        self._loop_lock = threading.Lock()
         self.static = {}
         pkg = resources.files("sdfcsg.editor") / "static"
         for name in STATIC_FILES:
@@ -215,7 +220,11 @@ class EditorApp:
     # -- lifecycle --------------------------------------------------------------------------------------
 
     async def startup(self) -> None:
-        self.loop = asyncio.get_running_loop()
+        with self._loop_lock:
+            self.loop = asyncio.get_running_loop()
+            early, self._early_frame = self._early_frame, None
+        if early is not None:
+            self._frame_ready(early)
         self.tasks = [asyncio.create_task(self._autosave_loop()), asyncio.create_task(self._status_loop())]
 
     async def shutdown(self) -> None:
@@ -268,9 +277,14 @@ class EditorApp:
         return {"type": "state", **self.model.state()}
 
     def on_frame(self, frame) -> None:
-        """The viewer's callback (worker thread): hand the frame to the event loop."""
-        loop = self.loop
-        if loop is not None and not loop.is_closed():
+        """The viewer's callback (worker thread): hand the frame to the event loop (or keep it for
+        :meth:`startup` when the loop does not run yet)."""
+        with self._loop_lock:
+            loop = self.loop
+            if loop is None:
+                self._early_frame = frame
+                return
+        if not loop.is_closed():
             with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
                 loop.call_soon_threadsafe(self._frame_ready, frame)
 
@@ -846,7 +860,6 @@ def serve(path=None, host="127.0.0.1", port=0, open_browser=True, allow_paths=()
                                 ws=_ws_protocol())
         server = uvicorn.Server(config)
         if open_browser:
-            import threading
             import webbrowser
 
             threading.Timer(0.3, lambda: webbrowser.open(url)).start()
