@@ -32,7 +32,8 @@ if __name__ == "__main__":
 
 import drjit as dr  # noqa: E402
 import numpy as np  # noqa: E402
-from drjit.llvm.ad import Array3f, Float, UInt32  # noqa: E402
+
+from sdfcsg.backend import Array3f, Float, UInt32  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_perf import _finish, count_primitives, make_body, morton_order, timed_turns  # noqa: E402
@@ -143,14 +144,14 @@ class Program:
 
 
 def _compile(f, p):
-    """``(values, kernel operations, LLVM seconds)`` of the first evaluation of ``f`` at ``p``."""
+    """``(values, kernel operations, backend compile seconds)`` of the first evaluation of ``f`` at ``p``."""
     dr.kernel_history()
     v = f(p)
     _finish(v)
     kernels = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
     ops = sum(k.get("operation_count", 0) for k in kernels)
-    llvm = sum(k.get("backend_time", 0.0) for k in kernels) / 1e3
-    return np.asarray(v), ops, llvm
+    compile_s = sum(k.get("backend_time", 0.0) for k in kernels) / 1e3
+    return np.asarray(v), ops, compile_s
 
 
 def bench(n: int, points: int, repeats: int) -> dict:
@@ -166,9 +167,9 @@ def bench(n: int, points: int, repeats: int) -> dict:
     evaluators = {"inlined": body._eval, "pruned": accel.PrunedSDF(body), "interpreted": prog}
     ref = None
     for name, f in evaluators.items():
-        v, ops, llvm = _compile(f, p)
+        v, ops, compile_s = _compile(f, p)
         ref = v if ref is None else ref
-        out[name] = {"ops": ops, "llvm_s": llvm, "max_abs_diff": float(np.max(np.abs(v - ref)))}
+        out[name] = {"ops": ops, "compile_s": compile_s, "max_abs_diff": float(np.max(np.abs(v - ref)))}
     # Timed in turns, as bench_perf compares paths (load from other processes hits all alike).
     times = timed_turns([lambda f=f: _finish(f(p)) for f in evaluators.values()], repeats, 1)
     for name, t in zip(evaluators, times):
@@ -183,13 +184,13 @@ def main(argv=None):
     a.add_argument("--repeats", type=int, default=7)
     args = a.parse_args(argv)
     dr.set_flag(dr.JitFlag.KernelHistory, True)
-    print(f"{'N':>5} {'evaluator':<12} {'kernel ops':>10} {'LLVM ms':>8} {'G prim/s':>9} {'vs inlined':>10} "
+    print(f"{'N':>5} {'evaluator':<12} {'kernel ops':>10} {'jit ms':>8} {'G prim/s':>9} {'vs inlined':>10} "
           f"{'max |diff|':>10}")
     for n in args.n:
         r = bench(n, args.points, args.repeats)
         for name in ("inlined", "pruned", "interpreted"):
             e = r[name]
-            print(f"{n:>5} {name:<12} {e['ops']:>10} {1e3 * e['llvm_s']:>8.0f} {e['gprim_s']:>9.2f} "
+            print(f"{n:>5} {name:<12} {e['ops']:>10} {1e3 * e['compile_s']:>8.0f} {e['gprim_s']:>9.2f} "
                   f"{r['inlined']['eval_s'] / e['eval_s']:>9.2f}x {e['max_abs_diff']:>10.2g}")
         for name in ("pruned", "interpreted"):
             if r[name]["max_abs_diff"] > 1e-5:

@@ -32,7 +32,7 @@ import numpy as np
 # isort: off
 import sdfcsg as sc  # first: picks libLLVM before drjit loads
 import drjit as dr
-from drjit.llvm.ad import Array3f64
+from sdfcsg.backend import Array3f64
 # isort: on
 
 from sdfcsg import mesh as M

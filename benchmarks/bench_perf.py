@@ -26,10 +26,10 @@ import numpy as np
 # isort: off
 import sdfcsg as sc  # first: picks libLLVM before drjit/mitsuba load
 import drjit as dr
-from drjit.llvm.ad import Array3f
+from sdfcsg.backend import Array3f
 # isort: on
 
-from sdfcsg import accel, trace
+from sdfcsg import accel, backend, trace
 from sdfcsg.ops import Difference, Intersection, Union
 from sdfcsg.primitives import Box, Cylinder, Sphere
 from sdfcsg.transforms import Translate
@@ -806,7 +806,7 @@ SECTIONS = ("eval", "render", "edit", "growth", "first", "diff")
 def run(config: dict, sections=SECTIONS, log=print) -> dict:
     """Run the benchmark ``sections`` with ``config`` (FULL or QUICK); returns the results dict."""
     res: dict = {"config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in config.items()},
-                 "machine": f"{os.cpu_count()} cores, drjit {dr.__version__}, LLVM backend"}
+                 "machine": f"{os.cpu_count()} cores, drjit {dr.__version__}, {backend.BACKEND.upper()} backend"}
     bodies = {n: make_body(n) for n in sorted(set(config["ns"]) | {config["growth_n"], config["edit_n"],
                                                                   config["diff_n"]})}
     R, W = config["repeats"], config["warmup"]

@@ -4,10 +4,9 @@ Importing this package (after ``mi.set_variant``) registers the ``sdfcsg_body`` 
 proxy) and the ``sdfcsg`` sphere-tracing integrator.
 """
 
-import mitsuba as _mi
+from sdfcsg.backend import set_default_variant as _set_default_variant
 
-if _mi.variant() is None:  # the plugins subclass variant-specific Mitsuba classes
-    _mi.set_variant("llvm_ad_rgb")
+_set_default_variant()  # the plugins subclass variant-specific Mitsuba classes
 
 from . import csg_shape, sphere_tracer  # noqa: E402, F401  (registration happens on import)
 from .csg_shape import register_body  # noqa: F401, E402

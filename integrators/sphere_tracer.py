@@ -89,6 +89,7 @@ import mitsuba as mi
 import numpy as np
 
 from sdfcsg import atoms, trace, visibility
+from sdfcsg.backend import ArrayXf
 from sdfcsg.nodes import cached
 
 from .csg_shape import BOUNDS_PAD, lookup_body, proxies_in, shape_index
@@ -722,12 +723,12 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             data = dr.empty(mi.Float, w * h * c) if keep is None else mi.Float(keep["data"])  # (copied on write)
             # One scatter of all channels (interleaved, as the block stores them): separate scatters
             # into one target would each end the kernel.
-            dr.scatter(data, dr.llvm.ad.ArrayXf(*chans), mi.UInt32(p.y * w + p.x), active)
+            dr.scatter(data, ArrayXf(*chans), mi.UInt32(p.y * w + p.x), active)
         image = None
         if self.develops_directly(film):
             shown = chans[:c - 1 - len(aovs)] + list(aovs)  # all but the weight
             image = dr.empty(mi.Float, w * h * len(shown)) if keep is None else mi.Float(keep["image"])
-            dr.scatter(image, dr.llvm.ad.ArrayXf(*shown), mi.UInt32(p.y * w + p.x), active)
+            dr.scatter(image, ArrayXf(*shown), mi.UInt32(p.y * w + p.x), active)
         if keep is not None:
             out = self._frame["keep_out"] = {"data": data, "image": image, "mask": mi.Bool(active),
                                              "t": dr.select(active, self._frame.pop("lane_t"), keep["t"])}

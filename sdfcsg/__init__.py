@@ -12,6 +12,8 @@ from ._llvm import LLVMError, ensure_llvm as _ensure_llvm
 LLVM_PATH = _ensure_llvm()
 # isort: on
 
+from .backend import VariantError  # noqa: E402
+from .backend import set_default_variant as _set_default_variant  # noqa: E402
 from .camera import Camera  # noqa: E402
 from .compare import compare  # noqa: E402
 
@@ -48,22 +50,14 @@ from .render import csg_shape, load_image, load_mitsuba_scene, param_key, render
 from .scene import Scene, SceneError, load_scene, save_scene, scene_from_dict, scene_to_dict  # noqa: E402
 from .transforms import Mirror, Rotate, Scale, Translate  # noqa: E402
 
-
-def _default_variant() -> None:
-    # ``mi.*`` calls made before any sdfcsg call (README snippets) need a variant: set the one
-    # sdfcsg renders with, unless the user chose one already (about 0.1-0.15 s of import time).
-    import mitsuba as mi
-
-    if mi.variant() is None:
-        mi.set_variant("llvm_ad_rgb")
-
-
-_default_variant()
+# ``mi.*`` calls made before any sdfcsg call (README snippets) need a variant: set the one
+# sdfcsg renders with, unless the user chose one already.
+_set_default_variant()
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "LLVMError", "LLVM_PATH", "Camera", "DEFAULT_ALBEDO", "DEFAULT_SEGMENTS", "REGISTRY", "Node",
+    "LLVMError", "LLVM_PATH", "VariantError", "Camera", "DEFAULT_ALBEDO", "DEFAULT_SEGMENTS", "REGISTRY", "Node",
     "NoExactMeshError", "Difference", "Intersection", "Round", "Shell", "Union", "difference",
     "intersection", "union", "Box", "Capsule", "Cone", "Cylinder", "Ellipsoid", "Plane", "RoundedBox",
     "Sphere", "Torus", "box", "capsule", "cone", "cylinder", "ellipsoid", "halfspace", "plane",

@@ -33,9 +33,9 @@ import math
 
 import drjit as dr
 import numpy as np
-from drjit.llvm.ad import Array3f, Float, UInt32
 
 from .atoms import NO_ATOM, atom_count, takes_second
+from .backend import Array3f, Float, UInt32
 from .fastmath import fmax, fmin
 from .nodes import Node, elementwise_max, elementwise_min, to_numpy
 from .ops import Difference, Intersection, Round, Shell, Union

@@ -19,8 +19,8 @@ cutoff), almost everywhere (at ties between parts the tree's derivative is one-s
 from __future__ import annotations
 
 import drjit as dr
-from drjit.llvm.ad import Array3f, Bool, Float, UInt32
 
+from .backend import Array3f, Bool, Float, UInt32
 from .nodes import Node
 from .ops import Difference, Intersection, Modifier, Union
 from .transforms import Transform

@@ -25,8 +25,8 @@ from __future__ import annotations
 
 import drjit as dr
 import numpy as np
-from drjit.llvm.ad import Array3f, Bool, Float, UInt32
 
+from .backend import Array3f, Bool, Float, UInt32
 from .fastmath import fmax, fmin
 
 #: Unions with more items keep the union march (see the module doc).

@@ -39,11 +39,13 @@ def cmd_info(args) -> int:
     import numpy as np
 
     import sdfcsg
+    from sdfcsg import backend
 
-    mi.set_variant("llvm_ad_rgb")
+    mi.set_variant(backend.variant())
     print(f"sdfcsg     {sdfcsg.__version__}")
     print(f"drjit      {dr.__version__}")
     print(f"mitsuba    {mi.__version__}  (variant {mi.variant()})")
+    print(f"backend    {backend.BACKEND}  ({backend.ENV}: {' | '.join(backend.VARIANTS)})")
     print(f"manifold3d {_version('manifold3d', manifold3d)}")
     print(f"numpy      {np.__version__}")
     print(f"libLLVM    {sdfcsg.LLVM_PATH}")
@@ -63,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--debug", action="store_true", help="show the full traceback of an error")
     sub = p.add_subparsers(dest="command", required=True)
 
-    sub.add_parser("info", help="print versions, variant and the libLLVM in use").set_defaults(func=cmd_info)
+    sub.add_parser("info", help="print versions, variant, backend and the libLLVM in use").set_defaults(func=cmd_info)
 
     r = sub.add_parser("render", help="render a scene file to an image")
     _scene_argument(r)

@@ -140,10 +140,9 @@ def manifold_to_trimesh(man):
 # ---------------------------------------------------------------------------------------------
 
 def _mi():
-    import mitsuba as mi
-    if not mi.variant():
-        mi.set_variant("llvm_ad_rgb")
-    return mi
+    from .backend import set_default_variant
+
+    return set_default_variant()
 
 
 def mitsuba_scene(mesh):

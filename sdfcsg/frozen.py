@@ -17,6 +17,8 @@ import gc
 import sys
 import weakref
 
+from .backend import mitsuba
+from .limits import check_frame, check_spp
 from .nodes import PARAMS_LOCK, deep_tree
 
 #: Freeze frames and steps of the sdfcsg integrator (set False to trace each one in Python).
@@ -169,8 +171,6 @@ def _call(f, *args):
 def _render_frozen(key, scene, state, seed, spp):
     # ``key`` (an int standing for the scene and the frame's structure, see _key) and ``state``
     # (the variables the frame reads) are inputs only, so that dr.freeze re-traces when they change.
-    from .render import mitsuba
-
     return mitsuba().render(scene, spp=spp, seed=seed)
 
 
@@ -190,8 +190,6 @@ def render_frame(scene, spp: int = 1, seed: int = 0, params=None):
     with ``mi.load_dict`` from another thread during a frame are not covered: load them through
     ``sdfcsg.render`` or hold the lock.
     """
-    from .render import mitsuba
-
     mi = mitsuba()
     _check_loaded_frame(scene, spp)
     with PARAMS_LOCK:  # one frame at a time; set_params waits (see sdfcsg.nodes.PARAMS_LOCK)
@@ -219,18 +217,14 @@ def render_frame(scene, spp: int = 1, seed: int = 0, params=None):
 
 def _check_loaded_frame(scene, spp) -> None:
     """The frame-size checks of :func:`sdfcsg.render` for an already loaded scene."""
-    from .render import _check_frame, _check_spp
-
-    spp = _check_spp(spp) if spp else None
+    spp = check_spp(spp) if spp else None
     for sensor in scene.sensors()[:1]:
         w, h = (int(v) for v in sensor.film().crop_size())
-        _check_frame((w, h), spp or int(sensor.sampler().sample_count()))
+        check_frame((w, h), spp or int(sensor.sampler().sample_count()))
 
 
 def _backward_frozen(key, scene, params, state, seed, spp, loss, args, decorrelate=True):
     import drjit as dr
-
-    from .render import mitsuba
 
     if decorrelate:
         # seed_grad left to mi.render, which derives it from seed without reading it (a recording
@@ -289,8 +283,6 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0, de
     which adds the image's sampling variance (``Var/spp`` per pixel: at edges, pixel jitter) to
     what is minimised.
     """
-    from .render import mitsuba
-
     mi = mitsuba()
     if not callable(loss):
         raise TypeError(f"loss: expected a function of the image, got {type(loss).__name__}")

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import drjit as dr
 import numpy as np
-from drjit.llvm.ad import Array3f, Float, Int32, UInt32
 
+from .backend import Array3f, Float, Int32, UInt32
 from .fileio import write_atomic
 from .nodes import DEFAULT_SEGMENTS, Node, NoExactMeshError
 

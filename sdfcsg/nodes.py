@@ -23,8 +23,8 @@ from typing import Any, ClassVar, Iterator
 
 import drjit as dr
 import numpy as np
-from drjit.llvm.ad import Array3f, Array3f64, Float, Float64
 
+from .backend import Array3f, Array3f64, Float, Float64
 from .fastmath import fmax
 
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)

@@ -15,13 +15,17 @@ import os
 
 import numpy as np
 
+from .backend import VARIANT, mitsuba  # noqa: F401  (sdfcsg.render.mitsuba: the loader's former home)
 from .camera import Camera
 from .frozen import render_frame
+from .limits import MAX_FRAME_SAMPLES, MAX_PIXELS, MAX_SPP  # noqa: F401  (README names render.MAX_*)
+from .limits import check_frame as _check_frame
+from .limits import check_resolution as _check_resolution
+from .limits import check_spp as _check_spp
 from .nodes import PARAMS_LOCK, Node
 from .scene import Scene
 from .scene_checks import FileRef, SceneError, _key_path, check_ids, check_lights, check_shapes, file_refs
 
-VARIANT = "llvm_ad_rgb"
 #: Output names of ``render(aov=...)`` and their channel counts.
 AOVS = {"depth": 1, "normal": 3, "mask": 1, "albedo": 3, "ao": 1}
 #: Shape and integrator ids used by :func:`scene_dict`.
@@ -36,62 +40,9 @@ DEFAULT_LIGHTS = (
 DEFAULT_RESOLUTION = (512, 384)
 
 
-def mitsuba():
-    """``mitsuba`` with the variant set and the sdfcsg plugins registered."""
-    import mitsuba as mi
-
-    if mi.variant() != VARIANT:
-        mi.set_variant(VARIANT)
-    import sdfcsg.integrators  # noqa: F401  (registers the sdfcsg shape and integrator)
-    return mi
-
-
 # ---------------------------------------------------------------------------------------------
 # Argument checks
 # ---------------------------------------------------------------------------------------------
-
-#: Largest image (pixels): the film holds 5-12 float32 channels per pixel.
-MAX_PIXELS = 2**26
-#: Most samples one frame may take (resolution x spp). Mitsuba refuses more than 2^32; this
-#: bound keeps a single frame to minutes of rendering (the CLI renders larger counts in passes).
-MAX_FRAME_SAMPLES = 2**30
-#: Most samples per pixel of one render (the CLI's passes together).
-MAX_SPP = 2**16
-
-
-def _check_resolution(resolution, name: str = "resolution") -> tuple[int, int]:
-    try:
-        w, h = resolution
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}: expected (width, height), got {resolution!r}") from None
-    for v in (w, h):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
-            raise ValueError(f"{name}: expected two positive integers, got {resolution!r}")
-    w, h = int(w), int(h)
-    if w * h > MAX_PIXELS:
-        raise ValueError(f"{name}: {w}x{h} is {w * h:,} pixels, more than the limit of {MAX_PIXELS:,} "
-                         "(8192x8192; the film alone would take gigabytes)")
-    return w, h
-
-
-def _check_spp(spp, name: str = "spp") -> int:
-    if isinstance(spp, bool) or not isinstance(spp, (int, np.integer)) or spp <= 0:
-        raise ValueError(f"{name}: expected a positive integer, got {spp!r}")
-    if spp > MAX_SPP:
-        raise ValueError(f"{name}: at most {MAX_SPP} samples per pixel, got {spp}")
-    return int(spp)
-
-
-def _check_frame(resolution, spp, name: str = "spp") -> None:
-    """Refuse a frame of more than :data:`MAX_FRAME_SAMPLES` samples before anything is traced
-    (Mitsuba's own refusal comes from inside a recording, as a frozen-function error)."""
-    w, h = resolution
-    n = w * h * spp
-    if n > MAX_FRAME_SAMPLES:
-        raise ValueError(f"{name}: {w}x{h} pixels x {spp} spp = {n:,} samples in one frame, more than the limit "
-                         f"of {MAX_FRAME_SAMPLES:,}; lower spp or the resolution, or render in passes "
-                         "(as `sdfcsg render` does) and average them")
-
 
 def _check_aov(aov):
     if aov is not None and (not isinstance(aov, str) or aov not in AOVS):

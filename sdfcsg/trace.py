@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import drjit as dr
 import numpy as np
-from drjit.llvm.ad import Array3f, Bool, Float, UInt32
 
+from .backend import Array3f, Bool, Float, UInt32
 from .fastmath import fclip, fmax, fmin
 
 #: Bounds beyond this are treated as infinite (float32 range; scenes far from the origin are

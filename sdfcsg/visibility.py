@@ -76,10 +76,10 @@ sphere-centre fit still carries a 1% bias; at 64x64 fits recover 9 of 10 test sc
 from __future__ import annotations
 
 import drjit as dr
-from drjit.llvm.ad import Array3f, Bool, Float, UInt32
 
 from . import trace
 from .accel import box_distance
+from .backend import Array3f, Bool, Float, UInt32
 
 #: Golden-section ratio for the minimiser refinement.
 _INV_PHI = 0.6180339887498949

@@ -6,17 +6,19 @@ import pytest
 # isort: off
 import sdfcsg  # noqa: F401  (picks libLLVM before drjit/mitsuba load)
 import mitsuba as mi
+from sdfcsg import backend
 # isort: on
 
-mi.set_variant("llvm_ad_rgb")
+mi.set_variant(backend.variant())
 
 OUTPUT_DIR = os.path.join(os.path.dirname(__file__), "..", "test_output")
 
 
-@pytest.fixture
-def variant_llvm_ad_rgb():
-    mi.set_variant("llvm_ad_rgb")
-    return "llvm_ad_rgb"
+@pytest.fixture(scope="session")
+def variant():
+    """The variant sdfcsg renders with (``SDFCSG_VARIANT``: the suite runs on CUDA when it asks)."""
+    mi.set_variant(backend.variant())
+    return backend.variant()
 
 
 @pytest.fixture

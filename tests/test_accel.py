@@ -4,10 +4,10 @@ import drjit as dr
 import numpy as np
 import pytest
 from csg_random import PRIMITIVES, random_primitive, random_tree
-from drjit.llvm.ad import Array3f
 
 import sdfcsg as sc
 from sdfcsg import accel
+from sdfcsg.backend import Array3f
 
 
 def _points(body, rng, n=20_000):

@@ -5,10 +5,10 @@ import drjit as dr
 import numpy as np
 import pytest
 from csg_random import random_tree
-from drjit.llvm.ad import Array3f, Float
 
 import sdfcsg as sc
 from sdfcsg import accel, atoms
+from sdfcsg.backend import Array3f, Float
 
 
 def _points(body, rng, n=6000):

@@ -4,10 +4,10 @@ import drjit as dr
 import numpy as np
 import pytest
 from csg_random import random_primitive
-from drjit.llvm.ad import Array3f, Float
 
 import sdfcsg as sc
 from sdfcsg import accel, cast, trace
+from sdfcsg.backend import Array3f, Float
 
 EPS = 1e-4
 

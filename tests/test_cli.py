@@ -8,10 +8,10 @@ import pytest
 from sdfcsg import cli
 
 
-def test_info_prints_versions_and_llvm(capsys):
+def test_info_prints_versions_variant_and_llvm(capsys, variant):
     assert cli.main(["info"]) == 0
     out = capsys.readouterr().out
-    for word in ("sdfcsg", "drjit", "mitsuba", "llvm_ad_rgb", "libLLVM"):
+    for word in ("sdfcsg", "drjit", "mitsuba", f"variant {variant}", "libLLVM"):
         assert word in out
 
 

@@ -2,9 +2,9 @@
 
 import drjit as dr
 import numpy as np
-from drjit.llvm.ad import Array3f, Float
 
 from sdfcsg import accel, cast
+from sdfcsg.backend import Array3f, Float
 from sdfcsg.fastmath import fclip, fmax, fmin
 from sdfcsg.nodes import elementwise_max, elementwise_min
 

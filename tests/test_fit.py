@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import sdfcsg as sc
+from sdfcsg.backend import Array3f, Float
 from sdfcsg.fit import FitError, FitResult, clamp_params, fit
 
 fitmod = importlib.import_module("sdfcsg.fit")  # ``sdfcsg.fit`` itself is the function
@@ -154,16 +155,16 @@ def test_clamp_params_keeps_constraints():
     t = sc.torus(1.0, 0.3, name="t")
     rb = sc.rounded_box((1.0, 0.8, 0.6), 0.1, name="r")
     body = t | rb
-    out = clamp_params(body, {"t.minor_radius": dr.llvm.ad.Float(1.5), "r.radius": dr.llvm.ad.Float(0.9)})
+    out = clamp_params(body, {"t.minor_radius": Float(1.5), "r.radius": Float(0.9)})
     assert out["t.minor_radius"][0] < 1.0
     assert out["r.radius"][0] < 0.3
-    out = clamp_params(body, {"t.major_radius": dr.llvm.ad.Float(0.1), "t.minor_radius": dr.llvm.ad.Float(-2.0)})
+    out = clamp_params(body, {"t.major_radius": Float(0.1), "t.minor_radius": Float(-2.0)})
     assert out["t.minor_radius"][0] == pytest.approx(fitmod.MIN_POSITIVE)
     assert out["t.minor_radius"][0] < out["t.major_radius"][0]
-    out = clamp_params(rb, {"r.size": dr.llvm.ad.Array3f(-1.0, 2.0, 0.1)})
+    out = clamp_params(rb, {"r.size": Array3f(-1.0, 2.0, 0.1)})
     size = np.array(out["r.size"]).ravel()
     assert np.all(size > 2 * 0.1) and size[1] == pytest.approx(2.0)
-    out = clamp_params(sc.sphere(1.0, albedo=0.5, name="s"), {"s.albedo": dr.llvm.ad.Array3f(-0.2, 0.5, 1.7)})
+    out = clamp_params(sc.sphere(1.0, albedo=0.5, name="s"), {"s.albedo": Array3f(-0.2, 0.5, 1.7)})
     assert np.allclose(np.array(out["s.albedo"]).ravel(), [0.0, 0.5, 1.0])
 
 

@@ -59,7 +59,7 @@ def _recordings(scene):
     return 0 if f is None else f.n_recordings
 
 
-def test_backward_frame_equals_the_plain_step_as_values_change(variant_llvm_ad_rgb):
+def test_backward_frame_equals_the_plain_step_as_values_change(variant):
     mi = mitsuba()
     target = mi.render(_scene(_body()), spp=1, seed=0)
     a, b = _scene(_body()), _scene(_body())
@@ -82,7 +82,7 @@ def test_backward_frame_equals_the_plain_step_as_values_change(variant_llvm_ad_r
 
 
 @pytest.mark.parametrize("decorrelate, unroll_atoms", [(True, 64), (False, 64), (False, 0)])
-def test_replays_equal_the_plain_step_between_detached_frames(variant_llvm_ad_rgb, monkeypatch, decorrelate,
+def test_replays_equal_the_plain_step_between_detached_frames(variant, monkeypatch, decorrelate,
                                                               unroll_atoms):
     # unroll_atoms 0: the recording batches the attached taps too, as for bodies of many atoms.
     from sdfcsg.integrators import sphere_tracer
@@ -126,7 +126,7 @@ def _kernels_of_last_step(scene, sp, key, value, target, steps=3):
     return kernels, got
 
 
-def test_many_atoms_with_gradients_batch_the_attached_taps(variant_llvm_ad_rgb, monkeypatch):
+def test_many_atoms_with_gradients_batch_the_attached_taps(variant, monkeypatch):
     # Above UNROLL_GRAD_ATOMS atoms with gradients the recording batches the pixel-normal and AO
     # taps (kernels of their own, 8 lanes per point) instead of unrolling them: same gradients.
     from sdfcsg.integrators import sphere_tracer
@@ -150,7 +150,7 @@ def test_many_atoms_with_gradients_batch_the_attached_taps(variant_llvm_ad_rgb, 
     assert np.any(got_b[1] != 0)
 
 
-def test_one_pass_image_is_the_rendered_image(variant_llvm_ad_rgb):
+def test_one_pass_image_is_the_rendered_image(variant):
     mi = mitsuba()
     scene = _scene(_body())
     sp = mi.traverse(scene)
@@ -162,7 +162,7 @@ def test_one_pass_image_is_the_rendered_image(variant_llvm_ad_rgb):
     np.testing.assert_allclose(np.array(dr.detach(img)), want, rtol=0, atol=1e-6)
 
 
-def test_decorrelate_is_checked(variant_llvm_ad_rgb):
+def test_decorrelate_is_checked(variant):
     mi = mitsuba()
     scene, sp = _with_grad("hole.radius")
     target = mi.render(scene, spp=1, seed=0)
@@ -175,7 +175,7 @@ def test_decorrelate_is_checked(variant_llvm_ad_rgb):
         frozen.backward_frame(native, mi.traverse(native), l2, (target,), decorrelate=False)
 
 
-def test_backward_frame_re_records_on_structure_change(variant_llvm_ad_rgb):
+def test_backward_frame_re_records_on_structure_change(variant):
     mi = mitsuba()
     body = _body()
     scene = _scene(body)
@@ -194,7 +194,7 @@ def test_backward_frame_re_records_on_structure_change(variant_llvm_ad_rgb):
     assert np.isfinite(float(loss.array[0])) and float(dr.grad(sp[radius])[0]) != 0.0
 
 
-def test_backward_frame_without_freezing_matches(variant_llvm_ad_rgb, monkeypatch):
+def test_backward_frame_without_freezing_matches(variant, monkeypatch):
     mi = mitsuba()
     scene = _scene(_body())
     sp = mi.traverse(scene)
@@ -207,7 +207,7 @@ def test_backward_frame_without_freezing_matches(variant_llvm_ad_rgb, monkeypatc
     np.testing.assert_allclose(got[1], plain[1], rtol=1e-4, atol=1e-7)
 
 
-def test_backward_frame_bad_loss(variant_llvm_ad_rgb):
+def test_backward_frame_bad_loss(variant):
     scene, sp = _with_grad("hole.radius")
     with pytest.raises(TypeError, match="loss"):
         frozen.backward_frame(scene, sp, "l2")
@@ -215,7 +215,7 @@ def test_backward_frame_bad_loss(variant_llvm_ad_rgb):
         frozen.backward_frame(scene, sp, lambda img: img)
 
 
-def test_frames_leave_no_state_on_the_integrator(variant_llvm_ad_rgb):
+def test_frames_leave_no_state_on_the_integrator(variant):
     # dr.freeze compares the integrator's attributes between calls: values left over from a frame
     # would make every second frame record again.
     mi = mitsuba()
@@ -233,7 +233,7 @@ def test_frames_leave_no_state_on_the_integrator(variant_llvm_ad_rgb):
     assert not any(dr.is_array_v(v) for v in after.values())
 
 
-def test_primal_pass_of_an_attached_frame_is_the_detached_image(variant_llvm_ad_rgb):
+def test_primal_pass_of_an_attached_frame_is_the_detached_image(variant):
     # A frame prepared outside mi.render with gradients enabled (as backward_frame does) renders
     # its primal image through the detached path: same pixels as without gradients.
     mi = mitsuba()
@@ -262,7 +262,7 @@ def test_frame_keys_stand_for_their_structure_and_are_never_reused(monkeypatch):
     assert c not in (a, b) and frozen._key(("scene", 1, ("union", 2))) == c
 
 
-def test_readme_loop_with_a_mitsuba_optimizer(variant_llvm_ad_rgb):
+def test_readme_loop_with_a_mitsuba_optimizer(variant):
     # The README's own-loop example: mi.ad.Adam over mi.traverse parameters, frozen steps.
     mi = mitsuba()
     target = mi.render(_scene(_body()), spp=1, seed=0)
@@ -284,7 +284,7 @@ def test_readme_loop_with_a_mitsuba_optimizer(variant_llvm_ad_rgb):
     assert abs(float(opt[key][0]) - 0.35) < 0.03  # from 0.25 (Adam overshoots, then comes back)
 
 
-def test_backward_frame_without_gradients_says_so(variant_llvm_ad_rgb):
+def test_backward_frame_without_gradients_says_so(variant):
     mi = mitsuba()
     scene = _scene(_body())
     sp = mi.traverse(scene)
@@ -293,7 +293,7 @@ def test_backward_frame_without_gradients_says_so(variant_llvm_ad_rgb):
         frozen.backward_frame(scene, sp, l2, (target,))
 
 
-def test_backward_frame_with_a_native_integrator_is_the_plain_step(variant_llvm_ad_rgb):
+def test_backward_frame_with_a_native_integrator_is_the_plain_step(variant):
     mi = mitsuba()
     scene = mi.load_dict({"type": "scene", "integrator": {"type": "direct"},
                           "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 16, "height": 16}},
@@ -313,7 +313,7 @@ def test_backward_frame_with_a_native_integrator_is_the_plain_step(variant_llvm_
     assert float(value.array[0]) == pytest.approx(float(want_loss.array[0]), rel=1e-6)
 
 
-def test_frozen_frames_of_two_scenes_sharing_a_body(variant_llvm_ad_rgb):
+def test_frozen_frames_of_two_scenes_sharing_a_body(variant):
     # Two integrators trace one body (its pruning boxes are shared): frames alternate between them
     # and follow edits, each equal to a plain render (a regression: stale box variables once made
     # a recording read a variable that was not among its inputs).
@@ -328,7 +328,7 @@ def test_frozen_frames_of_two_scenes_sharing_a_body(variant_llvm_ad_rgb):
             np.testing.assert_array_equal(got, np.array(mi.render(s, spp=1, seed=i)))
 
 
-def test_frozen_frames_replay_over_new_seeds_and_edits(variant_llvm_ad_rgb):
+def test_frozen_frames_replay_over_new_seeds_and_edits(variant):
     body = _body()
     scene = _scene(body)
     counts = []
@@ -340,7 +340,7 @@ def test_frozen_frames_replay_over_new_seeds_and_edits(variant_llvm_ad_rgb):
     assert counts[-1] == counts[-3] and counts[-1] <= 2
 
 
-def test_a_step_after_a_failed_step_works(variant_llvm_ad_rgb):
+def test_a_step_after_a_failed_step_works(variant):
     # A loss that fails inside the recording left the scene's film holding a variable of it, and
     # every later step on the scene failed ("backward_frame(): None"): nothing may be left broken.
     mi = mitsuba()
@@ -422,7 +422,7 @@ def _repeated_frames(scene, n, seed):
     return ref, frames, out
 
 
-def test_frames_of_a_loaded_scene_and_steps_from_threads(variant_llvm_ad_rgb):
+def test_frames_of_a_loaded_scene_and_steps_from_threads(variant):
     mi = mitsuba()
     scene = _scene(_body())
     ref, frames, out = _repeated_frames(scene, 4, seed=3)
@@ -462,7 +462,7 @@ def test_small_bodies_compile_silently(capsys):
     assert "compiling" not in capsys.readouterr().err
 
 
-def test_frames_while_another_thread_loads_scenes(variant_llvm_ad_rgb):
+def test_frames_while_another_thread_loads_scenes(variant):
     # Loading makes Mitsuba objects, which a frozen frame replaying meanwhile sees as a registry
     # mismatch: a thread that loads scenes with mi.load_dict holds PARAMS_LOCK, as render_frame's
     # docstring says. (Without it, frames retry in Python on the mismatches Dr.Jit reports, but a

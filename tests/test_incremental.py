@@ -6,6 +6,7 @@ import pytest
 
 import sdfcsg as sc
 from sdfcsg import frozen
+from sdfcsg.backend import Float
 from sdfcsg.incremental import EditView
 from sdfcsg.render import mitsuba, render_frame, scene_dict
 
@@ -44,7 +45,7 @@ def _check(view, scene, *, incremental, max_fraction=1.0):
     return got
 
 
-def test_first_frame_is_a_full_render(variant_llvm_ad_rgb):
+def test_first_frame_is_a_full_render(variant):
     scene = _scene(_body())
     view = EditView(scene)
     assert view.incremental is None
@@ -54,7 +55,7 @@ def test_first_frame_is_a_full_render(variant_llvm_ad_rgb):
 
 
 @pytest.mark.parametrize("aov", [None, "depth", "normal", "ao"])
-def test_edits_match_fresh_renders(variant_llvm_ad_rgb, aov):
+def test_edits_match_fresh_renders(variant, aov):
     body = _body()
     scene = _scene(body, aov=aov)
     view = EditView(scene)
@@ -66,7 +67,7 @@ def test_edits_match_fresh_renders(variant_llvm_ad_rgb, aov):
         _check(view, scene, incremental=True, max_fraction=0.6)
 
 
-def test_a_moving_shadow_is_re_traced(variant_llvm_ad_rgb):
+def test_a_moving_shadow_is_re_traced(variant):
     # Table pixels in the ball's old and new shadow change although their rays pass far from the
     # ball: only the shadow-ray test finds them.
     body = _body()
@@ -82,7 +83,7 @@ def test_a_moving_shadow_is_re_traced(variant_llvm_ad_rgb):
     assert rows.max() > RES[1] // 2
 
 
-def test_a_moved_union_box_re_traces_the_shadows_it_ends(variant_llvm_ad_rgb):
+def test_a_moved_union_box_re_traces_the_shadows_it_ends(variant):
     # Soft-shadow marches end at the bodies' union box; raising the top ball raises its top face,
     # so grazing shadow rays over the other ball now sample further: their penumbra changes.
     sun = {**SUN, "direction": [-0.6, 0.2, -1.0]}
@@ -97,7 +98,7 @@ def test_a_moved_union_box_re_traces_the_shadows_it_ends(variant_llvm_ad_rgb):
         _check(view, scene, incremental=True, max_fraction=0.6)
 
 
-def test_shadows_on_a_native_floor_and_two_bodies(variant_llvm_ad_rgb):
+def test_shadows_on_a_native_floor_and_two_bodies(variant):
     # The floor is a Mitsuba rectangle: its pixels in the ball's old and new shadow are re-traced
     # from their (native) hit points; a second body edited in the same frame.
     mi = mitsuba()
@@ -122,7 +123,7 @@ def test_shadows_on_a_native_floor_and_two_bodies(variant_llvm_ad_rgb):
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_random_bodies_and_edits_match_fresh_renders(variant_llvm_ad_rgb, seed):
+def test_random_bodies_and_edits_match_fresh_renders(variant, seed):
     # Parts of every kind (smooth blends, rounds, shells, ellipsoids, transforms: SDFs that are
     # only bounds reach past their boxes) on a slab that catches their shadows.
     from csg_random import random_tree
@@ -145,7 +146,7 @@ def test_random_bodies_and_edits_match_fresh_renders(variant_llvm_ad_rgb, seed):
 
 
 @pytest.mark.parametrize("opts", [{"prune": False}, {"cast": False}, {"ao_samples": 0}, {"shadow_softness": 0.0}])
-def test_integrator_settings(variant_llvm_ad_rgb, opts):
+def test_integrator_settings(variant, opts):
     body = _body()
     mi = mitsuba()
     scene = mi.load_dict(scene_dict(body, camera=CAM, resolution=RES, spp=1, lights=[SUN, SKY], integrator=opts))
@@ -156,7 +157,7 @@ def test_integrator_settings(variant_llvm_ad_rgb, opts):
         _check(view, scene, incremental=True, max_fraction=0.6)
 
 
-def test_nothing_changed_traces_nothing(variant_llvm_ad_rgb):
+def test_nothing_changed_traces_nothing(variant):
     scene = _scene(_body())
     view = EditView(scene)
     first = np.array(view.render())
@@ -165,7 +166,7 @@ def test_nothing_changed_traces_nothing(variant_llvm_ad_rgb):
     assert np.array_equal(first, again)
 
 
-def test_several_parts_and_a_body_without_top_union(variant_llvm_ad_rgb):
+def test_several_parts_and_a_body_without_top_union(variant):
     body = _body()
     scene = _scene(body)
     view = EditView(scene)
@@ -181,7 +182,7 @@ def test_several_parts_and_a_body_without_top_union(variant_llvm_ad_rgb):
     _check(view2, scene2, incremental=True)
 
 
-def test_camera_change_and_reset_give_full_frames(variant_llvm_ad_rgb):
+def test_camera_change_and_reset_give_full_frames(variant):
     mi = mitsuba()
     body = _body()
     scene = _scene(body)
@@ -198,7 +199,7 @@ def test_camera_change_and_reset_give_full_frames(variant_llvm_ad_rgb):
     _check(view, scene, incremental=False)
 
 
-def test_light_change_gives_a_full_frame(variant_llvm_ad_rgb):
+def test_light_change_gives_a_full_frame(variant):
     mi = mitsuba()
     scene = _scene(_body())
     view = EditView(scene)
@@ -210,7 +211,7 @@ def test_light_change_gives_a_full_frame(variant_llvm_ad_rgb):
     _check(view, scene, incremental=False)
 
 
-def test_rgba_film_and_unfrozen_frames(variant_llvm_ad_rgb, monkeypatch):
+def test_rgba_film_and_unfrozen_frames(variant, monkeypatch):
     monkeypatch.setattr(frozen, "FREEZE", False)
     body = _body()
     scene = _scene(body, pixel_format="rgba")
@@ -221,7 +222,7 @@ def test_rgba_film_and_unfrozen_frames(variant_llvm_ad_rgb, monkeypatch):
     assert got.shape[-1] == 4
 
 
-def test_unsupported_set_ups_render_full_frames(variant_llvm_ad_rgb):
+def test_unsupported_set_ups_render_full_frames(variant):
     area = {"type": "rectangle", "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [3.0, 3.0, 3.0]}}}
     mi = mitsuba()
     body = _body()
@@ -238,7 +239,7 @@ def test_unsupported_set_ups_render_full_frames(variant_llvm_ad_rgb):
     _check(view, odd, incremental=False)
 
 
-def test_bad_arguments(variant_llvm_ad_rgb):
+def test_bad_arguments(variant):
     mi = mitsuba()
     native = mi.load_dict({"type": "scene", "integrator": {"type": "path"}, "s": {"type": "sphere"}})
     with pytest.raises(TypeError, match="scene: EditView needs the sdfcsg integrator"):
@@ -250,12 +251,12 @@ def test_bad_arguments(variant_llvm_ad_rgb):
             EditView(_scene(_body()), seed=seed)
 
 
-def test_gradients_enabled_give_plain_frames(variant_llvm_ad_rgb):
+def test_gradients_enabled_give_plain_frames(variant):
     body = _body()
     scene = _scene(body)
     view = EditView(scene)
     view.render()
-    r = dr.opaque(dr.llvm.ad.Float, 0.25)
+    r = dr.opaque(Float, 0.25)
     dr.enable_grad(r)
     body.set_params({"ball.radius": r})
     got = np.array(view.render())

@@ -8,11 +8,11 @@ import drjit as dr
 import numpy as np
 import pytest
 from csg_random import random_tree
-from drjit.llvm.ad import Array3f64, Float64
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import sdfcsg as sc
+from sdfcsg.backend import Array3f64, Float64
 from sdfcsg.nodes import REGISTRY, to_numpy
 
 E = lambda: sc.ellipsoid((0.9, 0.5, 0.3), center=(0.1, 0, 0), name="egg")  # noqa: E731

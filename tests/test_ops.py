@@ -4,11 +4,11 @@ import drjit as dr
 import numpy as np
 import pytest
 from csg_random import random_tree
-from drjit.llvm.ad import Array3f
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import sdfcsg as sc
+from sdfcsg.backend import Array3f
 
 PROPS = settings(max_examples=12, derandomize=True, deadline=None)
 seeds = st.integers(0, 2**31 - 1)

@@ -141,9 +141,9 @@ def test_parameter_derivatives_on_the_surface(name):
     difference has no defined direction there (rounding noise): the cone's side gave 0.23-0.83
     instead of 0.86, and the fits' gradients with it."""
     import drjit as dr
-    from drjit.llvm.ad import Array3f, Float
 
     from sdfcsg import trace
+    from sdfcsg.backend import Array3f, Float
 
     node = PRIMS[name]()
     rng = np.random.default_rng(3)

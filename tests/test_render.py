@@ -180,19 +180,16 @@ def test_huge_or_malformed_frames_are_refused_up_front(kw, message):
 
 
 def test_frame_errors_of_loaded_scenes_name_the_cause(monkeypatch):
-    import sys
-
+    from sdfcsg import limits
     from sdfcsg.frozen import render_frame
-
-    render_module = sys.modules["sdfcsg.render"]
 
     scene = mi.load_dict(scene_dict(sc.sphere(1.0), resolution=(256, 256), spp=1))
     with pytest.raises(ValueError, match="spp: 256x256 pixels x 32768 spp"):
         render_frame(scene, spp=2**15)
     # Past our own bounds, Mitsuba refuses inside the recording: its message comes out, not
     # "record(): error encountered while recording a frozen function (see above)" alone.
-    monkeypatch.setattr(render_module, "MAX_SPP", 2**20)
-    monkeypatch.setattr(render_module, "MAX_FRAME_SAMPLES", 2**40)
+    monkeypatch.setattr(limits, "MAX_SPP", 2**20)
+    monkeypatch.setattr(limits, "MAX_FRAME_SAMPLES", 2**40)
     with pytest.raises(RuntimeError, match="exceeds 2.32"):
         render_frame(scene, spp=2**17)
     assert render_loaded(scene, spp=1).shape == (256, 256, 3)  # still renders
@@ -273,8 +270,8 @@ def test_cli_render_refuses_huge_jobs_at_once(tmp_path, capsys, flags, message):
     assert message in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("before, variant", [("", "llvm_ad_rgb"), ("mi.set_variant('scalar_rgb'); ", "scalar_rgb")])
-def test_import_sets_a_variant_unless_one_is_set(before, variant):
+@pytest.mark.parametrize("before, expected", [("", None), ("mi.set_variant('scalar_rgb'); ", "scalar_rgb")])
+def test_import_sets_a_variant_unless_one_is_set(before, expected, variant):
     import subprocess
     import sys
 
@@ -282,4 +279,4 @@ def test_import_sets_a_variant_unless_one_is_set(before, variant):
             "print(mi.variant())")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == [variant]
+    assert r.stdout.split() == [expected or variant]

@@ -3,10 +3,10 @@
 import drjit as dr
 import numpy as np
 import pytest
-from drjit.llvm.ad import Array3f, Bool, Float
 
 import sdfcsg as sc
 from sdfcsg import trace
+from sdfcsg.backend import Array3f, Bool, Float
 
 
 def _rays(o, d):

@@ -132,7 +132,8 @@ def test_large_angles_reduced_in_float64(angle, rng):
 
 def test_large_attached_angle_keeps_its_gradient():
     import drjit as dr
-    from drjit.llvm.ad import Array3f, Float
+
+    from sdfcsg.backend import Array3f, Float
 
     body = sc.box((1.0, 0.4, 0.2), center=(0.5, 0, 0)).rotate(0.0, name="r")
     ref = sc.box((1.0, 0.4, 0.2), center=(0.5, 0, 0)).rotate(100.0, name="r")

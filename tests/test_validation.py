@@ -7,9 +7,9 @@ import math
 
 import numpy as np
 import pytest
-from drjit.llvm.ad import Array3f, Float
 
 import sdfcsg as sc
+from sdfcsg.backend import Array3f, Float
 from sdfcsg.scene import SceneError
 
 NAN, INF = math.nan, math.inf

@@ -12,11 +12,11 @@ import math
 import drjit as dr
 import numpy as np
 import pytest
-from drjit.llvm.ad import Array3f, Bool, Float
 
 import sdfcsg as sc
 from sdfcsg import trace
 from sdfcsg import visibility as vis
+from sdfcsg.backend import Array3f, Bool, Float
 
 N = 384
 WINDOW = 3.0

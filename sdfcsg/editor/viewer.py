@@ -989,7 +989,7 @@ def _atom_paths(body):
 
 
 def _points(p):
-    from drjit.llvm.ad import Array3f64
+    from ..backend import Array3f64
 
     p = np.atleast_2d(np.asarray(p, dtype=np.float64))
     return Array3f64(np.ascontiguousarray(p.T))
