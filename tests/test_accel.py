@@ -30,7 +30,7 @@ def test_pruned_equals_plain_below_cutoff_and_bounds_it_above(seed, hard_only):
     rng = np.random.default_rng(seed)
     body = random_tree(rng, int(rng.integers(6, 16)), hard_only=hard_only)
     pts = _points(body, rng)
-    f = _eval(body._eval, pts)
+    f = _eval(body.sdf, pts)
     D = 0.15
     g = _eval(accel.PrunedSDF(body, cutoff=D, min_items=2, leaf_size=1), pts)
     below = f < D
@@ -46,7 +46,7 @@ def test_exact_mode_equals_plain_everywhere(seed):
     rng = np.random.default_rng(100 + seed)
     body = random_tree(rng, 10, hard_only=seed % 2 == 0)
     pts = _points(body, rng)
-    np.testing.assert_array_equal(_eval(accel.PrunedSDF(body, min_items=2), pts), _eval(body._eval, pts))
+    np.testing.assert_array_equal(_eval(accel.PrunedSDF(body, min_items=2), pts), _eval(body.sdf, pts))
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -97,7 +97,7 @@ def test_unbounded_and_unknown_nodes_are_evaluated_not_pruned(rng):
     body = sc.union(sc.plane((0, 0, 1), -1.0), *[sc.box(0.3, center=(x, 0, 0)) for x in range(5)])
     pts = _points(sc.union(*body.children[1:]), rng, 5000)
     g = _eval(accel.PrunedSDF(body, cutoff=0.2), pts)
-    f = _eval(body._eval, pts)
+    f = _eval(body.sdf, pts)
     np.testing.assert_array_equal(g[f < 0.2], f[f < 0.2])
 
 
@@ -123,7 +123,7 @@ def test_pruned_albedo_matches_plain_near_the_surface(seed):
     rng = np.random.default_rng(300 + seed)
     body = random_tree(rng, 10, hard_only=seed != 1)
     pts = _points(body, rng)
-    f = _eval(body._eval, pts)
+    f = _eval(body.sdf, pts)
     p = Array3f(pts.T.copy())
     d0, c0 = body.sdf_albedo(p)
     d1, c1 = accel.PrunedSDF(body, cutoff=0.1, min_items=2, leaf_size=1).sdf_albedo(p)

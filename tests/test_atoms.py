@@ -34,7 +34,7 @@ def _trees():
 def test_the_selected_atom_gives_the_value(seed, body, rng):
     pts = _points(body, rng)
     p = _arr(pts)
-    f = np.array(body._eval(p))
+    f = np.array(body.sdf(p))
     d, idx, c = atoms.indexed_eval(body, p, albedo=True)
     np.testing.assert_array_equal(np.array(d), f)
     np.testing.assert_array_equal(np.array(c), np.array(body.sdf_albedo(p)[1]))
@@ -91,7 +91,7 @@ def _grads(fn, body, pts, w):
 def test_attached_derivatives_equal_the_plain_tree(seed, body, rng):
     pts = _points(body, rng)
     w = rng.uniform(0.5, 1.5, len(pts)).astype(np.float32)
-    y0, gp0, gv0 = _grads(body._eval, body, pts, w)
+    y0, gp0, gv0 = _grads(body.sdf, body, pts, w)
     att = atoms.AttachedSDF(body)
     y1, gp1, gv1 = _grads(att, body, pts, w)
     np.testing.assert_array_equal(y1, y0)
@@ -106,7 +106,7 @@ def test_attached_pruned_derivatives_equal_the_plain_tree_near_the_surface(rng):
     w = rng.uniform(0.5, 1.5, len(pts)).astype(np.float32)
     pr = accel.PrunedSDF(body, cutoff=0.15, min_items=2, leaf_size=2)
     att = atoms.AttachedSDF(body, lambda p, cutoff, albedo: pr.sdf_index(p, cutoff, albedo))
-    y0, gp0, gv0 = _grads(body._eval, body, pts, w)
+    y0, gp0, gv0 = _grads(body.sdf, body, pts, w)
     y1, gp1, gv1 = _grads(att, body, pts, w)
     np.testing.assert_array_equal(y1, y0)
     np.testing.assert_allclose(gp1, gp0, rtol=1e-4, atol=1e-4)

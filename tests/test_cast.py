@@ -48,7 +48,7 @@ def _march(body, sdf, o, d, by_items):
 
 
 def _f(body, P):
-    return np.array(body._eval(Array3f(np.ascontiguousarray(P.T, dtype=np.float32))))
+    return np.array(body.sdf(Array3f(np.ascontiguousarray(P.T, dtype=np.float32))))
 
 
 def _check_first_hits(body, o, d, t, hit, t0, tf, samples=3000):
@@ -78,7 +78,7 @@ def test_cast_finds_the_first_hits_of_a_dense_union(seed):
     assert 0.2 < hit.mean() < 0.98
     _check_first_hits(body, o, d, t, hit, t0, tf)
     # The union march agrees except on rays that graze a surface within the tolerance.
-    t2, hit2, _, _ = _march(body, body._eval, o, d, by_items=False)
+    t2, hit2, _, _ = _march(body, body.sdf, o, d, by_items=False)
     assert np.mean(hit == hit2) > 0.98
     both = hit & hit2
     assert np.mean(np.abs(t[both] - t2[both]) < 1e-3 * t[both]) > 0.98

@@ -7,7 +7,6 @@ import pytest
 from csg_random import inside_by_ray_parity, mesh_arrays, random_tree
 
 import sdfcsg as sc
-from sdfcsg.nodes import to_numpy
 
 N_TREES = 50
 SEGMENTS = 128
@@ -18,7 +17,7 @@ MC_CELLS = 128                                     # 128^3 = 2.1M stratified poi
 def tessellation_scale(node, factor=1.0):
     """Largest primitive half-diagonal times the scale factors above it (sets the chord sag)."""
     if isinstance(node, sc.Scale):
-        factor *= to_numpy(node._params["factor"])
+        factor *= node.to_dict()["factor"]
     if not node.children:
         lo, hi = node.bounds()
         return factor * 0.5 * float(np.linalg.norm(hi - lo))

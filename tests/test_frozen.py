@@ -229,7 +229,7 @@ def test_frames_leave_no_state_on_the_integrator(variant_llvm_ad_rgb):
     dr.backward(dr.mean(mi.render(scene, params=sp, spp=1, seed=0), axis=None))
     after = {k: v for k, v in vars(integ).items() if k != "_reach"}
     assert after.keys() == before.keys()
-    assert integ._frame is None and integ._pix is None and integ._lanes_tiled is False
+    assert [k for k in before if after[k] is not before[k]] == []  # every attribute as it was
     assert not any(dr.is_array_v(v) for v in after.values())
 
 
@@ -243,9 +243,9 @@ def test_primal_pass_of_an_attached_frame_is_the_detached_image(variant_llvm_ad_
     dr.enable_grad(sp[param_key("ball.radius")])
     sp.update()
     integ = scene.integrator()
-    integ.prepare_frame(scene)
+    frame = integ.prepare_frame(scene)
     try:
-        assert integ._frame["fast"][0]["grad"]
+        assert frame["fast"][0]["grad"]
         got = np.array(mi.render(scene, spp=1, seed=3))
     finally:
         integ._frame = None

@@ -85,9 +85,9 @@ def test_primary_rays_are_generated_in_4x4_pixel_tiles(res, spp, crop, tiled):
         return px[:, 1] * w + px[:, 0], px, np.array(ray.d).T
 
     pix, px, dirs = rays(integ.sample_rays)
-    assert integ._lanes_tiled == tiled
     assert np.array_equal(np.bincount(pix, minlength=w * h), np.full(w * h, spp))  # every pixel spp times
     ref_pix, _, ref_dirs = rays(lambda *a: mi.ad.integrators.common.ADIntegrator.sample_rays(integ, *a))
+    assert np.array_equal(pix, ref_pix) == (not tiled)  # untiled: Mitsuba's lane order
     # The rays of a pixel pass through that pixel (jittered within it, as Mitsuba's).
     a, b = dirs[np.argsort(pix, kind="stable")], ref_dirs[np.argsort(ref_pix, kind="stable")]
     assert np.max(np.abs(a - b)) < 2.0 / w

@@ -243,7 +243,7 @@ def test_point_gradients_match_fd(key, rng):
 def test_no_nan_gradients_at_centres(key):
     """Centres of primitives and the origin: safe_norm keeps every gradient finite."""
     node = EXAMPLES[key]()
-    centres = [to_numpy(n._params["center"]) for n in node.walk() if "center" in n._params]
+    centres = [to_numpy(v) for k, v in node.params().items() if k.endswith(".center")]
     pts = np.array(centres + [np.zeros(3), [0.0, 0.0, 0.3]])
     p = Array3f64(np.ascontiguousarray(pts.T))
     params = node.params()
@@ -281,7 +281,7 @@ def test_param_keys_named_and_unnamed():
 def test_unnamed_keys_skip_taken_names():
     body = sc.sphere(1.0, name="sphere0") | sc.sphere(2.0)
     keys = body.node_keys()
-    assert keys["sphere0"].name == "sphere0" and to_numpy(keys["sphere1"]._params["radius"]) == 2.0
+    assert keys["sphere0"].name == "sphere0" and keys["sphere1"].to_dict()["radius"] == 2.0
 
 
 def test_duplicate_names_raise():

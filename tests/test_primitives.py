@@ -154,10 +154,10 @@ def test_parameter_derivatives_on_the_surface(name):
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     o = c - 4.0 * d + rng.uniform(-0.2, 0.2, size=(n, 3))
     O, D = Array3f(o.T.astype(np.float32)), Array3f(d.T.astype(np.float32))
-    t, hit = trace.sphere_trace(node._eval, O, D, Float(0.0), Float(8.0), eps=1e-6)
+    t, hit = trace.sphere_trace(node.sdf, O, D, Float(0.0), Float(8.0), eps=1e-6)
     for _ in range(3):  # Newton along the ray, as the renderer's refined implicit step: |f| ~ 1e-7
         q = dr.fma(D, t, O)
-        t = t - node._eval(q) / dr.minimum(dr.dot(trace.gradient(node._eval, q, 1e-4), D), -0.02)
+        t = t - node.sdf(q) / dr.minimum(dr.dot(trace.gradient(node.sdf, q, 1e-4), D), -0.02)
     P = np.array(dr.fma(D, t, O)).T[np.array(hit)]
     p = Array3f(P.T.astype(np.float32))
     for key, v in node.params().items():
@@ -167,7 +167,7 @@ def test_parameter_derivatives_on_the_surface(name):
         for j in range(base.size):
             x = node.params()[key]
             dr.enable_grad(x)
-            f = node._eval(p)
+            f = node.sdf(p)
             e = np.zeros(base.size)
             e[j] = 1.0
             dr.set_grad(x, type(x)(*[float(a) for a in e]) if base.size > 1 else 1.0)
@@ -178,7 +178,7 @@ def test_parameter_derivatives_on_the_surface(name):
             for step in steps:
                 w = base + step * e
                 node.set_params({key: w if base.size > 1 else float(w[0])})
-                vals.append(np.array(node._eval(p), dtype=np.float64))
+                vals.append(np.array(node.sdf(p), dtype=np.float64))
             node.set_params({key: base if base.size > 1 else float(base[0])})
             fd = (vals[0] - vals[1]) / (steps[0] - steps[1])
             good = np.abs(ad - fd) < 0.02 + 0.02 * np.abs(fd)

@@ -46,7 +46,7 @@ def test_sphere_trace_hits_sphere_at_analytic_distance(rng):
     o = c + rng.normal(size=(300, 3)) * 0.1 + np.array([0, -4.0, 0])
     aim = c + rng.uniform(-1.2, 1.2, size=(300, 3)) * np.array([1, 0, 1])
     O, D, dn = _rays(o, aim - o)
-    t, hit = trace.sphere_trace(ball._eval, O, D, Float(0.0), Float(20.0), max_steps=256, eps=1e-5)
+    t, hit = trace.sphere_trace(ball.sdf, O, D, Float(0.0), Float(20.0), max_steps=256, eps=1e-5)
     t, hit = np.array(t), np.array(hit)
     # Ray/sphere quadratic.
     oc = o - c
@@ -67,10 +67,10 @@ def test_sphere_trace_hits_sphere_at_analytic_distance(rng):
 def test_sphere_trace_respects_t_max_and_max_steps():
     ball = sc.sphere(1.0)
     O, D, _ = _rays([[0, -5, 0]] * 2, [[0, 1, 0]] * 2)
-    t, hit = trace.sphere_trace(ball._eval, O, D, Float(0.0), Float([3.0, 10.0]))
+    t, hit = trace.sphere_trace(ball.sdf, O, D, Float(0.0), Float([3.0, 10.0]))
     assert np.array(hit).tolist() == [False, True]
     # One step from t=0 lands exactly on the surface only after the hit test of step 2.
-    _, hit = trace.sphere_trace(ball._eval, O, D, Float(0.0), Float(10.0), max_steps=1)
+    _, hit = trace.sphere_trace(ball.sdf, O, D, Float(0.0), Float(10.0), max_steps=1)
     assert not np.array(hit).any()
 
 
@@ -79,9 +79,9 @@ def test_normal_and_gradient_of_sphere(rng):
     p = rng.normal(size=(100, 3))
     p /= np.linalg.norm(p, axis=1, keepdims=True)
     P = Array3f(p.T.astype(np.float32).copy())
-    n = np.array(trace.normal(ball._eval, P)).T
+    n = np.array(trace.normal(ball.sdf, P)).T
     np.testing.assert_allclose(n, p, atol=1e-3)
-    g = np.array(trace.gradient(ball._eval, P * 2.0)).T
+    g = np.array(trace.gradient(ball.sdf, P * 2.0)).T
     np.testing.assert_allclose(np.linalg.norm(g, axis=1), 1.0, atol=1e-3)
 
 
@@ -91,9 +91,9 @@ def test_reattach_gives_implicit_derivative():
     r = ball.params()["ball.radius"]
     dr.enable_grad(r)
     O, D, dn = _rays([[0.5, -4.0, 0.0]], [[0, 1, 0]])
-    t, hit = trace.sphere_trace(ball._eval, O, D, Float(0.0), Float(10.0), eps=1e-6)
+    t, hit = trace.sphere_trace(ball.sdf, O, D, Float(0.0), Float(10.0), eps=1e-6)
     assert np.array(hit)[0]
-    t_att = trace.reattach(ball._eval, O, D, t)
+    t_att = trace.reattach(ball.sdf, O, D, t)
     assert float(np.array(t_att)[0]) == pytest.approx(float(np.array(t)[0]))
     dr.backward(t_att)
     cos = np.sqrt(1 - 0.5 ** 2)
@@ -104,13 +104,13 @@ def test_ambient_occlusion_convex_is_one_and_crease_is_dark():
     ball = sc.sphere(1.0)
     P = Array3f(0.0, 0.0, 1.0)
     N = Array3f(0.0, 0.0, 1.0)
-    assert float(np.array(trace.ambient_occlusion(ball._eval, P, N))[0]) == pytest.approx(1.0, abs=1e-3)
+    assert float(np.array(trace.ambient_occlusion(ball.sdf, P, N))[0]) == pytest.approx(1.0, abs=1e-3)
     # Floor slab and a wall: the point in the crease sees the wall along its normal taps.
     floor = sc.box((4, 4, 1), center=(0, 0, -0.5))
     wall = sc.box((1, 4, 4), center=(-0.5 - 0.02, 0, 0))
     ell = floor | wall
-    crease = float(np.array(trace.ambient_occlusion(ell._eval, Array3f(0.03, 0.0, 0.0), N, step=0.1))[0])
-    open_floor = float(np.array(trace.ambient_occlusion(ell._eval, Array3f(1.5, 0.0, 0.0), N, step=0.1))[0])
+    crease = float(np.array(trace.ambient_occlusion(ell.sdf, Array3f(0.03, 0.0, 0.0), N, step=0.1))[0])
+    open_floor = float(np.array(trace.ambient_occlusion(ell.sdf, Array3f(1.5, 0.0, 0.0), N, step=0.1))[0])
     assert open_floor == pytest.approx(1.0, abs=1e-3)
     assert crease < 0.7 * open_floor
 
@@ -119,11 +119,11 @@ def test_soft_shadow_occluded_lit_and_penumbra():
     blocker = sc.sphere(0.5, center=(0, 0, 2))
     up = Array3f(0.0, 0.0, 1.0)
     O = Array3f([0.0, 3.0, 0.55], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
-    s = np.array(trace.soft_shadow(blocker._eval, O, up, Float(1e-2), Float(10.0), k=16.0, max_steps=128))
+    s = np.array(trace.soft_shadow(blocker.sdf, O, up, Float(1e-2), Float(10.0), k=16.0, max_steps=128))
     assert s[0] == pytest.approx(0.0, abs=1e-3)   # straight under the blocker
     assert s[1] == pytest.approx(1.0, abs=1e-3)   # far away
     assert 0.02 < s[2] < 0.98                     # grazing the blocker's edge: penumbra
-    s_off = np.array(trace.soft_shadow(blocker._eval, O, up, Float(1e-2), Float(10.0), active=Bool(False)))
+    s_off = np.array(trace.soft_shadow(blocker.sdf, O, up, Float(1e-2), Float(10.0), active=Bool(False)))
     assert np.all(s_off == 1.0)
 
 
@@ -131,9 +131,9 @@ def test_is_surface_rejects_zero_set_without_interior():
     a = sc.sphere(1.0)
     O, D, _ = _rays([[0, -5, 0]], [[0, 1, 0]])
     for body, want in ((a, True), (a - a, False)):
-        t, hit = trace.sphere_trace(body._eval, O, D, Float(0.0), Float(10.0))
+        t, hit = trace.sphere_trace(body.sdf, O, D, Float(0.0), Float(10.0))
         assert np.array(hit)[0]  # both stop at |f| ~ 0 ...
-        assert np.array(trace.is_surface(body._eval, O, D, t, hit))[0] == want  # ... only one is a solid
+        assert np.array(trace.is_surface(body.sdf, O, D, t, hit))[0] == want  # ... only one is a solid
 
 
 
@@ -145,7 +145,7 @@ def _rim_rays(rng, n):
     cam = np.array([3.2, 2.4, 2.0])
     aim = np.array([0.59, -0.2406, 0.6197]) + rng.normal(size=(n, 3)) * 0.03
     O, D, dn = _rays(np.broadcast_to(cam, (n, 3)), aim - cam)
-    t, hit = trace.sphere_trace(part._eval, O, D, Float(0.0), Float(20.0), omega=1.0)
+    t, hit = trace.sphere_trace(part.sdf, O, D, Float(0.0), Float(20.0), omega=1.0)
     return part, O, D, dn, cam, t, hit
 
 
@@ -155,7 +155,7 @@ def _solid_ahead(part, cam, dn, t, eps=1e-4):
     depth = trace.AHEAD * eps * np.maximum(t, 1e-3) + 1e-5
     s = np.linspace(0.5, 1.0, 26)
     P = cam[None, None] + dn[:, None] * (t[:, None] + s[None] * depth[:, None])[..., None]
-    f = np.array(part._eval(Array3f(P.reshape(-1, 3).T.astype(np.float32).copy()))).reshape(len(t), -1)
+    f = np.array(part.sdf(Array3f(P.reshape(-1, 3).T.astype(np.float32).copy()))).reshape(len(t), -1)
     return (f < -1e-6).all(axis=1)
 
 
@@ -163,14 +163,14 @@ def test_surface_test_keeps_hits_on_creases(rng):
     # Hits whose taps straddle the rim get a short, turned gradient; the probe along it ended
     # outside the solid and left pinholes (the mesh booleans render a surface there).
     part, O, D, dn, cam, t, hit = _rim_rays(rng, 20000)
-    kept, _, _ = trace.surface_loop(part._eval, O, D, t, hit)
-    gradient_only, _, _ = trace.surface_loop(part._eval, O, D, t, hit, ahead=False)
+    kept, _, _ = trace.surface_loop(part.sdf, O, D, t, hit)
+    gradient_only, _, _ = trace.surface_loop(part.sdf, O, D, t, hit, ahead=False)
     t, hit, kept, gradient_only = (np.array(x) for x in (t, hit, kept, gradient_only))
     solid = hit & _solid_ahead(part, cam, dn, t)
     assert solid.sum() > 1000
     assert not np.any(solid & ~kept)  # solid right behind the stop: always a hit
     assert np.sum(solid & ~gradient_only) > 10  # ... which the gradient's probe alone missed
-    assert np.array(trace.is_surface(part._eval, O, D, Float(t), Bool(hit)))[solid].all()
+    assert np.array(trace.is_surface(part.sdf, O, D, Float(t), Bool(hit)))[solid].all()
 
 
 def test_surface_ahead_keeps_the_same_hits(rng):
@@ -181,20 +181,20 @@ def test_surface_ahead_keeps_the_same_hits(rng):
     body = _plates_and_shells()
     o = rng.uniform(-1.5, 1.5, size=(4000, 3)) + np.array([0.0, 3.5, 0.0])
     O2, D2, _ = _rays(o, rng.uniform(-1.0, 1.0, size=(4000, 3)) - o)
-    cases.append((body, O2, D2) + trace.sphere_trace(body._eval, O2, D2, Float(0.0), Float(20.0), omega=1.0))
+    cases.append((body, O2, D2) + trace.sphere_trace(body.sdf, O2, D2, Float(0.0), Float(20.0), omega=1.0))
     a = sc.sphere(1.0)
     for b in (a - a, sc.box((1, 1, 1)) - sc.box((1, 1, 0.5), center=(0, 0, 0.25))):
         o = rng.normal(size=(2000, 3))
         o = 4 * o / np.linalg.norm(o, axis=1, keepdims=True)
         O3, D3, _ = _rays(o, rng.uniform(-0.6, 0.6, size=(2000, 3)) - o)
-        cases.append((b, O3, D3) + trace.sphere_trace(b._eval, O3, D3, Float(0.0), Float(20.0), omega=1.0))
+        cases.append((b, O3, D3) + trace.sphere_trace(b.sdf, O3, D3, Float(0.0), Float(20.0), omega=1.0))
     for body, O, D, t, hit in cases:
-        want = np.array(trace.surface_loop(body._eval, O, D, t, hit)[0])
-        got, g, albedo = trace.surface_ahead(body._eval, O, D, t, hit)
+        want = np.array(trace.surface_loop(body.sdf, O, D, t, hit)[0])
+        got, g, albedo = trace.surface_ahead(body.sdf, O, D, t, hit)
         assert g is None and albedo is None
         np.testing.assert_array_equal(np.array(got), want)
     ghost = cases[2]  # a - a: stops everywhere on the sphere, never a hit
-    assert np.array(ghost[4]).sum() > 100 and not np.array(trace.surface_ahead(ghost[0]._eval, *ghost[1:])[0]).any()
+    assert np.array(ghost[4]).sum() > 100 and not np.array(trace.surface_ahead(ghost[0].sdf, *ghost[1:])[0]).any()
 
 
 def _ghost_before_wall():
@@ -211,18 +211,18 @@ def test_rejected_stops_march_on_to_what_is_behind(shading):
 
     def test(o, d, t, hit):
         if shading:
-            return trace.surface_loop(body._eval, o, d, t, hit)
-        return trace.surface_ahead(body._eval, o, d, t, hit)
+            return trace.surface_loop(body.sdf, o, d, t, hit)
+        return trace.surface_ahead(body.sdf, o, d, t, hit)
 
     for omega in (1.0, None):
-        t, _, (kept, *_) = trace.sphere_trace(body._eval, O, D, Float(0.0), Float(20.0), then=test,
+        t, _, (kept, *_) = trace.sphere_trace(body.sdf, O, D, Float(0.0), Float(20.0), then=test,
                                               retries=16, omega=omega)
         np.testing.assert_array_equal(np.array(kept), [True, True, True, True])
         np.testing.assert_allclose(np.array(t), 7.9, atol=2e-3)  # through the ghost, onto the wall
     # Without restarts (or too few to pass both of the ghost's sheets: the plain march stops at
     # each) the ghost leaves a miss.
     for retries in (0, 1):
-        t, _, (kept, *_) = trace.sphere_trace(body._eval, O, D, Float(0.0), Float(20.0), then=test, retries=retries,
+        t, _, (kept, *_) = trace.sphere_trace(body.sdf, O, D, Float(0.0), Float(20.0), then=test, retries=retries,
                                               omega=1.0)
         np.testing.assert_array_equal(np.array(kept), [False, False, False, True])
 
@@ -243,15 +243,15 @@ def test_over_relaxed_trace_does_not_tunnel_through_thin_parts(rng, omega):
     o = rng.uniform(-1.5, 1.5, size=(n, 3)) + np.array([0.0, 3.5, 0.0])
     aim = rng.uniform(-1.0, 1.0, size=(n, 3))
     O, D, dn = _rays(o, aim - o)
-    t1, h1 = (np.array(x) for x in trace.sphere_trace(body._eval, O, D, Float(0.0), Float(20.0), omega=1.0))
-    t2, h2, steps2 = (np.array(x) for x in trace.sphere_trace(body._eval, O, D, Float(0.0), Float(20.0), omega=omega,
+    t1, h1 = (np.array(x) for x in trace.sphere_trace(body.sdf, O, D, Float(0.0), Float(20.0), omega=1.0))
+    t2, h2, steps2 = (np.array(x) for x in trace.sphere_trace(body.sdf, O, D, Float(0.0), Float(20.0), omega=omega,
                                                               return_steps=True))
     # Exact first hit: dense samples of f along each ray (step 4e-4 < half the thickness).
     ts = np.arange(0.0, 7.0, 4e-4, dtype=np.float32)
     first = np.full(n, np.inf)
     for j in range(0, n, 250):
         P = (o[j:j + 250, None, :] + ts[None, :, None] * dn[j:j + 250, None, :]).astype(np.float32)
-        f = np.array(body._eval(Array3f(P.reshape(-1, 3).T.copy()))).reshape(P.shape[:2])
+        f = np.array(body.sdf(Array3f(P.reshape(-1, 3).T.copy()))).reshape(P.shape[:2])
         inside = f < 0
         any_in = inside.any(axis=1)
         first[j:j + 250][any_in] = ts[np.argmax(inside[any_in], axis=1)]
@@ -269,9 +269,9 @@ def test_over_relaxed_trace_matches_plain_hits_on_a_sphere(rng):
     o = rng.normal(size=(2000, 3)) * 0.1 + np.array([0, -4.0, 0])
     aim = rng.uniform(-1.2, 1.2, size=(2000, 3)) * np.array([1, 0, 1])
     O, D, _ = _rays(o, aim - o)
-    t1, h1, s1 = (np.array(x) for x in trace.sphere_trace(ball._eval, O, D, Float(0.0), Float(20.0), omega=1.0,
+    t1, h1, s1 = (np.array(x) for x in trace.sphere_trace(ball.sdf, O, D, Float(0.0), Float(20.0), omega=1.0,
                                                           return_steps=True))
-    t2, h2, s2 = (np.array(x) for x in trace.sphere_trace(ball._eval, O, D, Float(0.0), Float(20.0), return_steps=True))
+    t2, h2, s2 = (np.array(x) for x in trace.sphere_trace(ball.sdf, O, D, Float(0.0), Float(20.0), return_steps=True))
     d = np.array(D).T
     miss = np.linalg.norm(np.cross(-o, d), axis=1)  # distance of the line from the centre
     sure = np.abs(miss - 0.8) > 1e-2
@@ -284,7 +284,7 @@ def test_over_relaxed_trace_matches_plain_hits_on_a_sphere(rng):
 def test_sphere_trace_rejects_omega_below_one():
     O, D, _ = _rays([[0, -5, 0]], [[0, 1, 0]])
     with pytest.raises(ValueError, match="omega"):
-        trace.sphere_trace(sc.sphere(1.0)._eval, O, D, Float(0.0), Float(10.0), omega=0.5)
+        trace.sphere_trace(sc.sphere(1.0).sdf, O, D, Float(0.0), Float(10.0), omega=0.5)
 
 
 @pytest.mark.parametrize("size,spp", [((8, 4), 1), ((12, 8), 3)])

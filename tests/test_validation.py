@@ -404,7 +404,8 @@ def test_save_refuses_non_finite_and_non_json(tmp_path):
     # Constructors refuse float32 overflow; a parameter can still turn infinite in place (e.g. a
     # diverging optimizer writing into the live variable), and saving must refuse it.
     huge = sc.sphere(1.0)
-    huge._params["radius"] = Float(math.inf)
+    radius = huge.params()["sphere0.radius"]
+    radius += Float(math.inf)  # (in place: the node's own variable)
     with pytest.raises(SceneError) as info:
         sc.save_scene(huge, tmp_path / "huge.json")
     assert info.value.path == "body.radius"

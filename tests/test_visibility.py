@@ -32,7 +32,7 @@ def rays():
 
 
 def coverage(body, o, d):
-    _, hit = trace.sphere_trace(body._eval, o, d, Float(0.0), Float(6.0))
+    _, hit = trace.sphere_trace(body.sdf, o, d, Float(0.0), Float(6.0))
     return float(dr.mean(dr.select(hit, 1.0, 0.0))[0])
 
 
@@ -41,8 +41,8 @@ def coverage_grad(body, key, o, d, width=0.02):
     p = body.params()[key]
     dr.enable_grad(p)
     try:
-        _, hit, ts, s, found = vis.near_miss_trace(body._eval, o, d, Float(0.0), Float(6.0))
-        dw, band, _, _ = vis.silhouette_weight(body._eval, o, d, ts, s, found & ~hit, Float(width))
+        _, hit, ts, s, found = vis.near_miss_trace(body.sdf, o, d, Float(0.0), Float(6.0))
+        dw, band, _, _ = vis.silhouette_weight(body.sdf, o, d, ts, s, found & ~hit, Float(width))
         c = dr.mean(dr.select(hit, 1.0, 0.0) + dw)
         dr.backward(c)
         return np.array(dr.grad(p), dtype=np.float64).ravel()
@@ -70,7 +70,7 @@ def test_near_miss_distance_of_sphere():
     o = Array3f(b, np.full(b.size, -3.0, np.float32), np.zeros(b.size, np.float32))
     d = Array3f(0.0, 1.0, 0.0)
     body = sc.sphere(r)
-    t, hit, ts, s, found = vis.near_miss_trace(body._eval, o, d, Float(0.0), Float(6.0))
+    t, hit, ts, s, found = vis.near_miss_trace(body.sdf, o, d, Float(0.0), Float(6.0))
     assert not np.any(np.array(hit))
     assert np.all(np.array(found))
     np.testing.assert_allclose(np.array(s), b - r, rtol=1e-3, atol=2e-6)
@@ -82,13 +82,13 @@ def test_trace_matches_sphere_trace_and_direct_hits_report_no_graze(rays):
     body = sc.sphere(1.0) - sc.box(0.8, center=(0.5, -0.5, 0.0))
     # The plain march (sdfcsg.trace may over-relax by default; the near-miss trace does not).
     plain = {"omega": 1.0} if "omega" in inspect.signature(trace.sphere_trace).parameters else {}
-    t_ref, hit_ref = trace.sphere_trace(body._eval, o, d, Float(0.0), Float(6.0), **plain)
-    t, hit, ts, s, found = vis.near_miss_trace(body._eval, o, d, Float(0.0), Float(6.0))
+    t_ref, hit_ref = trace.sphere_trace(body.sdf, o, d, Float(0.0), Float(6.0), **plain)
+    t, hit, ts, s, found = vis.near_miss_trace(body.sdf, o, d, Float(0.0), Float(6.0))
     assert np.array_equal(np.array(hit), np.array(hit_ref))
     np.testing.assert_array_equal(np.array(t), np.array(t_ref))
     # A convex sphere hit head-on: f decreases all the way, no local minimum in front.
     ball = sc.sphere(1.0)
-    _, hit, _, _, found = vis.near_miss_trace(ball._eval, o, d, Float(0.0), Float(6.0))
+    _, hit, _, _, found = vis.near_miss_trace(ball.sdf, o, d, Float(0.0), Float(6.0))
     assert not np.any(np.array(found) & np.array(hit))
 
 
@@ -97,7 +97,7 @@ def test_graze_in_front_of_a_hit_is_found():
     body = sc.sphere(0.3) | sc.box((4, 0.2, 4), center=(0, 1.5, 0))
     o = Array3f([0.32], [-3.0], [0.0])
     d = Array3f(0.0, 1.0, 0.0)
-    _, hit, ts, s, found = vis.near_miss_trace(body._eval, o, d, Float(0.0), Float(6.0))
+    _, hit, ts, s, found = vis.near_miss_trace(body.sdf, o, d, Float(0.0), Float(6.0))
     assert bool(hit[0]) and bool(found[0])
     assert abs(s[0] - 0.02) < 1e-4 and abs(ts[0] - 3.0) < 0.05
 
@@ -110,10 +110,10 @@ def test_rays_running_into_their_hit_report_no_graze():
     x = np.linspace(-0.45, 0.45, 64).astype(np.float32)
     o = Array3f(x, np.full(x.size, -4.0, np.float32), np.full(x.size, 0.1, np.float32))
     d = Array3f(0.0, 1.0, 0.0)
-    t_hit, hit = trace.sphere_trace(box._eval, o, d, Float(0.0), Float(8.0))
+    t_hit, hit = trace.sphere_trace(box.sdf, o, d, Float(0.0), Float(8.0))
     assert np.all(np.array(hit))
     # Cut just before the surface, as where the first tracer stopped within its hit tolerance.
-    _, _, _, _, found = vis.near_miss_trace(box._eval, o, d, Float(0.0), t_hit - 2e-3, t_hit=t_hit)
+    _, _, _, _, found = vis.near_miss_trace(box.sdf, o, d, Float(0.0), t_hit - 2e-3, t_hit=t_hit)
     assert not np.any(np.array(found))
 
 
@@ -155,8 +155,8 @@ def test_kernel_has_unit_mass_on_a_straight_edge():
     d = Array3f(0.0, 1.0, 0.0)
     p = plane.params()["slab.size"]
     dr.enable_grad(p)
-    _, hit, ts, s, found = vis.near_miss_trace(plane._eval, o, d, Float(0.0), Float(6.0))
-    dw, band, _, _ = vis.silhouette_weight(plane._eval, o, d, ts, s, found & ~hit, Float(0.02))
+    _, hit, ts, s, found = vis.near_miss_trace(plane.sdf, o, d, Float(0.0), Float(6.0))
+    dw, band, _, _ = vis.silhouette_weight(plane.sdf, o, d, ts, s, found & ~hit, Float(0.02))
     dr.backward(dr.sum(dw) * du)
     g = np.array(dr.grad(p)).ravel()
     # Growing size.x by h moves the face x = 0 out by h/2 (the centre stays put).
@@ -196,10 +196,10 @@ def test_soft_shadow_attached_primal_and_gradient():
     x = np.linspace(-0.9, 0.9, 64).astype(np.float32)
     o = Array3f(x, np.zeros_like(x), np.zeros_like(x))
     d = Array3f(0.0, 0.0, 1.0)
-    ref = trace.soft_shadow(occ._eval, o, d, Float(0.01), Float(4.0), k=8.0)
+    ref = trace.soft_shadow(occ.sdf, o, d, Float(0.01), Float(4.0), k=8.0)
     p = occ.params()["occ.radius"]
     dr.enable_grad(p)
-    att = vis.soft_shadow_attached(occ._eval, o, d, Float(0.01), Float(4.0), k=8.0)
+    att = vis.soft_shadow_attached(occ.sdf, o, d, Float(0.01), Float(4.0), k=8.0)
     np.testing.assert_array_equal(np.array(dr.detach(att)), np.array(ref))
     dr.backward(dr.sum(att))
     g = float(dr.grad(p)[0])
@@ -207,7 +207,7 @@ def test_soft_shadow_attached_primal_and_gradient():
 
     def total(r):
         occ.set_params({"occ.radius": r})
-        return float(dr.sum(trace.soft_shadow(occ._eval, o, d, Float(0.01), Float(4.0), k=8.0))[0])
+        return float(dr.sum(trace.soft_shadow(occ.sdf, o, d, Float(0.01), Float(4.0), k=8.0))[0])
 
     fd = (total(0.5 + 1e-3) - total(0.5 - 1e-3)) / 2e-3
     assert g < 0 and abs(g - fd) < 0.1 * abs(fd), (g, fd)
@@ -220,10 +220,10 @@ def test_reattach_matches_the_analytic_hit_derivative():
     o = Array3f(b, np.full(b.size, -3.0, np.float32), np.zeros(b.size, np.float32))
     d = Array3f(0.0, 1.0, 0.0)
     body = sc.sphere(r, name="s")
-    t, hit = trace.sphere_trace(body._eval, o, d, Float(0.0), Float(6.0))
+    t, hit = trace.sphere_trace(body.sdf, o, d, Float(0.0), Float(6.0))
     p = body.params()["s.radius"]
     dr.enable_grad(p)
-    ta, on = vis.reattach(body._eval, o, d, t)
+    ta, on = vis.reattach(body.sdf, o, d, t)
     dr.forward(p)
     g = np.array(dr.grad(ta))
     dr.disable_grad(p)
@@ -246,12 +246,12 @@ def test_reattach_ignores_edges_next_to_a_face_hit():
     dirs = (tg - cam) / np.linalg.norm(tg - cam, axis=1, keepdims=True)
     o = Array3f(*[Float(np.full(x.size, c, np.float32)) for c in cam])
     d = Array3f(*[Float(dirs[:, i].astype(np.float32)) for i in range(3)])
-    t, hit = trace.sphere_trace(box._eval, o, d, Float(0.0), Float(20.0))
+    t, hit = trace.sphere_trace(box.sdf, o, d, Float(0.0), Float(20.0))
     sx = Float(1.6)
     dr.enable_grad(sx)
     box.set_params({"b.size": Array3f(sx, 1.6, 1.6)})
-    ta, on = vis.reattach(box._eval, o, d, t)
-    ta_plain = trace.reattach(box._eval, o, d, t)
+    ta, on = vis.reattach(box.sdf, o, d, t)
+    ta_plain = trace.reattach(box.sdf, o, d, t)
     dr.forward(sx)
     assert np.all(np.array(hit))
     assert np.max(np.abs(np.array(dr.grad(ta))[np.array(on)])) < 1e-3
@@ -264,7 +264,7 @@ def test_pixel_normal_is_the_normal_on_smooth_surfaces():
     v = rng.normal(size=(200, 3))
     v /= np.linalg.norm(v, axis=1, keepdims=True)
     p = Array3f(*[Float(v[:, i].astype(np.float32)) for i in range(3)])
-    n = vis.pixel_normal(s._eval, p, Float(0.02))
+    n = vis.pixel_normal(s.sdf, p, Float(0.02))
     assert np.max(np.abs(np.array(n).T - v)) < 1e-3
     # The offset is one pixel at the hit, widened on oblique faces up to OBLIQUE_MAX.
     h = vis.pixel_stencil(Float(0.01), Float(2.0), Array3f(0, 0, 1), Array3f(0, 0.6, -0.8))
@@ -286,13 +286,13 @@ def test_pixel_normal_carries_the_crease_step_of_the_shading():
 
     def image(cx, fine):
         box.set_params({"b.center": Array3f(cx, 0.0, 0.0)})
-        t, hit = trace.sphere_trace(box._eval, o, d, Float(0.0), Float(20.0))
+        t, hit = trace.sphere_trace(box.sdf, o, d, Float(0.0), Float(20.0))
         assert np.all(np.array(hit))
         if fine:
-            nrm = trace.normal(box._eval, dr.fma(d, t, o))
+            nrm = trace.normal(box.sdf, dr.fma(d, t, o))
         else:
-            ta, _ = vis.reattach(box._eval, o, d, t)
-            nrm = vis.pixel_normal(box._eval, dr.fma(d, ta, o), Float(0.02))
+            ta, _ = vis.reattach(box.sdf, o, d, t)
+            nrm = vis.pixel_normal(box.sdf, dr.fma(d, ta, o), Float(0.02))
         return dr.mean(dr.maximum(dr.dot(nrm, light), 0.0)) * 2.0  # integral over u
 
     cx = Float(0.0)
@@ -315,9 +315,9 @@ def test_ambient_occlusion_attached_value_and_gradient():
     n = Array3f(0.0, 0.0, 1.0)
 
     def sdf(q, cutoff=None):
-        return body._eval(q)
+        return body.sdf(q)
 
-    ref = trace.ambient_occlusion(body._eval, p, n, 5, 0.05, 1.0)
+    ref = trace.ambient_occlusion(body.sdf, p, n, 5, 0.05, 1.0)
     key = "w.center"
     c = body.params()[key]
     dr.enable_grad(c)
@@ -329,7 +329,7 @@ def test_ambient_occlusion_attached_value_and_gradient():
     vals = []
     for sgn in (1, -1):
         body.set_params({key: (0.3 + sgn * 2e-4, 0.0, 0.5)})
-        vals.append(np.array(trace.ambient_occlusion(body._eval, p, n, 5, 0.05, 1.0), dtype=np.float64))
+        vals.append(np.array(trace.ambient_occlusion(body.sdf, p, n, 5, 0.05, 1.0), dtype=np.float64))
     fd = (vals[0] - vals[1]) / 4e-4
     assert np.abs(fd).max() > 0.1  # the wall does shade these points
     # A tap within the FD step of a kink (floor and wall equally near) sees the mean slope: a few.
@@ -353,22 +353,22 @@ def test_refine_lands_on_the_surface_with_the_unrolled_newton_steps():
     rng = np.random.default_rng(11)
     cam = np.array([3.0, -2.5, 1.5])
     o, d = _rays_at(cam, rng.uniform(-0.7, 0.7, (400, 3)))
-    t, hit = trace.sphere_trace(body._eval, o, d, Float(0.0), Float(10.0))
+    t, hit = trace.sphere_trace(body.sdf, o, d, Float(0.0), Float(10.0))
     active = hit & Bool(np.arange(400) % 3 != 0)  # a third left out
     tol = 2e-5 * dr.maximum(t, 1.0)
-    p, f, g = vis._refine(body._eval, o, d, t, 1e-4, 3, 0.02, tol, active)
+    p, f, g = vis._refine(body.sdf, o, d, t, 1e-4, 3, 0.02, tol, active)
     # The same Newton steps written out (three, as before the loop), without the early stop.
     tr = Float(t)
     for _ in range(3):
         q = dr.fma(d, tr, o)
-        tr = tr - body._eval(q) / dr.minimum(dr.dot(trace.gradient(body._eval, q, 1e-4), d), -0.02)
+        tr = tr - body.sdf(q) / dr.minimum(dr.dot(trace.gradient(body.sdf, q, 1e-4), d), -0.02)
     q = dr.fma(d, tr, o)
     act, hitn, TOL = np.array(active), np.array(hit), np.array(tol)
     assert act.sum() > 150
     P, Q, P0 = np.array(p).T, np.array(q).T, np.array(dr.fma(d, t, o)).T
     F = np.array(f)
     # On the surface wherever the unrolled steps got there, near the traced point, on the ray.
-    unrolled_on = np.abs(np.array(body._eval(q))) < TOL
+    unrolled_on = np.abs(np.array(body.sdf(q))) < TOL
     assert np.all(np.abs(F[act & unrolled_on]) < TOL[act & unrolled_on] * 1.0001)
     assert np.mean(np.abs(F[act]) < TOL[act]) > 0.95
     assert np.max(np.linalg.norm(P[act] - P0[act], axis=1)) < 5e-3
@@ -376,8 +376,8 @@ def test_refine_lands_on_the_surface_with_the_unrolled_newton_steps():
     D = np.array(d).T
     np.testing.assert_allclose(np.cross(P[act] - P0[act], D[act]), 0.0, atol=2e-6)
     # f and g are the values at p.
-    np.testing.assert_allclose(F[act], np.array(body._eval(p))[act], atol=1e-7)
-    G = np.array(trace.gradient(body._eval, p, 1e-4)).T
+    np.testing.assert_allclose(F[act], np.array(body.sdf(p))[act], atol=1e-7)
+    G = np.array(trace.gradient(body.sdf, p, 1e-4)).T
     np.testing.assert_allclose(np.array(g).T[act], G[act], atol=1e-4)
     # Lanes left out keep the traced point.
     out = hitn & ~act
@@ -391,7 +391,7 @@ def test_golden_min_finds_the_closest_approach():
     d = Array3f(0.0, 1.0, 0.0)
     s = sc.sphere(1.0)
     active = Bool(np.arange(16) < 12)
-    t, f = vis._golden_min(s._eval, o, d, Float(2.0), Float(4.5), 16, active=active)
+    t, f = vis._golden_min(s.sdf, o, d, Float(2.0), Float(4.5), 16, active=active)
     T, F = np.array(t), np.array(f)
     np.testing.assert_allclose(T[:12], 3.0, atol=2e-3)
     np.testing.assert_allclose(F[:12], b[:12] - 1.0, atol=1e-5)
@@ -406,8 +406,8 @@ def test_pixel_normal_loop_equals_the_unrolled_stencil():
     p = Array3f(*[Float(P[:, i]) for i in range(3)])
     h = Float(rng.uniform(0.001, 0.05, 300).astype(np.float32))
     active = Bool(np.arange(300) % 4 != 0)
-    a = np.array(vis.pixel_normal(body._eval, p, h)).T
-    b = np.array(vis.pixel_normal(body._eval, p, h, active=active)).T
+    a = np.array(vis.pixel_normal(body.sdf, p, h)).T
+    b = np.array(vis.pixel_normal(body.sdf, p, h, active=active)).T
     m = np.array(active)
     np.testing.assert_allclose(b[m], a[m], atol=2e-6)
     np.testing.assert_array_equal(b[~m], 0.0)
@@ -420,8 +420,8 @@ def test_near_misses_within_reach_are_the_same_without_refining_the_others(rays)
     def reach(t):
         return 0.02 * t
 
-    full = vis.near_miss_trace(body._eval, o, d, Float(0.0), Float(6.0))
-    part = vis.near_miss_trace(body._eval, o, d, Float(0.0), Float(6.0), reach=reach)
+    full = vis.near_miss_trace(body.sdf, o, d, Float(0.0), Float(6.0))
+    part = vis.near_miss_trace(body.sdf, o, d, Float(0.0), Float(6.0), reach=reach)
     t, hit, ts, s, found = (np.array(x) for x in full)
     t2, hit2, ts2, s2, found2 = (np.array(x) for x in part)
     np.testing.assert_array_equal(t2, t)
@@ -448,8 +448,8 @@ def test_silhouette_band_keeps_only_lanes_whose_weight_has_a_derivative(rays):
     out = []
     for f_lanes in (None, lambda q: att.evaluate(q, lanes=True)[::2]):
         dr.enable_grad(p)
-        _, hit, ts, s, found = vis.near_miss_trace(body._eval, o, d, Float(0.0), Float(6.0))
-        dw, band, _, _ = vis.silhouette_weight(body._eval if f_lanes is None else att, o, d, ts, s, found & ~hit,
+        _, hit, ts, s, found = vis.near_miss_trace(body.sdf, o, d, Float(0.0), Float(6.0))
+        dw, band, _, _ = vis.silhouette_weight(body.sdf if f_lanes is None else att, o, d, ts, s, found & ~hit,
                                                Float(0.02), f_lanes=f_lanes)
         dr.backward(dr.sum(dw))
         out.append((np.array(dr.grad(p)).ravel(), np.array(band)))
