@@ -3,7 +3,7 @@
 import drjit as dr
 import numpy as np
 import pytest
-from csg_random import PRIMITIVES, random_primitive, random_tree
+from csg_random import random_tree
 from drjit.llvm.ad import Array3f
 
 import sdfcsg as sc
@@ -203,35 +203,6 @@ def test_frozen_frames_follow_parameter_edits():
     assert not np.array_equal(frames[0], frames[3])
 
 
-def test_benchmark_functions_run_at_toy_size():
-    B = _bench()
-    toy = {"ns": (1, 4), "res": 24, "points": 1 << 12, "repeats": 1, "warmup": 0, "resolutions": (16, 24),
-           "growth_n": 4, "edit_n": 4, "first_n": 4, "diff_n": 4}
-    res = B.run(toy, sections=("eval", "render", "edit", "growth", "diff"), log=lambda m: None)
-    assert set(res["eval"]) == {1, 4} and res["eval"][4]["pruned_equal"]
-    assert res["render"][4]["triangles"] > 0 and res["render"][4]["depth_ratio"] > 0
-    assert res["edit"]["sdf_full_s"] > 0 and res["edit"]["mesh_depth_s"] > 0
-    assert res["growth"]["per_n"][4]["steps_per_ray"] > 0
-    assert res["diff"]["grad_finite"] and res["diff"]["grads_agree"] and len(res["diff"]["kernels_per_step"]) == 3
-    assert all("ok" in t for t in res["targets"])
-    B.print_report(res)
-
-
-@pytest.mark.slow
-def test_benchmark_first_image_subprocesses_run():
-    r = _bench().bench_first(2, 16)
-    assert r["sdf_cold_s"] > 0 and r["mesh_warm_s"] > 0
-
-
-def test_numpy_reference_matches_drjit(rng):
-    B = _bench()
-    body = B.make_body(12, seed=2)
-    lo, hi = body.bounds()
-    P = rng.uniform(lo, hi, size=(5000, 3)).astype(np.float32)
-    np.testing.assert_allclose(B.numpy_sdf(body, P), body.sdf(P), rtol=1e-5, atol=1e-5)
-    assert B.count_primitives(body) == 12
-
-
 def test_pruned_full_image_close_to_unpruned():
     from sdfcsg.render import mitsuba, render_loaded, scene_dict
 
@@ -286,22 +257,3 @@ def test_prunes_only_with_a_hierarchy_below_the_root(rng):
     assert not accel.PrunedSDF(spheres(accel.LEAF_SIZE)).prunes  # one leaf: nothing to skip per packet
     assert accel.PrunedSDF(spheres(4 * accel.LEAF_SIZE)).prunes
     assert not accel.PrunedSDF(sc.sphere(1.0)).prunes
-
-
-def test_benchmark_interpreter_matches_the_nodes(rng):
-    """bench_interp's interpreted evaluation (the measured alternative to inlined kernels) gives
-    the nodes' own values for every primitive type and hard boolean, and refuses other nodes."""
-    import importlib
-
-    _bench()  # (puts benchmarks/ on the path)
-    interp = importlib.import_module("bench_interp")
-    prims = [random_primitive(rng, kind) for kind in PRIMITIVES] + [sc.plane((0.3, 0.1, 1.0), 0.2)]
-    body = sc.union(sc.intersection(prims[0], prims[1], prims[2]) - prims[3], *prims[4:])
-    prog = interp.Program(body)
-    assert prog.count == 2 * len(prims) - 1 and set(prog.types) == {type(p) for p in prims}
-    lo, hi = np.full(3, -1.5), np.full(3, 1.5)
-    P = rng.uniform(lo, hi, size=(4096, 3)).astype(np.float32)
-    got = np.asarray(prog(Array3f(P.T.copy())))
-    np.testing.assert_allclose(got, body.sdf(P), rtol=1e-6, atol=1e-6)
-    with pytest.raises(TypeError, match="'Translate' is not interpreted"):
-        interp.Program(prims[0].translate((1.0, 0.0, 0.0)))

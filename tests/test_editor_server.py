@@ -3,6 +3,8 @@ redo, structural edits, refused values, saving, the token / Origin / Host checks
 uploads and downloads, and malformed messages. The viewer is a small stand-in (no Dr.Jit): these
 tests are about the server and the real EditorModel behind it."""
 
+# Private: server._body_bounds (frame_all's bounds; the stand-in viewer runs no jobs, so the op cannot reach it).
+
 import concurrent.futures
 import io
 import json
@@ -69,25 +71,25 @@ class FakeViewer:
         self.acks.append(frame_id)
 
     @staticmethod
-    def _done(value):
+    def resolved(value):
         f = concurrent.futures.Future()
         f.set_result(value)
         return f
 
     def pick(self, x, y):
-        return self._done(self.pick_result)
+        return self.resolved(self.pick_result)
 
     def job(self, fn, *args):
-        return self._done({"center": [0.0, 0.0, 0.0], "radius": 1.0})
+        return self.resolved({"center": [0.0, 0.0, 0.0], "radius": 1.0})
 
     def export(self, fmt, edge_length):
-        return self._done(b"solid fake\nendsolid fake\n")
+        return self.resolved(b"solid fake\nendsolid fake\n")
 
     def screenshot(self):
-        return self._done(b"\x89PNG fake")
+        return self.resolved(b"\x89PNG fake")
 
     def compare(self):
-        return self._done({"volume_iou": 0.99, "sheet_png": b"\x89PNG sheet"})
+        return self.resolved({"volume_iou": 0.99, "sheet_png": b"\x89PNG sheet"})
 
     def fit(self, targets, keys, iterations=100, lr=0.02, on_progress=None):
         self.fit_calls.append((targets, keys, iterations, lr))

@@ -1,5 +1,7 @@
 """Frozen frames and differentiable steps (sdfcsg.frozen) against the plain Mitsuba calls."""
 
+# Private: frozen._FROZEN/_key/_KEYS (no public recording count or key table); integ._frame = None (no end-frame call).
+
 import drjit as dr
 import numpy as np
 import pytest

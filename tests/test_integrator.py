@@ -1,5 +1,7 @@
 """The sdfcsg integrator plugin: parameters, traversal, mixing with native shapes, radiometry, AD."""
 
+# Private: SphereTracer._direct_block/_direct_film (no public switch of the direct path); _frame = None (ends a frame).
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np

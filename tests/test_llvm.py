@@ -1,5 +1,7 @@
 """The libLLVM check that runs at ``import sdfcsg``."""
 
+# Private module: sdfcsg._llvm, the libLLVM loader that runs at import (no public interface).
+
 import os
 import subprocess
 import sys

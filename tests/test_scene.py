@@ -1,5 +1,7 @@
 """Scene files: exact round trips (dicts and SDF values bit for bit), shared nodes, atomic saves."""
 
+# Private: scene._number/_F32 (float32 text over every float32; node constructors accept only a bounded range).
+
 import json
 import os
 

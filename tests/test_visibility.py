@@ -6,6 +6,8 @@ Tolerances: 3% against exact values and FD for smooth silhouettes (the kernel bi
 O(width^2), the rest is Monte-Carlo noise of 512^2 jittered rays), 5% for booleans.
 """
 
+# Private: vis._refine, vis._golden_min (symbolic loops inside the public terms, checked against closed forms).
+
 import inspect
 import math
 

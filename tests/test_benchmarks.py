@@ -1,0 +1,64 @@
+"""The benchmark scripts (benchmarks/): their functions run at toy sizes, and their reference
+evaluators (numpy, the interpreter) agree with the nodes. Timings are not checked."""
+
+import importlib
+import os
+import sys
+
+import numpy as np
+import pytest
+from csg_random import PRIMITIVES, random_primitive
+from drjit.llvm.ad import Array3f
+
+import sdfcsg as sc
+
+
+def _bench():
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+    return importlib.import_module("bench_perf")
+
+
+def test_benchmark_functions_run_at_toy_size():
+    B = _bench()
+    toy = {"ns": (1, 4), "res": 24, "points": 1 << 12, "repeats": 1, "warmup": 0, "resolutions": (16, 24),
+           "growth_n": 4, "edit_n": 4, "first_n": 4, "diff_n": 4}
+    res = B.run(toy, sections=("eval", "render", "edit", "growth", "diff"), log=lambda m: None)
+    assert set(res["eval"]) == {1, 4} and res["eval"][4]["pruned_equal"]
+    assert res["render"][4]["triangles"] > 0 and res["render"][4]["depth_ratio"] > 0
+    assert res["edit"]["sdf_full_s"] > 0 and res["edit"]["mesh_depth_s"] > 0
+    assert res["growth"]["per_n"][4]["steps_per_ray"] > 0
+    assert res["diff"]["grad_finite"] and res["diff"]["grads_agree"] and len(res["diff"]["kernels_per_step"]) == 3
+    assert all("ok" in t for t in res["targets"])
+    B.print_report(res)
+
+
+@pytest.mark.slow
+def test_benchmark_first_image_subprocesses_run():
+    r = _bench().bench_first(2, 16)
+    assert r["sdf_cold_s"] > 0 and r["mesh_warm_s"] > 0
+
+
+def test_numpy_reference_matches_drjit(rng):
+    B = _bench()
+    body = B.make_body(12, seed=2)
+    lo, hi = body.bounds()
+    P = rng.uniform(lo, hi, size=(5000, 3)).astype(np.float32)
+    np.testing.assert_allclose(B.numpy_sdf(body, P), body.sdf(P), rtol=1e-5, atol=1e-5)
+    assert B.count_primitives(body) == 12
+
+
+def test_benchmark_interpreter_matches_the_nodes(rng):
+    """bench_interp's interpreted evaluation (the measured alternative to inlined kernels) gives
+    the nodes' own values for every primitive type and hard boolean, and refuses other nodes."""
+    _bench()  # (puts benchmarks/ on the path)
+    interp = importlib.import_module("bench_interp")
+    prims = [random_primitive(rng, kind) for kind in PRIMITIVES] + [sc.plane((0.3, 0.1, 1.0), 0.2)]
+    body = sc.union(sc.intersection(prims[0], prims[1], prims[2]) - prims[3], *prims[4:])
+    prog = interp.Program(body)
+    assert prog.count == 2 * len(prims) - 1 and set(prog.types) == {type(p) for p in prims}
+    lo, hi = np.full(3, -1.5), np.full(3, 1.5)
+    P = rng.uniform(lo, hi, size=(4096, 3)).astype(np.float32)
+    got = np.asarray(prog(Array3f(P.T.copy())))
+    np.testing.assert_allclose(got, body.sdf(P), rtol=1e-6, atol=1e-6)
+    with pytest.raises(TypeError, match="'Translate' is not interpreted"):
+        interp.Program(prims[0].translate((1.0, 0.0, 0.0)))
