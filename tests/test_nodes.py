@@ -281,7 +281,7 @@ def test_param_keys_named_and_unnamed():
 def test_unnamed_keys_skip_taken_names():
     body = sc.sphere(1.0, name="sphere0") | sc.sphere(2.0)
     keys = body.node_keys()
-    assert keys["sphere0"].name == "sphere0" and keys["sphere1"].to_dict()["radius"] == 2.0
+    assert keys["sphere0"].name == "sphere0" and keys["sphere1"].value("radius") == 2.0
 
 
 def test_duplicate_names_raise():
