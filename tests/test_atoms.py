@@ -119,7 +119,7 @@ def test_only_atoms_with_gradients_run_for_detached_points():
     att = atoms.AttachedSDF(body)
     p = _arr(np.array([[-0.9, 0, 0], [0.9, 0.4, 0], [0.6, 0.0, 0.1]], np.float32))
     assert att.wanted(p) == []
-    off = body.children[1]._params["offset"]
+    off = body.params()["translate0.offset"]
     dr.enable_grad(off)
     try:
         assert att.wanted(p) == [2]  # the translated sphere, through its path
