@@ -3,8 +3,6 @@ redo, structural edits, refused values, saving, the token / Origin / Host checks
 uploads and downloads, and malformed messages. The viewer is a small stand-in (no Dr.Jit): these
 tests are about the server and the real EditorModel behind it."""
 
-# Private: server._body_bounds (frame_all's bounds; the stand-in viewer runs no jobs, so the op cannot reach it).
-
 import concurrent.futures
 import io
 import json
@@ -644,14 +642,28 @@ def test_a_diverging_fit_sends_valid_json(editor):
         assert seen[-1]["loss"] == [None, None]
 
 
-def test_frame_all_bounds_are_the_bodys_and_finite_with_a_half_space():
-    from sdfcsg.editor.server import _body_bounds
+class JobViewer(FakeViewer):
+    """Runs the server's jobs in place, as the real viewer does on its worker thread."""
 
+    def job(self, fn, *args):
+        return self.resolved(fn(*args))
+
+
+def test_frame_all_bounds_are_the_bodys_and_finite_with_a_half_space(tmp_path):
     doc = json.load(open(HOLES))
-    b = _body_bounds(doc)  # the cube (side 1.6) bounds the ball-and-cube intersection
+    plane = {"type": "plane", "normal": [0, 0, 1], "offset": -1.0}
+    bounds = []
+    for body in (doc["body"], {"type": "union", "children": [doc["body"], plane]}):
+        path = tmp_path / "scene.json"
+        path.write_text(json.dumps({**doc, "body": body}))
+        app = create_app(EditorModel(str(path)), JobViewer(), TOKEN, host="127.0.0.1", port=PORT)
+        with TestClient(app, base_url=ORIGIN) as client, connect(client) as ws:
+            next_msg(ws, "state")
+            ws.send_text(json.dumps({"op": "frame_all", "seq": 1}))
+            bounds.append(next_msg(ws, "result"))
+    b = bounds[0]  # the cube (side 1.6) bounds the ball-and-cube intersection
     assert b["center"] == pytest.approx([0, 0, 0]) and b["radius"] == pytest.approx(0.8 * 3 ** 0.5, rel=1e-3)
-    doc["body"] = {"type": "union", "children": [doc["body"], {"type": "plane", "normal": [0, 0, 1], "offset": -1.0}]}
-    b = _body_bounds(doc)
+    b = bounds[1]
     assert all(np.isfinite(b["center"])) and 0 < b["radius"] < 10
 
 
