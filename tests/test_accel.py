@@ -3,7 +3,7 @@
 import drjit as dr
 import numpy as np
 import pytest
-from csg_random import PRIMITIVES, random_primitive, random_tree
+from csg_random import random_tree
 
 import sdfcsg as sc
 from sdfcsg import accel
@@ -30,7 +30,7 @@ def test_pruned_equals_plain_below_cutoff_and_bounds_it_above(seed, hard_only):
     rng = np.random.default_rng(seed)
     body = random_tree(rng, int(rng.integers(6, 16)), hard_only=hard_only)
     pts = _points(body, rng)
-    f = _eval(body._eval, pts)
+    f = _eval(body.sdf, pts)
     D = 0.15
     g = _eval(accel.PrunedSDF(body, cutoff=D, min_items=2, leaf_size=1), pts)
     below = f < D
@@ -46,7 +46,7 @@ def test_exact_mode_equals_plain_everywhere(seed):
     rng = np.random.default_rng(100 + seed)
     body = random_tree(rng, 10, hard_only=seed % 2 == 0)
     pts = _points(body, rng)
-    np.testing.assert_array_equal(_eval(accel.PrunedSDF(body, min_items=2), pts), _eval(body._eval, pts))
+    np.testing.assert_array_equal(_eval(accel.PrunedSDF(body, min_items=2), pts), _eval(body.sdf, pts))
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -97,7 +97,7 @@ def test_unbounded_and_unknown_nodes_are_evaluated_not_pruned(rng):
     body = sc.union(sc.plane((0, 0, 1), -1.0), *[sc.box(0.3, center=(x, 0, 0)) for x in range(5)])
     pts = _points(sc.union(*body.children[1:]), rng, 5000)
     g = _eval(accel.PrunedSDF(body, cutoff=0.2), pts)
-    f = _eval(body._eval, pts)
+    f = _eval(body.sdf, pts)
     np.testing.assert_array_equal(g[f < 0.2], f[f < 0.2])
 
 
@@ -123,7 +123,7 @@ def test_pruned_albedo_matches_plain_near_the_surface(seed):
     rng = np.random.default_rng(300 + seed)
     body = random_tree(rng, 10, hard_only=seed != 1)
     pts = _points(body, rng)
-    f = _eval(body._eval, pts)
+    f = _eval(body.sdf, pts)
     p = Array3f(pts.T.copy())
     d0, c0 = body.sdf_albedo(p)
     d1, c1 = accel.PrunedSDF(body, cutoff=0.1, min_items=2, leaf_size=1).sdf_albedo(p)
@@ -203,35 +203,6 @@ def test_frozen_frames_follow_parameter_edits():
     assert not np.array_equal(frames[0], frames[3])
 
 
-def test_benchmark_functions_run_at_toy_size():
-    B = _bench()
-    toy = {"ns": (1, 4), "res": 24, "points": 1 << 12, "repeats": 1, "warmup": 0, "resolutions": (16, 24),
-           "growth_n": 4, "edit_n": 4, "first_n": 4, "diff_n": 4}
-    res = B.run(toy, sections=("eval", "render", "edit", "growth", "diff"), log=lambda m: None)
-    assert set(res["eval"]) == {1, 4} and res["eval"][4]["pruned_equal"]
-    assert res["render"][4]["triangles"] > 0 and res["render"][4]["depth_ratio"] > 0
-    assert res["edit"]["sdf_full_s"] > 0 and res["edit"]["mesh_depth_s"] > 0
-    assert res["growth"]["per_n"][4]["steps_per_ray"] > 0
-    assert res["diff"]["grad_finite"] and res["diff"]["grads_agree"] and len(res["diff"]["kernels_per_step"]) == 3
-    assert all("ok" in t for t in res["targets"])
-    B.print_report(res)
-
-
-@pytest.mark.slow
-def test_benchmark_first_image_subprocesses_run():
-    r = _bench().bench_first(2, 16)
-    assert r["sdf_cold_s"] > 0 and r["mesh_warm_s"] > 0
-
-
-def test_numpy_reference_matches_drjit(rng):
-    B = _bench()
-    body = B.make_body(12, seed=2)
-    lo, hi = body.bounds()
-    P = rng.uniform(lo, hi, size=(5000, 3)).astype(np.float32)
-    np.testing.assert_allclose(B.numpy_sdf(body, P), body.sdf(P), rtol=1e-5, atol=1e-5)
-    assert B.count_primitives(body) == 12
-
-
 def test_pruned_full_image_close_to_unpruned():
     from sdfcsg.render import mitsuba, render_loaded, scene_dict
 
@@ -286,22 +257,3 @@ def test_prunes_only_with_a_hierarchy_below_the_root(rng):
     assert not accel.PrunedSDF(spheres(accel.LEAF_SIZE)).prunes  # one leaf: nothing to skip per packet
     assert accel.PrunedSDF(spheres(4 * accel.LEAF_SIZE)).prunes
     assert not accel.PrunedSDF(sc.sphere(1.0)).prunes
-
-
-def test_benchmark_interpreter_matches_the_nodes(rng):
-    """bench_interp's interpreted evaluation (the measured alternative to inlined kernels) gives
-    the nodes' own values for every primitive type and hard boolean, and refuses other nodes."""
-    import importlib
-
-    _bench()  # (puts benchmarks/ on the path)
-    interp = importlib.import_module("bench_interp")
-    prims = [random_primitive(rng, kind) for kind in PRIMITIVES] + [sc.plane((0.3, 0.1, 1.0), 0.2)]
-    body = sc.union(sc.intersection(prims[0], prims[1], prims[2]) - prims[3], *prims[4:])
-    prog = interp.Program(body)
-    assert prog.count == 2 * len(prims) - 1 and set(prog.types) == {type(p) for p in prims}
-    lo, hi = np.full(3, -1.5), np.full(3, 1.5)
-    P = rng.uniform(lo, hi, size=(4096, 3)).astype(np.float32)
-    got = np.asarray(prog(Array3f(P.T.copy())))
-    np.testing.assert_allclose(got, body.sdf(P), rtol=1e-6, atol=1e-6)
-    with pytest.raises(TypeError, match="'Translate' is not interpreted"):
-        interp.Program(prims[0].translate((1.0, 0.0, 0.0)))

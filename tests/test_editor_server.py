@@ -69,25 +69,25 @@ class FakeViewer:
         self.acks.append(frame_id)
 
     @staticmethod
-    def _done(value):
+    def resolved(value):
         f = concurrent.futures.Future()
         f.set_result(value)
         return f
 
     def pick(self, x, y):
-        return self._done(self.pick_result)
+        return self.resolved(self.pick_result)
 
     def job(self, fn, *args):
-        return self._done({"center": [0.0, 0.0, 0.0], "radius": 1.0})
+        return self.resolved({"center": [0.0, 0.0, 0.0], "radius": 1.0})
 
     def export(self, fmt, edge_length):
-        return self._done(b"solid fake\nendsolid fake\n")
+        return self.resolved(b"solid fake\nendsolid fake\n")
 
     def screenshot(self):
-        return self._done(b"\x89PNG fake")
+        return self.resolved(b"\x89PNG fake")
 
     def compare(self):
-        return self._done({"volume_iou": 0.99, "sheet_png": b"\x89PNG sheet"})
+        return self.resolved({"volume_iou": 0.99, "sheet_png": b"\x89PNG sheet"})
 
     def fit(self, targets, keys, iterations=100, lr=0.02, on_progress=None):
         self.fit_calls.append((targets, keys, iterations, lr))
@@ -642,14 +642,28 @@ def test_a_diverging_fit_sends_valid_json(editor):
         assert seen[-1]["loss"] == [None, None]
 
 
-def test_frame_all_bounds_are_the_bodys_and_finite_with_a_half_space():
-    from sdfcsg.editor.server import _body_bounds
+class JobViewer(FakeViewer):
+    """Runs the server's jobs in place, as the real viewer does on its worker thread."""
 
+    def job(self, fn, *args):
+        return self.resolved(fn(*args))
+
+
+def test_frame_all_bounds_are_the_bodys_and_finite_with_a_half_space(tmp_path):
     doc = json.load(open(HOLES))
-    b = _body_bounds(doc)  # the cube (side 1.6) bounds the ball-and-cube intersection
+    plane = {"type": "plane", "normal": [0, 0, 1], "offset": -1.0}
+    bounds = []
+    for body in (doc["body"], {"type": "union", "children": [doc["body"], plane]}):
+        path = tmp_path / "scene.json"
+        path.write_text(json.dumps({**doc, "body": body}))
+        app = create_app(EditorModel(str(path)), JobViewer(), TOKEN, host="127.0.0.1", port=PORT)
+        with TestClient(app, base_url=ORIGIN) as client, connect(client) as ws:
+            next_msg(ws, "state")
+            ws.send_text(json.dumps({"op": "frame_all", "seq": 1}))
+            bounds.append(next_msg(ws, "result"))
+    b = bounds[0]  # the cube (side 1.6) bounds the ball-and-cube intersection
     assert b["center"] == pytest.approx([0, 0, 0]) and b["radius"] == pytest.approx(0.8 * 3 ** 0.5, rel=1e-3)
-    doc["body"] = {"type": "union", "children": [doc["body"], {"type": "plane", "normal": [0, 0, 1], "offset": -1.0}]}
-    b = _body_bounds(doc)
+    b = bounds[1]
     assert all(np.isfinite(b["center"])) and 0 < b["radius"] < 10
 
 
