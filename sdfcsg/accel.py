@@ -12,7 +12,7 @@ Contract (``g = PrunedSDF(body, cutoff=D)(p)``, ``f = body._eval(p)``, ``D >= 0`
   sphere-tracing step by ``g`` is safe (``g <= f <= distance``) and at least ``D`` long.
 
 ``cutoff=None`` (the default) is exact everywhere: only the running minimum of a union prunes.
-Up to float32 rounding of the box tests (boxes are padded by :data:`PAD`).
+Up to float32 rounding of the box tests (boxes are padded by :data:`sdfcsg.cast.PAD`).
 
 Lower bounds: every node gets a box ``B`` and ``(alpha, beta)`` such that for every point outside
 ``B``, ``f(p) >= alpha * dist(p, B) - beta``. Exact primitives have ``(1, 0)``; the ellipsoid
@@ -35,15 +35,15 @@ import drjit as dr
 import numpy as np
 from drjit.llvm.ad import Array3f, Float, UInt32
 
+from . import cast
 from .atoms import NO_ATOM, atom_count, takes_second
+from .cast import padded_f32
 from .fastmath import fmax, fmin
 from .nodes import Node, elementwise_max, elementwise_min, to_numpy
 from .ops import Difference, Intersection, Round, Shell, Union
 from .primitives import Box, Capsule, Cylinder, Ellipsoid, Plane, Primitive, RoundedBox, Sphere
 from .transforms import Mirror, Rotate, Scale, Transform, Translate
 
-#: Absolute padding of every box (float32 rounding of the primitive evaluation).
-PAD = 1e-5
 #: Items per hierarchy leaf: a box test costs about as much as a simple primitive.
 LEAF_SIZE = 8
 #: Coordinates beyond this are treated as unbounded.
@@ -235,14 +235,6 @@ def _refit(b: _BVHNode, boxes) -> None:
     b.beta = max(q[3] for q in parts)
 
 
-def padded_f32(lo, hi, pad: float = PAD):
-    """float32 corners of the boxes ``[lo, hi]`` (any shape ending in 3) grown by ``pad`` and
-    rounded outward, so the float32 box still holds the float64 one."""
-    lo = (np.asarray(lo, np.float64) - pad).astype(np.float32)
-    hi = (np.asarray(hi, np.float64) + pad).astype(np.float32)
-    return np.nextafter(lo, np.float32(-np.inf)), np.nextafter(hi, np.float32(np.inf))
-
-
 def _box_vars(b: _BVHNode):
     lo, hi = padded_f32(b.lo, b.hi)
     a, c = Array3f(*lo.tolist()), Array3f(*hi.tolist())
@@ -278,8 +270,7 @@ class _UnionPlan:
         _refit(self.root, boxes)
         self._make_vars(self.root)
         self._make_anchors()
-        from .cast import item_boxes
-        self.item_buf = Float(item_boxes(boxes))  # one upload per refresh (sdfcsg.cast)
+        self.item_buf = Float(cast.item_boxes(boxes))  # one upload per refresh (sdfcsg.cast)
 
     def _make_anchors(self):
         """One interior point per subtree of the hierarchy's widest level of at most MAX_ANCHORS."""
@@ -404,8 +395,6 @@ class PrunedSDF:
         """``(t, hit, steps)`` of the first hits by :func:`sdfcsg.cast.cast` (item by item), or None
         where :func:`sdfcsg.cast.applicable` says no (the root is not a pruned hard union of boxed
         items, or has more than ``cast.MAX_ITEMS`` of them)."""
-        from . import cast
-
         return cast.cast(self, o, d, t_min, t_max, active, **kw) if cast.applicable(self) else None
 
     def __call__(self, p, cutoff=None):

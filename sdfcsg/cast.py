@@ -33,13 +33,21 @@ from .fastmath import fmax, fmin
 MAX_ITEMS = 256
 #: Values per item in the box buffer: lo (3), hi (3), 1 / alpha, beta / alpha.
 STRIDE = 8
+#: Absolute padding of every box (float32 rounding of the primitive evaluation).
+PAD = 1e-5
+
+
+def padded_f32(lo, hi, pad: float = PAD):
+    """float32 corners of the boxes ``[lo, hi]`` (any shape ending in 3) grown by ``pad`` and
+    rounded outward, so the float32 box still holds the float64 one."""
+    lo = (np.asarray(lo, np.float64) - pad).astype(np.float32)
+    hi = (np.asarray(hi, np.float64) + pad).astype(np.float32)
+    return np.nextafter(lo, np.float32(-np.inf)), np.nextafter(hi, np.float32(np.inf))
 
 
 def item_boxes(boxes) -> np.ndarray:
     """The flat float32 buffer of the items' lower-bound boxes (``accel.bound_box`` tuples),
-    padded and rounded outward (``accel.padded_f32``); unboxed items get an empty box."""
-    from .accel import padded_f32
-
+    padded and rounded outward (:func:`padded_f32`); unboxed items get an empty box."""
     out = np.zeros((len(boxes), STRIDE), np.float32)
     ok = np.array([b is not None for b in boxes])
     out[~ok, :3], out[~ok, 3:6] = np.inf, -np.inf

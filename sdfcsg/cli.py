@@ -1,6 +1,7 @@
 """Command line interface: ``sdfcsg info | render | fit | mesh | compare | edit``.
 
-Each subcommand's work lives in the module of its concern; this file only parses arguments.
+Each subcommand's work lives in the module of its concern; this file parses arguments, and holds a
+subcommand's few lines where its module sits below the scene file format (``mesh``).
 """
 
 from __future__ import annotations
@@ -51,6 +52,19 @@ def cmd_info(args) -> int:
     return 0
 
 
+def cmd_mesh(args) -> int:
+    """``sdfcsg mesh scene.json -o body.stl --edge 0.01 [--method exact]``."""
+    from .mesh import export
+    from .scene import load_scene
+
+    scene = load_scene(args.scene, allow_paths=args.allow_paths)
+    method = getattr(args, "method", None) or "marching_cubes"
+    mesh = export(getattr(scene, "body", scene), args.output, edge_length=args.edge, method=method)
+    print(f"{args.output}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, "
+          f"volume {mesh.volume:.6g}, area {mesh.area:.6g}, watertight {mesh.is_watertight}")
+    return 0
+
+
 def _scene_argument(parser) -> None:
     parser.add_argument("scene", help="scene file (sdfcsg-scene JSON)")
     parser.add_argument("--allow-path", action="append", default=[], dest="allow_paths", metavar="FOLDER",
@@ -95,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--edge", type=float, default=0.02)
     m.add_argument("--method", choices=("marching_cubes", "exact"), default="marching_cubes",
                    help="exact: the mesh-boolean solid, sharp edges (hard booleans only)")
-    m.set_defaults(func=lambda a: _lazy("mesh", "cli_mesh", a))
+    m.set_defaults(func=cmd_mesh)
 
     c = sub.add_parser("compare", help="SDF versus exact mesh-boolean agreement report")
     _scene_argument(c)

@@ -251,7 +251,7 @@ def colored(mesh, node: Node, encoding: str = "srgb"):
 
     a = np.clip(vertex_albedo(node, mesh.vertices), 0.0, 1.0)
     if encoding == "srgb":
-        from .render import srgb_encode
+        from .images import srgb_encode
 
         a = srgb_encode(a)
     elif encoding != "linear":
@@ -340,14 +340,3 @@ def genus(mesh) -> int:
     """Genus of a closed connected orientable mesh, from its Euler characteristic."""
     return (2 - int(mesh.euler_number)) // 2
 
-
-def cli_mesh(args) -> int:
-    """``sdfcsg mesh scene.json -o body.stl --edge 0.01 [--method exact]``."""
-    from .scene import load_scene
-
-    scene = load_scene(args.scene, allow_paths=args.allow_paths)
-    method = getattr(args, "method", None) or "marching_cubes"
-    mesh = export(getattr(scene, "body", scene), args.output, edge_length=args.edge, method=method)
-    print(f"{args.output}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, "
-          f"volume {mesh.volume:.6g}, area {mesh.area:.6g}, watertight {mesh.is_watertight}")
-    return 0

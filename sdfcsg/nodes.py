@@ -762,49 +762,44 @@ class Node(metaclass=_Sealed):
         return f"{type(self).__name__}({self.to_dict()})"
 
     # -- operators ----------------------------------------------------------------------------
+    # The operator classes live in modules above this one (ops, transforms); :data:`REGISTRY`
+    # holds them once ``sdfcsg`` is imported, so this module does not import them.
     def __or__(self, other):
         """Hard union; chains (``b = b | part``) give one n-ary union (see :func:`_flat_operands`)."""
-        from .ops import Union
+        Union = REGISTRY["union"]
         return Union(*_flat_operands(Union, self), *_flat_operands(Union, other))
 
     def __and__(self, other):
         """Hard intersection; chains give one n-ary intersection, as ``|``."""
-        from .ops import Intersection
+        Intersection = REGISTRY["intersection"]
         return Intersection(*_flat_operands(Intersection, self), *_flat_operands(Intersection, other))
 
     def __sub__(self, other):
-        from .ops import Difference
-        return Difference(self, other)
+        return REGISTRY["difference"](self, other)
 
     def translate(self, offset, name=None):
         """Move by ``offset``."""
-        from .transforms import Translate
-        return Translate(self, offset, name=name)
+        return REGISTRY["translate"](self, offset, name=name)
 
     def rotate(self, angle, axis=(0, 0, 1), name=None):
         """Rotate by ``angle`` degrees about ``axis`` through the world origin (as manifold3d)."""
-        from .transforms import Rotate
-        return Rotate(self, angle, axis=axis, name=name)
+        return REGISTRY["rotate"](self, angle, axis=axis, name=name)
 
     def scale(self, factor, name=None):
         """Uniform scale about the world origin (the distance stays exact)."""
-        from .transforms import Scale
-        return Scale(self, factor, name=name)
+        return REGISTRY["scale"](self, factor, name=name)
 
     def mirror(self, axis, name=None):
         """Reflect across the plane through the origin with normal ``axis``."""
-        from .transforms import Mirror
-        return Mirror(self, axis, name=name)
+        return REGISTRY["mirror"](self, axis, name=name)
 
     def round(self, radius, name=None):
         """Offset the surface outward by ``radius`` (rounds convex edges)."""
-        from .ops import Round
-        return Round(self, radius, name=name)
+        return REGISTRY["round"](self, radius, name=name)
 
     def shell(self, thickness, name=None):
         """Hollow shell of total wall ``thickness`` centred on the surface (onion)."""
-        from .ops import Shell
-        return Shell(self, thickness, name=name)
+        return REGISTRY["shell"](self, thickness, name=name)
 
 
 def _flat_operands(cls, node) -> tuple:

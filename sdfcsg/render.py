@@ -1,4 +1,4 @@
-"""Rendering API: Mitsuba scene dictionaries for CSG bodies, ``render``, image I/O and the CLI.
+"""Rendering API: Mitsuba scene dictionaries for CSG bodies, ``render`` and the CLI (image I/O: :mod:`sdfcsg.images`).
 
 >>> img = render(body, camera=Camera(origin=(4, 3, 2)), resolution=(512, 384), spp=4)
 >>> save_image("out.png", img)
@@ -17,6 +17,7 @@ import numpy as np
 
 from .camera import Camera
 from .frozen import render_frame
+from .images import LINEAR_FORMATS, load_image, save_image, srgb_decode, srgb_encode  # noqa: F401  (re-exported)
 from .nodes import PARAMS_LOCK, Node
 from .scene import Scene
 from .scene_checks import FileRef, SceneError, _key_path, check_ids, check_lights, check_shapes, file_refs
@@ -340,91 +341,6 @@ def render_loaded(scene, spp: int, seed: int = 0, aov: str | None = None, params
 
 
 # ---------------------------------------------------------------------------------------------
-# Image I/O
-# ---------------------------------------------------------------------------------------------
-
-_LINEAR_FORMATS = {".exr", ".hdr", ".pfm", ".tif", ".tiff"}
-
-
-def srgb_encode(x: np.ndarray) -> np.ndarray:
-    x = np.clip(np.asarray(x, dtype=np.float32), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
-
-
-def srgb_decode(x: np.ndarray) -> np.ndarray:
-    x = np.asarray(x, dtype=np.float32)
-    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4)).astype(np.float32)
-
-
-def _as_image(img) -> np.ndarray:
-    a = np.asarray(img, dtype=np.float32)
-    if a.ndim == 2:
-        a = a[..., None]
-    if a.ndim != 3 or a.shape[2] not in (1, 2, 3, 4) or a.shape[0] == 0 or a.shape[1] == 0:
-        raise ValueError(f"img: expected an (H, W), (H, W, 1|3|4) array, got shape {a.shape}")
-    return a
-
-
-def save_image(path, img, srgb: bool | None = None) -> None:
-    """Write a linear float image. PNG/JPEG: 8-bit, sRGB-encoded (``srgb=False``: values as they
-    are, e.g. for masks); EXR/HDR/TIFF: linear float32. Written atomically (see
-    :mod:`sdfcsg.fileio`): a failed write leaves an existing file as it was."""
-    import OpenImageIO as oiio
-
-    path = os.fspath(path)
-    a = _as_image(img)
-    ext = os.path.splitext(path)[1].lower()
-    if not ext:
-        raise ValueError(f"path: {path!r} has no file extension to choose the format")
-    linear = ext in _LINEAR_FORMATS
-    if linear:
-        data, fmt = np.ascontiguousarray(a), oiio.FLOAT
-    else:
-        enc = srgb_encode(a) if (srgb is None or srgb) else np.clip(a, 0, 1)
-        data, fmt = np.ascontiguousarray(np.round(enc * 255.0).astype(np.uint8)), oiio.UINT8
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    out = oiio.ImageOutput.create(path)
-    if out is None:
-        raise ValueError(f"path: no image writer for {path!r} ({oiio.geterror()})")
-    spec = oiio.ImageSpec(a.shape[1], a.shape[0], a.shape[2], fmt)
-
-    def write(tmp):  # the temporary name ends with path's extension: the same writer
-        try:
-            if not out.open(tmp, spec) or not out.write_image(data):
-                raise OSError(f"{path}: {out.geterror()}")
-        finally:
-            out.close()
-
-    from .fileio import write_atomic
-
-    write_atomic(path, write)
-
-
-def load_image(path, srgb: bool | None = None) -> np.ndarray:
-    """Read an image as linear float32 (H, W, C); 8/16-bit files are sRGB-decoded unless ``srgb=False``."""
-    import OpenImageIO as oiio
-
-    path = os.fspath(path)
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"{path}: no such image file")
-    inp = oiio.ImageInput.open(path)
-    if inp is None:
-        raise ValueError(f"{path}: cannot read image ({oiio.geterror()})")
-    try:
-        spec = inp.spec()
-        integer = spec.format.basetype in (oiio.UINT8, oiio.UINT16, oiio.INT8, oiio.INT16)
-        data = np.asarray(inp.read_image(oiio.FLOAT), dtype=np.float32)
-    finally:
-        inp.close()
-    if data.ndim == 2:
-        data = data[..., None]
-    if integer and (srgb is None or srgb):
-        data = srgb_decode(data)
-    return data
-
-
-# ---------------------------------------------------------------------------------------------
 # CLI
 # ---------------------------------------------------------------------------------------------
 
@@ -465,7 +381,7 @@ def cli_render(args) -> int:
             acc = img if acc is None else acc + img
             bar.update(n)
     ext = os.path.splitext(args.output)[1].lower()
-    if ext in _LINEAR_FORMATS:
+    if ext in LINEAR_FORMATS:
         save_image(args.output, acc)
     else:
         shown, srgb = aov_for_display(acc, aov)
