@@ -12,6 +12,7 @@ from ._llvm import LLVMError, ensure_llvm as _ensure_llvm
 LLVM_PATH = _ensure_llvm()
 # isort: on
 
+from . import mesh  # noqa: E402, F401  (attaches Node.to_mesh and Node.export)
 from .camera import Camera  # noqa: E402
 from .compare import compare  # noqa: E402
 

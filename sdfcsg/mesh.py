@@ -340,3 +340,23 @@ def genus(mesh) -> int:
     """Genus of a closed connected orientable mesh, from its Euler characteristic."""
     return (2 - int(mesh.euler_number)) // 2
 
+
+def _node_methods(mesh_of=to_mesh, write=export):
+    """``Node.to_mesh``/``Node.export`` (the README's API) are this module's functions, attached
+    here because :mod:`sdfcsg.nodes` sits below this module; importing ``sdfcsg`` imports it."""
+
+    def to_mesh(self, edge_length: float = 0.02, **kw):
+        """Triangle mesh (``trimesh.Trimesh``) of the SDF's zero level set, sampled at ``edge_length``;
+        ``method="exact"``: the manifold3d solid (see :func:`sdfcsg.mesh.to_mesh` for all options)."""
+        return mesh_of(self, edge_length=edge_length, **kw)
+
+    def export(self, path, edge_length: float = 0.02, **kw):
+        """Write the mesh (as :meth:`to_mesh`) to ``path`` atomically; the format follows the suffix
+        (stl, obj, ply, glb, 3mf; OBJ, PLY and GLB carry the albedo as vertex colours)."""
+        return write(self, path, edge_length=edge_length, **kw)
+
+    Node.to_mesh = to_mesh
+    Node.export = export
+
+
+_node_methods()

@@ -852,24 +852,3 @@ def transform_bounds(lo, hi, M: np.ndarray, t=None):
     c = corners @ M.T + t
     return c.min(axis=0), c.max(axis=0)
 
-
-def _mesh_methods():
-    """``to_mesh``/``export`` live in :mod:`sdfcsg.mesh`; attached here so every node has them."""
-
-    def to_mesh(self, edge_length: float = 0.02, **kw):
-        """Triangle mesh (``trimesh.Trimesh``) of the SDF's zero level set, sampled at ``edge_length``;
-        ``method="exact"``: the manifold3d solid (see :func:`sdfcsg.mesh.to_mesh` for all options)."""
-        from .mesh import to_mesh as _to_mesh
-        return _to_mesh(self, edge_length=edge_length, **kw)
-
-    def export(self, path, edge_length: float = 0.02, **kw):
-        """Write the mesh (as :meth:`to_mesh`) to ``path`` atomically; the format follows the suffix
-        (stl, obj, ply, glb, 3mf; OBJ, PLY and GLB carry the albedo as vertex colours)."""
-        from .mesh import export as _export
-        return _export(self, path, edge_length=edge_length, **kw)
-
-    Node.to_mesh = to_mesh
-    Node.export = export
-
-
-_mesh_methods()
