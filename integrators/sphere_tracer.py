@@ -239,14 +239,6 @@ def _enters(o, d, lo, hi, t_max):
     return (tn <= tf) & (tf >= 0.0) & (tn <= t_max)
 
 
-class _Hit:
-    """Nearest surface along a ray batch: a few arrays, no Mitsuba interaction record."""
-
-    def __init__(self, valid, t, p, n, albedo, emitted, csg=False):
-        self.valid, self.t, self.p, self.n, self.albedo, self.emitted = valid, t, p, n, albedo, emitted
-        self.csg = csg  # mask: the hit is on a CSG body
-
-
 #: id(integrator) -> its prepared frame (see SphereTracer.prepare_frame). Kept off the integrator's
 #: attributes: dr.freeze traverses those on every call of a frozen frame, and the frame's inputs
 #: are passed to it explicitly (SphereTracer.frame_state).
@@ -952,7 +944,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
     def _native_surface(self, scene, ray_o, ray_d, maxt, active, proxy_ids):
         if self._frame is not None and self._frame["only_proxies"]:
             z = mi.Vector3f(0.0)
-            return _Hit(mi.Bool(False), dr.full(mi.Float, dr.inf, dr.width(ray_d)), z, z, mi.Color3f(0.0),
+            return trace.Hit(mi.Bool(False), dr.full(mi.Float, dr.inf, dr.width(ray_d)), z, z, mi.Color3f(0.0),
                         mi.Color3f(0.0))
         si, valid = self._native_hit(scene, ray_o, ray_d, maxt, active, proxy_ids)
         with dr.suspend_grad():
@@ -962,7 +954,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             albedo = dr.select(valid, bsdf.eval_diffuse_reflectance(si, valid), 0.0)
             emitted = dr.select(valid, si.emitter(scene).eval(si, valid), 0.0)
             t = dr.select(valid, dr.norm(si.p - ray_o), dr.inf)
-        return _Hit(valid, t, si.p, n, albedo, emitted)
+        return trace.Hit(valid, t, si.p, n, albedo, emitted)
 
     def first_hit(self, scene, bodies, o, d, maxt, active):
         """Nearest surface of CSG bodies and native shapes along the rays (CSG part attached)."""
@@ -973,7 +965,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         t_c, p_c, n_c, a_c, smooth, n_grad, deriv = self._csg_surface(bodies, o, d, t, which, hit, grad, hit_albedo)
         # Lanes without a hit get the ray origin: attached evaluations there (shadow and AO
         # derivatives, masked out) are finite and cheap.
-        out = _Hit(hit | native.valid, dr.select(hit, t_c, native.t),
+        out = trace.Hit(hit | native.valid, dr.select(hit, t_c, native.t),
                    dr.select(hit, p_c, dr.select(native.valid, native.p, o)),
                    dr.select(hit, n_c, native.n), dr.select(hit, a_c, native.albedo),
                    dr.select(hit, 0.0, native.emitted), csg=hit)

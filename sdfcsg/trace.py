@@ -25,6 +25,14 @@ BIG = 1e30
 _TETRA = ((1.0, -1.0, -1.0), (-1.0, -1.0, 1.0), (-1.0, 1.0, -1.0), (1.0, 1.0, 1.0))
 
 
+class Hit:
+    """Nearest surface along a ray batch: a few arrays, no Mitsuba interaction record."""
+
+    def __init__(self, valid, t, p, n, albedo, emitted, csg=False):
+        self.valid, self.t, self.p, self.n, self.albedo, self.emitted = valid, t, p, n, albedo, emitted
+        self.csg = csg  # mask: the hit is on a CSG body
+
+
 def box_param(lo, hi) -> tuple[Array3f, Array3f]:
     """Opaque Dr.Jit corners of a (possibly infinite) numpy AABB, clipped to +-BIG.
 

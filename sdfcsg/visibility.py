@@ -657,15 +657,13 @@ def _surface_radiance(integrator, scene, sampler, bodies, sdf, sdf_albedo, o, p_
     """
     import mitsuba as mi
 
-    from sdfcsg.integrators.sphere_tracer import _Hit
-
     p_in = p_surf + n_surf * (integrator.eps * dr.maximum(t_star, 1e-3))
     # The interior derivative is that of the shading with pixel-wide normals (pixel_normal):
     # the silhouette's jump is from that image's limit, the blend of the faces at an edge.
     n = pixel_normal(sdf, p_in, width * (NORMAL_PX * OBLIQUE_MAX / WIDTH_PX), integrator.normal_eps,
                      active=mi.Bool(active))
     _, albedo = sdf_albedo(p_in)
-    point = _Hit(mi.Bool(active), mi.Float(t_star), mi.Point3f(p_in), mi.Vector3f(n), mi.Color3f(albedo),
+    point = trace.Hit(mi.Bool(active), mi.Float(t_star), mi.Point3f(p_in), mi.Vector3f(n), mi.Color3f(albedo),
                  mi.Color3f(0.0))
     L, _ = integrator.shade(scene, sampler, bodies, point, mi.Bool(active))
     return L, mi.Bool(active)
