@@ -251,7 +251,7 @@ def colored(mesh, node: Node, encoding: str = "srgb"):
 
     a = np.clip(vertex_albedo(node, mesh.vertices), 0.0, 1.0)
     if encoding == "srgb":
-        from .render import srgb_encode
+        from .images import srgb_encode
 
         a = srgb_encode(a)
     elif encoding != "linear":
@@ -341,13 +341,22 @@ def genus(mesh) -> int:
     return (2 - int(mesh.euler_number)) // 2
 
 
-def cli_mesh(args) -> int:
-    """``sdfcsg mesh scene.json -o body.stl --edge 0.01 [--method exact]``."""
-    from .scene import load_scene
+def _node_methods(mesh_of=to_mesh, write=export):
+    """``Node.to_mesh``/``Node.export`` (the README's API) are this module's functions, attached
+    here because :mod:`sdfcsg.nodes` sits below this module; importing ``sdfcsg`` imports it."""
 
-    scene = load_scene(args.scene, allow_paths=args.allow_paths)
-    method = getattr(args, "method", None) or "marching_cubes"
-    mesh = export(getattr(scene, "body", scene), args.output, edge_length=args.edge, method=method)
-    print(f"{args.output}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, "
-          f"volume {mesh.volume:.6g}, area {mesh.area:.6g}, watertight {mesh.is_watertight}")
-    return 0
+    def to_mesh(self, edge_length: float = 0.02, **kw):
+        """Triangle mesh (``trimesh.Trimesh``) of the SDF's zero level set, sampled at ``edge_length``;
+        ``method="exact"``: the manifold3d solid (see :func:`sdfcsg.mesh.to_mesh` for all options)."""
+        return mesh_of(self, edge_length=edge_length, **kw)
+
+    def export(self, path, edge_length: float = 0.02, **kw):
+        """Write the mesh (as :meth:`to_mesh`) to ``path`` atomically; the format follows the suffix
+        (stl, obj, ply, glb, 3mf; OBJ, PLY and GLB carry the albedo as vertex colours)."""
+        return write(self, path, edge_length=edge_length, **kw)
+
+    Node.to_mesh = to_mesh
+    Node.export = export
+
+
+_node_methods()
