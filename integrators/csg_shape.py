@@ -89,7 +89,9 @@ def _factory(props: "mi.Properties"):
     for k in props.keys():  # anything else would be silently ignored: refuse it instead
         if k not in ("body", "bsdf"):
             raise ValueError(f"{props.id() or 'sdfcsg shape'}: unknown property {k!r} (expected body, bsdf)")
-    proxy = mi.load_dict(d)
+    # This factory runs inside the scene's own (parallel) load: a nested parallel load here was
+    # the suspect of an intermittent failure of a plugin loaded beside it ("basic_string::_M_create").
+    proxy = mi.load_dict(d, parallel=False)
     _PROXIES[shape_index(proxy)] = (proxy.id(), key)
     return proxy
 
