@@ -43,6 +43,8 @@ import sys
 import threading
 from importlib import resources
 
+from ..mesh import FORMATS as EXPORT_FORMATS
+
 log = logging.getLogger("sdfcsg.editor")
 
 #: Largest websocket text message accepted (a whole scene fits many times over).
@@ -61,7 +63,6 @@ STATUS_S = 0.2
 
 STATIC_FILES = {"index.html": "text/html; charset=utf-8", "editor.js": "text/javascript; charset=utf-8",
                 "style.css": "text/css; charset=utf-8"}
-EXPORT_FORMATS = ("stl", "obj", "ply", "glb", "3mf")
 EXPORT_MEDIA = {"stl": "model/stl", "obj": "model/obj", "ply": "application/octet-stream",
                 "glb": "model/gltf-binary", "3mf": "model/3mf"}
 AOVS = {"shaded": None, "normal": "normal", "depth": "depth", "ao": "ao"}

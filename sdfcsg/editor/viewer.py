@@ -19,6 +19,7 @@ get frames through ``on_frame`` and results through futures.
 from __future__ import annotations
 
 import concurrent.futures
+import functools
 import io
 import json
 import math
@@ -30,6 +31,8 @@ from collections import OrderedDict, deque
 from dataclasses import dataclass
 
 import numpy as np
+
+from ..mesh import FORMATS as EXPORT_FORMATS
 
 #: Largest frame side (pixels): larger viewports are letterboxed by the page.
 MAX_RESOLUTION = 2048
@@ -50,7 +53,6 @@ PICK_SAMPLES = 2048
 PICK_REFINE = 64
 PICK_ROUNDS = 4
 #: Mesh formats of :meth:`Viewer.export`.
-EXPORT_FORMATS = ("stl", "obj", "ply", "glb", "3mf")
 #: Largest sampling grid of an export from the page (256 MiB of float32): a small edge on a big
 #: body is refused with the mesher's own message instead of holding the worker for minutes.
 EXPORT_MAX_SAMPLES = 1 << 26
@@ -131,18 +133,16 @@ def _plain_json(obj):
 
 
 _LUT_SIZE = 1 << 14
-_LUT: list = []
 
 
+@functools.cache
 def _srgb_lut() -> np.ndarray:
     """8-bit ``srgb_encode`` of :data:`_LUT_SIZE` steps of [0, 1]: a table look-up per pixel
-    instead of a power (about 10 ms a 512x384 frame here; a step is 0.2 of an 8-bit level at
-    most, at the steep start of the curve)."""
-    if not _LUT:
-        from ..render import srgb_encode
+    instead of a power per channel (a step is 0.2 of an 8-bit level at most, at the steep start
+    of the curve)."""
+    from ..images import srgb_encode
 
-        _LUT.append(np.round(srgb_encode(np.linspace(0.0, 1.0, _LUT_SIZE)) * 255.0).astype(np.uint8))
-    return _LUT[0]
+    return np.round(srgb_encode(np.linspace(0.0, 1.0, _LUT_SIZE)) * 255.0).astype(np.uint8)
 
 
 class _FitStopped(Exception):
