@@ -38,9 +38,9 @@ from sdfcsg.backend import Array3f, Float, UInt32  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_perf import _finish, count_primitives, make_body, morton_order, timed_turns  # noqa: E402
 
-from sdfcsg import accel  # noqa: E402
-from sdfcsg.ops import Difference, Intersection, Union  # noqa: E402
-from sdfcsg.primitives import Primitive  # noqa: E402
+from sdfcsg.program import accel  # noqa: E402
+from sdfcsg.program.ops import Difference, Intersection, Union  # noqa: E402
+from sdfcsg.program.primitives import Primitive  # noqa: E402
 
 BOOLEANS = (Union, Intersection, Difference)
 

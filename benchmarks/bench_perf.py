@@ -29,10 +29,12 @@ import drjit as dr
 from sdfcsg.backend import Array3f
 # isort: on
 
-from sdfcsg import accel, backend, trace
-from sdfcsg.ops import Difference, Intersection, Union
-from sdfcsg.primitives import Box, Cylinder, Sphere
-from sdfcsg.transforms import Translate
+from sdfcsg import backend
+from sdfcsg.program import accel
+from sdfcsg.program.ops import Difference, Intersection, Union
+from sdfcsg.program.primitives import Box, Cylinder, Sphere
+from sdfcsg.program.transforms import Translate
+from sdfcsg.tracer import trace
 
 CAMERA = sc.Camera(origin=(3.2, 2.4, 2.0), target=(0.0, 0.0, 0.0), fov=40.0)
 LIGHT = {"type": "directional", "direction": [-0.45, -0.3, -0.84],
@@ -118,7 +120,7 @@ def numpy_sdf(node: sc.Node, P: np.ndarray) -> np.ndarray:
         dz = np.abs(q[:, 2]) - np.float32(0.5 * node.value("height"))
         return np.minimum(np.maximum(dxy, dz), 0) + np.sqrt(np.maximum(dxy, 0) ** 2 + np.maximum(dz, 0) ** 2)
     if isinstance(node, Translate):
-        return numpy_sdf(node.child, P - sc.nodes.to_numpy(node._params["offset"]).astype(np.float32))
+        return numpy_sdf(node.child, P - sc.program.nodes.to_numpy(node._params["offset"]).astype(np.float32))
     if isinstance(node, (Union, Intersection, Difference)) and not node.smooth:
         d = numpy_sdf(node.children[0], P)
         for c in node.children[1:]:
@@ -341,7 +343,7 @@ def compare_renders(body, res: int) -> dict:
 def _edits(body, count: int):
     """``count`` parameter edits of one primitive (its centre moves back and forth)."""
     key = primitive_keys(body)[0]
-    c0 = np.array(sc.nodes.to_numpy(body.params()[f"{key}.center"]))
+    c0 = np.array(sc.program.nodes.to_numpy(body.params()[f"{key}.center"]))
     return [(f"{key}.center", tuple(c0 + np.array([0.02 * ((i % 4) - 1.5), 0.0, 0.0]))) for i in range(count)]
 
 
@@ -431,7 +433,7 @@ def _primary(rays, res: int, sdf, by_items: bool, max_steps: int = 256, eps: flo
 
 def steps_per_ray(body, res: int, sdf=None, by_items: bool = True) -> dict:
     """Mean steps of primary rays as the integrator traces them (rays in 4x4 tiles): item by item
-    (``sdfcsg.cast``, a step evaluates the items whose box holds it) or, with ``by_items=False``,
+    (``sdfcsg.program.cast``, a step evaluates the items whose box holds it) or, with ``by_items=False``,
     the over-relaxed march of the pruned union (a step evaluates the union)."""
     sdf = sdf or accel.tracing_sdf(body)
     box, hit, i = (np.array(x) for x in _primary(_rays(body, res), res, sdf, by_items))
@@ -442,7 +444,7 @@ def steps_per_ray(body, res: int, sdf=None, by_items: bool = True) -> dict:
 def cast_times(body, res: int, repeats: int, warmup: int) -> dict:
     """Depth frames with the integrator's ``cast`` on and off (item-by-item primary rays vs the
     pruned union march), side by side, and the steps of each on pinhole rays."""
-    from sdfcsg import cast
+    from sdfcsg.program import cast
 
     on, off = sdf_scene(body, res, "depth", cast=True), sdf_scene(body, res, "depth", cast=False)
     limit, cast.MAX_ITEMS = cast.MAX_ITEMS, 1 << 30  # also above its item limit
@@ -708,7 +710,7 @@ def targets(res: dict) -> list[dict]:
 
 
 def _cast_limit() -> int:
-    from sdfcsg import cast
+    from sdfcsg.program import cast
     return cast.MAX_ITEMS
 
 
@@ -752,7 +754,7 @@ def print_report(res: dict) -> None:
     if "growth" in res:
         g = res["growth"]
         p(f"\nCost growth: per frame against N ({res['config']['res']}^2) and steps per primary ray")
-        p("  depth frame with the integrator's cast on (sdfcsg.cast; by default up to %d union items) and off"
+        p("  depth frame with the integrator's cast on (sdfcsg.program.cast; by default up to %d union items) and off"
           % _cast_limit())
         p("  (the pruned union march), side by side; steps of pinhole rays entering the box (cast: leaf-march")
         p("  steps; union: union evaluations)")

@@ -35,7 +35,7 @@ UNBOUNDED_EXTENT = 100.0
 
 def register_body(body) -> str:
     """Registry key of ``body`` (the same node always gets the same key)."""
-    from sdfcsg.nodes import Node
+    from sdfcsg.program.nodes import Node
 
     if not isinstance(body, Node):
         raise TypeError(f"body: expected an sdfcsg node, got {type(body).__name__}")

@@ -43,16 +43,16 @@
      parameters only show in ``mi.traverse`` after that.
  * - prune
    - |bool|
-   - Trace with the pruned evaluator (``sdfcsg.accel``: far subtrees are skipped, same image up to
+   - Trace with the pruned evaluator (``sdfcsg.program.accel``: far subtrees are skipped, same image up to
      rays grazing a surface within the hit tolerance); false: evaluate the whole tree (default: true).
  * - shading
    - |bool|
    - false: skip normals, albedo and lighting (radiance 0), for depth/mask-only renders (default: true).
  * - cast
    - |bool|
-   - Primary rays of a pruned hard union of at most ``sdfcsg.cast.MAX_ITEMS`` items march only the
-     items they pass through (``sdfcsg.cast``; depth frames 1.2-1.45x faster at 12-190 items, but the kernel takes
-     about twice as long to compile); false: march the union (default: true).
+   - Primary rays of a pruned hard union of at most ``sdfcsg.program.cast.MAX_ITEMS`` items march only the
+     items they pass through (``sdfcsg.program.cast``; depth frames 1.2-1.45x faster at 12-190 items,
+     but the kernel takes about twice as long to compile); false: march the union (default: true).
 
 Shading is Lambertian: CSG surfaces take the albedo of the primitive they show
 (``node.sdf_albedo``), native shapes the diffuse reflectance of their BSDF. Delta emitters
@@ -73,7 +73,7 @@ Far from the world origin float32 coordinates are coarse: each frame floors ``ep
 steps (``PRECISION_CELLS``), e.g. a unit sphere 1e6 from the origin. Hit distances are
 re-attached with a refined implicit step, so ``mi.render`` differentiates w.r.t. those
 parameters; silhouettes (and the mask AOV) get the soft boundary term of
-:mod:`sdfcsg.visibility`, creases a pixel-wide normal for the shading's derivative,
+:mod:`sdfcsg.tracer.visibility`, creases a pixel-wide normal for the shading's derivative,
 SDF soft shadows a re-attached minimum, so forward and reverse mode
 (``render_forward`` / ``render_backward``) include visibility changes; AO is differentiated
 through its taps.
@@ -88,9 +88,10 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from sdfcsg import atoms, trace, visibility
 from sdfcsg.backend import ArrayXf
-from sdfcsg.nodes import cached
+from sdfcsg.program import atoms
+from sdfcsg.program.nodes import cached
+from sdfcsg.tracer import trace, visibility
 
 from .csg_shape import BOUNDS_PAD, lookup_body, proxies_in, shape_index
 
@@ -98,7 +99,7 @@ from .csg_shape import BOUNDS_PAD, lookup_body, proxies_in, shape_index
 #: a zero set without interior): the ray sees what lies behind instead of the background
 #: (``trace.sphere_trace``'s ``retries``).
 RETRIES = 16
-#: Frames of at most this many atoms (sdfcsg.atoms) unroll the attached pixel-normal and AO taps
+#: Frames of at most this many atoms (sdfcsg.program.atoms) unroll the attached pixel-normal and AO taps
 #: in recordings: faster kernels (about 11 ms a step at 64 atoms, 512^2), a longer compile.
 UNROLL_ATOMS = 64
 #: ... and of at most this many atoms whose parameters carry gradients: each unrolled tap holds
@@ -336,7 +337,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
 
     def _camera_position(self, sensor) -> np.ndarray:
         # Reading the sensor's (unevaluated) transform costs a kernel: once per transform, not
-        # per frame (kept until its variables change, see sdfcsg.nodes.cached).
+        # per frame (kept until its variables change, see sdfcsg.program.nodes.cached).
         m = sensor.world_transform().matrix
         return cached(_CAMERAS, id(self), (m,),
                       lambda: np.array(m, dtype=np.float64).reshape(4, 4)[:3, 3].copy())
@@ -439,11 +440,11 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         return out
 
     def _grad_boxes(self, q):
-        """Opaque ``(lo, hi, alpha, beta)`` bounds (:func:`sdfcsg.accel.atom_bounds`) of the atoms of
+        """Opaque ``(lo, hi, alpha, beta)`` bounds (:func:`sdfcsg.program.accel.atom_bounds`) of the atoms of
         frame body ``q`` with a parameter that carries gradients, or None (too many of them, or one
         without a bound): derivative work can skip lanes that are provably far from all of them
-        (:func:`sdfcsg.visibility.near_boxes`)."""
-        from sdfcsg import accel
+        (:func:`sdfcsg.tracer.visibility.near_boxes`)."""
+        from sdfcsg.program import accel
 
         att = self.attached_sdf(q)
         want = att.param_atoms()
@@ -503,7 +504,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         if not self.prune:
             q.update(sdf=body._eval, reach=body._eval, reach_cutoff=None, albedo=body.sdf_albedo, vars=[])
             return q
-        from sdfcsg import accel
+        from sdfcsg.program import accel
 
         pr = accel.tracing_sdf(body, bounds=bounds, values_key=key)
         # AO taps need f exactly below their height, soft shadows below t / k (t < the diagonal).
@@ -520,7 +521,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
     @staticmethod
     def attached_sdf(q):
         """The differentiable evaluator of a frame body ``q`` (``self._frame["fast"][i]``): the
-        value of its frame evaluator, derivatives from the atom selected (sdfcsg.atoms)."""
+        value of its frame evaluator, derivatives from the atom selected (sdfcsg.program.atoms)."""
         att = q.get("att")
         if att is None:
             att = q["att"] = atoms.attached(q["body"], q["sdf"] if callable(getattr(q["sdf"], "sdf_index", None))
@@ -530,7 +531,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
     # -- primary rays ----------------------------------------------------------------------------
     def sample_rays(self, scene, sensor, sampler):
         """Mitsuba's primary rays (``ADIntegrator.sample_rays``), generated with the lanes walking
-        4x4-pixel tiles (:func:`sdfcsg.trace.tile_order`), so a SIMD packet holds neighbouring
+        4x4-pixel tiles (:func:`sdfcsg.tracer.trace.tile_order`), so a SIMD packet holds neighbouring
         rays from the start: the tiled march needs no regrouping kernel and no scatter back (the
         film splats by position, in any lane order). Falls back to Mitsuba's order when the
         sampled size is not a multiple of the tile."""
@@ -857,8 +858,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             sel = hit & (which == i)
             if fast["attached"]:
                 # Values from the pruned evaluator (exact at these points, |f| << its cutoff),
-                # derivatives from the atom each value belongs to (sdfcsg.atoms).
-                # Refined, faded implicit step (sdfcsg.visibility.reattach); rays that only graze
+                # derivatives from the atom each value belongs to (sdfcsg.program.atoms).
+                # Refined, faded implicit step (sdfcsg.tracer.visibility.reattach); rays that only graze
                 # an edge within the hit tolerance shade detached (the silhouette term moves them).
                 att = self.attached_sdf(fast)
                 sdf_a = self._storing(att)  # every attached tap's value stored once
@@ -886,7 +887,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                     ni = trace.normal(sdf_a, p, self.normal_eps)
                 self._store(ti, p, ni)  # primal values the backward kernels would recompute
                 need = sel & on  # lanes whose point or normal can carry a derivative
-                if self._pix is not None:  # derivative-carrying normal (sdfcsg.visibility.pixel_normal)
+                if self._pix is not None:  # derivative-carrying normal (sdfcsg.tracer.visibility.pixel_normal)
                     h = visibility.pixel_stencil(self._pix, ti, ni, d)
                     self._store(h)
                     if fast["grad_boxes"] is not None:
@@ -1114,7 +1115,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
     def _derivative_lanes(self, hit, p, reach):
         """``(mask, point)``: the lanes where an attached evaluation at ``p`` that passes a
         derivative only for values below ``reach`` can carry one (the shading point or normal
-        moves, or an atom with gradients may be selected there: :func:`sdfcsg.visibility.near_boxes`),
+        moves, or an atom with gradients may be selected there: :func:`sdfcsg.tracer.visibility.near_boxes`),
         and a point outside every body where the others can evaluate (pruned at the root); None
         when that is not known (a body with too many such atoms, or unbounded ones)."""
         deriv = getattr(hit, "deriv", None)
@@ -1264,7 +1265,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         t_first = dr.select(hit.valid, dr.detach(hit.t), dr.inf)
         parts, lanes = None, None
         if self._frame["ad"]:
-            # Visibility derivatives at silhouettes (zero-valued; see sdfcsg.visibility): the
+            # Visibility derivatives at silhouettes (zero-valued; see sdfcsg.tracer.visibility): the
             # near misses first, so that a derivative-only pass knows which rays need shading.
             parts = visibility.silhouette_bands(self, bodies, ray, t_first, active)
             if self._derivative_only and mode != dr.ADMode.Primal:

@@ -21,9 +21,9 @@ from .compare import compare  # noqa: E402
 # ``sdfcsg.fit`` is the function; the module is ``sys.modules["sdfcsg.fit"]``.
 from .fit import FitError, FitResult, fit  # noqa: E402
 from .incremental import EditView  # noqa: E402
-from .nodes import DEFAULT_ALBEDO, DEFAULT_SEGMENTS, REGISTRY, Node, NoExactMeshError  # noqa: E402
-from .ops import Difference, Intersection, Round, Shell, Union, difference, intersection, union  # noqa: E402
-from .primitives import (  # noqa: E402
+from .program.nodes import DEFAULT_ALBEDO, DEFAULT_SEGMENTS, REGISTRY, Node, NoExactMeshError  # noqa: E402
+from .program.ops import Difference, Intersection, Round, Shell, Union, difference, intersection, union  # noqa: E402
+from .program.primitives import (  # noqa: E402
     Box,
     Capsule,
     Cone,
@@ -44,12 +44,12 @@ from .primitives import (  # noqa: E402
     sphere,
     torus,
 )
+from .program.transforms import Mirror, Rotate, Scale, Translate  # noqa: E402
 
 # ``sc.render`` and ``sc.compare`` are the functions; their modules stay reachable with
 # ``from sdfcsg.render import ...`` (``sys.modules["sdfcsg.render"]``).
 from .render import csg_shape, load_image, load_mitsuba_scene, param_key, render, save_image, scene_dict  # noqa: E402
 from .scene import Scene, SceneError, load_scene, save_scene, scene_from_dict, scene_to_dict  # noqa: E402
-from .transforms import Mirror, Rotate, Scale, Translate  # noqa: E402
 
 # ``mi.*`` calls made before any sdfcsg call (README snippets) need a variant: set the one
 # sdfcsg renders with, unless the user chose one already.

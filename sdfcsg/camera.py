@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .nodes import check_scalar, check_vec3
+from .program.nodes import check_scalar, check_vec3
 
 #: Derived clip planes: the near plane at this fraction of the distance to the scene's box ...
 NEAR_FRACTION = 1e-3

@@ -17,7 +17,7 @@ import numpy as np
 from .camera import Camera
 from .fileio import write_atomic
 from .mesh import to_mesh
-from .nodes import Node, NoExactMeshError
+from .program.nodes import Node, NoExactMeshError
 
 DISTANCE_METHOD = ("exact point-to-triangle distances (trimesh.proximity.closest_point) from area-weighted "
                    "random samples on each mesh to the other mesh; Hausdorff = max over both directions "
@@ -109,7 +109,7 @@ def hard_version(node: Node) -> Node:
 
     Parameters are shared with ``node`` (the Dr.Jit variables are not copied).
     """
-    from .ops import Boolean
+    from .program.ops import Boolean
 
     def rebuild(n: Node) -> Node:
         kids = tuple(rebuild(c) for c in n.children)
@@ -123,7 +123,7 @@ def hard_version(node: Node) -> Node:
 
 
 def is_smooth(node: Node) -> bool:
-    from .ops import Boolean
+    from .program.ops import Boolean
     return any(isinstance(n, Boolean) and n.smooth for n in node.walk())
 
 

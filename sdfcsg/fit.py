@@ -9,7 +9,7 @@ Each target view is a Mitsuba scene loaded once; all views share one copy of the
 chosen parameters are Adam (``dr.opt.Adam``) variables written into the scenes with
 ``SceneParameters.update`` every step, so the kernels are compiled once and reused. Gradients
 come from ``mi.render`` (the ``sdfcsg`` integrator: implicit-step hit points plus the soft
-silhouette term of :mod:`sdfcsg.visibility`).
+silhouette term of :mod:`sdfcsg.tracer.visibility`).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import drjit as dr
 import numpy as np
 
 from .camera import Camera
-from .nodes import Node, to_numpy
+from .program.nodes import Node, to_numpy
 from .scene import Scene, load_scene, node_from_dict, save_scene, scene_to_dict
 
 #: Loss names; "mask" is an alias of "silhouette".
@@ -367,7 +367,7 @@ def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: st
     :class:`FitError` when the loss or a gradient becomes non-finite.
     """
     from .frozen import backward_frame
-    from .nodes import PARAMS_LOCK
+    from .program.nodes import PARAMS_LOCK
     from .render import _check_seed, _check_spp, _load, mitsuba, param_key, render_loaded, scene_dict
 
     _check_args(iterations, lr, loss, tol, patience)

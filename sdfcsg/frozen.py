@@ -19,7 +19,7 @@ import weakref
 
 from .backend import mitsuba
 from .limits import check_frame, check_spp
-from .nodes import PARAMS_LOCK, deep_tree
+from .program.nodes import PARAMS_LOCK, deep_tree
 
 #: Freeze frames and steps of the sdfcsg integrator (set False to trace each one in Python).
 FREEZE = True
@@ -81,7 +81,7 @@ _NOTICED: set = set()  # (kind, structure) pairs announced by _compile_notice
 def _compile_notice(kind: str, integ) -> None:
     """Say on stderr that a large body's kernels are about to compile (once per structure and
     kind of frame), so a first frame that takes minutes is not a silent hang."""
-    from .atoms import atom_count
+    from .program.atoms import atom_count
 
     n = sum(atom_count(body) for body, _ in integ._frame["bodies"])
     if n < COMPILE_NOTICE_PRIMITIVES:
@@ -103,7 +103,7 @@ def _compile_notice(kind: str, integ) -> None:
 
 #: What a registry mismatch of a frozen call means.
 REGISTRY_RACE = ("another thread created or freed Mitsuba objects (mi.load_dict, a dropped scene) during this "
-                 "step; load scenes through sdfcsg (render, fit) or while holding sdfcsg.nodes.PARAMS_LOCK")
+                 "step; load scenes through sdfcsg (render, fit) or while holding sdfcsg.program.nodes.PARAMS_LOCK")
 
 
 #: Dr.Jit's messages for inputs of a frozen call that differ from its recording's: the registry's
@@ -174,7 +174,7 @@ def _render_frozen(key, scene, state, seed, spp):
     return mitsuba().render(scene, spp=spp, seed=seed)
 
 
-@deep_tree()  # the integrator's walks of deep bodies (see sdfcsg.nodes.MAX_DEPTH)
+@deep_tree()  # the integrator's walks of deep bodies (see sdfcsg.program.nodes.MAX_DEPTH)
 def render_frame(scene, spp: int = 1, seed: int = 0, params=None):
     """One frame of a loaded scene as a Dr.Jit tensor, like ``mi.render``, without per-frame Python.
 
@@ -185,14 +185,14 @@ def render_frame(scene, spp: int = 1, seed: int = 0, params=None):
     gradients enabled on a body parameter) and other integrators use ``mi.render`` directly
     (see :func:`backward_frame` for differentiable steps).
 
-    Frames, steps and ``set_params`` hold :data:`sdfcsg.nodes.PARAMS_LOCK`, so threads rendering
+    Frames, steps and ``set_params`` hold :data:`sdfcsg.program.nodes.PARAMS_LOCK`, so threads rendering
     or editing the same bodies take turns (Dr.Jit recordings cannot interleave). Scenes loaded
     with ``mi.load_dict`` from another thread during a frame are not covered: load them through
     ``sdfcsg.render`` or hold the lock.
     """
     mi = mitsuba()
     _check_loaded_frame(scene, spp)
-    with PARAMS_LOCK:  # one frame at a time; set_params waits (see sdfcsg.nodes.PARAMS_LOCK)
+    with PARAMS_LOCK:  # one frame at a time; set_params waits (see sdfcsg.program.nodes.PARAMS_LOCK)
         integ = scene.integrator()
         if params is not None or not FREEZE or not hasattr(integ, "prepare_frame"):
             return mi.render(scene, params=params, spp=spp, seed=seed)

@@ -12,7 +12,8 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from . import frozen, trace
+from . import frozen
+from .tracer import trace
 
 #: Boxes per incremental frame; more changed parts are merged into one box.
 SLOTS = 1
@@ -89,7 +90,7 @@ class EditView:
     def _supported(self, integ, frame) -> bool:
         from .integrators.sphere_tracer import _is_environment
         from .render import mitsuba
-        from .trace import TILE
+        from .tracer.trace import TILE
 
         mi = mitsuba()
         film = self.scene.sensors()[0].film()
@@ -131,7 +132,7 @@ class EditView:
         shadow = {"union": union, "union_grown": None, "reach_t": mi.Float(max(integ.shadow_softness, 1.0) * margin)}
         dr.make_opaque(shadow["reach_t"])
         if frame["union_bounds"] is not None:
-            from .trace import box_param
+            from .tracer.trace import box_param
 
             shadow["union_grown"] = [box_param(lo - margin, hi + margin) for lo, hi in grown]
         f = frozen._frozen("edit", integ, _edit_frozen) if frozen.FREEZE else _edit_frozen
@@ -203,8 +204,8 @@ def _edit_frozen(key, scene, state, data, image, t, boxes, shadow, seed):
 def _parts(body):
     """(parts, number of JIT indices of each part's parameters): the items of the top-level hard
     union, or the whole body; kept with the body while its structure is the same."""
-    from .accel import _union_items
-    from .ops import Union
+    from .program.accel import _union_items
+    from .program.ops import Union
 
     def compute():
         items = _union_items(body) if isinstance(body, Union) and not body.smooth else [body]
@@ -230,9 +231,9 @@ def _split(idx, sizes) -> list[tuple]:
 
 def _bounds(node):
     """``(lo, hi, alpha, beta)`` with ``f >= alpha dist(p, [lo, hi]) - beta`` outside the box
-    (``sdfcsg.accel.bound_box``: a part whose SDF is only a bound, an ellipsoid or a smooth
+    (``sdfcsg.program.accel.bound_box``: a part whose SDF is only a bound, an ellipsoid or a smooth
     blend, reaches further than its bounds); everywhere for a part that gives no such bound."""
-    from .accel import bound_box
+    from .program.accel import bound_box
 
     b = bound_box(node)
     if b is None:
@@ -250,8 +251,8 @@ def _grown(box, margin: float):
 
 def _slots(boxes):
     """:data:`SLOTS` opaque ``(lo, hi)`` pairs holding ``boxes``; unused slots are empty (lo > hi)."""
-    from .accel import padded_f32
-    from .trace import box_param
+    from .program.accel import padded_f32
+    from .tracer.trace import box_param
 
     boxes = [(lo, hi) for lo, hi in boxes if np.all(lo <= hi)]
     if len(boxes) > SLOTS:

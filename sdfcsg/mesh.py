@@ -23,7 +23,7 @@ import numpy as np
 
 from .backend import Array3f, Float, Int32, UInt32
 from .fileio import write_atomic
-from .nodes import DEFAULT_SEGMENTS, Node, NoExactMeshError
+from .program.nodes import DEFAULT_SEGMENTS, Node, NoExactMeshError
 
 #: Samples per Dr.Jit kernel launch (one z-slab holds at most this many).
 DEFAULT_CHUNK_SAMPLES = 1 << 22
@@ -192,8 +192,8 @@ def to_mesh(node: Node, edge_length: float = 0.02, *, method: str = "marching_cu
     grid = make_grid(node, edge_length, bounds=bounds, max_samples=max_samples)
     body = node
     if bounds is not None:
-        from .ops import Intersection
-        from .primitives import Box
+        from .program.ops import Intersection
+        from .program.primitives import Box
 
         lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in bounds)
         body = Intersection(node, Box(size=hi - lo, center=0.5 * (lo + hi)))
@@ -343,7 +343,7 @@ def genus(mesh) -> int:
 
 def _node_methods(mesh_of=to_mesh, write=export):
     """``Node.to_mesh``/``Node.export`` (the README's API) are this module's functions, attached
-    here because :mod:`sdfcsg.nodes` sits below this module; importing ``sdfcsg`` imports it."""
+    here because :mod:`sdfcsg.program.nodes` sits below this module; importing ``sdfcsg`` imports it."""
 
     def to_mesh(self, edge_length: float = 0.02, **kw):
         """Triangle mesh (``trimesh.Trimesh``) of the SDF's zero level set, sampled at ``edge_length``;

@@ -23,7 +23,7 @@ from .limits import MAX_FRAME_SAMPLES, MAX_PIXELS, MAX_SPP  # noqa: F401  (READM
 from .limits import check_frame as _check_frame
 from .limits import check_resolution as _check_resolution
 from .limits import check_spp as _check_spp
-from .nodes import PARAMS_LOCK, Node
+from .program.nodes import PARAMS_LOCK, Node
 from .scene import Scene
 from .scene_checks import FileRef, SceneError, _key_path, check_ids, check_lights, check_shapes, file_refs
 

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from .camera import Camera
-from .nodes import MAX_DEPTH, REGISTRY, Node, deep_tree
+from .program.nodes import MAX_DEPTH, REGISTRY, Node, deep_tree
 from .scene_checks import (  # noqa: F401
     LIGHT_TYPES,
     FileAccess,
@@ -101,7 +101,7 @@ def _layout(cls) -> tuple[str, set[str], set[str]]:
 
     Read from the constructor so that new node types need no second schema here.
     """
-    from .primitives import Primitive
+    from .program.primitives import Primitive
 
     if issubclass(cls, Primitive):
         return "leaf", set(cls.spec) | {"center", "albedo"}, set()

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from .nodes import check_scalar, check_vec3
+from .program.nodes import check_scalar, check_vec3
 
 #: Light type -> {field: kind}: the Mitsuba emitters that need no shape. ``to_world`` takes the
 #: renderer's JSON form (``{"translate": [..], "rotate": {"axis": [..], "angle": deg}, "scale": s}``

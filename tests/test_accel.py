@@ -1,4 +1,4 @@
-"""Pruned CSG evaluation (sdfcsg.accel): same values where they matter, lower bounds elsewhere."""
+"""Pruned CSG evaluation (sdfcsg.program.accel): same values where they matter, lower bounds elsewhere."""
 
 import drjit as dr
 import numpy as np
@@ -6,8 +6,8 @@ import pytest
 from csg_random import random_tree
 
 import sdfcsg as sc
-from sdfcsg import accel
 from sdfcsg.backend import Array3f
+from sdfcsg.program import accel
 
 
 def _points(body, rng, n=20_000):
@@ -191,7 +191,7 @@ def test_frozen_frames_follow_parameter_edits():
     body = _bench().make_body(16, seed=5)
     key = f"{_bench().primitive_keys(body)[0]}.center"
     scene = mi.load_dict(scene_dict(body, camera=_bench().CAMERA, resolution=(64, 64), spp=1))
-    c0 = sc.nodes.to_numpy(body.params()[key])
+    c0 = sc.program.nodes.to_numpy(body.params()[key])
     frames = []
     for i in range(4):  # the first calls record, later ones replay
         body.set_params({key: tuple(c0 + [0.05 * i, 0.0, 0.0])})

@@ -1,4 +1,4 @@
-"""Atom-wise derivatives (sdfcsg.atoms): the value of the detached evaluation, the plain tree's
+"""Atom-wise derivatives (sdfcsg.program.atoms): the value of the detached evaluation, the plain tree's
 derivative from the atom it selects."""
 
 import drjit as dr
@@ -7,8 +7,8 @@ import pytest
 from csg_random import random_tree
 
 import sdfcsg as sc
-from sdfcsg import accel, atoms
 from sdfcsg.backend import Array3f, Float
+from sdfcsg.program import accel, atoms
 
 
 def _points(body, rng, n=6000):

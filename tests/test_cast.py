@@ -1,4 +1,4 @@
-"""Item-by-item first hits of hard unions (sdfcsg.cast), checked against dense samples of the SDF."""
+"""Item-by-item first hits of hard unions (sdfcsg.program.cast), checked against dense samples of the SDF."""
 
 import drjit as dr
 import numpy as np
@@ -6,8 +6,9 @@ import pytest
 from csg_random import random_primitive
 
 import sdfcsg as sc
-from sdfcsg import accel, cast, trace
 from sdfcsg.backend import Array3f, Float
+from sdfcsg.program import accel, cast
+from sdfcsg.tracer import trace
 
 EPS = 1e-4
 
@@ -134,7 +135,7 @@ def test_cast_follows_refreshed_parameters():
     O, D = Array3f(2.0, 5.0, 0.0), Array3f(0.0, -1.0, 0.0)
     t, hit, _ = pr.cast(O, D, Float(0.0), Float(20.0), True)
     assert not bool(hit[0])
-    key = [k for k, n in body.node_keys().items() if isinstance(n, sc.primitives.Sphere)][2]
+    key = [k for k, n in body.node_keys().items() if isinstance(n, sc.program.primitives.Sphere)][2]
     body.set_params({f"{key}.center": (2.0, 0.0, 0.0)})
     pr.refresh()
     t, hit, _ = pr.cast(O, D, Float(0.0), Float(20.0), True)

@@ -230,7 +230,7 @@ def test_document_reloads_to_the_same_values(holes):
     assert vals["rotate0.angle"] == 5.0  # the node's own rule (reduced modulo 360)
     for k, v in body.params().items():
         # the same float32 values (the model shows them in their shortest decimal form)
-        assert np.array_equal(np.float32(sc.nodes.to_numpy(v)), np.float32(vals[k]))
+        assert np.array_equal(np.float32(sc.program.nodes.to_numpy(v)), np.float32(vals[k]))
 
 
 @pytest.mark.parametrize("value", [-1.0, 0.0, "0.5", "abc", None, True, float("nan"), float("inf"), 1e40,
@@ -912,7 +912,7 @@ def test_deep_tree(tmp_path):
     m.apply({"op": "set", "key": "core.radius", "value": 0.2})
     assert m.autosave() and EditorModel(m.path).recovery() is not None
     text = m.state_json(type="state")
-    with sc.nodes.deep_tree():
+    with sc.program.nodes.deep_tree():
         assert json.loads(text)["type"] == "state"
     m.save()
 

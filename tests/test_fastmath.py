@@ -1,12 +1,12 @@
-"""Single-instruction min/max/clip (sdfcsg.fastmath) and the small box helpers of this round."""
+"""Single-instruction min/max/clip (sdfcsg.program.fastmath) and the small box helpers of this round."""
 
 import drjit as dr
 import numpy as np
 
-from sdfcsg import accel, cast
 from sdfcsg.backend import Array3f, Float
-from sdfcsg.fastmath import fclip, fmax, fmin
-from sdfcsg.nodes import elementwise_max, elementwise_min
+from sdfcsg.program import accel, cast
+from sdfcsg.program.fastmath import fclip, fmax, fmin
+from sdfcsg.program.nodes import elementwise_max, elementwise_min
 
 
 def test_fmin_fmax_fclip_match_numpy(rng):

@@ -90,7 +90,7 @@ def test_replays_equal_the_plain_step_between_detached_frames(variant, monkeypat
     from sdfcsg.integrators import sphere_tracer
 
     monkeypatch.setattr(sphere_tracer, "UNROLL_ATOMS", unroll_atoms)
-    # Recordings hold the atom dispatch of sdfcsg.atoms; a first version built on dr.switch
+    # Recordings hold the atom dispatch of sdfcsg.program.atoms; a first version built on dr.switch
     # replayed varying gradients, interleaved with detached frames as here.
     mi = mitsuba()
 
@@ -361,7 +361,7 @@ def test_a_step_after_a_failed_step_works(variant):
 
 def test_render_frame_of_a_deep_tree():
     # 1,000 levels: the integrator's own walks (pruning plans, bounds) recurse past Python's
-    # default limit; render_frame runs them under sdfcsg.nodes.deep_tree.
+    # default limit; render_frame runs them under sdfcsg.program.nodes.deep_tree.
     chain = sc.sphere(0.5)
     for _ in range(999):
         chain = chain.translate((1e-4, 0, 0))
@@ -430,7 +430,7 @@ def test_frames_of_a_loaded_scene_and_steps_from_threads(variant):
     ref, frames, out = _repeated_frames(scene, 4, seed=3)
 
     def steps():
-        with sc.nodes.PARAMS_LOCK:  # (a scene loaded with mi.load_dict in a thread: see render_frame)
+        with sc.program.nodes.PARAMS_LOCK:  # (a scene loaded with mi.load_dict in a thread: see render_frame)
             s2 = _scene(_body())
         sp = mi.traverse(s2)
         target = mi.TensorXf(ref)
@@ -475,7 +475,7 @@ def test_frames_while_another_thread_loads_scenes(variant):
 
     def loads():
         for _ in range(10):
-            with sc.nodes.PARAMS_LOCK:
+            with sc.program.nodes.PARAMS_LOCK:
                 mi.load_dict({"type": "scene", "s": {"type": "sphere"}, "e": {"type": "constant"}})
 
     assert _threads(frames, loads) == []

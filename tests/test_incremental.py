@@ -140,7 +140,7 @@ def test_random_bodies_and_edits_match_fresh_renders(variant, seed):
     keys = [k for k in body.params() if k.endswith(".center") and not k.startswith("slab")]
     for _ in range(3):
         key = keys[int(rng.integers(len(keys)))]
-        c = np.array(sc.nodes.to_numpy(body.params()[key])) + rng.normal(0.0, 0.08, 3)
+        c = np.array(sc.program.nodes.to_numpy(body.params()[key])) + rng.normal(0.0, 0.08, 3)
         body.set_params({key: c.tolist()})
         _check(view, scene, incremental=True)
 

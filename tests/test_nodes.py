@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 import sdfcsg as sc
 from sdfcsg.backend import Array3f64, Float64
-from sdfcsg.nodes import REGISTRY, to_numpy
+from sdfcsg.program.nodes import REGISTRY, to_numpy
 
 E = lambda: sc.ellipsoid((0.9, 0.5, 0.3), center=(0.1, 0, 0), name="egg")  # noqa: E731
 S = lambda: sc.sphere(0.7, center=(0.2, -0.1, 0.1), name="ball")  # noqa: E731
@@ -128,7 +128,7 @@ def _scalar_components(node):
     """(key, component or None) of every parameter."""
     out = []
     for k, v in node.params().items():
-        out += [(k, None)] if isinstance(v, sc.nodes.Float) else [(k, i) for i in range(3)]
+        out += [(k, None)] if isinstance(v, sc.program.nodes.Float) else [(k, i) for i in range(3)]
     return out
 
 
@@ -260,8 +260,8 @@ def test_float32_points_give_float32_gradients(rng):
     r = node.params()["ball.radius"]
     dr.enable_grad(r)
     pts = grad_points(node, rng).astype(np.float32)
-    f = node.sdf(sc.nodes.Array3f(pts.T.copy()))
-    assert isinstance(f, sc.nodes.Float)
+    f = node.sdf(sc.program.nodes.Array3f(pts.T.copy()))
+    assert isinstance(f, sc.program.nodes.Float)
     dr.backward(dr.sum(f))
     assert np.isfinite(dr.grad(r)[0]) and dr.grad(r)[0] != 0
 
@@ -453,7 +453,7 @@ def test_set_params_holds_the_params_lock():
 
     body = S()
     done = threading.Event()
-    with sc.nodes.PARAMS_LOCK:
+    with sc.program.nodes.PARAMS_LOCK:
         t = threading.Thread(target=lambda: (body.set_params({"ball.radius": 0.5}), done.set()))
         t.start()
         assert not done.wait(0.2)
@@ -481,16 +481,16 @@ def test_no_exact_mesh_error_names_the_key():
 
 def test_set_params_keeps_attached_variables():
     body = S()
-    r = sc.nodes.Float(0.9)
+    r = sc.program.nodes.Float(0.9)
     dr.enable_grad(r)
     body.set_params({"ball.radius": r})
-    f = body.sdf(sc.nodes.Array3f(0.2, -0.1, 0.1))   # at the centre: f = -r
+    f = body.sdf(sc.program.nodes.Array3f(0.2, -0.1, 0.1))   # at the centre: f = -r
     dr.backward(f)
     assert dr.grad(r)[0] == pytest.approx(-1.0)
 
 
 def test_cached_reads_and_bounds_follow_every_kind_of_parameter_change():
-    from sdfcsg import accel
+    from sdfcsg.program import accel
 
     body = S() | B()
     ball = body.children[0]
@@ -609,7 +609,7 @@ def test_deep_trees_evaluate_serialize_and_mesh():
     assert chain.to_manifold(16).volume() > 0.4
     assert len(chain.params()) == 903 and "901 deep" in repr(chain)
     limit = sys.getrecursionlimit()
-    with sc.nodes.deep_tree(chain):
+    with sc.program.nodes.deep_tree(chain):
         assert sys.getrecursionlimit() > 900 * 3
         json.dumps(chain.to_dict())   # an upper layer's own walk
     assert sys.getrecursionlimit() == limit
@@ -617,11 +617,11 @@ def test_deep_trees_evaluate_serialize_and_mesh():
 
 def test_too_deep_trees_are_refused_by_depth():
     chain = sc.sphere(0.5)
-    for _ in range(sc.nodes.MAX_DEPTH - 1):
+    for _ in range(sc.program.nodes.MAX_DEPTH - 1):
         chain = chain.translate((0, 0, 1e-3))
-    assert chain.depth() == sc.nodes.MAX_DEPTH
-    assert chain.bounds()[1][2] == pytest.approx(0.5 + 1e-3 * (sc.nodes.MAX_DEPTH - 1), rel=1e-4)
-    with pytest.raises(ValueError, match=f"children: the tree would be {sc.nodes.MAX_DEPTH + 1} nodes deep"):
+    assert chain.depth() == sc.program.nodes.MAX_DEPTH
+    assert chain.bounds()[1][2] == pytest.approx(0.5 + 1e-3 * (sc.program.nodes.MAX_DEPTH - 1), rel=1e-4)
+    with pytest.raises(ValueError, match=f"children: the tree would be {sc.program.nodes.MAX_DEPTH + 1} nodes deep"):
         chain.translate((0, 0, 1e-3))
     with pytest.raises(ValueError, match="MAX_DEPTH"):
         chain | sc.box(1.0).translate((0, 0, 1)) - chain

@@ -142,8 +142,8 @@ def test_parameter_derivatives_on_the_surface(name):
     instead of 0.86, and the fits' gradients with it."""
     import drjit as dr
 
-    from sdfcsg import trace
     from sdfcsg.backend import Array3f, Float
+    from sdfcsg.tracer import trace
 
     node = PRIMS[name]()
     rng = np.random.default_rng(3)
@@ -207,16 +207,16 @@ def test_plane_normal_normalized_in_float64():
 ])
 def test_smallest_solids_have_an_inside(make):
     # MIN_LENGTH sits above safe_norm's floor: the smallest allowed solid is not empty.
-    node = make(sc.nodes.MIN_LENGTH)
+    node = make(sc.program.nodes.MIN_LENGTH)
     lo, hi = node.bounds()
-    c = np.array([(lo + hi) / 2]) + [[sc.nodes.MIN_LENGTH * 1.5 if isinstance(node, sc.Torus) else 0, 0, 0]]
+    c = np.array([(lo + hi) / 2]) + [[sc.program.nodes.MIN_LENGTH * 1.5 if isinstance(node, sc.Torus) else 0, 0, 0]]
     for dtype in (np.float32, np.float64):
         assert node.sdf(c.astype(dtype))[0] < 0
 
 
 def test_largest_solids_stay_finite():
     # MAX_LENGTH keeps float32 squares of coordinates finite.
-    L = sc.nodes.MAX_LENGTH
+    L = sc.program.nodes.MAX_LENGTH
     node = sc.sphere(L, center=(-L, L, -L))
     d = node.sdf(np.array([[L, -L, L]], dtype=np.float32))[0]
     assert np.isfinite(d) and d == pytest.approx(np.sqrt(12) * L - L, rel=1e-5)
@@ -238,7 +238,7 @@ def test_values_below_float32_normal_range():
 
 def test_thin_ellipsoid_stays_finite_far_away():
     # q / radii squared in float32 overflowed at 1e9 from a 1e-12-thin ellipsoid.
-    node = sc.ellipsoid((sc.nodes.MIN_LENGTH, 1.0, 1.0))
+    node = sc.ellipsoid((sc.program.nodes.MIN_LENGTH, 1.0, 1.0))
     p = np.array([[1e9, 0, 0], [0, 3.0, 0], [0.0, 0.0, 0.0]], dtype=np.float32)
     d = node.sdf(p)
     assert np.all(np.isfinite(d))

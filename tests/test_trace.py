@@ -1,12 +1,12 @@
-"""Pure Dr.Jit tracing functions of sdfcsg.trace, checked against closed-form answers."""
+"""Pure Dr.Jit tracing functions of sdfcsg.tracer.trace, checked against closed-form answers."""
 
 import drjit as dr
 import numpy as np
 import pytest
 
 import sdfcsg as sc
-from sdfcsg import trace
 from sdfcsg.backend import Array3f, Bool, Float
+from sdfcsg.tracer import trace
 
 
 def _rays(o, d):
@@ -304,7 +304,7 @@ def test_tile_order_is_a_permutation_of_4x4_tiles(size, spp):
 
 
 def test_tiled_trace_equals_untiled(rng):
-    from sdfcsg import accel
+    from sdfcsg.program import accel
 
     parts = [sc.sphere(0.12, center=tuple(c)) for c in rng.uniform(-1, 1, size=(40, 3))]
     body = parts[0]

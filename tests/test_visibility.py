@@ -1,4 +1,4 @@
-"""Silhouette and soft-shadow gradient machinery (sdfcsg.visibility), pure Dr.Jit.
+"""Silhouette and soft-shadow gradient machinery (sdfcsg.tracer.visibility), pure Dr.Jit.
 
 Coverage tests: parallel rays along +y through a 3x3 window; the coverage ``C = mean(hit)`` of a
 body has a known or finite-difference derivative, which ``mean(hit + dw)`` must reproduce.
@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 
 import sdfcsg as sc
-from sdfcsg import trace
-from sdfcsg import visibility as vis
 from sdfcsg.backend import Array3f, Bool, Float
+from sdfcsg.tracer import trace
+from sdfcsg.tracer import visibility as vis
 
 N = 384
 WINDOW = 3.0
@@ -82,7 +82,7 @@ def test_near_miss_distance_of_sphere():
 def test_trace_matches_sphere_trace_and_direct_hits_report_no_graze(rays):
     o, d = rays
     body = sc.sphere(1.0) - sc.box(0.8, center=(0.5, -0.5, 0.0))
-    # The plain march (sdfcsg.trace may over-relax by default; the near-miss trace does not).
+    # The plain march (sdfcsg.tracer.trace may over-relax by default; the near-miss trace does not).
     plain = {"omega": 1.0} if "omega" in inspect.signature(trace.sphere_trace).parameters else {}
     t_ref, hit_ref = trace.sphere_trace(body.sdf, o, d, Float(0.0), Float(6.0), **plain)
     t, hit, ts, s, found = vis.near_miss_trace(body.sdf, o, d, Float(0.0), Float(6.0))
@@ -439,7 +439,7 @@ def test_near_misses_within_reach_are_the_same_without_refining_the_others(rays)
 
 
 def test_silhouette_band_keeps_only_lanes_whose_weight_has_a_derivative(rays):
-    from sdfcsg import atoms
+    from sdfcsg.program import atoms
 
     o, d = rays
     a = sc.sphere(0.5, center=(-0.6, 0.0, 0.0), name="a")

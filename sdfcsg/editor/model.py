@@ -12,7 +12,7 @@ paths, and paths name occurrences. Parameters are addressed by their ``body.para
 
 Values are checked by a private *shadow* body built from the document with the scene loader
 (:func:`sdfcsg.scene_from_dict`): parameter edits go through its ``_set_params`` (the checks
-of ``set_params`` without :data:`sdfcsg.nodes.PARAMS_LOCK`, which a render thread may hold for
+of ``set_params`` without :data:`sdfcsg.program.nodes.PARAMS_LOCK`, which a render thread may hold for
 seconds: the shadow body is never rendered), structural edits rebuild it from the edited
 document, so every rule and message is the node constructors' or the loader's own.
 """
@@ -31,13 +31,13 @@ from typing import Any
 import numpy as np
 
 from ..fileio import write_atomic
-from ..nodes import MAX_DEPTH, REGISTRY, check_scalar, check_vec3, deep_tree, to_numpy
-from ..ops import Boolean
-from ..primitives import Primitive, Sphere
+from ..program.nodes import MAX_DEPTH, REGISTRY, check_scalar, check_vec3, deep_tree, to_numpy
+from ..program.ops import Boolean
+from ..program.primitives import Primitive, Sphere
+from ..program.transforms import Mirror, Rotate, Scale, Translate
 from ..render import DEFAULT_LIGHTS
 from ..scene import Scene, SceneError, load_scene, save_scene, scene_from_dict, scene_to_dict
 from ..scene_checks import _kind, check_lights
-from ..transforms import Mirror, Rotate, Scale, Translate
 
 #: Undo steps kept (older ones are forgotten).
 MAX_UNDO = 500

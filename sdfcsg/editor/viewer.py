@@ -459,7 +459,7 @@ class Viewer:
         """``deep_tree`` of ``body`` or the shown body (``any_tree``: of any depth): walks of
         deep trees need a raised recursion limit (the node entry points raise it themselves,
         EditView and the atom walks do not)."""
-        from ..nodes import deep_tree
+        from ..program.nodes import deep_tree
 
         body = body if body is not None else (self._scene.body if self._scene is not None else None)
         return deep_tree(body) if body is not None and not any_tree else deep_tree()
@@ -642,7 +642,7 @@ class Viewer:
     def _fresh_load(self, scene, want) -> None:
         from ..camera import Camera
         from ..incremental import EditView
-        from ..nodes import PARAMS_LOCK
+        from ..program.nodes import PARAMS_LOCK
         from ..render import _load, mitsuba, scene_dict
 
         mi = mitsuba()
@@ -971,8 +971,8 @@ def _light_writes(old, new, params):
 
 
 def _atom_paths(body):
-    """``[(atom, tree path, maps on the way)]`` in the order of :func:`sdfcsg.atoms.atoms`."""
-    from ..atoms import is_map, is_selector
+    """``[(atom, tree path, maps on the way)]`` in the order of :func:`sdfcsg.program.atoms.atoms`."""
+    from ..program.atoms import is_map, is_selector
 
     out = []
     stack = [(body, [], [])]
@@ -1041,11 +1041,11 @@ def ray_hit(body, o, d, t_max: float = math.inf):
 
 def resolve_atom(node, p, path: list) -> list:
     """The tree path (below ``path``, the path of ``node``) of the primitive occurrence that owns
-    the point ``p`` (numpy, in ``node``'s frame): the atom ``sdfcsg.atoms.indexed_eval`` selects,
+    the point ``p`` (numpy, in ``node``'s frame): the atom ``sdfcsg.program.atoms.indexed_eval`` selects,
     and inside a smooth boolean the child with the smallest ``|distance|``."""
-    from ..atoms import indexed_eval, is_map, is_selector
-    from ..ops import Boolean
-    from ..transforms import Transform
+    from ..program.atoms import indexed_eval, is_map, is_selector
+    from ..program.ops import Boolean
+    from ..program.transforms import Transform
 
     while True:
         if is_selector(node) or is_map(node):

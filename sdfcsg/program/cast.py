@@ -2,12 +2,12 @@
 
 Sphere tracing a union steps by ``min_i f_i``: near the surface of a dense body every item within
 the cutoff is evaluated at every step, although the ray only ever meets the few items whose boxes
-it passes through. :func:`cast` walks the box hierarchy of :class:`sdfcsg.accel.PrunedSDF` with
+it passes through. :func:`cast` walks the box hierarchy of :class:`sdfcsg.program.accel.PrunedSDF` with
 per-lane slab tests (a subtree is skipped when no lane of the SIMD packet enters its box before
 the best hit so far); in each entered leaf one march covers the intervals of the leaf's items
 along the ray, and a step takes the smallest distance of the items whose interval holds it.
 
-Same results as :func:`sdfcsg.trace.sphere_trace` on the union, up to the hit tolerance: an item can
+Same results as :func:`sdfcsg.tracer.trace.sphere_trace` on the union, up to the hit tolerance: an item can
 only satisfy ``f < eps t`` inside its lower-bound box grown by ``(beta + eps t) / alpha``, a step is
 covered by the empty spheres of the items whose interval holds it, and it never passes the start
 of a later interval.
@@ -26,7 +26,7 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from .backend import Array3f, Bool, Float, UInt32
+from ..backend import Array3f, Bool, Float, UInt32
 from .fastmath import fmax, fmin
 
 #: Unions with more items keep the union march (see the module doc).

@@ -24,7 +24,7 @@ from typing import Any, ClassVar, Iterator
 import drjit as dr
 import numpy as np
 
-from .backend import Array3f, Array3f64, Float, Float64
+from ..backend import Array3f, Array3f64, Float, Float64
 from .fastmath import fmax
 
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)

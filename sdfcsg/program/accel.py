@@ -12,7 +12,7 @@ Contract (``g = PrunedSDF(body, cutoff=D)(p)``, ``f = body._eval(p)``, ``D >= 0`
   sphere-tracing step by ``g`` is safe (``g <= f <= distance``) and at least ``D`` long.
 
 ``cutoff=None`` (the default) is exact everywhere: only the running minimum of a union prunes.
-Up to float32 rounding of the box tests (boxes are padded by :data:`sdfcsg.cast.PAD`).
+Up to float32 rounding of the box tests (boxes are padded by :data:`sdfcsg.program.cast.PAD`).
 
 Lower bounds: every node gets a box ``B`` and ``(alpha, beta)`` such that for every point outside
 ``B``, ``f(p) >= alpha * dist(p, B) - beta``. Exact primitives have ``(1, 0)``; the ellipsoid
@@ -34,9 +34,9 @@ import math
 import drjit as dr
 import numpy as np
 
+from ..backend import Array3f, Float, UInt32
 from . import cast
 from .atoms import NO_ATOM, atom_count, takes_second
-from .backend import Array3f, Float, UInt32
 from .cast import padded_f32
 from .fastmath import fmax, fmin
 from .nodes import Node, elementwise_max, elementwise_min, to_numpy
@@ -115,7 +115,7 @@ def _map_box(node: Node, b):
 
 
 def atom_bounds(body: Node, memo: dict | None = None) -> list:
-    """Per atom of ``body`` (in :func:`sdfcsg.atoms.atoms` order) ``(lo, hi, alpha, beta)`` or
+    """Per atom of ``body`` (in :func:`sdfcsg.program.atoms.atoms` order) ``(lo, hi, alpha, beta)`` or
     None: at every point where the atom is the one the hard booleans select and its value ``v``
     (through its path) is below ``r``, ``alpha dist(p, [lo, hi]) - beta < r``. The atom's own
     bound, moved by the maps above it (as :func:`bound_box`), except past a subtraction: the
@@ -270,7 +270,7 @@ class _UnionPlan:
         _refit(self.root, boxes)
         self._make_vars(self.root)
         self._make_anchors()
-        self.item_buf = Float(cast.item_boxes(boxes))  # one upload per refresh (sdfcsg.cast)
+        self.item_buf = Float(cast.item_boxes(boxes))  # one upload per refresh (sdfcsg.program.cast)
 
     def _make_anchors(self):
         """One interior point per subtree of the hierarchy's widest level of at most MAX_ANCHORS."""
@@ -349,7 +349,7 @@ class PrunedSDF:
         self.cutoff = cutoff
         self.min_items = min_items
         self.plans: dict[int, _UnionPlan] = {}
-        self._atom_counts: dict = {}  # id(node) -> atom count (sdfcsg.atoms), for atom indices
+        self._atom_counts: dict = {}  # id(node) -> atom count (sdfcsg.program.atoms), for atom indices
         self._plan(body, leaf_size, {})
 
     def _plan(self, node, leaf_size, memo):
@@ -392,8 +392,8 @@ class PrunedSDF:
         return out
 
     def cast(self, o, d, t_min, t_max, active, **kw):
-        """``(t, hit, steps)`` of the first hits by :func:`sdfcsg.cast.cast` (item by item), or None
-        where :func:`sdfcsg.cast.applicable` says no (the root is not a pruned hard union of boxed
+        """``(t, hit, steps)`` of the first hits by :func:`sdfcsg.program.cast.cast` (item by item), or None
+        where :func:`sdfcsg.program.cast.applicable` says no (the root is not a pruned hard union of boxed
         items, or has more than ``cast.MAX_ITEMS`` of them)."""
         return cast.cast(self, o, d, t_min, t_max, active, **kw) if cast.applicable(self) else None
 
@@ -407,8 +407,8 @@ class PrunedSDF:
         return self._ev(self.body, p, self._cutoff(p, cutoff), True)[:2]
 
     def sdf_index(self, p, cutoff=None, albedo=False):
-        """``(g(p), atom index, albedo or None)``: the index (``sdfcsg.atoms.atoms`` order) of the
-        atom whose value ``g`` is, or ``sdfcsg.atoms.NO_ATOM`` where ``g`` is a skipped box's bound
+        """``(g(p), atom index, albedo or None)``: the index (``sdfcsg.program.atoms.atoms`` order) of the
+        atom whose value ``g`` is, or ``sdfcsg.program.atoms.NO_ATOM`` where ``g`` is a skipped box's bound
         (only where ``f >= cutoff``)."""
         g, c, i = self._ev(self.body, p, self._cutoff(p, cutoff), albedo, 0)
         return g, i, c
@@ -428,7 +428,7 @@ class PrunedSDF:
 
     # Each _ev returns (g, albedo or None, atom index or None) with: g = f where f < D,
     # D <= g <= f elsewhere (D None: g = f everywhere). ``base``: the index of the node's first
-    # atom (sdfcsg.atoms), or None for no index.
+    # atom (sdfcsg.program.atoms), or None for no index.
     def _ev(self, node, p, D, alb, base=None):
         if isinstance(node, Union) and id(node) in self.plans:
             return self._union(self.plans[id(node)], p, D, alb, base)

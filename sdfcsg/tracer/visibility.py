@@ -51,7 +51,7 @@ return_argmin=True)``) gives the derivative of the shadow factor w.r.t. the SDF 
 the shading point (envelope theorem), with no second march.
 
 **Cost.** Every attached SDF evaluation takes its value from the detached pruned evaluator and
-its derivatives from the one atom of the tree that value belongs to (:mod:`sdfcsg.atoms`): the
+its derivatives from the one atom of the tree that value belongs to (:mod:`sdfcsg.program.atoms`): the
 backward pass differentiates a primitive per lane, not the tree. In differentiable frames the
 integrator stores (``dr.schedule``) the detached marches, the value of every attached SDF tap and
 the detached weights (shadow factors, AO, the silhouette's radiance jump), so that no backward
@@ -77,9 +77,9 @@ from __future__ import annotations
 
 import drjit as dr
 
+from ..backend import Array3f, Bool, Float, UInt32
+from ..program.accel import box_distance
 from . import trace
-from .accel import box_distance
-from .backend import Array3f, Bool, Float, UInt32
 
 #: Golden-section ratio for the minimiser refinement.
 _INV_PHI = 0.6180339887498949
@@ -135,7 +135,7 @@ def pixel_normal(sdf, p, h, min_h=1e-3, active=None, batched=None):
             return trace._tetra(i >> 1) * dr.select((i & 1) == 0, f, -f)
         return trace.unit(trace._tap_loop(point, weight, 8, sdf, Array3f(0.0), "sdfcsg.pixel_normal", active))
     # Attached taps unrolled (in recordings, for bodies of few atoms): with atom-wise derivatives
-    # (sdfcsg.atoms) each tap is one small dispatch; batched on 8 lanes per point they cost more
+    # (sdfcsg.program.atoms) each tap is one small dispatch; batched on 8 lanes per point they cost more
     # in the kernels (gathers, 8x wide gradient buffers), unrolled more Python to trace (which
     # replays skip) and eight dispatches over all atoms to compile.
     g = Array3f(0.0)
@@ -186,7 +186,7 @@ def near_miss_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=
     """Sphere trace that also finds the ray's closest approach to the surface before any hit.
 
     Detached. Returns ``(t, hit, t_star, s, found)``: ``t, hit`` exactly as the plain
-    (not over-relaxed, ``omega=1``) :func:`sdfcsg.trace.sphere_trace`; ``t_star`` the position
+    (not over-relaxed, ``omega=1``) :func:`sdfcsg.tracer.trace.sphere_trace`; ``t_star`` the position
     of the smallest *local* minimum of
     ``f`` along the marched samples (the final approach to a hit is not a local minimum, so a hit
     ray only reports a graze in front of its hit), refined by ``refine`` golden-section steps in
@@ -319,7 +319,7 @@ def silhouette_weight(sdf, o, d, t_star, s, found, width, eps=1e-4, normal_eps=1
     width)`` of its mass, a few percent for narrow kernels).
 
     ``f_lanes`` (optional, ``p -> (f, mask)``): the attached evaluation and the lanes whose ``f``
-    carries a derivative (:meth:`sdfcsg.atoms.AttachedSDF.evaluate` with ``lanes``). ``band`` then
+    carries a derivative (:meth:`sdfcsg.program.atoms.AttachedSDF.evaluate` with ``lanes``). ``band`` then
     leaves out the others: their ``dw`` has no derivative whatever the radiance jump, so nobody
     needs to shade their silhouette point (most of a scene, when few parts carry gradients).
     """
@@ -354,7 +354,7 @@ def reattach(sdf, o, d, t, h=1e-4, min_cos=0.02, fade_cos=0.05, newton=3, tight=
     a spike that grows as the normal stencil shrinks.
 
     The tracer stops up to ``eps * t`` before the surface, where the nearest feature may be an
-    edge rather than the face the ray hits: :func:`sdfcsg.trace.reattach` then differentiates the
+    edge rather than the face the ray hits: :func:`sdfcsg.tracer.trace.reattach` then differentiates the
     edge, and at silhouette edges (grazing, ``dot(grad f, d)`` clamped to ``-min_cos``) each such
     ray carries a spike of ``1/min_cos`` that dominates the image gradient along every edge.
     Here up to ``newton`` detached Newton steps along the ray first move the point onto the surface
@@ -417,7 +417,7 @@ def _refine(sdf, o, d, t, h, newton, min_cos, tol, active):
 
 
 def ambient_occlusion_attached(sdf, p, n, samples=5, step=0.05, strength=1.0, batched=None):
-    """:func:`sdfcsg.trace.ambient_occlusion` with derivatives w.r.t. the SDF parameters, ``p`` and
+    """:func:`sdfcsg.tracer.trace.ambient_occlusion` with derivatives w.r.t. the SDF parameters, ``p`` and
     ``n``: the taps ``f(p + n h_i)`` of ``sdf(q, cutoff)`` (cutoff ``h_i``: a tap only counts
     where ``f < h_i``, so a pruned evaluator may return any lower bound above it); ``batched``: in
     one call on ``samples`` lanes per point, or unrolled (default as :func:`pixel_normal`).
@@ -475,7 +475,7 @@ def shadow_derivative(sdf_attached, o, d, res, t_arg, *, k=16.0, attach_min_t=AT
 
 def soft_shadow_attached(sdf, o, d, t_min, t_max, active=True, *, k=16.0, max_steps=64, min_step=1e-3,
                          max_step=0.5, attach_min_t=ATTACH_MIN_T, sdf_attached=None):
-    """:func:`sdfcsg.trace.soft_shadow` with derivatives w.r.t. the SDF parameters and ``o``.
+    """:func:`sdfcsg.tracer.trace.soft_shadow` with derivatives w.r.t. the SDF parameters and ``o``.
 
     Same primal value (bit for bit); the derivative is :func:`shadow_derivative`'s.
     ``sdf_attached``: the (exact, differentiable) SDF for the one attached evaluation when the
@@ -599,7 +599,7 @@ def silhouette_apply(integrator, scene, sampler, bodies, parts, t_first, L):
 def near_boxes(p, boxes, r):
     """Lanes where an atom bounded by one of ``boxes`` may be selected with a value below ``r``
     (``>= 0``): ``alpha dist(p, [lo, hi]) - beta <= r`` for some ``(lo, hi, alpha, beta)``
-    (:func:`sdfcsg.accel.atom_bounds`). Elsewhere an evaluation that passes a derivative only for
+    (:func:`sdfcsg.program.accel.atom_bounds`). Elsewhere an evaluation that passes a derivative only for
     values below ``r`` gets none from those atoms."""
     m = Bool(False)
     for lo, hi, a, beta in boxes:

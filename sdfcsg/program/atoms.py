@@ -9,7 +9,7 @@ of one-child maps from the root down to it: its transforms, rounds, shells and n
 Differentiating the whole tree costs a pass over all of it per evaluation, backward included,
 although only the selected atom's derivative survives the min/max selections. An
 :class:`AttachedSDF` instead takes the value and the atom's index from one detached evaluation
-(the pruned one, :meth:`sdfcsg.accel.PrunedSDF.sdf_index`, or :func:`indexed_eval`), and the
+(the pruned one, :meth:`sdfcsg.program.accel.PrunedSDF.sdf_index`, or :func:`indexed_eval`), and the
 derivatives from ``P_i`` alone, dispatched by a tree of symbolic ifs on the index: a SIMD packet
 runs the atoms its lanes select, forward and backward. The value is the detached evaluation's,
 bit for bit; the derivative is the plain tree's wherever that evaluation is exact (below its
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import drjit as dr
 
-from .backend import Array3f, Bool, Float, UInt32
+from ..backend import Array3f, Bool, Float, UInt32
 from .nodes import Node
 from .ops import Difference, Intersection, Modifier, Union
 from .transforms import Transform
@@ -134,7 +134,7 @@ class AttachedSDF:
     of the atom it selects (see the module doc).
 
     ``indexed(p, cutoff, albedo)`` returns ``(g, atom index, albedo or None)`` from a detached
-    evaluation: :meth:`sdfcsg.accel.PrunedSDF.sdf_index` (exact below its cutoff, and the
+    evaluation: :meth:`sdfcsg.program.accel.PrunedSDF.sdf_index` (exact below its cutoff, and the
     derivative with it) or, by default, :func:`indexed_eval` (exact everywhere). Where the index
     is :data:`NO_ATOM` (``g`` is a pruned box's bound, no atom's value), ``g`` has no derivative.
     Callable like an SDF (``f(p, cutoff=None)``); :meth:`sdf_albedo` as ``body.sdf_albedo``.
@@ -221,7 +221,7 @@ def _dispatch(dense, targets, p, active, albedo):
 
 def attached(body: Node, pruned=None) -> AttachedSDF:
     """The :class:`AttachedSDF` of ``body`` over its ``pruned`` evaluator
-    (:class:`sdfcsg.accel.PrunedSDF`; kept with it) or, without one, over the plain tree."""
+    (:class:`sdfcsg.program.accel.PrunedSDF`; kept with it) or, without one, over the plain tree."""
     if pruned is None:
         return AttachedSDF(body)
     att = getattr(pruned, "_attached", None)

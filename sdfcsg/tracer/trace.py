@@ -14,8 +14,8 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from .backend import Array3f, Bool, Float, UInt32
-from .fastmath import fclip, fmax, fmin
+from ..backend import Array3f, Bool, Float, UInt32
+from ..program.fastmath import fclip, fmax, fmin
 
 #: Bounds beyond this are treated as infinite (float32 range; scenes far from the origin are
 #: traced with the float32 resolution there, see the sdfcsg integrator's precision floors).
@@ -83,7 +83,7 @@ def sphere_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-
     of radius ``f(t_prev)`` and ``f(t)`` cover it (``f(t_prev) + f(t) >= t - t_prev``); otherwise
     the lane goes back to the plain step ``t_prev + f(t_prev)``. So every stretch a lane passes is
     covered by empty spheres (no thin part is tunnelled through), and hits are only accepted at
-    covered points. ``sdf`` may return any lower bound of the distance (``sdfcsg.accel.PrunedSDF``):
+    covered points. ``sdf`` may return any lower bound of the distance (``sdfcsg.program.accel.PrunedSDF``):
     its spheres are still empty. ``omega=1`` is the plain march.
 
     ``image_size``: ``(width, height)`` when the lanes are the pixels of an image in row-major
@@ -104,9 +104,9 @@ def sphere_trace(sdf, o, d, t_min, t_max, active=True, *, max_steps=256, eps=1e-
     ``retries * RETRY_STEP eps t`` is passed. Returns the kept hits' ``t`` and the last round's
     raw hit mask.
 
-    ``by_items``: when ``sdf`` has a ``cast`` method (``sdfcsg.accel.PrunedSDF`` of a hard union),
+    ``by_items``: when ``sdf`` has a ``cast`` method (``sdfcsg.program.accel.PrunedSDF`` of a hard union),
     the first hit is found by marching only the items each ray passes through instead
-    (:mod:`sdfcsg.cast`: the same hits up to the tolerance, less work in dense bodies); the steps
+    (:mod:`sdfcsg.program.cast`: the same hits up to the tolerance, less work in dense bodies); the steps
     it reports are those of its leaf marches. ``omega`` does not apply there (they are plain).
     """
     omega = OMEGA if omega is None else float(omega)
@@ -492,10 +492,10 @@ def soft_shadow(sdf, o, d, t_min, t_max, active=True, *, k=16.0, max_steps=64, m
     Marches o + t d for t in [t_min, t_max] and keeps ``min(k f / t)``: ``k`` is the hardness
     (larger = sharper penumbrae). Detached; returns 1 for inactive lanes.
     ``cutoff``: call ``sdf(p, t / k)``: the result only matters where ``f < t / k``, so a pruned
-    evaluator (``sdfcsg.accel``) may return any lower bound ``>= t / k`` elsewhere.
+    evaluator (``sdfcsg.program.accel``) may return any lower bound ``>= t / k`` elsewhere.
     ``return_argmin``: also return the raw minimum ``min(k f / t)`` (before the clip and the
     smoothstep) and the step ``t*`` where it was taken (0 where no step set it), for
-    :func:`sdfcsg.visibility.shadow_derivative`.
+    :func:`sdfcsg.tracer.visibility.shadow_derivative`.
     """
     with dr.suspend_grad():
         o, d = Array3f(dr.detach(o)), Array3f(dr.detach(d))

@@ -1,0 +1,3 @@
+"""The SDF program: node types (primitives, booleans, transforms, modifiers), their parameters,
+bounds and constraints, and the evaluators built from a tree (atoms, the pruned evaluator, the
+cast). Pure Dr.Jit and numpy; nothing here imports Mitsuba or a layer above."""
