@@ -28,9 +28,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -42,11 +40,10 @@ import sdfcsg as sc  # first: picks libLLVM before drjit loads
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.join(ROOT, "tests"))
 from bench_perf import make_body, results_path, write_results  # noqa: E402
+from editor_browser import CHROMIUM_ARGS, chromium_path, start_editor, stop_editor  # noqa: E402
 
-CHROMIUM = "/usr/lib/chromium/chromium"
-CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-                 "--disable-background-networking", "--disable-component-update", "--no-first-run"]
 TARGETS = {"edit_median_ms": 50.0, "edit_p95_ms": 100.0, "edit_busy_median_ms": 50.0, "edit_busy_p95_ms": 100.0,
            "orbit_fps_n8": 20.0, "orbit_fps_n64": 10.0,
            "add_first_frame_ms": 300.0, "open_to_first_frame_s": 2.0, "open_cold_to_first_frame_s": 2.0}
@@ -66,31 +63,12 @@ NOTES = {
 
 
 def start(scene: str, res: str = "512x384", cache: str | None = None):
-    """``sdfcsg edit`` in a subprocess; ``cache``: its Dr.Jit kernel cache folder (``DRJIT_CACHE_DIR``,
-    as bench_perf's *first*): a fresh one makes every kernel a first compile."""
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    if cache:
-        env["DRJIT_CACHE_DIR"] = cache
+    """``sdfcsg edit`` in a subprocess: ``(process, url, start time)``; ``cache``: its Dr.Jit kernel
+    cache folder (``DRJIT_CACHE_DIR``, as bench_perf's *first*): a fresh one makes every kernel a
+    first compile."""
     t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "sdfcsg.cli", "edit", scene, "--no-browser", "--res", res],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT, env=env)
-    out = []
-    while True:
-        line = proc.stdout.readline()
-        if not line:
-            raise RuntimeError("sdfcsg edit did not start:\n" + "".join(out))
-        out.append(line)
-        m = re.search(r"sdfcsg edit: (http://\S+)", line)
-        if m:
-            return proc, m.group(1), t0
-
-
-def stop(proc) -> None:
-    proc.terminate()
-    try:
-        proc.wait(20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+    proc, url = start_editor(scene, "--res", res, timeout=600, env={"DRJIT_CACHE_DIR": cache} if cache else None)
+    return proc, url, t0
 
 
 def open_page(browser, url):
@@ -256,8 +234,11 @@ def main(argv=None) -> int:
            "resolution": "512x384", "targets": TARGETS}
     repeats = 6 if a.quick else 30
     seconds = 1.5 if a.quick else 4.0
+    exe = chromium_path()
+    if exe is None:
+        raise SystemExit("bench_editor: Debian's chromium is not installed (apt-get install chromium)")
     with tempfile.TemporaryDirectory() as tmp, sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        browser = p.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS)
         try:
             # Opening a scene: command start -> first frame drawn (the browser is already running);
             # cold: an empty kernel cache (a first run), then warm: the second run on that cache.
@@ -269,7 +250,7 @@ def main(argv=None) -> int:
                     res[which] = time.perf_counter() - t0
                     page.close()
                 finally:
-                    stop(proc)
+                    stop_editor(proc)
             for n in (8, 64):
                 path = os.path.join(tmp, f"n{n}.json")
                 sc.save_scene(sc.Scene(make_body(n)), path)
@@ -286,7 +267,7 @@ def main(argv=None) -> int:
                     res[f"orbit_input_hz_n{n}"] = orb["input_hz"]
                     page.close()
                 finally:
-                    stop(proc)
+                    stop_editor(proc)
         finally:
             browser.close()
     res = {k: (float(f"{v:.4g}") if isinstance(v, float) else v) for k, v in res.items()}
