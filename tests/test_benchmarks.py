@@ -62,3 +62,17 @@ def test_benchmark_interpreter_matches_the_nodes(rng):
     np.testing.assert_allclose(got, body.sdf(P), rtol=1e-6, atol=1e-6)
     with pytest.raises(TypeError, match="'Translate' is not interpreted"):
         interp.Program(prims[0].translate((1.0, 0.0, 0.0)))
+
+
+def test_committed_tables_are_generated_from_results():
+    """The tables of README.md and benchmarks/README.md are what ``benchmarks/tables.py`` makes of
+    the tracked results.json (run ``python benchmarks/tables.py`` after ``--write-results``)."""
+    _bench()  # (puts benchmarks/ on the path)
+    tables = importlib.import_module("tables")
+    generated = tables.generate(tables.load())
+    for path, names in tables.FILES.items():
+        text = open(path, encoding="utf-8").read()
+        for name in names:
+            assert f"<!-- tables:{name} begin -->\n\n{generated[name]}\n\n<!-- tables:{name} end -->" in text, \
+                f"{os.path.relpath(path)}: table {name!r} differs from results.json; run python benchmarks/tables.py"
+    assert tables.stale() == []
