@@ -222,15 +222,11 @@ def report(res: dict) -> None:
 
 
 def markdown(res: dict) -> str:
-    """The results as the markdown table of benchmarks/README.md (``--table`` prints it)."""
-    rows = [f"Editor, {res['resolution']}, {res['machine']}:", "", "| measure | measured | target |", "|---|---|---|"]
-    for k, target in TARGETS.items():
-        if res.get(k) is not None:
-            unit = "fps" if k in HIGHER_IS_BETTER else ("s" if k.endswith("_s") else "ms")
-            rows.append(f"| `{k}` | {res[k]:.3g} {unit} | {target:.3g} {unit} |")
-    if res.get("add_later_median_ms") is not None:
-        rows.append(f"| `add_later_median_ms` (kernels seen before) | {res['add_later_median_ms']:.3g} ms | - |")
-    return "\n".join(rows)
+    """The results as the markdown table of benchmarks/README.md (``--table`` prints it; the page's
+    copy is written by ``benchmarks/tables.py``)."""
+    from tables import editor
+
+    return "\n".join(editor({"editor": res}))
 
 
 def main(argv=None) -> int:
