@@ -129,6 +129,19 @@ def test_doc_links_resolve(path):
             assert anchor in _anchors(full), f"{_rel(path)}: link {link!r}: no heading #{anchor} in {_rel(full)}"
 
 
+@pytest.mark.parametrize("path", [README, os.path.join(ROOT, "docs", "architecture.md")], ids=_rel)
+def test_architecture_names_existing_paths(path):
+    """The folders and files that the Architecture tables name exist (a move shows up here)."""
+    text = open(path, encoding="utf-8").read()
+    section = text[text.index("Architecture"):]
+    names = set(re.findall(r"^\| `([\w./]+)`", section, re.M)) | set(re.findall(r"`((?:sdfcsg|integrators)/[\w./]*)`",
+                                                                                   section))
+    assert len(names) >= 6, names
+    for name in names:
+        assert os.path.exists(os.path.join(ROOT, name)) or os.path.exists(os.path.join(ROOT, name + ".py")), \
+            f"{_rel(path)} names {name!r}, which is not in the repository"
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("doc,prog", all_programs(), ids=lambda x: _rel(x) if isinstance(x, str) else f"line{x[0][0]}")
 def test_readme_python_runs(doc, prog, tmp_path):
