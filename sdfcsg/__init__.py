@@ -19,7 +19,7 @@ from .camera import Camera  # noqa: E402
 from .compare import compare  # noqa: E402
 
 # ``sdfcsg.fit`` is the function; the module is ``sys.modules["sdfcsg.fit"]``.
-from .fit import FitError, FitResult, fit  # noqa: E402
+from .fit import FitConfig, FitError, FitResult, fit  # noqa: E402
 from .incremental import EditView  # noqa: E402
 from .program.nodes import DEFAULT_ALBEDO, DEFAULT_SEGMENTS, REGISTRY, Node, NoExactMeshError  # noqa: E402
 from .program.ops import Difference, Intersection, Round, Shell, Union, difference, intersection, union  # noqa: E402
@@ -65,5 +65,5 @@ __all__ = [
     "rounded_box", "sphere", "torus", "Mirror", "Rotate", "Scale", "Translate",
     "Scene", "SceneError", "load_scene", "save_scene", "scene_from_dict", "scene_to_dict",
     "csg_shape", "load_image", "load_mitsuba_scene", "param_key", "render", "save_image", "scene_dict",
-    "compare", "fit", "FitResult", "FitError", "EditView",
+    "compare", "fit", "FitConfig", "FitResult", "FitError", "EditView",
 ]

@@ -434,13 +434,3 @@ def write_sheet(path, sdf_imgs, mesh_imgs, title: str) -> str:
     finally:
         plt.close(fig)
     return path
-
-
-def cli_compare(args) -> int:
-    """``sdfcsg compare scene.json [--points N] [--sheet sheet.png] [--seed S]``: print the table."""
-    from .scene import load_scene
-
-    scene = load_scene(args.scene, allow_paths=args.allow_paths)
-    report = compare(getattr(scene, "body", scene), points=args.points, seed=args.seed, sheet=args.sheet)
-    print(report.table())
-    return 0

@@ -5,6 +5,9 @@
 >>> result.params["ball.radius"], result.history[-1]
 >>> result.save_report("fit/")
 
+The settings are the fields of :class:`FitConfig`: ``fit(..., config=FitConfig(...))``, and a
+keyword argument of ``fit`` overrides one field.
+
 Each target view is a Mitsuba scene loaded once; all views share one copy of the body, whose
 chosen parameters are Adam (``dr.opt.Adam``) variables written into the scenes with
 ``SceneParameters.update`` every step, so the kernels are compiled once and reused. Gradients
@@ -15,9 +18,11 @@ silhouette term of :mod:`sdfcsg.tracer.visibility`).
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,8 +30,12 @@ import drjit as dr
 import numpy as np
 
 from .camera import Camera
-from .program.nodes import Node, to_numpy
-from .scene import Scene, load_scene, node_from_dict, save_scene, scene_to_dict
+from .frozen import backward_frame
+from .images import load_image, save_image, srgb_decode
+from .limits import check_seed, check_spp
+from .program.nodes import PARAMS_LOCK, Node, to_numpy
+from .render import load_dict, mitsuba, param_key, render_loaded, scene_dict
+from .scene import Scene, node_from_dict, scene_to_dict
 
 #: Loss names; "mask" is an alias of "silhouette".
 LOSSES = ("l1", "l2", "silhouette", "mask")
@@ -87,8 +96,6 @@ class FitResult:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from .render import save_image
-
         folder = os.fspath(folder)
         os.makedirs(folder, exist_ok=True)
         written = []
@@ -122,27 +129,96 @@ class FitResult:
 
 
 # ---------------------------------------------------------------------------------------------
-# Argument checks
+# Settings and argument checks
 # ---------------------------------------------------------------------------------------------
 
-def _check_args(iterations, lr, loss, tol, patience):
-    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
-        raise ValueError(f"iterations: expected a positive integer, got {iterations!r}")
-    if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not math.isfinite(lr) or lr <= 0:
-        raise ValueError(f"lr: expected a finite number > 0, got {lr!r}")
-    if loss not in LOSSES:
-        raise ValueError(f"loss: unknown loss {loss!r} (expected one of {', '.join(LOSSES)})")
-    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not tol >= 0:
-        raise ValueError(f"tol: expected a number >= 0, got {tol!r}")
-    if isinstance(patience, bool) or not isinstance(patience, (int, np.integer)) or patience < 1:
-        raise ValueError(f"patience: expected a positive integer, got {patience!r}")
+def _is_int(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, np.integer))
+
+
+def _is_number(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float))
+
+
+@dataclass
+class FitConfig:
+    """Settings of :func:`fit`; bad values raise ValueError naming the field.
+
+    ``iterations``: most Adam steps. ``lr``: Adam learning rate (world units per step, roughly);
+    ``lr_final``: decay it exponentially to this value at the last iteration (None: constant).
+    ``loss``: ``"l1"``, ``"l2"`` (mean over pixels and channels) or ``"silhouette"`` / ``"mask"``
+    (L2 between the rendered coverage AOV and a mask target). ``spp``, ``seed``: samples and
+    sample pattern of every view. Stops early when the relative loss change stays below ``tol``
+    for ``patience`` iterations.
+    ``vary_seed``: new sample pattern each step (default: the same, so a target rendered with the
+    same ``spp``/``seed`` is matched exactly at the true parameters). ``decorrelate`` (None:
+    ``vary_seed``): differentiate an independent sample pattern, as ``mi.render`` does (see
+    :func:`sdfcsg.frozen.backward_frame`). With one fixed pattern the loss is a deterministic
+    function of the parameters and one pass gives its own gradient; with a new pattern each
+    step, independent samples keep the gradient that of the loss of the expected image.
+    ``lights``, ``background``, ``integrator``: as :func:`sdfcsg.render`. ``progress``: show a
+    progress bar. ``callback(iteration, loss, values)`` is called after each step with the new
+    (clamped) values by key.
+    """
+
+    iterations: int = 200
+    lr: float = 0.02
+    loss: str = "l2"
+    spp: int = 4
+    seed: int = 0
+    tol: float = 1e-5
+    patience: int = 10
+    lr_final: float | None = None
+    vary_seed: bool = False
+    decorrelate: bool | None = None
+    lights: list[dict] | None = None
+    background: Any = None
+    integrator: dict | None = None
+    progress: bool = True
+    callback: Callable | None = None
+
+    def __post_init__(self):
+        if not _is_int(self.iterations) or self.iterations < 1:
+            raise ValueError(f"iterations: expected a positive integer, got {self.iterations!r}")
+        if not _is_number(self.lr) or not math.isfinite(self.lr) or self.lr <= 0:
+            raise ValueError(f"lr: expected a finite number > 0, got {self.lr!r}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss: unknown loss {self.loss!r} (expected one of {', '.join(LOSSES)})")
+        if not _is_number(self.tol) or not self.tol >= 0:
+            raise ValueError(f"tol: expected a number >= 0, got {self.tol!r}")
+        if not _is_int(self.patience) or self.patience < 1:
+            raise ValueError(f"patience: expected a positive integer, got {self.patience!r}")
+        if self.lr_final is not None and (not _is_number(self.lr_final) or not math.isfinite(self.lr_final)
+                                          or self.lr_final <= 0):
+            raise ValueError(f"lr_final: expected a finite number > 0, got {self.lr_final!r}")
+        self.spp, self.seed = check_spp(self.spp), check_seed(self.seed)
+        if self.decorrelate is not None and not isinstance(self.decorrelate, bool):
+            raise ValueError(f"decorrelate: expected True, False or None, got {self.decorrelate!r}")
+        if self.callback is not None and not callable(self.callback):
+            raise ValueError(f"callback: expected a function (iteration, loss, values), got {self.callback!r}")
+
+    @property
+    def mask_loss(self) -> bool:
+        return self.loss in ("silhouette", "mask")
+
+
+_CONFIG_FIELDS = tuple(f.name for f in dataclasses.fields(FitConfig))
+
+
+def _config(config, options: dict) -> FitConfig:
+    """``config`` (default: :class:`FitConfig`'s defaults) with ``options`` overriding its fields, checked."""
+    if config is not None and not isinstance(config, FitConfig):
+        raise TypeError(f"config: expected a FitConfig, got {type(config).__name__}")
+    unknown = [k for k in options if k not in _CONFIG_FIELDS]
+    if unknown:
+        raise TypeError(f"fit() got unexpected keyword argument(s) {', '.join(map(repr, unknown))} "
+                        f"(the settings are the FitConfig fields: {', '.join(_CONFIG_FIELDS)})")
+    return dataclasses.replace(config if config is not None else FitConfig(), **options)
 
 
 def _as_target_image(img, i, mask_loss: bool) -> np.ndarray:
     """A target as linear float32 (H, W, C). 8/16-bit integer arrays are what image files hold:
     decoded as sRGB as :func:`sdfcsg.load_image` does (a mask: scaled to [0, 1], not decoded)."""
-    from .render import load_image, srgb_decode
-
     if isinstance(img, (str, os.PathLike)):
         img = load_image(img, srgb=False if mask_loss else None)
     a = np.asarray(img)
@@ -171,8 +247,6 @@ def _as_target_image(img, i, mask_loss: bool) -> np.ndarray:
 def _as_weight(w, i, shape) -> np.ndarray | None:
     if w is None:
         return None
-    from .render import load_image
-
     if isinstance(w, (str, os.PathLike)):
         w = load_image(w, srgb=False)
     a = np.asarray(w)
@@ -330,7 +404,8 @@ def _loss_args(kind: str, view: _View, scale: float) -> tuple:
     return kind, view.target_t, view.weight_t, scale
 
 
-def _value(v):
+def plain_value(v):
+    """A parameter value as plain Python: a float, or a list of floats for a vector."""
     x = to_numpy(v)
     return float(x) if np.ndim(x) == 0 else [float(c) for c in x]
 
@@ -339,46 +414,21 @@ def _value(v):
 # fit
 # ---------------------------------------------------------------------------------------------
 
-def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: str = "l2", spp: int = 4,
-        seed: int = 0, *, tol: float = 1e-5, patience: int = 10, lights=None, background=None,
-        integrator: dict | None = None, vary_seed: bool = False, progress: bool = True,
-        callback=None, lr_final: float | None = None, decorrelate: bool | None = None) -> FitResult:
+def fit(body, targets, params, *, config: FitConfig | None = None, **options) -> FitResult:
     """Fit ``params`` of ``body`` (a node or :class:`Scene`) to target images; returns a :class:`FitResult`.
 
     ``targets``: list of ``(camera, image)`` or ``(camera, image, mask)``; images are numpy arrays
     (linear) or file paths (read with ``sdfcsg.load_image``, sRGB-decoded); ``camera=None`` or a
     bare image uses the scene's camera; ``mask``: per-pixel loss weights (H, W). Each view renders
-    at its target's resolution. ``params``: dotted keys of ``body.params()``. ``loss``: ``"l1"``,
-    ``"l2"`` (mean over pixels and channels) or ``"silhouette"`` / ``"mask"`` (L2 between the
-    rendered coverage AOV and a mask target). ``lr``: Adam learning rate (world units per step,
-    roughly); ``lr_final``: decay it exponentially to this value at the last iteration (default:
-    constant). Stops early when the relative loss change stays below ``tol`` for ``patience``
-    iterations. ``vary_seed``: new sample pattern each step (default: the same, so a target
-    rendered with the same ``spp``/``seed`` is matched exactly at the true parameters).
-    ``decorrelate`` (default: ``vary_seed``): differentiate an independent sample pattern, as
-    ``mi.render`` does (see :func:`sdfcsg.frozen.backward_frame`). With one fixed pattern the loss
-    is a deterministic function of the parameters, and one pass gives its own gradient (about
-    one frame less per step); with a new pattern each step, independent samples keep the
-    gradient that of the loss of the expected image.
-    ``lights``, ``background``, ``integrator``: as :func:`sdfcsg.render`. ``callback(iteration,
-    loss, values)`` is called after each step with the new (clamped) values by key.
+    at its target's resolution. ``params``: dotted keys of ``body.params()``.
+    ``config``: a :class:`FitConfig` (default: its defaults); keyword arguments override its
+    fields (``iterations=200, lr=0.02, loss="l2", spp=4, ...``).
 
-    Raises KeyError for an unknown parameter key, ValueError for bad ``iterations``/``lr``/``loss``,
-    :class:`FitError` when the loss or a gradient becomes non-finite.
+    Raises KeyError for an unknown parameter key, ValueError for a bad setting (naming it),
+    TypeError for an unknown keyword, :class:`FitError` when the loss or a gradient becomes
+    non-finite.
     """
-    from .frozen import backward_frame
-    from .program.nodes import PARAMS_LOCK
-    from .render import _check_seed, _check_spp, _load, mitsuba, param_key, render_loaded, scene_dict
-
-    _check_args(iterations, lr, loss, tol, patience)
-    if lr_final is not None and (isinstance(lr_final, bool) or not isinstance(lr_final, (int, float))
-                                 or not math.isfinite(lr_final) or lr_final <= 0):
-        raise ValueError(f"lr_final: expected a finite number > 0, got {lr_final!r}")
-    spp, seed = _check_spp(spp), _check_seed(seed)
-    if decorrelate is None:
-        decorrelate = bool(vary_seed)
-    if not isinstance(decorrelate, bool):
-        raise ValueError(f"decorrelate: expected True, False or None, got {decorrelate!r}")
+    cfg = _config(config, options)
     if isinstance(body, Scene):
         src = body
     elif isinstance(body, Node):
@@ -392,18 +442,21 @@ def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: st
         work = node_from_dict(scene_to_dict(src.body)["body"])
     scene = Scene(body=work, camera=src.camera, lights=copy.deepcopy(src.lights), background=src.background,
                   extra_shapes=dict(src.extra_shapes))
-    mask_loss = loss in ("silhouette", "mask")
+    mask_loss = cfg.mask_loss
     views = _views(targets, scene, mask_loss)
+    spp, seed, loss, iterations, lr, lr_final = cfg.spp, cfg.seed, cfg.loss, cfg.iterations, cfg.lr, cfg.lr_final
+    decorrelate = cfg.vary_seed if cfg.decorrelate is None else cfg.decorrelate
 
     mi = mitsuba()
     aov = "mask" if mask_loss else None
     with PARAMS_LOCK:  # (new Mitsuba objects change the registry that other threads' recordings check)
         for v in views:
-            v.scene = _load(scene_dict(scene, camera=v.camera, resolution=v.resolution, spp=spp, lights=lights,
-                                       background=background, aov=aov, integrator=integrator))
+            v.scene = load_dict(scene_dict(scene, camera=v.camera, resolution=v.resolution, spp=spp,
+                                           lights=cfg.lights, background=cfg.background, aov=aov,
+                                           integrator=cfg.integrator))
             v.sp = mi.traverse(v.scene)
         before = [render_loaded(v.scene, spp=spp, seed=seed, aov=aov) for v in views]
-    initial = {k: _value(work.params()[k]) for k in keys}
+    initial = {k: plain_value(work.params()[k]) for k in keys}
 
     opt = dr.opt.Adam(lr=float(lr))
     pkeys = {k: param_key(k) for k in keys}
@@ -420,12 +473,12 @@ def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: st
     converged, calm, it = False, 0, 0
     from tqdm import tqdm
 
-    bar = tqdm(range(iterations), desc="fit", unit="it", disable=not progress or None, leave=False)
+    bar = tqdm(range(iterations), desc="fit", unit="it", disable=not cfg.progress or None, leave=False)
     try:
         for it in bar:
             if it == 0:  # what the bar waits for before its first tick (seconds, at dozens of parts)
                 bar.set_postfix_str("first step: tracing and compiling (a new tree's kernels are cached after it)")
-            s = seed + it if vary_seed else seed
+            s = seed + it if cfg.vary_seed else seed
             total = 0.0
             # A step at a time among renders and set_params of other threads (the callback outside).
             with PARAMS_LOCK:
@@ -453,13 +506,13 @@ def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: st
                 opt.step()
                 for k, val in clamp_params(work, {k: opt[k] for k in keys}).items():
                     opt[k] = type(opt[k])(dr.detach(val))
-            if callback is not None:
-                callback(it, total, {k: _value(opt[k]) for k in keys})
+            if cfg.callback is not None:
+                cfg.callback(it, total, {k: plain_value(opt[k]) for k in keys})
             if len(history) > 1:
                 prev = history[-2]
                 rel = abs(total - prev) / max(abs(prev), 1e-30)
-                calm = calm + 1 if rel < tol else 0
-                if calm >= patience:
+                calm = calm + 1 if rel < cfg.tol else 0
+                if calm >= cfg.patience:
                     converged = True
                     break
     finally:
@@ -471,9 +524,9 @@ def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: st
             for k in keys:
                 v.sp[pkeys[k]] = type(final[k])(final[k])
             v.sp.update()
-        work.set_params({k: _value(final[k]) for k in keys})
+        work.set_params({k: plain_value(final[k]) for k in keys})
         after = [render_loaded(v.scene, spp=spp, seed=seed, aov=aov) for v in views]
-    fitted = {k: _value(work.params()[k]) for k in keys}
+    fitted = {k: plain_value(work.params()[k]) for k in keys}
     for v in views:  # free the Mitsuba scenes; the result keeps only numpy data
         v.scene = v.sp = v.target_t = v.weight_t = None
     return FitResult(params=fitted, initial=initial, history=history, body=work, converged=converged,
@@ -491,52 +544,5 @@ def _check_finite(it: int, loss: float, grads: dict, values: dict) -> None:
         raise FitError(f"iteration {it}: non-finite loss {loss} (parameters {', '.join(repr(k) for k in grads)})")
 
 
-# ---------------------------------------------------------------------------------------------
-# CLI
-# ---------------------------------------------------------------------------------------------
-
-def _camera_arg(text: str, i: int) -> Camera:
-    try:
-        d = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"--camera[{i}]: not valid JSON ({e})") from None
-    if not isinstance(d, dict):
-        raise ValueError(f"--camera[{i}]: expected a JSON object like "
-                         '{"origin": [4, 3, 2], "target": [0, 0, 0]}')
-    fields = tuple(Camera.__dataclass_fields__)
-    unknown = set(d) - set(fields)
-    if unknown:
-        raise ValueError(f"--camera[{i}]: unknown keys {sorted(unknown)} (expected {', '.join(fields)})")
-    try:
-        return Camera(**d)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"--camera[{i}]: {e}") from None
-
-
-def cli_fit(args) -> int:
-    """``sdfcsg fit scene.json --target a.png [--target b.png] --param key ... -o fitted.json [--report dir]``."""
-    scene = load_scene(args.scene, allow_paths=args.allow_paths)
-    if args.camera:
-        if len(args.camera) != len(args.target):
-            raise ValueError(f"--camera: give one per --target ({len(args.target)} targets, "
-                             f"{len(args.camera)} cameras)")
-        cams = [_camera_arg(c, i) for i, c in enumerate(args.camera)]
-    else:
-        if len(args.target) > 1:
-            raise ValueError("--camera: several --target images need one --camera each")
-        if scene.camera is None:
-            raise ValueError(f"--camera: {args.scene} has no camera; pass --camera JSON")
-        cams = [scene.camera]
-    result = fit(scene, [(c, t) for c, t in zip(cams, args.target)], params=args.param,
-                 iterations=args.iterations, lr=args.lr, loss=args.loss, spp=args.spp, seed=args.seed)
-    out = Scene(body=result.body, camera=scene.camera, lights=scene.lights, background=scene.background,
-                extra_shapes=scene.extra_shapes)
-    save_scene(out, args.output)
-    for k, v in result.params.items():
-        print(f"{k}: {result.initial[k]} -> {v}")
-    print(f"loss {result.history[0]:.4g} -> {result.history[-1]:.4g} in {result.iterations} iterations; "
-          f"wrote {args.output}")
-    if args.report:
-        result.save_report(args.report)
-        print(f"report in {args.report}")
-    return 0
+# The editor's former import of a private name; it goes once the editor imports plain_value.
+_value = plain_value

@@ -34,6 +34,16 @@ def as_image(img) -> np.ndarray:
     return a
 
 
+def aov_for_display(img: np.ndarray, aov: str | None) -> tuple[np.ndarray, bool]:
+    """(image, srgb) to write an output as an 8-bit picture: depth normalized, normals mapped to [0, 1]."""
+    if aov == "depth":
+        m = img.max()
+        return (img / m if m > 0 else img), False
+    if aov == "normal":
+        return 0.5 * (img + 1.0), False
+    return img, aov in (None, "albedo")
+
+
 def save_image(path, img, srgb: bool | None = None) -> None:
     """Write a linear float image. PNG/JPEG: 8-bit, sRGB-encoded (``srgb=False``: values as they
     are, e.g. for masks); EXR/HDR/TIFF: linear float32. Written atomically (see

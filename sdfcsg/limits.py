@@ -1,7 +1,7 @@
-"""Size limits of a frame and the checks of the arguments that set its size.
+"""Size limits of a frame and the checks of the arguments that set it (resolution, spp, seed).
 
-Both the rendering API (:mod:`sdfcsg.render`) and recorded frames (:mod:`sdfcsg.frozen`) check
-frames, so the checks live below both.
+The rendering API (:mod:`sdfcsg.render`), recorded frames (:mod:`sdfcsg.frozen`), ``fit`` and
+the CLI check the same arguments, so the checks live below all of them.
 """
 
 from __future__ import annotations
@@ -38,6 +38,12 @@ def check_spp(spp, name: str = "spp") -> int:
     if spp > MAX_SPP:
         raise ValueError(f"{name}: at most {MAX_SPP} samples per pixel, got {spp}")
     return int(spp)
+
+
+def check_seed(seed, name: str = "seed") -> int:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
+        raise ValueError(f"{name}: expected an integer in [0, 2^32), got {seed!r}")
+    return int(seed)
 
 
 def check_frame(resolution, spp, name: str = "spp") -> None:

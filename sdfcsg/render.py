@@ -1,4 +1,4 @@
-"""Rendering API: Mitsuba scene dictionaries for CSG bodies, ``render`` and the CLI (image I/O: :mod:`sdfcsg.images`).
+"""Rendering API: Mitsuba scene dictionaries for CSG bodies and ``render`` (image I/O: :mod:`sdfcsg.images`).
 
 >>> img = render(body, camera=Camera(origin=(4, 3, 2)), resolution=(512, 384), spp=4)
 >>> save_image("out.png", img)
@@ -18,14 +18,11 @@ import numpy as np
 from .backend import VARIANT, mitsuba  # noqa: F401  (sdfcsg.render.mitsuba: the loader's former home)
 from .camera import Camera
 from .frozen import render_frame
-from .images import LINEAR_FORMATS, load_image, save_image, srgb_decode, srgb_encode  # noqa: F401  (re-exported)
-from .limits import MAX_FRAME_SAMPLES, MAX_PIXELS, MAX_SPP  # noqa: F401  (README names render.MAX_*)
-from .limits import check_frame as _check_frame
-from .limits import check_resolution as _check_resolution
-from .limits import check_spp as _check_spp
+from .images import aov_for_display, load_image, save_image, srgb_decode, srgb_encode  # noqa: F401  (re-exported)
+from .limits import MAX_FRAME_SAMPLES, MAX_PIXELS, MAX_SPP, check_frame, check_resolution, check_seed, check_spp  # noqa: F401  (README names render.MAX_*)
 from .program.nodes import PARAMS_LOCK, Node
 from .scene import Scene
-from .scene_checks import FileRef, SceneError, _key_path, check_ids, check_lights, check_shapes, file_refs
+from .scene_checks import FileRef, SceneError, check_ids, check_lights, check_shapes, file_refs, key_path
 
 #: Output names of ``render(aov=...)`` and their channel counts.
 AOVS = {"depth": 1, "normal": 3, "mask": 1, "albedo": 3, "ao": 1}
@@ -45,16 +42,11 @@ DEFAULT_RESOLUTION = (512, 384)
 # Argument checks
 # ---------------------------------------------------------------------------------------------
 
-def _check_aov(aov):
+def check_aov(aov):
+    """``aov`` if it is None or a name in :data:`AOVS`, else a ValueError."""
     if aov is not None and (not isinstance(aov, str) or aov not in AOVS):
         raise ValueError(f"aov: unknown output {aov!r} (expected None or one of the names {', '.join(AOVS)})")
     return aov
-
-
-def _check_seed(seed) -> int:
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
-        raise ValueError(f"seed: expected an integer in [0, 2^32), got {seed!r}")
-    return int(seed)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -140,7 +132,7 @@ def integrator_dict(aov: str | None = None, bodies: dict[str, Node] | None = Non
     mitsuba()
     d = {"type": "sdfcsg", **options}
     if aov is not None:
-        d["aovs"] = _check_aov(aov)
+        d["aovs"] = check_aov(aov)
     if bodies:
         d["bodies"] = ",".join(f"{sid}={register_body(b)}" for sid, b in bodies.items())
     if background is not None:
@@ -181,13 +173,13 @@ def scene_dict(body_or_scene, camera: Camera | None = None, resolution=DEFAULT_R
         check_shapes(shapes, "shapes")  # raises, naming the argument
     if not isinstance(integrator or {}, dict):
         raise TypeError(f"integrator: expected a dict of plugin parameters, got {type(integrator).__name__}")
-    resolution, spp = _check_resolution(resolution), _check_spp(spp)
-    _check_frame(resolution, spp)
+    resolution, spp = check_resolution(resolution), check_spp(spp)
+    check_frame(resolution, spp)
     lights = check_lights(lights, "lights")
     bodies = {sid: s for sid, s in shapes.items() if isinstance(s, BodyDict)}  # csg_shape() of other bodies
-    native = {sid: _native_shape(shape, _key_path("shapes", sid), sid) for sid, shape in
+    native = {sid: _native_shape(shape, key_path("shapes", sid), sid) for sid, shape in
               check_shapes({sid: s for sid, s in shapes.items() if sid not in bodies}, "shapes").items()}
-    bounds = None if None not in (camera.near_clip, camera.far_clip) else _scene_bounds(scene.body, native)
+    bounds = None if None not in (camera.near_clip, camera.far_clip) else scene_bounds(scene.body, native)
     d = {"type": "scene",
          INTEGRATOR_ID: integrator_dict(aov, {BODY_ID: scene.body}, background, **(integrator or {})),
          "sensor": camera.sensor_dict(resolution, spp, bounds=bounds),
@@ -201,14 +193,14 @@ def scene_dict(body_or_scene, camera: Camera | None = None, resolution=DEFAULT_R
     for sid, shape in {**bodies, **native}.items():
         if sid in d:
             raise SceneError(f"shapes.{sid}: id {sid!r} is reserved by the renderer", f"shapes.{sid}")
-        ids[_key_path("shapes", sid)] = sid
+        ids[key_path("shapes", sid)] = sid
         d[sid] = shape
     check_ids(ids)
     del mi
     return d
 
 
-def _load(d: dict):
+def load_dict(d: dict):
     """``mi.load_dict(d)``; a plugin's own ValueError (``max_steps: must be ...``), which Mitsuba
     wraps in a RuntimeError with its traceback, comes out as a ValueError naming the node."""
     import re
@@ -224,7 +216,7 @@ def _load(d: dict):
         raise ValueError(f"{m.group(1)}.{m.group(2)}") from None
 
 
-def _scene_bounds(body: Node, shapes: dict) -> tuple[np.ndarray, np.ndarray]:
+def scene_bounds(body: Node, shapes: dict) -> tuple[np.ndarray, np.ndarray]:
     """Box around the body (its SDF bounds, infinite for a half-space) and the loaded native
     ``shapes``, from which the camera's clip planes follow."""
     lo, hi = (np.asarray(v, dtype=np.float64) for v in body.bounds())
@@ -272,13 +264,13 @@ def render(body_or_scene, camera: Camera | None = None, resolution=DEFAULT_RESOL
     C is 3 (RGB radiance) or the channel count of ``aov`` (depth: ray distance, 0 on a miss;
     normal; mask; albedo; ao). See :func:`scene_dict` for the other arguments.
     """
-    seed = _check_seed(seed)
+    seed = check_seed(seed)
     if aov in ("depth", "mask") and isinstance(integrator or {}, dict):
         integrator = {"shading": False, **(integrator or {})}  # only the AOV is returned
     with PARAMS_LOCK:  # the body's parameters stay as they are from the dict to the image
         d = scene_dict(body_or_scene, camera, resolution, spp, lights, background, shapes, aov, integrator)
-        scene = _load(d)
-        return render_loaded(scene, spp=_check_spp(spp), seed=seed, aov=aov)
+        scene = load_dict(d)
+        return render_loaded(scene, spp=check_spp(spp), seed=seed, aov=aov)
 
 
 def render_loaded(scene, spp: int, seed: int = 0, aov: str | None = None, params=None) -> np.ndarray:
@@ -291,51 +283,5 @@ def render_loaded(scene, spp: int, seed: int = 0, aov: str | None = None, params
     return arr[..., 3:3 + AOVS[aov]] if aov else arr[..., :3]
 
 
-# ---------------------------------------------------------------------------------------------
-# CLI
-# ---------------------------------------------------------------------------------------------
-
-#: Samples per pass of ``sdfcsg render`` (the progress bar advances per pass).
-CLI_PASS_SPP = 4
-
-
-def aov_for_display(img: np.ndarray, aov: str | None) -> tuple[np.ndarray, bool]:
-    """(image, srgb) to write an output as an 8-bit picture: depth normalized, normals mapped to [0, 1]."""
-    if aov == "depth":
-        m = img.max()
-        return (img / m if m > 0 else img), False
-    if aov == "normal":
-        return 0.5 * (img + 1.0), False
-    return img, aov in (None, "albedo")
-
-
-def cli_render(args) -> int:
-    """``sdfcsg render scene.json -o out.png --res WxH --spp N [--aov name] [--seed S]``."""
-    from tqdm import tqdm
-
-    from .scene import load_scene
-
-    resolution = _check_resolution(args.res or DEFAULT_RESOLUTION, "--res")
-    spp = _check_spp(args.spp if args.spp is not None else 16, "--spp")
-    seed = _check_seed(args.seed)
-    aov = _check_aov(args.aov)
-    scene_obj = load_scene(args.scene, allow_paths=args.allow_paths)
-    passes = [CLI_PASS_SPP] * (spp // CLI_PASS_SPP) + ([spp % CLI_PASS_SPP] if spp % CLI_PASS_SPP else [])
-    _check_frame(resolution, passes[0], "--spp")
-    with tqdm(total=spp, unit="spp", desc=f"render {os.path.basename(args.scene)}", disable=None) as bar:
-        with PARAMS_LOCK:
-            scene = _load(scene_dict(scene_obj, resolution=resolution, spp=passes[0], aov=aov))
-        acc = None
-        for i, n in enumerate(passes):
-            # Distinct seeds per pass; the same --seed reproduces the same image.
-            img = render_loaded(scene, spp=n, seed=(seed * 7919 + i) % 2**32, aov=aov) * (n / spp)
-            acc = img if acc is None else acc + img
-            bar.update(n)
-    ext = os.path.splitext(args.output)[1].lower()
-    if ext in LINEAR_FORMATS:
-        save_image(args.output, acc)
-    else:
-        shown, srgb = aov_for_display(acc, aov)
-        save_image(args.output, shown, srgb=srgb)
-    print(f"wrote {args.output} ({resolution[0]}x{resolution[1]}, {spp} spp{', aov ' + aov if aov else ''})")
-    return 0
+# The editor's former imports of private names; they go once it imports load_dict / scene_bounds.
+_load, _scene_bounds = load_dict, scene_bounds

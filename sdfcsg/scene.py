@@ -44,14 +44,14 @@ from .scene_checks import (  # noqa: F401
     FileAccess,
     FileRef,
     SceneError,
-    _err,
-    _inside,
-    _key_path,
-    _kind,
     check_lights,
     check_rgb,
     check_shapes,
     check_transform,
+    json_kind,
+    key_path,
+    path_inside,
+    scene_error,
 )
 
 FORMAT = "sdfcsg-scene"
@@ -124,7 +124,7 @@ def _share_key(d: dict, path: str):
         return ("name", d["name"])
     if "id" in d:
         if not isinstance(d["id"], str) or not d["id"]:
-            raise _err(f"{path}.id", f"expected a non-empty string, got {d['id']!r}")
+            raise scene_error(f"{path}.id", f"expected a non-empty string, got {d['id']!r}")
         return ("id", d["id"])
     return None
 
@@ -133,18 +133,18 @@ def node_from_dict(d, path: str = "body", _memo: dict | None = None) -> Node:
     """Build a node tree from its dict; errors are :class:`SceneError` with the JSON path."""
     memo = {} if _memo is None else _memo
     if not isinstance(d, dict):
-        raise _err(path, f'expected a node object {{"type": ...}}, got {_kind(d)}')
+        raise scene_error(path, f'expected a node object {{"type": ...}}, got {json_kind(d)}')
     key = _share_key(d, path)
     if key in memo:
         first, first_path, node = memo[key]
         if first == d:
             return node
-        raise _err(path, f"{key[0]} {key[1]!r} is also used at {first_path} by a different node "
+        raise scene_error(path, f"{key[0]} {key[1]!r} is also used at {first_path} by a different node "
                          "(copies of one shared node must be identical)")
     node = _build(d, path, memo)
     if key is not None:
         if key in memo:  # a descendant carries the same name
-            raise _err(path, f"{key[0]} {key[1]!r} is also used at {memo[key][1]} by a different node")
+            raise scene_error(path, f"{key[0]} {key[1]!r} is also used at {memo[key][1]} by a different node")
         memo[key] = (d, path, node)
     return node
 
@@ -153,22 +153,22 @@ def _build(d: dict, path: str, memo: dict) -> Node:
     kind_name = d.get("type")
     if not isinstance(kind_name, str) or kind_name not in REGISTRY:
         what = "missing" if "type" not in d else f"unknown node type {kind_name!r}"
-        raise _err(f"{path}.type", f"{what} (known: {', '.join(sorted(REGISTRY))})")
+        raise scene_error(f"{path}.type", f"{what} (known: {', '.join(sorted(REGISTRY))})")
     cls = REGISTRY[kind_name]
     kind, allowed, required = _layout(cls)
     container = {"leaf": set(), "child": {"child"}, "children": {"children"}}[kind]
     for k in d:
         if k not in allowed | container | {"type", "name", "id"}:
-            raise _err(_key_path(path, str(k)), f"unknown field for {kind_name} "
+            raise scene_error(key_path(path, str(k)), f"unknown field for {kind_name} "
                        f"(allowed: {', '.join(sorted(allowed | container | {'name'}))})")
     for k in sorted((required | container) - set(d)):
-        raise _err(f"{path}.{k}", f"missing (required by {kind_name})")
+        raise scene_error(f"{path}.{k}", f"missing (required by {kind_name})")
     children: list[Node] = []
     if kind == "child":
         children = [node_from_dict(d["child"], f"{path}.child", memo)]
     elif kind == "children":
         if not isinstance(d["children"], list):
-            raise _err(f"{path}.children", f"expected a list of nodes, got {_kind(d['children'])}")
+            raise scene_error(f"{path}.children", f"expected a list of nodes, got {json_kind(d['children'])}")
         children = [node_from_dict(c, f"{path}.children[{i}]", memo) for i, c in enumerate(d["children"])]
     fields = {k: v for k, v in d.items() if k in allowed or k == "name"}
     try:
@@ -183,7 +183,7 @@ def _prefixed(path: str, e: Exception, names: set[str]) -> SceneError:
     m = re.match(r"([A-Za-z_]\w*)((?:\[\d+\])*):", msg)
     if m and m.group(1) in names:
         return SceneError(f"{path}.{msg}", f"{path}.{m.group(1)}{m.group(2)}")
-    return _err(path, msg)
+    return scene_error(path, msg)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -197,17 +197,17 @@ def _scan(obj, path: str, duplicates: dict | None = None) -> None:
         return
     if isinstance(obj, (int, float)):
         if isinstance(obj, float) and not math.isfinite(obj):
-            raise _err(path, f"expected a finite number, got {obj} (NaN and Infinity are not allowed)")
+            raise scene_error(path, f"expected a finite number, got {obj} (NaN and Infinity are not allowed)")
         if abs(obj) > FLOAT32_MAX:
             shown = f"{obj:.4g}" if isinstance(obj, float) else f"an integer of {len(str(abs(obj)))} digits"
-            raise _err(path, f"expected a number within the float32 range (|x| <= {FLOAT32_MAX:.4g}), "
+            raise scene_error(path, f"expected a number within the float32 range (|x| <= {FLOAT32_MAX:.4g}), "
                              f"got {shown}")
         return
     if isinstance(obj, dict):
         for k in (duplicates or {}).get(id(obj), ()):
-            raise _err(_key_path(path, k), "duplicate key")
+            raise scene_error(key_path(path, k), "duplicate key")
         for k, v in obj.items():
-            _scan(v, _key_path(path, str(k)), duplicates)
+            _scan(v, key_path(path, str(k)), duplicates)
         return
     if isinstance(obj, list):
         for i, v in enumerate(obj):
@@ -227,36 +227,38 @@ def scene_from_dict(d, base=None, allow_paths=()) -> Scene:
 
 def _scene_from_dict(d, files: FileAccess) -> Scene:
     if not isinstance(d, dict):
-        raise SceneError(f'expected a JSON object {{"format": "{FORMAT}", ...}}, got {_kind(d)}')
+        raise SceneError(f'expected a JSON object {{"format": "{FORMAT}", ...}}, got {json_kind(d)}')
     _scan(d, "")
     if d.get("format") != FORMAT:
-        raise _err("format", f"expected {FORMAT!r}, got {d.get('format')!r}" if "format" in d
+        raise scene_error("format", f"expected {FORMAT!r}, got {d.get('format')!r}" if "format" in d
                    else f'missing (a scene file starts {{"format": "{FORMAT}", "version": {VERSION}, ...}})')
     version = d.get("version")
     if "version" not in d:
-        raise _err("version", f"missing (expected {VERSION})")
+        raise scene_error("version", f"missing (expected {VERSION})")
     if isinstance(version, bool) or not isinstance(version, int) or version != VERSION:
-        raise _err("version", f"unsupported scene file version {version!r} (this sdfcsg reads version {VERSION})")
+        raise scene_error("version", f"unsupported scene file version {version!r} "
+                                     f"(this sdfcsg reads version {VERSION})")
     for k in d:
         if k not in _TOP_KEYS:
-            raise _err(_key_path("", str(k)), f"unknown field (allowed: {', '.join(_TOP_KEYS)})")
+            raise scene_error(key_path("", str(k)), f"unknown field (allowed: {', '.join(_TOP_KEYS)})")
     if "body" not in d:
-        raise _err("body", "missing (the CSG node tree)")
+        raise scene_error("body", "missing (the CSG node tree)")
     body = node_from_dict(d["body"], "body")
-    camera = _camera_from_dict(d["camera"]) if "camera" in d else None
+    camera = camera_from_dict(d["camera"]) if "camera" in d else None
     lights = check_lights(d["lights"], "lights") if "lights" in d else None
     background = tuple(check_rgb(d["background"], "background")) if "background" in d else None
     shapes = check_shapes(d.get("shapes", {}), "shapes", files)
     return Scene(body=body, camera=camera, lights=lights, background=background, extra_shapes=shapes)
 
 
-def _camera_from_dict(d) -> Camera:
+def camera_from_dict(d) -> Camera:
+    """A :class:`Camera` from its scene-file object; a bad field raises :class:`SceneError` naming it."""
     if not isinstance(d, dict):
-        raise _err("camera", f"expected an object {{origin, target, up, fov}}, got {_kind(d)}")
+        raise scene_error("camera", f"expected an object {{origin, target, up, fov}}, got {json_kind(d)}")
     allowed = tuple(Camera.__dataclass_fields__)  # the dataclass fields, in order
     for k in d:
         if k not in allowed:
-            raise _err(_key_path("camera", str(k)), f"unknown field (allowed: {', '.join(allowed)})")
+            raise scene_error(key_path("camera", str(k)), f"unknown field (allowed: {', '.join(allowed)})")
     try:
         return Camera(**d)
     except (ValueError, TypeError, OverflowError) as e:
@@ -278,7 +280,7 @@ def _plain(obj, path: str, base: str | None = None):
     """JSON-ready copy (tuples/numpy -> lists/floats, Mitsuba transforms -> 4x4 lists, checked file
     names relative to ``base`` where they lie inside it); SceneError with the path for anything else."""
     if isinstance(obj, FileRef):
-        return os.path.relpath(obj, base) if base is not None and _inside(obj, base) else str(obj)
+        return os.path.relpath(obj, base) if base is not None and path_inside(obj, base) else str(obj)
     if isinstance(obj, (bool, str)) or obj is None:
         return obj
     if "Transform" in type(obj).__name__ and hasattr(obj, "matrix"):
@@ -287,13 +289,13 @@ def _plain(obj, path: str, base: str | None = None):
         return int(obj)
     if isinstance(obj, (float, np.floating)):
         if not math.isfinite(obj):
-            raise _err(path, f"cannot write the non-finite number {float(obj)} to a scene file")
+            raise scene_error(path, f"cannot write the non-finite number {float(obj)} to a scene file")
         return obj if isinstance(obj, _F32) else float(obj)
     if isinstance(obj, dict):
-        return {str(k): _plain(v, _key_path(path, str(k)), base) for k, v in obj.items()}
+        return {str(k): _plain(v, key_path(path, str(k)), base) for k, v in obj.items()}
     if isinstance(obj, (list, tuple, np.ndarray)):
         return [_plain(v, f"{path}[{i}]", base) for i, v in enumerate(list(obj))]
-    raise _err(path, f"cannot write a {type(obj).__name__} to a scene file")
+    raise scene_error(path, f"cannot write a {type(obj).__name__} to a scene file")
 
 
 def _body_dict(body: Node) -> dict:
@@ -341,7 +343,7 @@ def _scene_dict(scene: Scene, base) -> dict:
     try:
         body = _body_dict(scene.body)
     except ValueError as e:
-        raise _err("body", str(e)) from e
+        raise scene_error("body", str(e)) from e
     d: dict[str, Any] = {"format": FORMAT, "version": VERSION, "body": body}
     if scene.camera is not None:
         d["camera"] = scene.camera.to_dict()
@@ -476,3 +478,7 @@ def save_scene(scene, path) -> None:
 
     path = os.fspath(path)
     write_atomic(path, dumps(scene, os.path.dirname(os.path.abspath(path))))
+
+
+# The editor's former import of a private name; it goes once the editor imports camera_from_dict.
+_camera_from_dict = camera_from_dict

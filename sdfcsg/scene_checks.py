@@ -121,11 +121,12 @@ class FileRef(str):
     their own folder."""
 
 
-def _err(path: str, msg: str) -> SceneError:
+def scene_error(path: str, msg: str) -> SceneError:
+    """A :class:`SceneError` whose message starts with the JSON ``path`` of the bad value."""
     return SceneError(f"{path}: {msg}", path)
 
 
-def _kind(v) -> str:
+def json_kind(v) -> str:
     """JSON name of a value's type, for messages."""
     for t, name in ((bool, "a boolean"), (str, "a string"), (dict, "an object"), (list, "a list"),
                     ((int, float), "a number")):
@@ -134,7 +135,8 @@ def _kind(v) -> str:
     return "null" if v is None else type(v).__name__
 
 
-def _key_path(path: str, key: str) -> str:
+def key_path(path: str, key: str) -> str:
+    """The JSON path of ``key`` inside ``path``: ``a.b``, or ``a["odd key"]``."""
     if re.fullmatch(r"[A-Za-z_]\w*", key):
         return f"{path}.{key}" if path else key
     return f"{path}[{json.dumps(key)}]"
@@ -154,9 +156,9 @@ def check_rgb(value, path, upper: float | None = None) -> list[float]:
     """Three finite numbers >= 0 (an RGB colour or radiance); ``upper``: largest component."""
     v = _checked(check_vec3, value, path)
     if upper is not None and np.any((v < 0) | (v > upper)):
-        raise _err(path, f"components must lie in [0, {upper:g}], got {v.tolist()}")
+        raise scene_error(path, f"components must lie in [0, {upper:g}], got {v.tolist()}")
     if np.any(v < 0):
-        raise _err(path, f"components must be >= 0, got {v.tolist()}")
+        raise scene_error(path, f"components must be >= 0, got {v.tolist()}")
     return v.tolist()
 
 
@@ -165,19 +167,19 @@ def _spectrum(value, path, upper: float | None = None):
     if isinstance(value, dict):
         form = '{"type": "rgb", "value": [r, g, b]}'
         if value.get("type") != "rgb":
-            raise _err(f"{path}.type", f'expected "rgb" (a colour is {form}), got {_shown(value.get("type"))}')
+            raise scene_error(f"{path}.type", f'expected "rgb" (a colour is {form}), got {_shown(value.get("type"))}')
         for k in value:
             if k not in ("type", "value"):
-                raise _err(_key_path(path, str(k)), f"unknown field (a colour is {form})")
+                raise scene_error(key_path(path, str(k)), f"unknown field (a colour is {form})")
         if "value" not in value:
-            raise _err(f"{path}.value", f"missing (a colour is {form})")
+            raise scene_error(f"{path}.value", f"missing (a colour is {form})")
         return {"type": "rgb", "value": check_rgb(value["value"], f"{path}.value", upper)}
     if isinstance(value, (list, tuple, np.ndarray)):
         # Mitsuba reads a plain list as a vector, not a colour: give it the rgb wrapper.
         return {"type": "rgb", "value": check_rgb(value, path, upper)}
     v = _checked(check_scalar, value, path, nonnegative=upper is None)
     if upper is not None and not 0 <= v <= upper:
-        raise _err(path, f"must lie in [0, {upper:g}], got {v}")
+        raise scene_error(path, f"must lie in [0, {upper:g}], got {v}")
     return v
 
 
@@ -190,30 +192,31 @@ def _shown(value) -> str:
 def _type_name(obj: dict, path: str, types: dict, what: str) -> str:
     kind = obj.get("type")
     if "type" not in obj:
-        raise _err(f"{path}.type", f"missing (a {what} type: one of {', '.join(sorted(types))})")
+        raise scene_error(f"{path}.type", f"missing (a {what} type: one of {', '.join(sorted(types))})")
     if not isinstance(kind, str):
-        raise _err(f"{path}.type", f"expected a {what} type name (one of {', '.join(sorted(types))}), "
-                                   f"got {_kind(kind)}")
+        raise scene_error(f"{path}.type", f"expected a {what} type name (one of {', '.join(sorted(types))}), "
+                                   f"got {json_kind(kind)}")
     if kind not in types:
         hint = (" (sdfcsg bodies are not native shapes: a scene's CSG tree goes in 'body')"
                 if kind == _BODY_SHAPE else "")
-        raise _err(f"{path}.type", f"unknown {what} type {_shown(kind)}{hint} (known: {', '.join(sorted(types))})")
+        raise scene_error(f"{path}.type",
+                          f"unknown {what} type {_shown(kind)}{hint} (known: {', '.join(sorted(types))})")
     return kind
 
 
 def _object(value, path: str, types: dict, what: str, files, common: dict | None = None) -> dict:
     """A validated copy of a ``{"type": ..., <fields>}`` object of one of ``types``."""
     if not isinstance(value, dict):
-        raise _err(path, f'expected a {what} object {{"type": ...}}, got {_kind(value)}')
+        raise scene_error(path, f'expected a {what} object {{"type": ...}}, got {json_kind(value)}')
     kind = _type_name(value, path, types, what)
     spec = {**(common or {}), **types[kind]}
     out: dict[str, Any] = {"type": kind}
     for key, v in value.items():
         if key == "type":
             continue
-        kp = _key_path(path, str(key))
+        kp = key_path(path, str(key))
         if key not in spec:
-            raise _err(kp, f"unknown field for a {kind} {what} (allowed: {', '.join(sorted(spec))})")
+            raise scene_error(kp, f"unknown field for a {kind} {what} (allowed: {', '.join(sorted(spec))})")
         out[key] = _field(spec[key], v, kp, files)
     return out
 
@@ -221,7 +224,7 @@ def _object(value, path: str, types: dict, what: str, files, common: dict | None
 def _field(kind: str, value, path: str, files):
     """One field of a light, shape, BSDF or texture, checked by its kind."""
     if value is None:
-        raise _err(path, "must not be null")
+        raise scene_error(path, "must not be null")
     if kind == "spectrum":
         return _spectrum(value, path)
     if kind == "reflectance":  # a colour in [0, 1] or a texture
@@ -237,20 +240,20 @@ def _field(kind: str, value, path: str, files):
     if kind == "angle":
         v = _checked(check_scalar, value, path, positive=True)
         if not v < 180:
-            raise _err(path, f"must be < 180 degrees, got {v}")
+            raise scene_error(path, f"must be < 180 degrees, got {v}")
         return v
     if kind == "id":
         if not isinstance(value, str) or not value:
-            raise _err(path, f"expected a non-empty string, got {_shown(value)}")
+            raise scene_error(path, f"expected a non-empty string, got {_shown(value)}")
         return value
     if kind == "bool":
         if not isinstance(value, bool):
-            raise _err(path, f"expected true or false, got {_kind(value)}")
+            raise scene_error(path, f"expected true or false, got {json_kind(value)}")
         return value
     if kind.startswith("choice:"):
         choices = kind.split(":", 1)[1].split(",")
         if value not in choices:
-            raise _err(path, f"expected one of {', '.join(choices)}, got {_shown(value)}")
+            raise scene_error(path, f"expected one of {', '.join(choices)}, got {_shown(value)}")
         return value
     if kind == "transform":
         return check_transform(value, path)
@@ -268,7 +271,7 @@ def _field(kind: str, value, path: str, files):
 def check_lights(lights, path: str = "lights") -> list[dict]:
     """Validated copies of Mitsuba emitter dicts (see :data:`LIGHT_TYPES`)."""
     if not isinstance(lights, (list, tuple)):
-        raise _err(path, f"expected a list of light objects, got {_kind(lights)}")
+        raise scene_error(path, f"expected a list of light objects, got {json_kind(lights)}")
     return [_object(light, f"{path}[{i}]", LIGHT_TYPES, "light", TRUSTED, {"id": "id"})
             for i, light in enumerate(lights)]
 
@@ -277,12 +280,12 @@ def check_shapes(shapes, path: str = "shapes", files: FileAccess | None = TRUSTE
     """Validated copy of ``{id: native shape dict}`` (see :data:`SHAPE_TYPES`); file names are
     resolved and checked with ``files`` (``TRUSTED``: relative to the working directory, anywhere)."""
     if not isinstance(shapes, dict):
-        raise _err(path, f"expected an object of id -> shape, got {_kind(shapes)}")
+        raise scene_error(path, f"expected an object of id -> shape, got {json_kind(shapes)}")
     out = {}
     for sid, shape in shapes.items():
-        p = _key_path(path, str(sid))
+        p = key_path(path, str(sid))
         if not isinstance(sid, str) or not sid:
-            raise _err(p, f"shape id must be a non-empty string, got {sid!r}")
+            raise scene_error(p, f"shape id must be a non-empty string, got {sid!r}")
         out[sid] = _object(shape, p, SHAPE_TYPES, "shape", files, SHAPE_COMMON)
     return out
 
@@ -292,7 +295,7 @@ def check_ids(ids: dict[str, str]) -> None:
     seen: dict[str, str] = {}
     for path, oid in ids.items():
         if oid in seen:
-            raise _err(path, f"id {oid!r} is already used by {seen[oid]}")
+            raise scene_error(path, f"id {oid!r} is already used by {seen[oid]}")
         seen[oid] = path
 
 
@@ -305,42 +308,42 @@ def check_transform(value, path: str):
     if isinstance(value, (list, tuple)):
         rows = [_checked(_row4, r, f"{path}[{i}]") for i, r in enumerate(value)]
         if len(rows) != 4:
-            raise _err(path, f"expected a 4x4 matrix (4 rows), got {len(rows)} rows")
+            raise scene_error(path, f"expected a 4x4 matrix (4 rows), got {len(rows)} rows")
         _check_matrix(np.array(rows, dtype=np.float64), path)
         return rows
     if not isinstance(value, dict):
-        raise _err(path, 'expected a 4x4 matrix or {"translate": .., "rotate": .., "scale": ..}, '
-                         f"got {_kind(value)}")
+        raise scene_error(path, 'expected a 4x4 matrix or {"translate": .., "rotate": .., "scale": ..}, '
+                         f"got {json_kind(value)}")
     out: dict[str, Any] = {}
     for k, v in value.items():
-        kp = _key_path(path, str(k))
+        kp = key_path(path, str(k))
         if k == "translate":
             out[k] = _checked(check_vec3, v, kp).tolist()
         elif k == "rotate":
             if not isinstance(v, dict) or set(v) != {"axis", "angle"}:
-                raise _err(kp, f'expected {{"axis": [x, y, z], "angle": degrees}}, got {_shown(v)}')
+                raise scene_error(kp, f'expected {{"axis": [x, y, z], "angle": degrees}}, got {_shown(v)}')
             out[k] = {"axis": _checked(check_vec3, v["axis"], f"{kp}.axis", nonzero=True).tolist(),
                       "angle": _checked(check_scalar, v["angle"], f"{kp}.angle")}
         elif k == "scale":
             s = _checked(check_vec3, v, kp, scalar_ok=True)
             if np.any(s == 0):
-                raise _err(kp, f"components must be non-zero, got {s.tolist()}")
+                raise scene_error(kp, f"components must be non-zero, got {s.tolist()}")
             out[k] = s.tolist() if isinstance(v, (list, tuple, np.ndarray)) else float(s[0])
         else:
-            raise _err(kp, "unknown transform field (allowed: translate, rotate, scale)")
+            raise scene_error(kp, "unknown transform field (allowed: translate, rotate, scale)")
     return out
 
 
 def _check_matrix(m: np.ndarray, path: str) -> None:
     if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-        raise _err(path, "expected a finite 4x4 matrix")
+        raise scene_error(path, "expected a finite 4x4 matrix")
     if not np.array_equal(m[3], [0.0, 0.0, 0.0, 1.0]):
-        raise _err(path, f"the last row must be [0, 0, 0, 1] (an affine transform), got {m[3].tolist()}")
+        raise scene_error(path, f"the last row must be [0, 0, 0, 1] (an affine transform), got {m[3].tolist()}")
     a = m[:3, :3]
     # Relative to the columns' lengths: a transform that flattens space to a plane or a line.
     scale = float(np.prod(np.linalg.norm(a, axis=0)))
     if not scale > 0 or abs(float(np.linalg.det(a))) <= 1e-9 * scale:
-        raise _err(path, "the matrix is singular (it flattens the shape)")
+        raise scene_error(path, "the matrix is singular (it flattens the shape)")
 
 
 def _row4(row, path):
@@ -353,44 +356,45 @@ def _row4(row, path):
 # File references
 # ---------------------------------------------------------------------------------------------
 
-def _inside(real: str, root: str) -> bool:
+def path_inside(real: str, root: str) -> bool:
+    """Whether the resolved file name ``real`` is ``root`` or lies under it."""
     return real == root or real.startswith(root.rstrip(os.sep) + os.sep)
 
 
 def check_file(value, path: str, fmt: str, files: FileAccess | None) -> FileRef:
     """The checked absolute name of a file a scene references (see the module docstring)."""
     if not isinstance(value, str) or not value:
-        raise _err(path, f"expected a file name, got {_kind(value)}")
+        raise scene_error(path, f"expected a file name, got {json_kind(value)}")
     if "\0" in value:
-        raise _err(path, "file names cannot contain NUL characters")
+        raise scene_error(path, "file names cannot contain NUL characters")
     access = files or FileAccess(os.getcwd())
     real = os.path.realpath(os.path.join(access.base, os.path.expanduser(value) if files is None else value))
-    if access.roots is not None and not any(_inside(real, r) for r in access.roots):
-        raise _err(path, f"{value!r} is outside the scene's folder; a scene file may only reference files "
+    if access.roots is not None and not any(path_inside(real, r) for r in access.roots):
+        raise scene_error(path, f"{value!r} is outside the scene's folder; a scene file may only reference files "
                          "inside its own folder (allow another folder with allow_paths= or --allow-path)")
     suffixes = FILE_FORMATS[fmt]
     ext = os.path.splitext(real)[1].lower()
     if ext not in suffixes:
-        raise _err(path, f"{value!r}: expected a {'/'.join(sorted(suffixes))} file")
+        raise scene_error(path, f"{value!r}: expected a {'/'.join(sorted(suffixes))} file")
     try:
         # O_NONBLOCK: a FIFO swapped in after the checks above must not block the open.
         fd = os.open(real, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
-        raise _err(path, f"{value!r}: no such file") from None
+        raise scene_error(path, f"{value!r}: no such file") from None
     except OSError as e:
-        raise _err(path, f"{value!r}: cannot open the file ({e.strerror or e})") from None
+        raise scene_error(path, f"{value!r}: cannot open the file ({e.strerror or e})") from None
     try:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
-            raise _err(path, f"{value!r}: not a regular file")
+            raise scene_error(path, f"{value!r}: not a regular file")
         if st.st_size > access.max_bytes:
-            raise _err(path, f"{value!r}: the file has {st.st_size} bytes, more than the limit of "
+            raise scene_error(path, f"{value!r}: the file has {st.st_size} bytes, more than the limit of "
                              f"{access.max_bytes}")
         magic = suffixes[ext]
         if magic is not None:
             head = os.read(fd, max(len(m) for m in magic))
             if not any(head.startswith(m) for m in magic):
-                raise _err(path, f"{value!r}: not a {ext[1:].upper()} file (it does not start like one)")
+                raise scene_error(path, f"{value!r}: not a {ext[1:].upper()} file (it does not start like one)")
     finally:
         os.close(fd)
     return FileRef(real)
@@ -402,8 +406,11 @@ def file_refs(obj, path: str = ""):
         yield path, obj
     elif isinstance(obj, dict):
         for k, v in obj.items():
-            yield from file_refs(v, _key_path(path, str(k)))
+            yield from file_refs(v, key_path(path, str(k)))
     elif isinstance(obj, list):
         for i, v in enumerate(obj):
             yield from file_refs(v, f"{path}[{i}]")
 
+
+# The editor's former import of a private name; it goes once the editor imports json_kind.
+_kind = json_kind

@@ -5,6 +5,7 @@ import sys
 
 import pytest
 
+import sdfcsg as sc
 from sdfcsg import cli
 
 
@@ -61,12 +62,10 @@ def test_every_error_is_one_line_with_a_status(monkeypatch, capsys, error):
 
 
 def test_fit_errors_are_one_line(monkeypatch, capsys):
-    fit = sys.modules["sdfcsg.fit"]  # (``sdfcsg.fit`` is the function)
-
     def boom(args):
-        raise fit.FitError("iteration 3: non-finite loss nan")
+        raise sc.FitError("iteration 3: non-finite loss nan")
 
-    monkeypatch.setattr(fit, "cli_fit", boom)
+    monkeypatch.setattr(cli, "cmd_fit", boom)
     assert cli.main(["fit", "s.json", "--target", "t.png", "--param", "a.radius", "-o", "o.json"]) == 1
     err = capsys.readouterr().err
     assert "error: iteration 3: non-finite loss nan" in err and "Traceback" not in err

@@ -48,6 +48,32 @@ def test_bad_arguments_name_the_argument(sphere_target, kw, word):
         fit(sc.sphere(0.8, name="ball"), [(CAM, sphere_target)], ["ball.radius"], **args)
 
 
+def test_settings_come_from_a_config_with_keyword_overrides(sphere_target):
+    assert sc.FitConfig is fitmod.FitConfig
+    body = sc.sphere(0.8, name="ball")
+    cfg = sc.FitConfig(iterations=2, lr=0.05, progress=False)
+    r = fit(body, [(CAM, sphere_target)], ["ball.radius"], config=cfg)
+    assert r.iterations == 2 and r.spp == cfg.spp == 4
+    r2 = fit(body, [(CAM, sphere_target)], ["ball.radius"], config=cfg, iterations=1)
+    assert r2.iterations == 1 and cfg.iterations == 2  # an override leaves the config as it was
+    assert r2.params == pytest.approx(fit(body, [(CAM, sphere_target)], ["ball.radius"], iterations=1, lr=0.05,
+                                          progress=False).params)
+
+
+def test_unknown_settings_and_bad_configs_are_named(sphere_target):
+    body = sc.sphere(0.8, name="ball")
+    with pytest.raises(TypeError, match="'iteration'.*'learning_rate'"):
+        fit(body, [(CAM, sphere_target)], ["ball.radius"], iteration=2, learning_rate=0.1)
+    with pytest.raises(TypeError, match="config"):
+        fit(body, [(CAM, sphere_target)], ["ball.radius"], config={"iterations": 2})
+    with pytest.raises(ValueError, match="lr"):
+        sc.FitConfig(lr=-1.0)
+    with pytest.raises(ValueError, match="spp"):
+        fit(body, [(CAM, sphere_target)], ["ball.radius"], config=sc.FitConfig(), spp=0)
+    with pytest.raises(ValueError, match="callback"):
+        sc.FitConfig(callback="print")
+
+
 def test_bad_targets():
     body = sc.sphere(0.8, name="ball")
     with pytest.raises(ValueError, match="targets"):
