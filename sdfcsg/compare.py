@@ -3,7 +3,8 @@
 Metrics (see :class:`CompareReport`): sign agreement on random points, volume and area of the
 SDF mesh against the exact mesh, surface distances, rendered mask IoU and depth error, and for
 smooth bodies the blend's deviation from the hard body. Point containment in a mesh and the
-mesh renders use Mitsuba's ray tracer (``trimesh.contains`` takes ~1 ms a point here).
+mesh renders use Mitsuba's ray tracer, vectorized over all points (much faster than
+``trimesh.contains`` on many points).
 """
 
 from __future__ import annotations

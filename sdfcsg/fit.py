@@ -476,7 +476,7 @@ def fit(body, targets, params, *, config: FitConfig | None = None, **options) ->
     bar = tqdm(range(iterations), desc="fit", unit="it", disable=not cfg.progress or None, leave=False)
     try:
         for it in bar:
-            if it == 0:  # what the bar waits for before its first tick (seconds, at dozens of parts)
+            if it == 0:  # the first step traces and compiles: say so while the bar waits
                 bar.set_postfix_str("first step: tracing and compiling (a new tree's kernels are cached after it)")
             s = seed + it if cfg.vary_seed else seed
             total = 0.0

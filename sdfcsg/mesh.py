@@ -104,11 +104,10 @@ def evaluate_grid(node: Node, grid: Grid, chunk_samples: int = DEFAULT_CHUNK_SAM
     """Float32 SDF samples, shape ``grid.shape`` (x, y, z), evaluated slab by slab along z.
 
     ``nudge``: replace exact zeros by ``1e-4 * spacing`` (outside). Samples exactly on the level
-    (axis-aligned faces on lattice planes) are the classic marching-cubes failure case: vertices
-    collapse onto the sample and merging can pinch the surface. scikit-image 0.26 coped in our
-    tests even without it, but the nudge makes the inside/outside call explicit. Cost: such
-    faces count as outside, so their edges chamfer like a sampled box's (a half-space cube of
-    size 1 at h=0.02: volume 0.9976 nudged, 1.0000 not).
+    (axis-aligned faces on lattice planes) are marching cubes' classic failure case: vertices
+    collapse onto the sample and merging can pinch the surface. The nudge makes the
+    inside/outside call explicit; such faces then count as outside, so their edges chamfer like
+    a sampled box's.
     """
     if isinstance(chunk_samples, bool) or not isinstance(chunk_samples, (int, np.integer)) or chunk_samples < 1:
         raise ValueError(f"chunk_samples: expected a positive integer, got {chunk_samples!r}")
