@@ -101,3 +101,23 @@ def test_allow_path_widens_where_a_scene_may_reference_files(tmp_path, capsys):
     assert cli.main(["render", str(scene), "-o", str(out), "--res", "8x8", "--spp", "1",
                      "--allow-path", str(meshes)]) == 0
     assert out.exists()
+
+
+def test_no_leaked_objects_at_exit(tmp_path):
+    # nanobind reports Dr.Jit/Mitsuba objects still alive at interpreter exit (off by default:
+    # turned on here), e.g. a scene held by a module-level cache or a reference cycle.
+    scene = tmp_path / "s.json"
+    scene.write_text('{"format": "sdfcsg-scene", "version": 1, "body": {"type": "sphere", "radius": 0.8, '
+                     '"name": "ball"}, "camera": {"origin": [3, 2, 1]}}')
+    code = f"""
+import sys
+import drjit as dr
+dr.detail.set_leak_warnings(True)
+from sdfcsg.cli import main
+assert main(["render", {str(scene)!r}, "--res", "16x12", "--spp", "1", "-o", {str(tmp_path / "t.exr")!r}]) == 0
+assert main(["fit", {str(scene)!r}, "--target", {str(tmp_path / "t.exr")!r}, "--param", "ball.radius",
+             "--iterations", "2", "-o", {str(tmp_path / "f.json")!r}]) == 0
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "leaked" not in r.stderr, r.stderr
