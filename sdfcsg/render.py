@@ -15,11 +15,19 @@ import os
 
 import numpy as np
 
-from .backend import VARIANT, mitsuba  # noqa: F401  (sdfcsg.render.mitsuba: the loader's former home)
+from .backend import mitsuba
 from .camera import Camera
 from .frozen import render_frame
 from .images import aov_for_display, load_image, save_image, srgb_decode, srgb_encode  # noqa: F401  (re-exported)
-from .limits import MAX_FRAME_SAMPLES, MAX_PIXELS, MAX_SPP, check_frame, check_resolution, check_seed, check_spp  # noqa: F401  (README names render.MAX_*)
+from .limits import (  # noqa: F401  (README names render.MAX_*)
+    MAX_FRAME_SAMPLES,
+    MAX_PIXELS,
+    MAX_SPP,
+    check_frame,
+    check_resolution,
+    check_seed,
+    check_spp,
+)
 from .program.nodes import PARAMS_LOCK, Node
 from .scene import Scene
 from .scene_checks import FileRef, SceneError, check_ids, check_lights, check_shapes, file_refs, key_path
