@@ -71,6 +71,16 @@ def test_fit_errors_are_one_line(monkeypatch, capsys):
     assert "error: iteration 3: non-finite loss nan" in err and "Traceback" not in err
 
 
+def test_edit_passes_its_arguments_to_the_editor_server(monkeypatch):
+    from sdfcsg.editor import server
+
+    seen = {}
+    monkeypatch.setattr(server, "serve", lambda path, **kw: seen.update(path=path, **kw) or 0)
+    assert cli.main(["edit", "s.json", "--port", "8123", "--no-browser", "--res", "64x48", "--allow-path", "m"]) == 0
+    assert seen == {"path": "s.json", "host": "127.0.0.1", "port": 8123, "open_browser": False,
+                    "allow_paths": ("m",), "resolution": (64, 48)}
+
+
 def test_a_directory_as_scene_file(tmp_path, capsys):
     assert cli.main(["render", str(tmp_path), "-o", str(tmp_path / "x.png")]) == 2
     err = capsys.readouterr().err
