@@ -3,7 +3,8 @@
 Metrics (see :class:`CompareReport`): sign agreement on random points, volume and area of the
 SDF mesh against the exact mesh, surface distances, rendered mask IoU and depth error, and for
 smooth bodies the blend's deviation from the hard body. Point containment in a mesh and the
-mesh renders use Mitsuba's ray tracer (``trimesh.contains`` takes ~1 ms a point here).
+mesh renders use Mitsuba's ray tracer, vectorized over all points (much faster than
+``trimesh.contains`` on many points).
 """
 
 from __future__ import annotations
@@ -434,13 +435,3 @@ def write_sheet(path, sdf_imgs, mesh_imgs, title: str) -> str:
     finally:
         plt.close(fig)
     return path
-
-
-def cli_compare(args) -> int:
-    """``sdfcsg compare scene.json [--points N] [--sheet sheet.png] [--seed S]``: print the table."""
-    from .scene import load_scene
-
-    scene = load_scene(args.scene, allow_paths=args.allow_paths)
-    report = compare(getattr(scene, "body", scene), points=args.points, seed=args.seed, sheet=args.sheet)
-    print(report.table())
-    return 0

@@ -5,6 +5,7 @@ import sys
 
 import pytest
 
+import sdfcsg as sc
 from sdfcsg import cli
 
 
@@ -61,15 +62,23 @@ def test_every_error_is_one_line_with_a_status(monkeypatch, capsys, error):
 
 
 def test_fit_errors_are_one_line(monkeypatch, capsys):
-    fit = sys.modules["sdfcsg.fit"]  # (``sdfcsg.fit`` is the function)
-
     def boom(args):
-        raise fit.FitError("iteration 3: non-finite loss nan")
+        raise sc.FitError("iteration 3: non-finite loss nan")
 
-    monkeypatch.setattr(fit, "cli_fit", boom)
+    monkeypatch.setattr(cli, "cmd_fit", boom)
     assert cli.main(["fit", "s.json", "--target", "t.png", "--param", "a.radius", "-o", "o.json"]) == 1
     err = capsys.readouterr().err
     assert "error: iteration 3: non-finite loss nan" in err and "Traceback" not in err
+
+
+def test_edit_passes_its_arguments_to_the_editor_server(monkeypatch):
+    from sdfcsg.editor import server
+
+    seen = {}
+    monkeypatch.setattr(server, "serve", lambda path, **kw: seen.update(path=path, **kw) or 0)
+    assert cli.main(["edit", "s.json", "--port", "8123", "--no-browser", "--res", "64x48", "--allow-path", "m"]) == 0
+    assert seen == {"path": "s.json", "host": "127.0.0.1", "port": 8123, "open_browser": False,
+                    "allow_paths": ("m",), "resolution": (64, 48)}
 
 
 def test_a_directory_as_scene_file(tmp_path, capsys):
@@ -102,3 +111,23 @@ def test_allow_path_widens_where_a_scene_may_reference_files(tmp_path, capsys):
     assert cli.main(["render", str(scene), "-o", str(out), "--res", "8x8", "--spp", "1",
                      "--allow-path", str(meshes)]) == 0
     assert out.exists()
+
+
+def test_no_leaked_objects_at_exit(tmp_path):
+    # nanobind reports Dr.Jit/Mitsuba objects still alive at interpreter exit (off by default:
+    # turned on here), e.g. a scene held by a module-level cache or a reference cycle.
+    scene = tmp_path / "s.json"
+    scene.write_text('{"format": "sdfcsg-scene", "version": 1, "body": {"type": "sphere", "radius": 0.8, '
+                     '"name": "ball"}, "camera": {"origin": [3, 2, 1]}}')
+    code = f"""
+import sys
+import drjit as dr
+dr.detail.set_leak_warnings(True)
+from sdfcsg.cli import main
+assert main(["render", {str(scene)!r}, "--res", "16x12", "--spp", "1", "-o", {str(tmp_path / "t.exr")!r}]) == 0
+assert main(["fit", {str(scene)!r}, "--target", {str(tmp_path / "t.exr")!r}, "--param", "ball.radius",
+             "--iterations", "2", "-o", {str(tmp_path / "f.json")!r}]) == 0
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "leaked" not in r.stderr, r.stderr
