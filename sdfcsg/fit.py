@@ -542,7 +542,3 @@ def _check_finite(it: int, loss: float, grads: dict, values: dict) -> None:
             raise FitError(f"iteration {it}: non-finite gradient {g.ravel().tolist()} for parameter {k!r}")
     if not math.isfinite(loss):
         raise FitError(f"iteration {it}: non-finite loss {loss} (parameters {', '.join(repr(k) for k in grads)})")
-
-
-# The editor's former import of a private name; it goes once the editor imports plain_value.
-_value = plain_value

@@ -289,7 +289,3 @@ def render_loaded(scene, spp: int, seed: int = 0, aov: str | None = None, params
     img = render_frame(scene, spp=spp, seed=seed, params=params)
     arr = np.array(img, dtype=np.float32)
     return arr[..., 3:3 + AOVS[aov]] if aov else arr[..., :3]
-
-
-# The editor's former imports of private names; they go once it imports load_dict / scene_bounds.
-_load, _scene_bounds = load_dict, scene_bounds

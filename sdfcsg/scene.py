@@ -478,7 +478,3 @@ def save_scene(scene, path) -> None:
 
     path = os.fspath(path)
     write_atomic(path, dumps(scene, os.path.dirname(os.path.abspath(path))))
-
-
-# The editor's former import of a private name; it goes once the editor imports camera_from_dict.
-_camera_from_dict = camera_from_dict

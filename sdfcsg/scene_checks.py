@@ -410,7 +410,3 @@ def file_refs(obj, path: str = ""):
     elif isinstance(obj, list):
         for i, v in enumerate(obj):
             yield from file_refs(v, f"{path}[{i}]")
-
-
-# The editor's former import of a private name; it goes once the editor imports json_kind.
-_kind = json_kind

@@ -27,6 +27,6 @@ def _check_float(v, name: str, lo: float, hi: float) -> float:
 def _camera_dict(camera) -> dict:
     """A checked camera dict (``origin``/``target``/``up``/``fov``, clip planes optional), as the
     scene file's ``camera`` (its messages: ``camera.fov: ...``)."""
-    from ..scene import _camera_from_dict
+    from ..scene import camera_from_dict
 
-    return _camera_from_dict(camera).to_dict()
+    return camera_from_dict(camera).to_dict()

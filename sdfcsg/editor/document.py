@@ -14,7 +14,7 @@ from ..program.nodes import MAX_DEPTH, REGISTRY, deep_tree, to_numpy
 from ..program.primitives import Primitive
 from ..program.transforms import Mirror, Rotate, Scale, Translate
 from ..scene import SceneError
-from ..scene_checks import _kind
+from ..scene_checks import json_kind
 
 #: Longest parameter key, node name or file name accepted in an op.
 MAX_KEY_CHARS = 256
@@ -103,7 +103,7 @@ def _param_key(message: str) -> str | None:
 
 def _check_str(value, field: str, limit: int) -> str:
     if not isinstance(value, str):
-        raise EditError(f"{field}: expected a string, got {_kind(value)}", field)
+        raise EditError(f"{field}: expected a string, got {json_kind(value)}", field)
     if len(value) > limit:
         raise EditError(f"{field}: longer than {limit} characters", field)
     return value
@@ -111,7 +111,7 @@ def _check_str(value, field: str, limit: int) -> str:
 
 def _check_path(value, field: str = "path") -> list[int]:
     if not isinstance(value, (list, tuple)):
-        raise EditError(f"{field}: expected a list of child indices, got {_kind(value)}", field)
+        raise EditError(f"{field}: expected a list of child indices, got {json_kind(value)}", field)
     if len(value) > MAX_DEPTH:
         raise EditError(f"{field}: {len(value)} levels deep, more than MAX_DEPTH ({MAX_DEPTH})", field)
     for i, x in enumerate(value):
@@ -132,7 +132,7 @@ def _number_or_vec(value, key: str):
             raise EditError(f"{key}: expected a number or 3 numbers, got a list of {len(value)}", key)
         return list(value)
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise EditError(f"{key}: expected a number or 3 numbers, got {_kind(value)}", key)
+        raise EditError(f"{key}: expected a number or 3 numbers, got {json_kind(value)}", key)
     return value
 
 

@@ -11,7 +11,7 @@ import stat
 from ..fileio import write_atomic
 from ..program.nodes import deep_tree
 from ..scene import SceneError, save_scene, scene_from_dict, scene_to_dict
-from ..scene_checks import _kind
+from ..scene_checks import json_kind
 from .document import MAX_FILE_NAME_CHARS, EditError, _copy, _index
 
 #: Largest sidecar file read back for recovery.
@@ -110,7 +110,7 @@ class Files:
 
     def _save_as_target(self, name) -> str:
         if not isinstance(name, str):
-            raise EditError(f"name: expected a file name, got {_kind(name)}", "name")
+            raise EditError(f"name: expected a file name, got {json_kind(name)}", "name")
         bad = None
         if not name or len(name) > MAX_FILE_NAME_CHARS:
             bad = f"expected a file name of 1 to {MAX_FILE_NAME_CHARS} characters"

@@ -110,7 +110,7 @@ class Jobs:
 
     def _fit(self, targets, keys, iterations, lr, on_progress) -> dict:
         from ..camera import Camera
-        from ..fit import _value, fit
+        from ..fit import fit, plain_value
         from ..scene import Scene
 
         self._sync()
@@ -119,7 +119,7 @@ class Jobs:
         for k in keys:
             if k not in params:
                 raise KeyError(f"{k!r}: no such parameter (have {sorted(params)})")
-        start = {k: (self._values[k] if self._values.get(k) is not None else _value(params[k])) for k in keys}
+        start = {k: (self._values[k] if self._values.get(k) is not None else plain_value(params[k])) for k in keys}
         scene = Scene(body=body, camera=self._scene.camera, lights=self._scene.lights,
                       background=self._scene.background, extra_shapes=dict(self._scene.extra_shapes))
         views = [(None if cam is None else Camera(**cam), img) for cam, img in targets]

@@ -33,7 +33,7 @@ from ..program.ops import Boolean
 from ..program.primitives import Primitive, Sphere
 from ..program.transforms import Translate
 from ..scene import Scene, load_scene, scene_to_dict
-from ..scene_checks import _kind
+from ..scene_checks import json_kind
 from .document import (
     CATALOGUE,
     FIELDS,
@@ -194,15 +194,15 @@ class EditorModel(History, Files, ValueEdits, TreeEdits):
           ``{"op": "discard_recovery"}``: forget it (no document change).
         """
         if not isinstance(op, dict):
-            raise EditError(f"op: expected an object {{\"op\": ...}}, got {_kind(op)}", "op")
+            raise EditError(f"op: expected an object {{\"op\": ...}}, got {json_kind(op)}", "op")
         name = op.get("op")
         if not isinstance(name, str) or name not in OPS:
-            shown = repr(name)[:60] if isinstance(name, str) else _kind(name)
+            shown = repr(name)[:60] if isinstance(name, str) else json_kind(name)
             raise EditError(f"op: unknown op {shown} (known: {', '.join(OPS)})", "op")
         group = op.get("group") if name == "set" else None
         if group is not None and not ((isinstance(group, str) and len(group) <= MAX_KEY_CHARS) or
                                       (type(group) is int and abs(group) < 2**63)):
-            raise EditError(f"group: expected a short string, an integer or null, got {_kind(group)}", "group")
+            raise EditError(f"group: expected a short string, an integer or null, got {json_kind(group)}", "group")
         with deep_tree(self._scene.body):
             out = getattr(self, f"_op_{name}")(op)
         if name != "select":

@@ -175,7 +175,7 @@ class SceneLoading:
         from ..camera import Camera
         from ..incremental import EditView
         from ..program.nodes import PARAMS_LOCK
-        from ..render import _load, mitsuba, scene_dict
+        from ..render import load_dict, mitsuba, scene_dict
 
         mi = mitsuba()
         aov, res = want
@@ -185,7 +185,7 @@ class SceneLoading:
         try:
             integ = {"shading": False} if aov in ("depth", "mask") else None
             with self._deep(scene.body), PARAMS_LOCK:  # (loads change the registry that frozen calls check)
-                ms = _load(scene_dict(scene, camera=cam, resolution=res, spp=1, aov=aov, integrator=integ))
+                ms = load_dict(scene_dict(scene, camera=cam, resolution=res, spp=1, aov=aov, integrator=integ))
             view = EditView(ms)
             params = mi.traverse(ms)
         except Exception:
@@ -206,13 +206,13 @@ class SceneLoading:
     def _write_camera(self, cam: dict) -> None:
         """The camera through ``mi.traverse`` of the loaded sensor (no reload)."""
         from ..camera import Camera
-        from ..render import _scene_bounds
+        from ..render import scene_bounds
 
         c = Camera(**cam)
         p = self._params
         p["sensor.to_world"] = c.look_at()
         p["sensor.x_fov"] = c.fov
-        near, far = c.clip_range(*_scene_bounds(self._scene.body, {}))
+        near, far = c.clip_range(*scene_bounds(self._scene.body, {}))
         p["sensor.near_clip"] = near
         p["sensor.far_clip"] = far
         p.update()

@@ -43,7 +43,7 @@ import threading
 from .app import EditorApp
 from .messages import MAX_MESSAGE, MessageError
 
-__all__ = ["EditorApp", "MessageError", "cli_edit", "create_app", "serve"]
+__all__ = ["EditorApp", "MessageError", "create_app", "serve"]
 
 
 def create_app(model, viewer, token: str, host: str | None = None, port: int | None = None):
@@ -163,8 +163,3 @@ def _has(module: str) -> bool:
 
     return importlib.util.find_spec(module) is not None
 
-
-def cli_edit(args) -> int:
-    """``sdfcsg edit``: the command line's entry point."""
-    return serve(args.scene, host=args.host, port=args.port, open_browser=not args.no_browser,
-                 allow_paths=tuple(args.allow_paths), resolution=args.res or (512, 384))

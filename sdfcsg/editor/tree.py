@@ -14,7 +14,7 @@ import numpy as np
 
 from ..program.nodes import check_scalar, deep_tree
 from ..scene import SceneError, scene_from_dict, scene_to_dict
-from ..scene_checks import _kind
+from ..scene_checks import json_kind
 from .document import (
     BOOLEANS,
     FIELDS,
@@ -162,7 +162,7 @@ class TreeEdits:
 
     def _new_primitive(self, type_name, center, taken, field: str) -> dict:
         if not isinstance(type_name, str) or type_name not in PRIMITIVES:
-            shown = repr(type_name)[:60] if isinstance(type_name, str) else _kind(type_name)
+            shown = repr(type_name)[:60] if isinstance(type_name, str) else json_kind(type_name)
             raise EditError(f"{field}: unknown primitive type {shown} (known: {', '.join(PRIMITIVES)})", field)
         name = _fresh(type_name, taken)
         taken.add(name)
@@ -206,7 +206,7 @@ class TreeEdits:
         kind = op.get("type")
         kinds = BOOLEANS + TRANSFORMS + MODIFIERS
         if not isinstance(kind, str) or kind not in kinds:
-            shown = repr(kind)[:60] if isinstance(kind, str) else _kind(kind)
+            shown = repr(kind)[:60] if isinstance(kind, str) else json_kind(kind)
             raise EditError(f"type: cannot wrap in {shown} (one of {', '.join(kinds)})", "type")
         work, node_of, memo = self._working_copy()
         chain = self._work_chain(memo, nodes)
@@ -345,7 +345,7 @@ class TreeEdits:
         d = memo[id(node)]
         if field == "k":
             if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise EditError(f"{key}: expected a number, got {_kind(value)}", key)
+                raise EditError(f"{key}: expected a number, got {json_kind(value)}", key)
             k = self._checked(check_scalar, value, key, nonnegative=True, length=True)
             if k == 0:
                 d.pop("k", None)

@@ -6,7 +6,7 @@ from __future__ import annotations
 from ..program.nodes import check_scalar, check_vec3, to_numpy
 from ..render import DEFAULT_LIGHTS
 from ..scene import SceneError
-from ..scene_checks import _kind, check_lights
+from ..scene_checks import check_lights, json_kind
 from .document import MAX_KEY_CHARS, MAX_VALUES, EditError, _copy, _number_or_vec, _param_key, _plain, _spectrum_value
 
 
@@ -53,7 +53,7 @@ class ValueEdits:
     def _op_set(self, op):
         key = op.get("key")
         if not isinstance(key, str):
-            raise EditError(f"key: expected a parameter key, got {_kind(key)}", "key")
+            raise EditError(f"key: expected a parameter key, got {json_kind(key)}", "key")
         values = self._check_values({key: op.get("value")})
         changes = self._store_values(values)
         if changes:
@@ -63,7 +63,7 @@ class ValueEdits:
     def _op_set_values(self, op):
         values = op.get("values")
         if not isinstance(values, dict):
-            raise EditError(f"values: expected an object of key -> value, got {_kind(values)}", "values")
+            raise EditError(f"values: expected an object of key -> value, got {json_kind(values)}", "values")
         if len(values) > MAX_VALUES:
             raise EditError(f"values: {len(values)} entries, more than {MAX_VALUES}", "values")
         changes = self._store_values(self._check_values(values))
