@@ -25,15 +25,12 @@ import drjit as dr
 import numpy as np
 
 from .camera import Camera
+from .program.constraints import MIN_POSITIVE, STRICT_MARGIN, clamp_params  # noqa: F401 (part of this API)
 from .program.nodes import Node, to_numpy
 from .scene import Scene, load_scene, node_from_dict, save_scene, scene_to_dict
 
 #: Loss names; "mask" is an alias of "silhouette".
 LOSSES = ("l1", "l2", "silhouette", "mask")
-#: Smallest value a positive parameter is clamped to after a step.
-MIN_POSITIVE = 1e-3
-#: Cross-constraints are kept strict by this relative margin (torus minor < major, ...).
-STRICT_MARGIN = 1e-3
 
 
 class FitError(RuntimeError):
@@ -243,63 +240,8 @@ def _resolve_keys(body: Node, params) -> list[str]:
 # Constraints
 # ---------------------------------------------------------------------------------------------
 
-def _clamp_simple(node: Node, pname: str, v):
-    rules = node.constraints.get(pname, {})
-    if rules.get("positive"):
-        v = dr.maximum(v, MIN_POSITIVE)
-    if rules.get("nonnegative"):
-        v = dr.maximum(v, 0.0)
-    if rules.get("unit_interval"):
-        v = dr.clip(v, 0.0, 1.0)
-    return v
-
-
-def _clamp_cross(node: Node, pname: str, v, get):
-    """Keep cross-parameter rules valid; ``get(name)`` is the other parameter's new value."""
-    t, m = node.type_name, 1 - STRICT_MARGIN
-    if t == "torus" and pname == "minor_radius":
-        return dr.minimum(v, m * get("major_radius"))
-    if t == "torus" and pname == "major_radius" and not get.fitted("minor_radius"):
-        return dr.maximum(v, get("minor_radius") / m)
-    if t == "rounded_box" and pname == "radius":
-        size = get("size")
-        return dr.minimum(v, m * 0.5 * dr.minimum(dr.minimum(size.x, size.y), size.z))
-    if t == "rounded_box" and pname == "size" and not get.fitted("radius"):
-        return dr.maximum(v, 2.0 * get("radius") / m)
-    return v
-
-
-class _Getter:
-    """Parameter values of one node: the new (clamped) value when fitted, else the current one."""
-
-    def __init__(self, node, prefix, values):
-        self.node, self.prefix, self.values = node, prefix, values
-
-    def fitted(self, name):
-        return f"{self.prefix}.{name}" in self.values
-
-    def __call__(self, name):
-        return dr.detach(self.values.get(f"{self.prefix}.{name}", self.node._params[name]))
-
-
-def clamp_params(body: Node, values: dict[str, Any]) -> dict[str, Any]:
-    """``values`` (key -> Dr.Jit variable) moved back inside the parameter constraints.
-
-    Positive parameters stay >= :data:`MIN_POSITIVE`, non-negative ones >= 0, albedos in [0, 1];
-    torus ``minor_radius < major_radius`` and rounded-box ``radius < size/2`` are kept strict
-    (by :data:`STRICT_MARGIN`) by clamping the fitted parameter; when both are fitted, the minor
-    radius (the rounding radius) gives way.
-    """
-    nodes = body.node_keys()
-    simple = {}
-    for key, v in values.items():
-        prefix, _, pname = key.rpartition(".")
-        simple[key] = _clamp_simple(nodes[prefix], pname, v)
-    out = {}
-    for key, v in simple.items():
-        prefix, _, pname = key.rpartition(".")
-        out[key] = _clamp_cross(nodes[prefix], pname, v, _Getter(nodes[prefix], prefix, simple))
-    return out
+# The rules and the clamp live with the node types (sdfcsg.program.constraints); the fit clamps
+# after every step with clamp_params, imported above.
 
 
 # ---------------------------------------------------------------------------------------------

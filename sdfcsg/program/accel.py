@@ -41,7 +41,7 @@ from .cast import padded_f32
 from .fastmath import fmax, fmin
 from .nodes import Node, elementwise_max, elementwise_min, to_numpy
 from .ops import Difference, Intersection, Round, Shell, Union
-from .primitives import Box, Capsule, Cylinder, Ellipsoid, Plane, Primitive, RoundedBox, Sphere
+from .primitives import Ellipsoid, Plane, Primitive
 from .transforms import Mirror, Rotate, Scale, Transform, Translate
 
 #: Items per hierarchy leaf: a box test costs about as much as a simple primitive.
@@ -166,22 +166,9 @@ def interior_point(node: Node):
 
     With them, ``f(p) <= fa + |p - a|`` (1-Lipschitz) bounds a union from above everywhere.
     """
-    if not isinstance(node, (Sphere, Box, RoundedBox, Cylinder, Capsule, Ellipsoid)):
-        return None
-    return node.memo("interior_point", lambda: _interior_point(node))
-
-
-def _interior_point(node):
-    c = node.value("center")
-    if isinstance(node, Sphere):
-        return c, -node.value("radius")
-    if isinstance(node, (Box, RoundedBox)):
-        return c, -0.5 * float(node.value("size").min())
-    if isinstance(node, Cylinder):
-        return c, -min(node.value("radius"), 0.5 * node.value("height"))
-    if isinstance(node, Capsule):
-        return c + 0.5 * (node.value("a") + node.value("b")), -node.value("radius")
-    return c, -float(node.value("radii").min())
+    if not isinstance(node, Primitive) or type(node).interior_point is Primitive.interior_point:
+        return None  # (the type gives none)
+    return node.memo("interior_point", node.interior_point)
 
 
 #: Anchors (interior points) per union for the upper bound of the exact mode.
