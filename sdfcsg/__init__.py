@@ -21,29 +21,12 @@ from .compare import compare  # noqa: E402
 # ``sdfcsg.fit`` is the function; the module is ``sys.modules["sdfcsg.fit"]``.
 from .fit import FitError, FitResult, fit  # noqa: E402
 from .incremental import EditView  # noqa: E402
+from .program import primitives as _primitives  # noqa: E402
 from .program.nodes import DEFAULT_ALBEDO, DEFAULT_SEGMENTS, REGISTRY, Node, NoExactMeshError  # noqa: E402
 from .program.ops import Difference, Intersection, Round, Shell, Union, difference, intersection, union  # noqa: E402
-from .program.primitives import (  # noqa: E402
-    Box,
-    Capsule,
-    Cone,
-    Cylinder,
-    Ellipsoid,
-    Plane,
-    RoundedBox,
-    Sphere,
-    Torus,
-    box,
-    capsule,
-    cone,
-    cylinder,
-    ellipsoid,
-    halfspace,
-    plane,
-    rounded_box,
-    sphere,
-    torus,
-)
+
+# Every primitive class and constructor (sphere, Sphere, ...), as the primitives package lists them.
+from .program.primitives import *  # noqa: E402, F403
 from .program.transforms import Mirror, Rotate, Scale, Translate  # noqa: E402
 
 # ``sc.render`` and ``sc.compare`` are the functions; their modules stay reachable with
@@ -60,9 +43,7 @@ __version__ = "0.1.0"
 __all__ = [
     "LLVMError", "LLVM_PATH", "VariantError", "Camera", "DEFAULT_ALBEDO", "DEFAULT_SEGMENTS", "REGISTRY", "Node",
     "NoExactMeshError", "Difference", "Intersection", "Round", "Shell", "Union", "difference",
-    "intersection", "union", "Box", "Capsule", "Cone", "Cylinder", "Ellipsoid", "Plane", "RoundedBox",
-    "Sphere", "Torus", "box", "capsule", "cone", "cylinder", "ellipsoid", "halfspace", "plane",
-    "rounded_box", "sphere", "torus", "Mirror", "Rotate", "Scale", "Translate",
+    "intersection", "union", *_primitives.__all__, "Mirror", "Rotate", "Scale", "Translate",
     "Scene", "SceneError", "load_scene", "save_scene", "scene_from_dict", "scene_to_dict",
     "csg_shape", "load_image", "load_mitsuba_scene", "param_key", "render", "save_image", "scene_dict",
     "compare", "fit", "FitResult", "FitError", "EditView",

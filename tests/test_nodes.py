@@ -29,6 +29,7 @@ EXAMPLES = {
     "torus": lambda: sc.torus(0.7, 0.2, center=(0, 0, 0.1)),
     "cone": lambda: sc.cone(0.5, 1.0, center=(0, 0, 0.1)),
     "cone/frustum": lambda: sc.cone(0.6, 0.9, top_radius=0.25),
+    "octahedron": lambda: sc.octahedron(0.9, center=(0.1, 0, -0.1)),
     "ellipsoid": E,
     "plane": lambda: sc.plane((0.3, -0.5, 1.0), offset=0.2, center=(0.1, 0, 0)),
     "plane/axis": lambda: sc.plane((0, 0, -1.0), offset=0.3, center=(0.1, 0, 0.2)),

@@ -8,6 +8,9 @@ import trimesh
 from csg_random import inside_by_ray_parity, mesh_arrays
 
 import sdfcsg as sc
+from sdfcsg.backend import Array3f, Float
+from sdfcsg.program.constraints import clamp_params
+from sdfcsg.program.primitives import Primitive
 
 SEGMENTS = 256
 #: Deepest point of a tessellated curved surface below the true one, in chord sags
@@ -25,11 +28,17 @@ PRIMS = {
     "cone": lambda: sc.cone(0.6, 1.2, center=(0.0, 0.0, 0.2)),
     "frustum": lambda: sc.cone(0.7, 1.0, top_radius=0.3, center=(0.1, 0.0, 0.0)),
     "inverted_frustum": lambda: sc.cone(0.2, 0.8, top_radius=0.6),
+    # (large: the sample boxes of sample_around hold a fair share of inside points)
+    "octahedron": lambda: sc.octahedron(2.0, center=(0.1, -0.2, 0.3)),
 }
 
 #: Largest radius of curvature's circle (sets the tessellation error).
 CURVE_RADIUS = {"sphere": 0.8, "box": 0.0, "rounded_box": 0.2, "cylinder": 0.5, "capsule": 0.3,
-                "torus": 1.05, "cone": 0.6, "frustum": 0.7, "inverted_frustum": 0.6}
+                "torus": 1.05, "cone": 0.6, "frustum": 0.7, "inverted_frustum": 0.6, "octahedron": 0.0}
+
+
+#: Every registered primitive type (new ones are covered by the tests over it).
+REGISTERED = sorted(t for t, c in sc.REGISTRY.items() if issubclass(c, Primitive))
 
 
 def sample_around(node, rng, n=N_POINTS, pad=0.4):
@@ -123,6 +132,8 @@ def test_sphere_distance_analytic(rng):
     (lambda: sc.sphere(1.0, center=(0, 0)), "center"),
     (lambda: sc.sphere(1.0, albedo=(2, 0, 0)), "albedo"),
     (lambda: sc.sphere("1"), "radius"),
+    (lambda: sc.octahedron(0.0), "radius"),
+    (lambda: sc.octahedron((1, 1, 1)), "radius"),
 ])
 def test_bad_parameters_are_named(make, param):
     with pytest.raises((ValueError, TypeError), match=param):
@@ -204,6 +215,7 @@ def test_plane_normal_normalized_in_float64():
 @pytest.mark.parametrize("make", [
     lambda r: sc.sphere(r), lambda r: sc.box(2 * r), lambda r: sc.cylinder(r, 2 * r),
     lambda r: sc.torus(2 * r, r), lambda r: sc.capsule(radius=r, a=(0, 0, 0), b=(0, 0, 0)),
+    lambda r: sc.octahedron(r),
 ])
 def test_smallest_solids_have_an_inside(make):
     # MIN_LENGTH sits above safe_norm's floor: the smallest allowed solid is not empty.
@@ -244,3 +256,75 @@ def test_thin_ellipsoid_stays_finite_far_away():
     assert np.all(np.isfinite(d))
     np.testing.assert_allclose(d[:2], [1e9, 2e-12], rtol=1e-5)
     assert d[2] < 0
+
+
+@pytest.mark.parametrize("name", sorted(PRIMS))
+def test_bounds_hold_the_mesh(name):
+    node = PRIMS[name]()
+    verts, _ = mesh_arrays(node.to_manifold(64))
+    lo, hi = node.bounds()
+    assert np.all(verts >= lo - 1e-6) and np.all(verts <= hi + 1e-6)
+
+
+def test_octahedron_against_its_definition(rng):
+    """|x| + |y| + |z| <= r: volume 4/3 r^3, vertices on the axes, 1/6 of its box, and inside the
+    distance to the nearest face plane."""
+    r, c = 0.7, np.array([0.2, -0.1, 0.4])
+    node = sc.octahedron(r, center=tuple(c))
+    m = node.to_manifold()
+    assert m.volume() == pytest.approx(4 / 3 * r ** 3, rel=1e-6)
+    verts, _ = mesh_arrays(m)
+    assert len(verts) == 6
+    np.testing.assert_allclose(np.abs(verts - c).max(axis=1), r, rtol=1e-6)
+    np.testing.assert_allclose(node.sdf(verts), 0.0, atol=1e-6)
+    pts = rng.uniform(c - r, c + r, size=(20000, 3))
+    f = node.sdf(pts)
+    assert (f < 0).mean() == pytest.approx(1 / 6, abs=0.01)
+    inner = np.abs(pts - c).sum(axis=1) < r
+    np.testing.assert_allclose(f[inner], (np.abs(pts[inner] - c).sum(axis=1) - r) / np.sqrt(3), atol=1e-6)
+
+
+#: Primitive types that give an interior point (a union's upper bound uses it).
+WITH_INTERIOR_POINT = {"sphere", "box", "rounded_box", "cylinder", "capsule", "ellipsoid", "octahedron"}
+
+
+@pytest.mark.parametrize("name", sorted(PRIMS) + ["ellipsoid"])
+def test_interior_points_bound_the_sdf(name, rng):
+    node = PRIMS[name]() if name in PRIMS else sc.ellipsoid((0.9, 0.3, 0.5), center=(0.1, 0.2, -0.3))
+    ip = node.interior_point()
+    assert (ip is not None) == (node.type_name in WITH_INTERIOR_POINT)
+    if ip is None:
+        return
+    a, fa = ip
+    assert fa < 0
+    for dtype in (np.float32, np.float64):  # (up to the rounding of the point's coordinates)
+        assert node.sdf(np.array([a], dtype=dtype))[0] <= fa + 1e-6
+    pts = sample_around(node, rng, n=500)
+    assert np.all(node.sdf(pts) <= fa + np.linalg.norm(pts - a, axis=1) + 1e-6)
+
+
+@pytest.mark.parametrize("type_name", REGISTERED)
+def test_scene_file_round_trip(type_name, tmp_path, rng):
+    cls = sc.REGISTRY[type_name]
+    node = cls(center=(0.1, -0.2, 0.3), albedo=(0.2, 0.5, 0.9), name="p")
+    path = tmp_path / "scene.json"
+    sc.save_scene(node, path)
+    back = sc.load_scene(path).body
+    assert type(back) is cls and back.to_dict() == node.to_dict()
+    pts = rng.uniform(-2, 2, size=(500, 3))
+    np.testing.assert_array_equal(back.sdf(pts), node.sdf(pts))
+
+
+@pytest.mark.parametrize("type_name", REGISTERED)
+def test_clamped_values_pass_the_rules(type_name, rng):
+    """clamp_params (the fit's clamp after each step) lands inside the rules that construction and
+    set_params check, cross-parameter rules included, whichever parameters are fitted."""
+    node = sc.REGISTRY[type_name](name="p")
+    keys = [k for k in node.params() if not k.endswith(".normal")]  # (a direction: not clamped)
+    for _ in range(30):
+        values = {}
+        for key in rng.permutation(keys)[: rng.integers(1, len(keys) + 1)]:
+            v = np.array(node.params()[key], dtype=np.float64).ravel()
+            new = (v + 0.5) * rng.uniform(-2.0, 3.0, size=v.size)
+            values[key] = Float(float(new[0])) if v.size == 1 else Array3f(*new.tolist())
+        node.set_params(clamp_params(node, values))

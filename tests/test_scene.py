@@ -35,6 +35,7 @@ EXAMPLES = {
     "torus": lambda: sc.torus(0.77, 0.19),
     "cone": lambda: sc.cone(0.6, 1.3, top_radius=0.1),
     "cone-pointed": lambda: sc.cone(0.6, 1.3),
+    "octahedron": lambda: sc.octahedron(0.83, center=(0.1, -0.2, 0.05)),
     "ellipsoid": lambda: sc.ellipsoid((0.9, 0.45, 0.3)),
     "plane": lambda: sc.plane((0.2, 0.3, 1.0), offset=0.11) & sc.sphere(1.0),
     "union": lambda: sc.sphere(0.5) | sc.box(0.7, center=(0.4, 0, 0)),

@@ -1141,7 +1141,7 @@ class EditorModel:
             else:
                 fields.append({"key": f"{key}.{field}", "name": field, "kind": "vec3",
                                "value": [float(x) for x in getattr(node, field)]})
-        main = MAIN_PARAM.get(node.type_name)
+        main = MAIN_PARAM.get(node.type_name, getattr(node, "main_param", None))
         main = f"{key}.{main}" if main is not None and main in node._params else None
         return params, fields, main
 

@@ -5,7 +5,10 @@ All primitives take ``center=`` (translation), ``name=`` (key prefix of their pa
 
 One module per primitive (or family: box and rounded box) holds everything about it: distance,
 box, exact mesh, interior point, parameter rules and constructor function. Every module of this
-package is imported here and its ``__all__`` exported, so a new primitive is one new module.
+package is imported here and the names in its ``__all__`` (the node classes and their
+constructor functions) are the package's ``__all__``, so a new primitive is one new module.
+``Primitive`` (the base class) and the rule sets ``POS``, ``NONNEG``, ``COORD`` are importable
+from here too.
 """
 
 from __future__ import annotations
@@ -13,9 +16,9 @@ from __future__ import annotations
 import importlib
 import pkgutil
 
-from .base import COORD, NONNEG, POS, Primitive
+from .base import COORD, NONNEG, POS, Primitive  # noqa: F401
 
-__all__ = ["COORD", "NONNEG", "POS", "Primitive"]
+__all__: list[str] = []
 
 
 def _load_modules() -> None:

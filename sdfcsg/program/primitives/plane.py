@@ -9,7 +9,7 @@ import numpy as np
 from ..nodes import DEFAULT_ALBEDO, infinite_bounds, register, rotation_matrix, safe_norm, unit_vector
 from .base import COORD, Primitive
 
-__all__ = ["HALFSPACE_EXTENT", "Plane", "halfspace", "plane"]
+__all__ = ["Plane", "halfspace", "plane"]
 
 #: Half edge of the big cube standing in for a half-space in ``to_manifold()``.
 HALFSPACE_EXTENT = 50.0
