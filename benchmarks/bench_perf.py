@@ -390,7 +390,7 @@ def bench_edit(body, res: int, repeats: int, warmup: int) -> dict:
     integ = s.integrator()
     sdf_frame(s)
     out["sdf_prepare_s"], _ = timed(lambda: (edit(), integ.prepare_frame(s), integ.frame_state()), repeats, warmup)
-    integ._frame = None
+    integ.end_frame()
     return out
 
 

@@ -1,7 +1,7 @@
 """Frames and differentiable steps of the ``sdfcsg`` integrator replayed through ``dr.freeze``.
 
-Tracing a frame in Python costs more than its kernels (about 15 ms of Python per 20 ms frame at
-64 primitives; a differentiable step's AD graph costs over 100 ms to build). The integrator's
+Tracing a frame in Python costs more than its kernels (a differentiable step's AD graph more
+still). The integrator's
 ``prepare_frame`` computes what a frame reads from parameter values (bounds, pruning boxes)
 outside the kernels, so the render itself can be recorded once and replayed with new values:
 
@@ -26,36 +26,56 @@ FREEZE = True
 #: Frozen configurations kept per integrator (body structures, spp, AD status); older ones are dropped.
 FREEZE_LIMIT = 4
 #: Bodies of at least this many primitives get a one-line notice on stderr before the first
-#: frame of a new structure, whose kernels can take minutes to compile (150 primitives: about
-#: 10 s; 1,000: 0.5-1 minute; 5,000: over 10 minutes).
+#: frame of a new structure, whose kernels can take minutes to compile.
 COMPILE_NOTICE_PRIMITIVES = 200
-_FROZEN: dict = {}  # (kind, id(integrator)) -> frozen function
 _DROPPED: list = []  # frozen functions of dead integrators, freed outside any recording
 
 
-def _drop_frozen(key):
+def _park(functions: dict) -> None:
     # A finalizer may run from the garbage collector in the middle of another recording, where
-    # destroying a frozen function aborts: park it until the next frame starts.
-    f = _FROZEN.pop(key, None)
+    # destroying a frozen function aborts: park them until the next frame starts.
+    _DROPPED.extend(functions.values())
+    functions.clear()
+
+
+def _functions(integ) -> dict:
+    """kind -> frozen function of this integrator: kept in its state (``IntegratorState.frozen``,
+    off its attributes, which dr.freeze traverses with the scene), parked when it dies."""
+    from .integrators.frame import state_of
+
+    st = state_of(integ)
+    if not st.frozen_finalizer:
+        st.frozen_finalizer = True
+        weakref.finalize(integ, _park, st.frozen)
+    return st.frozen
+
+
+def _drop_frozen(integ, kind: str) -> None:
+    f = _functions(integ).pop(kind, None)
     if f is not None:
         _DROPPED.append(f)
 
 
 def _frozen(kind: str, integ, fn):
     """The frozen version of ``fn`` for this integrator (one per integrator, so per scene, dropped
-    with it; kept off the integrator's attributes, which dr.freeze traverses with the scene).
+    with it).
 
     All inputs are opaque from the first call: parameter values, refitted boxes and seeds change
-    between calls, and each literal found to change would cost another recording (0.1-1 s; frame
-    times measured the same either way)."""
+    between calls, and each literal found to change would cost another recording."""
     import drjit as dr
 
-    key = (kind, id(integ))
-    f = _FROZEN.get(key)
+    functions = _functions(integ)
+    f = functions.get(kind)
     if f is None:
-        f = _FROZEN[key] = dr.freeze(fn, limit=FREEZE_LIMIT, warn_after=10**9, auto_opaque=False)
-        weakref.finalize(integ, _drop_frozen, key)
+        f = functions[kind] = dr.freeze(fn, limit=FREEZE_LIMIT, warn_after=10**9, auto_opaque=False)
     return f
+
+
+def recordings(scene, kind: str = "frame") -> int:
+    """How many times the frozen ``kind`` ("frame", "backward" or "edit") of the scene's
+    integrator has recorded (0 before its first call)."""
+    f = _functions(scene.integrator()).get(kind)
+    return 0 if f is None else f.n_recordings
 
 
 _KEYS: dict = {}  # frame key -> int (see _key)
@@ -78,22 +98,22 @@ def _key(key) -> int:
 _NOTICED: set = set()  # (kind, structure) pairs announced by _compile_notice
 
 
-def _compile_notice(kind: str, integ) -> None:
+def _compile_notice(kind: str, integ, frame) -> None:
     """Say on stderr that a large body's kernels are about to compile (once per structure and
     kind of frame), so a first frame that takes minutes is not a silent hang."""
     from .program.atoms import atom_count
 
-    n = sum(atom_count(body) for body, _ in integ._frame["bodies"])
+    n = sum(atom_count(q.body) for q in frame.bodies)
     if n < COMPILE_NOTICE_PRIMITIVES:
         return
-    fk, nb = integ.frame_key(), len(integ._frame["bodies"])
+    fk, nb = integ.frame_key(), len(frame.bodies)
     key = (kind, fk[:len(fk) - nb], tuple(st for _, st in fk[len(fk) - nb:]))  # structures, not ids
     if key in _NOTICED:
         return
     if len(_NOTICED) >= 4096:
         _NOTICED.clear()
     _NOTICED.add(key)
-    # Tracing and compiling the first frame: 0.03-0.08 s a primitive up to ~1,000, more beyond.
+    # The range of tracing and compiling times seen per primitive, growing beyond ~1,000.
     grow = max(1.0, n / 1000) ** 0.5
     lo, hi = 0.03 * n * grow, 0.08 * n * grow
     when = f"{lo:.0f}-{hi:.0f} s" if hi < 120 else f"{lo / 60:.0f}-{hi / 60:.0f} minutes"
@@ -148,12 +168,12 @@ def _prepared(integ, scene):
     try:
         yield frame
     finally:
-        integ._frame = None
+        integ.end_frame()
 
 
 def _attached(frame) -> bool:
     """Whether a body of the prepared frame has a parameter with gradients enabled."""
-    return any(q["grad"] for q in frame["fast"])
+    return any(q.grad for q in frame.bodies)
 
 
 def _call(f, *args):
@@ -200,12 +220,12 @@ def render_frame(scene, spp: int = 1, seed: int = 0, params=None):
             if _attached(frame):
                 return mi.render(scene, spp=spp, seed=seed)
             frozen = _frozen("frame", integ, _render_frozen)
-            _compile_notice("frame", integ)
+            _compile_notice("frame", integ, frame)
             try:
                 return _call(frozen, _key((id(scene), integ.frame_key())), scene, integ.frame_state(),
                              mi.UInt32(seed), spp)
             except RuntimeError as e:
-                _drop_frozen(("frame", id(integ)))
+                _drop_frozen(integ, "frame")
                 _reset_films(scene)
                 if registry_race(e):  # the frame has no side effect: render it in Python
                     return mi.render(scene, spp=spp, seed=seed)
@@ -265,8 +285,7 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0, de
     the plain calls. With the ``sdfcsg`` integrator the step runs through ``dr.freeze``: the first
     call records it (kernels of the primal render, its AD graph and the backward pass), later
     calls replay it with the current parameter values, so the step costs kernel time only
-    (N=64, 512^2, gradients on one centre: about 2.8x the frame decorrelated and 2.2x in one pass,
-    against 9x for the plain calls, see ``benchmarks/``; the first two or three calls record). It re-records when the
+    (see ``benchmarks/``; the first two or three calls record). It re-records when the
     body's structure, the integrator settings, ``spp``, ``decorrelate``, which parameters carry
     gradients, ``params`` or ``loss`` (compared by identity: pass the same objects each step) or
     the types and sizes of ``args`` change.
@@ -301,13 +320,13 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0, de
                 raise ValueError("params: no body parameter has gradients enabled (dr.enable_grad(params[key]) and "
                                  "params.update() before the step)")
             frozen = _frozen("backward", integ, _backward_frozen)
-            _compile_notice("backward", integ)
+            _compile_notice("backward", integ, frame)
             try:
                 value = _call(frozen, _key((id(scene), id(params), integ.frame_key())), scene, params,
                               integ.frame_state(), mi.UInt32(seed), spp, loss, args, decorrelate)
             except RuntimeError as e:
                 # Nothing of a failed recording is kept: the next step records afresh, on clean films.
-                _drop_frozen(("backward", id(integ)))
+                _drop_frozen(integ, "backward")
                 _reset_films(scene)
                 if registry_race(e):  # (gradients may have accumulated: not run again)
                     raise RuntimeError(f"backward_frame(): {REGISTRY_RACE}") from e

@@ -33,7 +33,7 @@ class EditView:
     changed part, grown by the reach of AO, soft shadows and the normal stencil
     (``SphereTracer.edit_margin``). A pixel is re-traced when its camera ray enters such a box
     before its previous hit, or when the shadow ray of that hit toward a delta emitter passes
-    one or leaves the bodies' union box elsewhere than before (``SphereTracer._affected``). Kept
+    one or leaves the bodies' union box elsewhere than before (``sdfcsg.integrators.edits.affected``). Kept
     pixels may differ from a fresh render within the march's tolerance (a march starts at its
     body's box, which an edit may move), not more; re-traced ones are the fresh render's.
 
@@ -88,16 +88,17 @@ class EditView:
 
     # -- internals -------------------------------------------------------------------------------
     def _supported(self, integ, frame) -> bool:
-        from .integrators.sphere_tracer import _is_environment
+        from .integrators.mitsuba_fork import direct_film
+        from .integrators.shading import is_environment
         from .render import mitsuba
         from .tracer.trace import TILE
 
         mi = mitsuba()
         film = self.scene.sensors()[0].film()
         w, h = (int(v) for v in film.crop_size())
-        ok_emitters = all(mi.has_flag(em.flags(), mi.EmitterFlags.Delta) or _is_environment(em)
+        ok_emitters = all(mi.has_flag(em.flags(), mi.EmitterFlags.Delta) or is_environment(em)
                           for em in self.scene.emitters())
-        return (not frozen._attached(frame) and integ._direct_film(film) and w % TILE == 0 and h % TILE == 0
+        return (not frozen._attached(frame) and direct_film(film) and w % TILE == 0 and h % TILE == 0
                 and ok_emitters)
 
     def _render(self, integ, frame):
@@ -107,10 +108,10 @@ class EditView:
         scene = self.scene
         key = frozen._key((id(scene), integ.frame_key()))
         outside, outside_kept = _outside_key(mi, scene, frame)
-        parts = [_parts(body) for body, _ in frame["bodies"]]
+        parts = [_parts(q.body) for q in frame.bodies]
         kept, keys = [], []
-        for (body, _), (_, sizes) in zip(frame["bodies"], parts):
-            k, idx = body.values_key()
+        for q, (_, sizes) in zip(frame.bodies, parts):
+            k, idx = q.body.values_key()
             kept.append(k)
             keys.append(_split(idx, sizes))
         st = self._state
@@ -122,27 +123,27 @@ class EditView:
             boxes, part_boxes = _changed_boxes(parts, keys, st)
             slots = _slots([_grown(box, margin) for box in boxes])
             data, image, t, union = st["data"], st["image"], st["t"], st["union"]
-            grown = [st["union_bounds"], frame["union_bounds"]]
+            grown = [st["union_bounds"], frame.union_bounds]
         else:  # a full frame: one box around everything, nothing to keep
             part_boxes = [[_bounds(item) for item in items] for items, _ in parts]
             slots = _slots([(-np.full(3, trace.BIG), np.full(3, trace.BIG))])
             data, image, t = _blank(mi, integ, scene.sensors()[0].film())
-            union = frame["union_box"]
-            grown = [frame["union_bounds"]] * 2
+            union = frame.union_box
+            grown = [frame.union_bounds] * 2
         shadow = {"union": union, "union_grown": None, "reach_t": mi.Float(max(integ.shadow_softness, 1.0) * margin)}
         dr.make_opaque(shadow["reach_t"])
-        if frame["union_bounds"] is not None:
+        if frame.union_bounds is not None:
             from .tracer.trace import box_param
 
             shadow["union_grown"] = [box_param(lo - margin, hi + margin) for lo, hi in grown]
         f = frozen._frozen("edit", integ, _edit_frozen) if frozen.FREEZE else _edit_frozen
         if not incremental:
-            frozen._compile_notice("edit", integ)
+            frozen._compile_notice("edit", integ, frame)
         try:
             img, data, image, t, mask = frozen._call(f, key, scene, integ.frame_state(), data, image, t, slots,
                                                      shadow, mi.UInt32(self.seed))
         except RuntimeError as e:
-            frozen._drop_frozen(("edit", id(integ)))
+            frozen._drop_frozen(integ, "edit")
             if not frozen.registry_race(e):
                 err = frozen.recording_error(e, "EditView.render()")
                 if err is e:
@@ -152,8 +153,8 @@ class EditView:
             img, data, image, t, mask = _edit_frozen(key, scene, integ.frame_state(), data, image, t, slots, shadow,
                                                      mi.UInt32(self.seed))
         self._state = {"key": key, "outside": outside, "keys": keys, "kept": (kept, outside_kept),
-                       "part_boxes": part_boxes, "data": data, "image": image, "t": t, "union": frame["union_box"],
-                       "union_bounds": frame["union_bounds"], "margin": new_margin}
+                       "part_boxes": part_boxes, "data": data, "image": image, "t": t, "union": frame.union_box,
+                       "union_bounds": frame.union_bounds, "margin": new_margin}
         self._mask = mask
         self.incremental = incremental
         return img
@@ -176,29 +177,25 @@ def _changed_boxes(parts, keys, st):
 def _blank(mi, integ, film):
     """(block, image, hit distances) before a full frame. An RGB(A) film's image comes out of
     the kernel and only it is kept (the block, for the film, would cost another copy of the
-    image per frame, ~0.7 ms at 512^2)."""
+    image per frame)."""
     w, h = (int(v) for v in film.crop_size())
-    c = integ.direct_channels(film)
-    direct = integ.develops_directly(film)
+    from .integrators.mitsuba_fork import develops_directly, direct_channels
+
+    c = direct_channels(integ, film)
+    direct = develops_directly(film)
     data = None if direct else dr.zeros(mi.Float, w * h * c)
     image = dr.zeros(mi.Float, w * h * (c - 1)) if direct else None
     return data, image, dr.full(mi.Float, dr.inf, w * h)
 
 
 def _edit_frozen(key, scene, state, data, image, t, boxes, shadow, seed):
-    # ``shadow``: the previous union box and what _affected needs with it (see SphereTracer._affected).
-    # ``key`` and ``state`` as in sdfcsg.frozen._render_frozen: inputs only, so that a new
-    # structure or new variables re-trace.
-    from .render import mitsuba
+    # ``shadow``: the previous union box and what the affected lanes' test needs with it
+    # (sdfcsg.integrators.edits.affected). ``key`` and ``state`` as in
+    # sdfcsg.frozen._render_frozen: inputs only, so that a new structure or new variables re-trace.
+    from .integrators.edits import EditInput
 
-    integ = scene.integrator()
-    integ._frame["keep"] = {"data": data, "image": image, "t": t, "boxes": boxes, **shadow}
-    try:
-        img = mitsuba().render(scene, spp=1, seed=seed)
-        out = integ._frame.pop("keep_out")
-    finally:
-        integ._frame.pop("keep", None)
-    return img, out["data"], out["image"], out["t"], out["mask"]
+    img, out = scene.integrator().render_edit(scene, EditInput(data, image, t, boxes, **shadow), seed)
+    return img, out.data, out.image, out.t, out.mask
 
 
 def _parts(body):
@@ -271,7 +268,7 @@ def _outside_key(mi, scene, frame) -> tuple:
     """What an incremental frame assumes unchanged besides the bodies: the sensors', emitters'
     and native shapes' parameters (variables by JIT index, other values by value), and the
     variables to hold while the key is kept."""
-    proxies = {pid for _, pid in frame["bodies"]}
+    proxies = {q.proxy for q in frame.bodies}
     from .integrators.csg_shape import shape_index
 
     objs = list(scene.sensors()) + list(scene.emitters())

@@ -1,6 +1,6 @@
 """Frozen frames and differentiable steps (sdfcsg.frozen) against the plain Mitsuba calls."""
 
-# Private: frozen._FROZEN/_key/_KEYS (no public recording count or key table); integ._frame = None (no end-frame call).
+# Private: frozen._key/_KEYS (no public key table).
 
 import drjit as dr
 import numpy as np
@@ -57,8 +57,7 @@ def _with_grad(key):
 
 
 def _recordings(scene):
-    f = frozen._FROZEN.get(("backward", id(scene.integrator())))
-    return 0 if f is None else f.n_recordings
+    return frozen.recordings(scene, "backward")
 
 
 def test_backward_frame_equals_the_plain_step_as_values_change(variant):
@@ -87,9 +86,9 @@ def test_backward_frame_equals_the_plain_step_as_values_change(variant):
 def test_replays_equal_the_plain_step_between_detached_frames(variant, monkeypatch, decorrelate,
                                                               unroll_atoms):
     # unroll_atoms 0: the recording batches the attached taps too, as for bodies of many atoms.
-    from sdfcsg.integrators import sphere_tracer
+    from sdfcsg.integrators import surface
 
-    monkeypatch.setattr(sphere_tracer, "UNROLL_ATOMS", unroll_atoms)
+    monkeypatch.setattr(surface, "UNROLL_ATOMS", unroll_atoms)
     # Recordings hold the atom dispatch of sdfcsg.program.atoms; a first version built on dr.switch
     # replayed varying gradients, interleaved with detached frames as here.
     mi = mitsuba()
@@ -131,7 +130,7 @@ def _kernels_of_last_step(scene, sp, key, value, target, steps=3):
 def test_many_atoms_with_gradients_batch_the_attached_taps(variant, monkeypatch):
     # Above UNROLL_GRAD_ATOMS atoms with gradients the recording batches the pixel-normal and AO
     # taps (kernels of their own, 8 lanes per point) instead of unrolling them: same gradients.
-    from sdfcsg.integrators import sphere_tracer
+    from sdfcsg.integrators import surface
 
     mi = mitsuba()
     target = mi.render(_scene(_body()), spp=1, seed=0)
@@ -139,7 +138,7 @@ def test_many_atoms_with_gradients_batch_the_attached_taps(variant, monkeypatch)
     value = (0.12, 0.02, 0.0)
     out = {}
     for limit in (1, 0):  # one atom (the hole) carries gradients
-        monkeypatch.setattr(sphere_tracer, "UNROLL_GRAD_ATOMS", limit)
+        monkeypatch.setattr(surface, "UNROLL_GRAD_ATOMS", limit)
         scene = _scene(_body())
         out[limit] = _kernels_of_last_step(scene, mi.traverse(scene), key, value, target)
     plain_scene = _scene(_body())
@@ -247,10 +246,10 @@ def test_primal_pass_of_an_attached_frame_is_the_detached_image(variant):
     integ = scene.integrator()
     frame = integ.prepare_frame(scene)
     try:
-        assert frame["fast"][0]["grad"]
+        assert frame.bodies[0].grad
         got = np.array(mi.render(scene, spp=1, seed=3))
     finally:
-        integ._frame = None
+        integ.end_frame()
     np.testing.assert_array_equal(got, want)
 
 
@@ -337,7 +336,7 @@ def test_frozen_frames_replay_over_new_seeds_and_edits(variant):
     for i in range(7):
         body.set_params({"ball.radius": 0.4 + 0.01 * i})
         frozen.render_frame(scene, spp=1, seed=i)
-        counts.append(frozen._FROZEN[("frame", id(scene.integrator()))].n_recordings)
+        counts.append(frozen.recordings(scene, "frame"))
     # Seeds and parameter values are opaque inputs from the first call: no recording for them.
     assert counts[-1] == counts[-3] and counts[-1] <= 2
 

@@ -1,6 +1,6 @@
 """The sdfcsg integrator plugin: parameters, traversal, mixing with native shapes, radiometry, AD."""
 
-# Private: SphereTracer._direct_block/_direct_film (no public switch of the direct path); _frame = None (ends a frame).
+# Monkeypatched: sdfcsg.integrators.mitsuba_fork.direct_block/direct_film (no public switch of the direct path).
 
 import drjit as dr
 import mitsuba as mi
@@ -103,9 +103,9 @@ def test_primary_rays_are_generated_in_4x4_pixel_tiles(res, spp, crop, tiled):
     ("mask", "rgb", (4, 2, 8, 8), 1), (None, "rgba", None, 2), ("depth", "rgb", (0, 0, 12, 8), 1),
     ("depth", "luminance", None, 1), (None, "xyz", None, 1)])
 def test_frames_written_directly_equal_imageblock_splats(aov, pixel_format, crop, spp, monkeypatch):
-    # One sample per pixel skips ImageBlock.put (SphereTracer._direct_block): the image must be
+    # One sample per pixel skips ImageBlock.put (mitsuba_fork.direct_block): the image must be
     # the one Mitsuba's splatting gives, bit for bit.
-    from sdfcsg.integrators.sphere_tracer import SphereTracer
+    from sdfcsg.integrators import mitsuba_fork
 
     body = sc.box(0.9) - sc.sphere(0.5, center=(0.3, -0.4, 0.2))
     d = scene_dict(body, camera=sc.Camera(origin=(2.5, -3.0, 1.8)), resolution=(16, 12), spp=spp)
@@ -118,10 +118,10 @@ def test_frames_written_directly_equal_imageblock_splats(aov, pixel_format, crop
     got = np.array(mi.render(scene, spp=spp, seed=3))
     held = np.array(scene.sensors()[0].film().develop())  # the film holds the same frame
     calls = []
-    orig = SphereTracer._direct_block
-    monkeypatch.setattr(SphereTracer, "_direct_block", lambda *a: calls.append(1) or orig(*a))
+    orig = mitsuba_fork.direct_block
+    monkeypatch.setattr(mitsuba_fork, "direct_block", lambda *a: calls.append(1) or orig(*a))
     again = np.array(mi.render(scene, spp=spp, seed=3))
-    monkeypatch.setattr(SphereTracer, "_direct_film", staticmethod(lambda film: False))
+    monkeypatch.setattr(mitsuba_fork, "direct_film", lambda film: False)
     want = np.array(mi.render(scene, spp=spp, seed=3))
     assert got.shape == want.shape and np.isfinite(got).all()
     np.testing.assert_array_equal(got, want)
@@ -414,33 +414,33 @@ def test_unchanged_body_keeps_its_prepared_frame_values():
     def prepared(i=integ, s=scene):
         try:
             frame = i.prepare_frame(s)
-            q = frame["fast"][0]
-            q["union"] = dr_.detail.collect_indices(list(frame["union_box"]))
-            return q, dr_.detail.collect_indices(list(q["box"]) + q["vars"])
+            q = frame.bodies[0]
+            union = dr_.detail.collect_indices(list(frame.union_box))
+            return (q, union), dr_.detail.collect_indices(list(q.box) + q.vars)
         finally:
-            i._frame = None
+            i.end_frame()
 
-    (a, ia), (b, ib) = prepared(), prepared()
-    assert ia == ib and b["box"] is a["box"]  # same parameter variables: the same box variables
-    assert b["union"] == a["union"]  # and the same union box (per integrator)
+    ((a, a_union), ia), ((b, b_union), ib) = prepared(), prepared()
+    assert ia == ib and b.box is a.box  # same parameter variables: the same box variables
+    assert b_union == a_union  # and the same union box (per integrator)
     _, i2 = prepared(integ2, other)
     assert i2 == ia  # shared with the other integrator, which must see the current ones
     body.set_params({"cube.center": (0.7, 0.0, 0.0)})
-    c, ic = prepared()
-    assert ic != ia and c["bounds"][1][0] > a["bounds"][1][0] and c["union"] != a["union"]
+    (c, c_union), ic = prepared()
+    assert ic != ia and c.bounds[1][0] > a.bounds[1][0] and c_union != a_union
     _, i2 = prepared(integ2, other)
     assert i2 == ic
     sp = mi.traverse(scene)
     dr.enable_grad(sp[param_key("ball.radius")])
     sp.update()
-    d, _ = prepared()
-    assert d["grad"] and not c["grad"]
+    (d, _), _ = prepared()
+    assert d.grad and not c.grad
     # Edits made in place through mi.traverse are seen too.
     sp[param_key("cube.center")] = mi.Vector3f(0.0, 0.0, 0.0)
     dr.disable_grad(sp[param_key("ball.radius")])
     sp.update()
-    e, _ = prepared()
-    assert e["bounds"][1][0] < c["bounds"][1][0]
+    (e, _), _ = prepared()
+    assert e.bounds[1][0] < c.bounds[1][0]
     # Frames of both integrators after the edits are those of a fresh scene.
     fresh = render_loaded(_load(body), spp=1, aov="depth")
     np.testing.assert_array_equal(render_loaded(scene, spp=1, aov="depth"), fresh)
@@ -460,10 +460,10 @@ def _bind_every_body(d):
 
 def _boxes_limit(monkeypatch, limit):
     """The integrator's atom boxes for up to ``limit`` atoms with gradients, however large."""
-    from sdfcsg.integrators import sphere_tracer
+    from sdfcsg.integrators import frame
 
-    monkeypatch.setattr(sphere_tracer, "GRAD_BOXES", limit)
-    monkeypatch.setattr(sphere_tracer, "GRAD_BOXES_FILL", 1e9)
+    monkeypatch.setattr(frame, "GRAD_BOXES", limit)
+    monkeypatch.setattr(frame, "GRAD_BOXES_FILL", 1e9)
 
 
 def _l2_step(scene, keys, one_pass):
@@ -600,7 +600,7 @@ def test_a_second_body_with_gradients_leaves_the_first_bodys_gradient(one_pass):
 def test_atom_boxes_are_used_only_where_they_can_skip_work(monkeypatch):
     # A subtracted part's box is the kept part's (here the whole body): no boxes, every lane
     # does the work; a small part's box is kept, up to GRAD_BOXES atoms with gradients.
-    from sdfcsg.integrators import sphere_tracer
+    from sdfcsg.integrators import frame as frame_mod
 
     body = (sc.box(1.6, name="cube") - sc.cylinder(0.3, 3.0, name="hole")) | sc.sphere(0.2, center=(1.2, 0, 0),
                                                                                          name="ball")
@@ -615,8 +615,8 @@ def test_atom_boxes_are_used_only_where_they_can_skip_work(monkeypatch):
             dr.enable_grad(params[param_key(k)])
         params.update()
         frame = integ.prepare_frame(scene)
-        integ._frame = None
-        return frame["fast"][0]["grad_boxes"]
+        integ.end_frame()
+        return frame.bodies[0].grad_boxes
 
     assert boxes(["hole.radius"]) is None
     got = boxes(["ball.center"])
@@ -624,7 +624,7 @@ def test_atom_boxes_are_used_only_where_they_can_skip_work(monkeypatch):
     np.testing.assert_allclose(np.array(got[0][0]).ravel(), [1.0, -0.2, -0.2], atol=1e-4)
     assert boxes(["cube.size"]) is None
     assert boxes([]) is None
-    monkeypatch.setattr(sphere_tracer, "GRAD_BOXES", 0)
+    monkeypatch.setattr(frame_mod, "GRAD_BOXES", 0)
     assert boxes(["ball.center"]) is None
 
 
@@ -666,5 +666,5 @@ def test_preparing_a_frame_launches_no_kernel():
         kernels = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
-        integ._frame = None
+        integ.end_frame()
     assert kernels == []

@@ -193,6 +193,13 @@ def test_coverage_gradient_matches_fd(rays, case):
     assert np.all(np.abs(g - fd) < tol * scale + 2e-3), (case, g, fd)
 
 
+def _soft_shadow_attached(sdf, o, d, t_min, t_max, *, k):
+    """trace.soft_shadow with the derivative of vis.shadow_derivative (the integrator's composition)."""
+    _, res, t_arg = trace.soft_shadow(sdf, o, d, t_min, t_max, k=k, max_steps=64, min_step=1e-3, max_step=0.5,
+                                      return_argmin=True)
+    return vis.shadow_derivative(lambda p, _t: sdf(p), o, d, res, t_arg, k=k)
+
+
 def test_soft_shadow_attached_primal_and_gradient():
     occ = sc.sphere(0.5, center=(0, 0, 1.0), name="occ")
     x = np.linspace(-0.9, 0.9, 64).astype(np.float32)
@@ -201,7 +208,7 @@ def test_soft_shadow_attached_primal_and_gradient():
     ref = trace.soft_shadow(occ.sdf, o, d, Float(0.01), Float(4.0), k=8.0)
     p = occ.params()["occ.radius"]
     dr.enable_grad(p)
-    att = vis.soft_shadow_attached(occ.sdf, o, d, Float(0.01), Float(4.0), k=8.0)
+    att = _soft_shadow_attached(occ.sdf, o, d, Float(0.01), Float(4.0), k=8.0)
     np.testing.assert_array_equal(np.array(dr.detach(att)), np.array(ref))
     dr.backward(dr.sum(att))
     g = float(dr.grad(p)[0])

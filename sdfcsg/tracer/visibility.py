@@ -1,76 +1,11 @@
-"""Visibility gradients of sphere-traced SDFs: silhouettes, hit points and soft shadows.
+"""Visibility gradients of sphere-traced SDFs: silhouettes, hit points, creases and soft shadows.
 
-The hit point re-attached with the implicit step differentiates what a ray *sees*, but not
-*whether* it sees the body: when a sphere grows, pixels just outside its silhouette switch from
-background to surface, a step in the image that point-sampled AD misses entirely (for a bright
-sphere on a dark background the interior term alone has the wrong sign). This module supplies
-the missing boundary term and a more careful interior term. The Dr.Jit functions are pure (no
-Mitsuba); :func:`silhouette_term` is the glue the ``sdfcsg`` integrator calls.
-
-**Soft silhouette term** (:func:`near_miss_trace`, :func:`silhouette_weight`). Every ray that
-misses the body (or passes close to one part of it before hitting another) records the
-smallest local minimum ``s = min_t f(o + t d)`` of the distance along it and where it occurs.
-``s`` is a smooth, signed-distance-like function of the ray near the silhouette: for a sphere
-``s = b - r`` exactly (``b``: distance from the ray to the centre). The term
-
-    ``L += (w - detach(w)) * detach(L_surf - L)``,   ``w = (1 - x) exp(-x)``, ``x = (s - eps t) / width``
-
-adds nothing to the image, but its derivative ``w'(s) ds/dθ (L_surf - L)`` integrated over the
-image plane across the edge equals ``(L_in - L_out) * (edge velocity)``, the exact boundary
-derivative: with ``s`` linear in the image-plane distance ``u`` from the edge,
-``∫_0^∞ w'(s(u)) du = -1 / (ds/du)`` and the edge moves by ``-(ds/dθ)/(ds/du)``. The kernel
-``-w' = (2 - x) exp(-x) / width`` has unit mass and zero first moment, so what varies linearly
-across the band (the band's length outside a curved silhouette, ``L_surf``, the slope of ``s``)
-cancels: the bias is O(width^2) (a plain ``exp(-x)`` kernel gives O(width): 4% on a sphere
-seen at one pixel width per 1/20 of its radius). ``width`` is one pixel at the near-miss distance
-(from the ray differential). ``ds/dθ = ∂f/∂θ(p*)`` at the detached minimiser ``p*`` (envelope
-theorem), so one attached SDF evaluation per ray suffices and memory does not depend on the
-number of tracing steps. ``L_surf`` is the primal shading where the silhouette begins (see
-:func:`_surface_radiance`), ``L`` what the ray actually sees (background, or a surface further
-back). Measured: a sphere's radius/centre gradients within 1-10% of finite differences.
-
-**Interior term** (:func:`reattach`). The implicit step ``dt/dθ = -∂f/∂θ / dot(grad f, d)``
-taken at a Newton-refined hit point with a fine stencil, faded out at grazing hits, and
-dropped (shading detached) for rays that pass an edge within the hit tolerance: the plain step
-at the tracer's stopping point differentiates the nearest *edge* and puts ``1/cos`` spikes along
-every silhouette edge.
-
-**Creases** (:func:`pixel_normal`). The shading's derivative goes through a normal from a
-stencil about a pixel wide (:func:`pixel_stencil`), its value through the renderer's fine one.
-Across a crease (box edges, CSG seams) the image jumps; the fine stencil's sub-pixel blend band
-turned that jump into a derivative of huge variance (box centre 3x off, sign flipping with the
-seed), the pixel-wide blend spreads the same ``(L_a - L_b) * velocity`` over about a pixel. At a
-sharp silhouette the silhouette term's ``L_surf`` is that image's limit (the faces' blend at
-the edge), so the two terms pair; a face turned away from a light counts as unshadowed in the
-blend (its shadow factor is irrelevant to its black value), so the blend toward it is continuous.
-
-**Soft shadows** (:func:`shadow_derivative`). The renderer's SDF shadow is itself smooth
-(``min_i k f(x_i) / t_i`` over the shadow march), so it needs no boundary term: re-attaching
-``k f / t`` at the minimising step of the primal shadow march (``trace.soft_shadow(...,
-return_argmin=True)``) gives the derivative of the shadow factor w.r.t. the SDF parameters and
-the shading point (envelope theorem), with no second march.
-
-**Cost.** Every attached SDF evaluation takes its value from the detached pruned evaluator and
-its derivatives from the one atom of the tree that value belongs to (:mod:`sdfcsg.program.atoms`): the
-backward pass differentiates a primitive per lane, not the tree. In differentiable frames the
-integrator stores (``dr.schedule``) the detached marches, the value of every attached SDF tap and
-the detached weights (shadow factors, AO, the silhouette's radiance jump), so that no backward
-kernel recomputes them. The silhouette march uses the pruned evaluator with a per-lane cutoff
-above the kernel's reach and refines only minima that can fall in it.
-
-Handled: silhouettes of the CSG bodies against the background or a surface behind them
-(occlusion contours included), in the radiance and in the mask AOV; creases between visible
-faces; soft SDF shadows. Not handled: silhouettes of native Mitsuba shapes, hard (native)
-shadow boundaries. AO is differentiated through its taps (:func:`ambient_occlusion_attached`).
-Measured (48x48, 64 spp, two smooth weight images, against central FD;
-``tests/test_gradients.py``, re-measured 2026-12-12): 18 of 20 scenes within 0.7-29% (a cone's
-radius 4%, a smooth union's blend radius 5%, a hole's radius 29%); a box's rotation 34% low and
-a hole's centre seen at a grazing angle through its rim 21% low, both shrinking with resolution.
-The implicit step differentiates ``f`` *on* the surface, so every SDF needs a defined parameter
-derivative there (``tests/test_primitives.py``). The kernels spread derivatives over about a pixel: at 32x32 the
-sphere-centre fit still carries a 1% bias; at 64x64 fits recover 9 of 10 test scenes within
-0.52% (``sdfcsg.fit``'s one-pass steps; 0.12% decorrelated). A warp-field reparameterization
-(Vicini et al. 2022) is not implemented.
+Pure Dr.Jit. The soft silhouette term (:func:`near_miss_trace`, :func:`silhouette_weight`) adds a
+zero-valued coverage ``w(s) - detach(w(s))`` of near-miss rays whose derivative is the boundary
+derivative of what they see; :func:`reattach` differentiates hit distances (the implicit step at a
+refined hit point); :func:`pixel_normal` gives creases a pixel-wide normal for the shading's
+derivative; :func:`shadow_derivative` re-attaches a soft shadow's minimum. The ``sdfcsg``
+integrator applies them to a frame (``sdfcsg.integrators.silhouette``).
 """
 
 from __future__ import annotations
@@ -318,6 +253,11 @@ def silhouette_weight(sdf, o, d, t_star, s, found, width, eps=1e-4, normal_eps=1
     silhouette lies at ``s = eps * t`` and the kernel starts there (else it loses ``1 - exp(-eps t /
     width)`` of its mass, a few percent for narrow kernels).
 
+    Integrated across the edge, ``w'(s) ds/dθ`` gives the exact boundary derivative
+    ``(L_in - L_out) * (edge velocity)``: the kernel ``-w' = (2 - x) exp(-x) / width`` has unit mass
+    and zero first moment, so what varies linearly across the band cancels (bias O(width^2)), and
+    ``ds/dθ = ∂f/∂θ(p*)`` at the detached minimiser (envelope theorem): one attached evaluation.
+
     ``f_lanes`` (optional, ``p -> (f, mask)``): the attached evaluation and the lanes whose ``f``
     carries a derivative (:meth:`sdfcsg.program.atoms.AttachedSDF.evaluate` with ``lanes``). ``band`` then
     leaves out the others: their ``dw`` has no derivative whatever the radiance jump, so nobody
@@ -473,129 +413,6 @@ def shadow_derivative(sdf_attached, o, d, res, t_arg, *, k=16.0, attach_min_t=AT
     return trace.penumbra(dr.detach(res) + dr.select(moved, r_att - dr.detach(r_att), 0.0))
 
 
-def soft_shadow_attached(sdf, o, d, t_min, t_max, active=True, *, k=16.0, max_steps=64, min_step=1e-3,
-                         max_step=0.5, attach_min_t=ATTACH_MIN_T, sdf_attached=None):
-    """:func:`sdfcsg.tracer.trace.soft_shadow` with derivatives w.r.t. the SDF parameters and ``o``.
-
-    Same primal value (bit for bit); the derivative is :func:`shadow_derivative`'s.
-    ``sdf_attached``: the (exact, differentiable) SDF for the one attached evaluation when the
-    march uses a faster detached one (default: ``sdf``).
-    """
-    _, res, t_arg = trace.soft_shadow(sdf, o, d, t_min, t_max, active, k=k, max_steps=max_steps, min_step=min_step,
-                                      max_step=max_step, return_argmin=True)
-    f = sdf_attached or sdf
-    return shadow_derivative(lambda p, _t: f(p), o, d, res, t_arg, k=k, attach_min_t=attach_min_t)
-
-
-# ---------------------------------------------------------------------------------------------
-# Integrator glue (duck-typed on the ``sdfcsg`` integrator, so this module stays Mitsuba-free)
-# ---------------------------------------------------------------------------------------------
-
-def silhouette_term(integrator, scene, sampler, bodies, ray, t_first, L, active, *, width_px=WIDTH_PX,
-                    fallback_width=0.01):
-    """Zero-valued radiance and coverage terms carrying the silhouette derivative of ``L``.
-
-    ``bodies``: the integrator's ``[(node, proxy id)]``; ``t_first``: detached distance of what
-    each ray sees (inf on a miss); ``L``: its radiance. The kernel width is ``width_px`` pixels at
-    the near-miss distance (from the ray differential; ``fallback_width`` world units without one).
-    ``L_surf`` is the primal shading of the silhouette point (see :func:`_surface_radiance`).
-    Returns ``(dL, dmask)``, both 0 in value: add them to the radiance and to the mask AOV.
-    :func:`silhouette_bands` and :func:`silhouette_apply` are its two halves (the bands need no
-    radiance: a caller can shade knowing them).
-    """
-    parts = silhouette_bands(integrator, bodies, ray, t_first, active, width_px=width_px,
-                             fallback_width=fallback_width)
-    return silhouette_apply(integrator, scene, sampler, bodies, parts, t_first, L)
-
-
-def silhouette_bands(integrator, bodies, ray, t_first, active, *, width_px=WIDTH_PX, fallback_width=0.01):
-    """The near-miss half of :func:`silhouette_term`: per body ``(dw, band, p_surf, n_surf, t_star,
-    width, sdf, sdf_albedo, o)``, where ``band`` marks the rays whose silhouette weight ``dw`` can
-    carry a derivative (see :func:`silhouette_weight`)."""
-    import mitsuba as mi  # the integrator's variant is set by now
-
-    o, d = mi.Point3f(dr.detach(ray.o)), mi.Vector3f(dr.detach(ray.d))
-    pix = None
-    if getattr(ray, "has_differentials", False):
-        pix = pixel_width(d, mi.Vector3f(ray.d_x), mi.Vector3f(ray.d_y))
-    t_first = dr.detach(t_first)
-    frame = getattr(integrator, "_frame", None)
-    store = getattr(integrator, "_store", None)
-    parts = []
-    for i, (body, _) in enumerate(bodies):
-        sdf, sdf_albedo = body._eval, body.sdf_albedo
-        if frame is not None:  # the per-frame boxes (opaque variables: fine for frozen renders)
-            if not frame["fast"][i]["nonempty"]:
-                continue
-            blo, bhi = frame["fast"][i]["box"]
-            sdf, sdf_albedo, cutoff = _near_miss_sdf(frame["fast"][i]["sdf"], body, o, pix, width_px,
-                                                     fallback_width)
-            # The weight's one attached evaluation: derivatives from the atom selected, and the
-            # lanes where there is one.
-            att = integrator.attached_sdf(frame["fast"][i])
-
-            def f_lanes(p, att=att, cutoff=cutoff):
-                g, _, carries = att.evaluate(p, None if cutoff is None else cutoff(p), lanes=True)
-                if store is not None:  # not re-evaluated by the backward kernels
-                    store(g)
-                return g, carries
-        else:
-            lo, hi = body.bounds()
-            if not all(a <= b for a, b in zip(lo, hi)):
-                continue
-            blo, bhi = trace.box_param(lo, hi)
-            f_lanes = None
-        tn, tf = trace.ray_box(o, d, blo, bhi)
-        # Near misses lie up to CUTOFF widths outside the body: grow the box by that much.
-        far = dr.minimum(dr.maximum(tf, 0.0), trace.BIG)
-        pad = CUTOFF * (width_px * pix * far if pix is not None else Float(fallback_width)) + 1e-3
-        tn, tf = trace.ray_box(o, d, blo - pad, bhi + pad)
-        t0, t1 = dr.maximum(tn, 0.0), dr.minimum(tf, t_first)
-        if pix is not None:  # only near misses closer than CUTOFF kernel widths count (the band)
-            def reach(t):
-                return (CUTOFF * width_px) * pix * t
-        else:
-            def reach(t):
-                return Float(CUTOFF * fallback_width)
-        marched = active & (t0 <= t1)
-        boxes = frame["fast"][i].get("grad_boxes") if frame is not None else None
-        if boxes is not None:
-            # Only grazes of atoms with gradients count (the weight's lanes): a ray that passes
-            # none of their boxes within the band has no derivative here, whatever it grazes.
-            marched &= ray_near_boxes(o, d, t0, t1, boxes, reach(t1) + 1e-3)
-        _, hit, t_star, s, found = near_miss_trace(sdf, o, d, t0, t1, marched,
-                                                   max_steps=integrator.max_steps, eps=integrator.eps,
-                                                   min_step=integrator.min_step, t_hit=t_first, reach=reach)
-        width = width_px * pix * t_star if pix is not None else Float(fallback_width)
-        found &= t_star < t_first  # a graze in front of what the ray sees (a miss: inf)
-        dw, band, p_surf, n_surf = silhouette_weight(sdf, o, d, t_star, s, found, width, eps=integrator.eps,
-                                                     normal_eps=integrator.normal_eps, f_lanes=f_lanes)
-        parts.append((dw, band, p_surf, n_surf, t_star, width, sdf, sdf_albedo, o))
-    return parts
-
-
-def silhouette_apply(integrator, scene, sampler, bodies, parts, t_first, L):
-    """The shading half of :func:`silhouette_term`: ``(dL, dmask)`` from the bands of
-    :func:`silhouette_bands` and the radiance ``L`` of each ray (read on the band lanes only)."""
-    import mitsuba as mi
-
-    dL, dmask = mi.Color3f(0.0), mi.Float(0.0)
-    L_d = dr.detach(L)
-    t_first = dr.detach(t_first)
-    store = getattr(integrator, "_store", None)
-    for dw, band, p_surf, n_surf, t_star, width, sdf, sdf_albedo, o in parts:
-        with dr.suspend_grad():
-            L_surf, ok = _surface_radiance(integrator, scene, sampler, bodies, sdf, sdf_albedo, o, p_surf, n_surf,
-                                           t_star, dr.detach(width), band)
-        band = band & ok
-        jump = dr.select(band, L_surf - L_d, 0.0)
-        if store is not None:
-            store(jump, band, width)
-        dL += dr.select(band, dw * jump, 0.0)
-        dmask += dr.select(band & ~dr.isfinite(t_first), dw, 0.0)
-    return dL, dmask
-
-
 def near_boxes(p, boxes, r):
     """Lanes where an atom bounded by one of ``boxes`` may be selected with a value below ``r``
     (``>= 0``): ``alpha dist(p, [lo, hi]) - beta <= r`` for some ``(lo, hi, alpha, beta)``
@@ -617,53 +434,3 @@ def ray_near_boxes(o, d, t0, t1, boxes, r):
         tn, tf = trace.ray_box(o, d, lo - pad, hi + pad)
         m |= dr.maximum(tn, t0) <= dr.minimum(tf, t1)
     return m
-
-
-def _near_miss_sdf(pruned, body, o, pix, width_px, fallback_width):
-    """The frame's evaluator for the silhouette term, exact wherever a near miss can count:
-    ``(sdf, sdf_albedo, cutoff)``, ``cutoff``: its per-lane cutoff ``p -> Float`` (None: exact).
-
-    A near miss counts below ``CUTOFF`` kernel widths, ``CUTOFF * width_px * pix * t`` at distance
-    ``t`` from the ray origin; the pruned evaluator with a per-lane cutoff above that (and above
-    its own tracing cutoff, for the normals) returns the exact distance there and a lower bound
-    elsewhere, which keeps the march safe and adds no minimum that could count.
-    """
-    if not callable(getattr(pruned, "box_variables", None)):
-        return body._eval, body.sdf_albedo, None  # not pruned (``prune=false``): the plain tree
-
-    c = pruned.cutoff
-    base = Float(c) if isinstance(c, (int, float)) else Float(0.0)
-    o = dr.detach(o)
-
-    def reach(p):
-        if pix is None:
-            r = Float(2.0 * CUTOFF * fallback_width)
-        else:
-            r = 2.0 * CUTOFF * width_px * dr.detach(pix) * dr.norm(dr.detach(p) - o)
-        return dr.maximum(r, base)
-    return (lambda p: pruned(p, cutoff=reach(p))), (lambda p: pruned.sdf_albedo(p, cutoff=reach(p))), reach
-
-
-def _surface_radiance(integrator, scene, sampler, bodies, sdf, sdf_albedo, o, p_surf, n_surf, t_star, width, active):
-    """Detached radiance of the silhouette's near side: the primal shading where it begins.
-
-    The boundary term needs the limit of the image from inside the silhouette: the shading of
-    the outermost rays the tracer counts as hits, which stop ``eps t`` off the surface, radially
-    out of it (``p_surf + n eps t``), with the renderer's own stencil normal there. On a smooth
-    silhouette the normal turns like the square root of the depth, so a companion ray shifted
-    by any finite amount would shade the wrong normal. The normal is :func:`pixel_normal`'s
-    (widest stencil): the limit of the image whose derivative the interior term takes, which at
-    a sharp edge blends the visible face with the hidden one (see the module docstring).
-    """
-    import mitsuba as mi
-
-    p_in = p_surf + n_surf * (integrator.eps * dr.maximum(t_star, 1e-3))
-    # The interior derivative is that of the shading with pixel-wide normals (pixel_normal):
-    # the silhouette's jump is from that image's limit, the blend of the faces at an edge.
-    n = pixel_normal(sdf, p_in, width * (NORMAL_PX * OBLIQUE_MAX / WIDTH_PX), integrator.normal_eps,
-                     active=mi.Bool(active))
-    _, albedo = sdf_albedo(p_in)
-    point = trace.Hit(mi.Bool(active), mi.Float(t_star), mi.Point3f(p_in), mi.Vector3f(n), mi.Color3f(albedo),
-                 mi.Color3f(0.0))
-    L, _ = integrator.shade(scene, sampler, bodies, point, mi.Bool(active))
-    return L, mi.Bool(active)

@@ -1,0 +1,294 @@
+"""The per-frame state of the ``sdfcsg`` integrator, as explicit objects.
+
+:func:`prepare_frame` computes what a frame reads from parameter values (bounds, pruning boxes,
+precision floors) outside the kernels and returns a :class:`Frame` of :class:`BodyFrame` s, which
+the tracing, shading and silhouette code take as an argument. A frozen render
+(``sdfcsg.frozen.render_frame``) prepares it first, so the render itself replays without Python.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass, field
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from sdfcsg.program import accel, atoms
+from sdfcsg.program.nodes import cached
+from sdfcsg.tracer import trace
+
+from .csg_shape import BOUNDS_PAD, shape_index
+
+#: Bodies with at most this many atoms carrying gradients skip derivative work on lanes that are
+#: provably far from all of them (their boxes are tested per lane); more: every lane does it.
+GRAD_BOXES = 16
+#: ... unless their boxes (clipped to the body's) fill more than this fraction of the body's box.
+GRAD_BOXES_FILL = 0.5
+#: Extent of an unbounded box side in :func:`diagonal` (the reach of soft shadows of half-spaces).
+UNBOUNDED_DIAGONAL = 1e5
+#: Bodies must span at least this many float32 ulps of their coordinates (see :func:`precision_floors`).
+PRECISION_CELLS = 256
+
+
+@dataclass(eq=False)
+class BodyFrame:
+    """One body of a prepared frame: its bounds, tracing box and evaluators."""
+
+    body: object  #: the user's node
+    proxy: int  #: Mitsuba registry index of its proxy shape
+    bounds: tuple  #: (lo, hi) float64 bounds of the body
+    box: tuple  #: opaque (lo, hi) tracing box (bounds padded by BOUNDS_PAD)
+    nonempty: bool
+    grad: bool  #: a parameter carries gradients
+    sdf: object  #: the frame's evaluator (pruned, or the plain tree)
+    reach: object  #: ``p -> f``, exact below ``reach_cutoff`` (AO, shadows)
+    reach_cutoff: object
+    albedo: object  #: ``p -> (f, albedo)``
+    vars: list  #: the pruning boxes' variables
+    grad_boxes: list | None = None  #: bounds of the atoms with gradients (see :func:`grad_boxes`)
+    attached: bool = False  #: per sample() call: derivatives wanted from this body
+    _att: object = None
+
+    def attached_sdf(self):
+        """The differentiable evaluator: the value of the frame's evaluator, derivatives from the
+        atom selected (sdfcsg.program.atoms)."""
+        if self._att is None:
+            self._att = atoms.attached(self.body, self.sdf if callable(getattr(self.sdf, "sdf_index", None))
+                                       else None)
+        return self._att
+
+
+@dataclass(eq=False)
+class Frame:
+    """A prepared frame (:func:`prepare_frame`)."""
+
+    bodies: list  #: [BodyFrame]
+    union_box: tuple | None  #: opaque box of the bodies' union (None without bodies)
+    union_bounds: tuple | None
+    only_proxies: bool  #: the scene has no native shape besides the proxies
+    image: tuple | None  #: wavefront (width, height), see :func:`wavefront_size`
+    ad: bool = False  #: per sample() call: a body carries derivatives in this pass
+    keep: dict | None = None  #: an incremental frame's input (sdfcsg.incremental)
+    keep_out: dict | None = None  #: ... and its output
+    lane_t: object = None  #: an incremental frame's hit distances per lane
+
+    def proxy_ids(self) -> list:
+        return [q.proxy for q in self.bodies]
+
+
+@dataclass(eq=False)
+class IntegratorState:
+    """What an integrator keeps between and during frames (see :func:`state_of`)."""
+
+    frame: Frame | None = None  #: the prepared frame, while one is under way
+    floors: dict | None = None  #: the lengths' floors of the last prepared frame (precision_floors)
+    camera: dict = field(default_factory=dict)  #: memo of the sensor's position (nodes.cached)
+    union_box: tuple | None = None  #: (bounds key, opaque box) of the last union box
+    grad_boxes: dict = field(default_factory=dict)  #: body index -> (AttachedSDF, bounds key, boxes)
+    reach: dict = field(default_factory=dict)  #: body index -> (PrunedSDF, cutoff of AO/shadows)
+    traversed: list = field(default_factory=list)  #: [body, key, variable handed to mi.traverse, indices]
+    lanes_tiled: bool = False  #: sample_rays generated the lanes in 4x4 tiles (this pass)
+    derivative_only: bool = False  #: inside render_backward / render_forward
+    frozen: dict = field(default_factory=dict)  #: kind -> dr.freeze function (sdfcsg.frozen)
+    frozen_finalizer: bool = False  #: sdfcsg.frozen parks ``frozen`` when the integrator dies
+
+
+#: integrator -> its :class:`IntegratorState`. The one registry of the integrators: dr.freeze
+#: traverses an integrator's attributes (Dr.Jit variables, nested objects) on every call of a frozen
+#: frame and compares them, so the state a frame changes stays off them (weak: dropped with it).
+_STATES: "weakref.WeakKeyDictionary[object, IntegratorState]" = weakref.WeakKeyDictionary()
+
+
+def state_of(integ) -> IntegratorState:
+    st = _STATES.get(integ)
+    if st is None:
+        st = _STATES[integ] = IntegratorState()
+    return st
+
+
+def store(frame, *values):
+    """In differentiable frames, store these detached values with the primal kernel.
+
+    A backward kernel recomputes every unevaluated value it reads: a weight left so (a shadow
+    factor, AO, the silhouette's radiance jump) would be recomputed, marches and all, in
+    each backward kernel that reads it."""
+    # (Not inside symbolic loops: their values are per iteration, and cannot be stored.)
+    if frame is not None and frame.ad and not dr.flag(dr.JitFlag.SymbolicScope):
+        dr.schedule(*values)
+
+
+def storing(frame, sdf):
+    """``sdf`` whose results are stored as by :func:`store` (for attached evaluations)."""
+    def f(*args):
+        v = sdf(*args)
+        store(frame, v)
+        return v
+    return f
+
+
+def wavefront_size(scene):
+    """(width, height) of the pixel grid of Mitsuba's wavefront (film crop, plus the filter border
+    when sampled), for the tiled march (``trace.sphere_trace(image_size=...)``); None without one."""
+    try:
+        film = scene.sensors()[0].film()
+        w, h = (int(x) for x in film.crop_size())
+        if film.sample_border():
+            b = int(film.rfilter().border_size())
+            w, h = w + 2 * b, h + 2 * b
+        return w, h
+    except (IndexError, AttributeError):
+        return None
+
+
+def structure(node) -> tuple:
+    """Node types and child counts in walk order: what the traced kernels depend on."""
+    return tuple((n.type_name, len(n.children), getattr(n, "smooth", False)) for n in node.walk())
+
+
+def diagonal(lo, hi) -> float:
+    """Length of the box's diagonal, unbounded extents taken as :data:`UNBOUNDED_DIAGONAL`."""
+    ext = np.asarray(hi, dtype=np.float64) - np.asarray(lo, dtype=np.float64)
+    return float(np.linalg.norm(np.clip(np.where(np.isfinite(ext), ext, UNBOUNDED_DIAGONAL), 0.0, None)))
+
+
+def precision_floors(integ, st, scene, union_bounds):
+    """Floors of the hit tolerance, steps, normal stencil and shadow offset for this frame: far
+    from the world origin float32 coordinates are coarse, and a tolerance or stencil below a few
+    ulps of them never converges or gives zero normals. Raises ValueError for bodies too small for
+    float32 where they are. Scenes within ~100 units of the origin are not affected."""
+    if union_bounds is None:
+        return None
+    lo, hi = union_bounds
+    fin = np.isfinite(lo) & np.isfinite(hi)
+    sensors = scene.sensors()
+    cam = camera_position(st, sensors[0]) if sensors else np.zeros(3)
+    if not fin.any():
+        return None
+    mag = max(float(np.max(np.abs(np.concatenate([lo[fin], hi[fin]])))), float(np.max(np.abs(cam))))
+    ulp = float(np.spacing(np.float32(mag)))
+    size = float(np.linalg.norm(np.where(fin, hi - lo, 0.0)))
+    if size < PRECISION_CELLS * ulp:
+        raise ValueError(f"bodies: a body of size {size:.3g} at {mag:.3g} from the world origin is below the "
+                         f"resolution of float32 coordinates there ({ulp:.3g}); move the scene and the camera "
+                         "nearer to the origin")
+    near = float(np.linalg.norm(cam - np.clip(cam, np.where(fin, lo, cam), np.where(fin, hi, cam))))
+    # f is computed to about half an ulp: the tolerance must reach that, the stencil and the
+    # shadow offset must span many ulps (normals to ~3%).
+    return {"eps": 0.5 * ulp / max(near, 0.01 * size), "min_step": ulp, "normal_eps": 16.0 * ulp,
+            "shadow_bias": 4.0 * ulp}
+
+
+def camera_position(st, sensor) -> np.ndarray:
+    # Reading the sensor's (unevaluated) transform costs a kernel: once per transform, not
+    # per frame (kept until its variables change, see sdfcsg.program.nodes.cached).
+    m = sensor.world_transform().matrix
+    return cached(st.camera, 0, (m,), lambda: np.array(m, dtype=np.float64).reshape(4, 4)[:3, 3].copy())
+
+
+def prepare_frame(integ, scene, bodies) -> Frame:
+    """The :class:`Frame` of ``scene`` for ``integ``; ``bodies``: ``[(node, proxy registry index)]``."""
+    st = state_of(integ)
+    fast = [body_frame(integ, st, i, body, pid) for i, (body, pid) in enumerate(bodies)]
+    union_box = union_bounds = None
+    if bodies:
+        los, his = zip(*[q.bounds for q in fast])
+        union_bounds = (np.min(los, axis=0) - BOUNDS_PAD, np.max(his, axis=0) + BOUNDS_PAD)
+        # The same variables while the box is the same (an unchanged body, camera moves).
+        key = (union_bounds[0].tobytes(), union_bounds[1].tobytes())
+        if st.union_box is None or st.union_box[0] != key:
+            st.union_box = (key, trace.box_param(*union_bounds))
+        union_box = st.union_box[1]
+    st.floors = precision_floors(integ, st, scene, union_bounds)
+    ids = {pid for _, pid in bodies}
+    only_proxies = all(shape_index(sh) in ids for sh in scene.shapes())
+    for i, q in enumerate(fast):
+        q.grad_boxes = grad_boxes(st, i, q) if q.grad else None
+    return Frame(fast, union_box, union_bounds, only_proxies, wavefront_size(scene))
+
+
+def body_frame(integ, st, i, body, proxy) -> BodyFrame:
+    # Bounds and their box are kept with the body while its parameters are the same variables
+    # (camera moves, new seeds, re-renders skip the tree walk; edits recompute them).
+    values = body.param_values()
+    key = body.values_key(values)
+    bounds = body.subtree_memo("bounds", body.bounds, values, key)
+    lo, hi = np.asarray(bounds[0]), np.asarray(bounds[1])
+    box = body.subtree_memo("frame_box", lambda: trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD), values, key)
+    nonempty, grad = bool(np.all(lo <= hi)), body.grad_enabled(values)
+    if not integ.prune:
+        return BodyFrame(body, proxy, (lo, hi), box, nonempty, grad, body._eval, body._eval, None, body.sdf_albedo,
+                         [], attached=grad)
+    pr = accel.tracing_sdf(body, bounds=bounds, values_key=key)
+    # AO taps need f exactly below their height, soft shadows below t / k (t < the diagonal).
+    # Fixed when first computed: it is a literal of the kernels, which edits should not change.
+    held = st.reach.get(i)
+    if held is None or held[0] is not pr:
+        held = st.reach[i] = (pr, max(pr.cutoff, integ.ao_samples * integ.ao_step,
+                                      (diagonal(lo, hi) if nonempty else 0.0) / max(integ.shadow_softness, 1.0)))
+    reach = held[1]
+    return BodyFrame(body, proxy, (lo, hi), box, nonempty, grad, pr, lambda p: pr(p, cutoff=reach), reach,
+                     pr.sdf_albedo, pr.box_variables(), attached=grad)
+
+
+def grad_boxes(st, i, q):
+    """Opaque ``(lo, hi, alpha, beta)`` bounds (:func:`sdfcsg.program.accel.atom_bounds`) of the atoms of
+    frame body ``q`` with a parameter that carries gradients, or None (too many of them, or one
+    without a bound): derivative work can skip lanes that are provably far from all of them
+    (:func:`sdfcsg.tracer.visibility.near_boxes`)."""
+    att = q.attached_sdf()
+    want = att.param_atoms()
+    if not want or len(want) > GRAD_BOXES:
+        return None
+    body = q.body
+    every = body.subtree_memo("atom_bounds", lambda: accel.atom_bounds(body), body.param_values())
+    bounds = []
+    for j in want:
+        b = every[j]
+        if b is None or not np.all(np.isfinite(b[0])) or not np.all(np.isfinite(b[1])) or b[2] <= 0:
+            return None
+        bounds.append(b)
+    # Boxes that fill most of the body's own skip little and cost their tests (a subtracted
+    # part's box is the kept part's): then every lane does the work.
+    lo, hi = q.bounds
+    whole = float(np.prod(np.maximum(hi - lo, 0.0)))
+    if whole > 0 and sum(float(np.prod(np.maximum(np.minimum(b[1], hi) - np.maximum(b[0], lo), 0.0)))
+                         for b in bounds) > GRAD_BOXES_FILL * whole:
+        return None
+    # The same variables while the bounds are (re-renders, steps that do not move them).
+    key = tuple((lo.tobytes(), hi.tobytes(), float(a), float(beta)) for lo, hi, a, beta in bounds)
+    held = st.grad_boxes.get(i)
+    if held is None or held[0] is not att or held[1] != key or dr.flag(dr.JitFlag.FreezingScope):
+        out = []
+        for lo, hi, a, beta in bounds:
+            lo32, hi32 = accel.padded_f32(lo, hi)
+            v = (mi.Point3f(*lo32.tolist()), mi.Point3f(*hi32.tolist()), dr.opaque(mi.Float, float(a)),
+                 dr.opaque(mi.Float, float(beta)))
+            dr.make_opaque(v[0], v[1])
+            out.append(v)
+        held = (att, key, out)
+        if not dr.flag(dr.JitFlag.FreezingScope):  # variables made in a recording are its own
+            st.grad_boxes[i] = held
+    return held[2]
+
+
+def frame_state(frame) -> list:
+    """The Dr.Jit variables a prepared frame reads (the inputs of a frozen render)."""
+    out = list(frame.union_box or ())
+    for q in frame.bodies:
+        out += q.body.param_values() + list(q.box) + q.vars
+        for b in q.grad_boxes or ():
+            out += list(b)
+    return out
+
+
+def all_grad_boxes(frame):
+    """The atom bounds of every body with gradients in this pass, or None when one of them has none."""
+    boxes = []
+    for q in frame.bodies:
+        if q.attached:
+            if q.grad_boxes is None:
+                return None
+            boxes += q.grad_boxes
+    return boxes
