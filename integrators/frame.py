@@ -70,8 +70,8 @@ class Frame:
     only_proxies: bool  #: the scene has no native shape besides the proxies
     image: tuple | None  #: wavefront (width, height), see :func:`wavefront_size`
     ad: bool = False  #: per sample() call: a body carries derivatives in this pass
-    keep: dict | None = None  #: an incremental frame's input (sdfcsg.incremental)
-    keep_out: dict | None = None  #: ... and its output
+    keep: object = None  #: an incremental frame's input (edits.EditInput, sdfcsg.incremental)
+    keep_out: object = None  #: ... and its output (edits.EditOutput)
     lane_t: object = None  #: an incremental frame's hit distances per lane
 
     def proxy_ids(self) -> list:

@@ -88,11 +88,11 @@ import mitsuba as mi
 
 from sdfcsg.tracer import visibility
 
-from . import frame as _frame_mod
 from . import mitsuba_fork
 from .csg_shape import lookup_body, proxies_in, shape_index
 from .edits import EditInput, edit_margin
-from .frame import frame_state, state_of, structure
+from .frame import Frame, frame_state, state_of, structure
+from .frame import prepare_frame as _prepare_frame
 from .shading import env_radiance, shade, shading_lanes
 from .silhouette import silhouette_apply, silhouette_bands
 from .surface import first_hit
@@ -260,13 +260,13 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
             out.append((body, shape_index(by_id[shape_id])))
         return out
 
-    def prepare_frame(self, scene) -> _frame_mod.Frame:
+    def prepare_frame(self, scene) -> Frame:
         """Compute what a frame reads from parameter values (bounds, pruning boxes) outside the
         kernels, so that a frozen render (``sdfcsg.frozen.render_frame``) replays without Python.
         The frame is this integrator's current one until :meth:`end_frame`."""
         st = state_of(self)
         st.frame = None
-        st.frame = _frame_mod.prepare_frame(self, scene, self._bind(scene))
+        st.frame = _prepare_frame(self, scene, self._bind(scene))
         return st.frame
 
     def end_frame(self) -> None:

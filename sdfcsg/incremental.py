@@ -9,6 +9,8 @@ no active lane at all and skip every march.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import drjit as dr
 import numpy as np
 
@@ -17,6 +19,23 @@ from .tracer import trace
 
 #: Boxes per incremental frame; more changed parts are merged into one box.
 SLOTS = 1
+
+
+@dataclass(eq=False)
+class _ViewState:
+    """What an :class:`EditView` keeps of its last frame for the next one."""
+
+    key: int  #: the frame's structure (sdfcsg.frozen._key)
+    outside: tuple  #: the sensors', emitters' and native shapes' parameters (_outside_key)
+    keys: list  #: per body, per part: the JIT indices of its parameters
+    kept: tuple  #: the variables those keys refer to, held
+    part_boxes: list  #: per body, per part: its bounds (_bounds)
+    data: object  #: the block's storage (None: only the image is kept)
+    image: object  #: the developed image (RGB(A) films)
+    t: object  #: each lane's hit distance
+    union: object  #: the union box
+    union_bounds: object
+    margin: float  #: the frame's edit margin
 
 
 class EditView:
@@ -116,14 +135,14 @@ class EditView:
             keys.append(_split(idx, sizes))
         st = self._state
         margin = new_margin = integ.edit_margin()
-        incremental = st is not None and st["key"] == key and st["outside"] == outside
+        incremental = st is not None and st.key == key and st.outside == outside
         if incremental:
             # The reach of both frames: the old pixels saw the old solid, the new ones the new.
-            margin = max(margin, st["margin"])
+            margin = max(margin, st.margin)
             boxes, part_boxes = _changed_boxes(parts, keys, st)
             slots = _slots([_grown(box, margin) for box in boxes])
-            data, image, t, union = st["data"], st["image"], st["t"], st["union"]
-            grown = [st["union_bounds"], frame.union_bounds]
+            data, image, t, union = st.data, st.image, st.t, st.union
+            grown = [st.union_bounds, frame.union_bounds]
         else:  # a full frame: one box around everything, nothing to keep
             part_boxes = [[_bounds(item) for item in items] for items, _ in parts]
             slots = _slots([(-np.full(3, trace.BIG), np.full(3, trace.BIG))])
@@ -152,9 +171,8 @@ class EditView:
             # Objects made in another thread meanwhile: this frame traced in Python (no side effect).
             img, data, image, t, mask = _edit_frozen(key, scene, integ.frame_state(), data, image, t, slots, shadow,
                                                      mi.UInt32(self.seed))
-        self._state = {"key": key, "outside": outside, "keys": keys, "kept": (kept, outside_kept),
-                       "part_boxes": part_boxes, "data": data, "image": image, "t": t, "union": frame.union_box,
-                       "union_bounds": frame.union_bounds, "margin": new_margin}
+        self._state = _ViewState(key, outside, keys, (kept, outside_kept), part_boxes, data, image, t,
+                                 frame.union_box, frame.union_bounds, new_margin)
         self._mask = mask
         self.incremental = incremental
         return img
@@ -163,11 +181,11 @@ class EditView:
 def _changed_boxes(parts, keys, st):
     """(old and new boxes of the parts whose parameters changed since the state ``st``, the
     parts' boxes now); ``st`` itself is left as it was until the frame succeeds."""
-    part_boxes = [list(b) for b in st["part_boxes"]]
+    part_boxes = [list(b) for b in st.part_boxes]
     boxes = []
     for b, (items, _) in enumerate(parts):
         for i, item in enumerate(items):
-            if keys[b][i] != st["keys"][b][i]:
+            if keys[b][i] != st.keys[b][i]:
                 boxes.append(part_boxes[b][i])
                 part_boxes[b][i] = _bounds(item)
                 boxes.append(part_boxes[b][i])

@@ -362,8 +362,8 @@ def ambient_occlusion_attached(sdf, p, n, samples=5, step=0.05, strength=1.0, ba
     where ``f < h_i``, so a pruned evaluator may return any lower bound above it); ``batched``: in
     one call on ``samples`` lanes per point, or unrolled (default as :func:`pixel_normal`).
     Same value up to the evaluator's rounding; the integrator adds it as a zero-valued term. In
-    concave places (smooth blends, CSG seams) AO changes with the shape: detached, a smooth
-    union's blend-radius gradient was 62% high."""
+    concave places (smooth blends, CSG seams) AO changes with the shape: detached, it biases
+    gradients such as a smooth union's blend radius."""
     m = int(samples)
     if m < 1:
         return Float(1.0)
