@@ -3,7 +3,8 @@
 Zero-valued radiance and coverage terms carrying the derivative of what a ray sees at the
 silhouettes of the CSG bodies: :func:`silhouette_bands` finds the near misses before the
 shading (a derivative-only pass then knows which rays need shading), :func:`silhouette_apply`
-weighs the radiance jump at each after it.
+weighs the radiance jump at each after it. Silhouettes of native Mitsuba shapes and hard
+(native) shadow boundaries get no such term.
 """
 
 from __future__ import annotations

@@ -273,10 +273,6 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         """Forget the prepared frame (the next render prepares its own)."""
         state_of(self).frame = None
 
-    def current_frame(self):
-        """The prepared frame under way, or None."""
-        return state_of(self).frame
-
     def frame_state(self) -> list:
         """The Dr.Jit variables the prepared frame reads (the inputs of a frozen render)."""
         return frame_state(state_of(self).frame)
