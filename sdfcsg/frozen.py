@@ -78,20 +78,24 @@ def recordings(scene, kind: str = "frame") -> int:
     return 0 if f is None else f.n_recordings
 
 
-_KEYS: dict = {}  # frame key -> int (see _key)
-_KEY_COUNT = [0]
+#: Frame keys an integrator's table holds before it is cleared (see _key).
+KEY_TABLE_SIZE = 4096
 
 
-def _key(key) -> int:
-    """An int standing for the hashable ``key`` (the frame's structure: hundreds of Python values,
-    which dr.freeze would otherwise traverse and compare on every call). Never reused for another
-    key: when the table is cleared, keys seen again get new ints (and record once more)."""
-    k = _KEYS.get(key)
+def _key(integ, key) -> int:
+    """An int standing for the hashable ``key`` in the integrator's frozen functions (the frame's
+    structure: hundreds of Python values, which dr.freeze would otherwise traverse and compare on
+    every call). Never reused for another key of this integrator: when its table
+    (``IntegratorState.keys``) is cleared, keys seen again get new ints (and record once more)."""
+    from .integrators.frame import state_of
+
+    st = state_of(integ)
+    k = st.keys.get(key)
     if k is None:
-        if len(_KEYS) >= 4096:
-            _KEYS.clear()
-        k = _KEYS[key] = _KEY_COUNT[0]
-        _KEY_COUNT[0] += 1
+        if len(st.keys) >= KEY_TABLE_SIZE:
+            st.keys.clear()
+        k = st.keys[key] = st.key_count
+        st.key_count += 1
     return k
 
 
@@ -222,7 +226,7 @@ def render_frame(scene, spp: int = 1, seed: int = 0, params=None):
             frozen = _frozen("frame", integ, _render_frozen)
             _compile_notice("frame", integ, frame)
             try:
-                return _call(frozen, _key((id(scene), integ.frame_key())), scene, integ.frame_state(),
+                return _call(frozen, _key(integ, (id(scene), integ.frame_key())), scene, integ.frame_state(),
                              mi.UInt32(seed), spp)
             except RuntimeError as e:
                 _drop_frozen(integ, "frame")
@@ -322,7 +326,7 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0, de
             frozen = _frozen("backward", integ, _backward_frozen)
             _compile_notice("backward", integ, frame)
             try:
-                value = _call(frozen, _key((id(scene), id(params), integ.frame_key())), scene, params,
+                value = _call(frozen, _key(integ, (id(scene), id(params), integ.frame_key())), scene, params,
                               integ.frame_state(), mi.UInt32(seed), spp, loss, args, decorrelate)
             except RuntimeError as e:
                 # Nothing of a failed recording is kept: the next step records afresh, on clean films.

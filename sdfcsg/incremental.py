@@ -125,7 +125,7 @@ class EditView:
 
         mi = mitsuba()
         scene = self.scene
-        key = frozen._key((id(scene), integ.frame_key()))
+        key = frozen._key(integ, (id(scene), integ.frame_key()))
         outside, outside_kept = _outside_key(mi, scene, frame)
         parts = [_parts(q.body) for q in frame.bodies]
         kept, keys = [], []

@@ -1,6 +1,6 @@
 """Frozen frames and differentiable steps (sdfcsg.frozen) against the plain Mitsuba calls."""
 
-# Private: frozen._key/_KEYS (no public key table).
+# Private: frozen._key (no public key table).
 
 import drjit as dr
 import numpy as np
@@ -253,14 +253,17 @@ def test_primal_pass_of_an_attached_frame_is_the_detached_image(variant):
     np.testing.assert_array_equal(got, want)
 
 
-def test_frame_keys_stand_for_their_structure_and_are_never_reused(monkeypatch):
-    monkeypatch.setattr(frozen, "_KEYS", {})
-    a, b = frozen._key(("scene", 1, ("union", 2))), frozen._key(("scene", 2))
-    assert a != b and frozen._key(("scene", 1, ("union", 2))) == a
-    for i in range(4100):  # the table is cleared when full: later keys still get new ints
-        frozen._key(("filler", i))
-    c = frozen._key(("scene", 1, ("union", 2)))
-    assert c not in (a, b) and frozen._key(("scene", 1, ("union", 2))) == c
+def test_frame_keys_stand_for_their_structure_and_are_never_reused():
+    integ = _scene(_body()).integrator()
+
+    def key(k):
+        return frozen._key(integ, k)
+    a, b = key(("scene", 1, ("union", 2))), key(("scene", 2))
+    assert a != b and key(("scene", 1, ("union", 2))) == a
+    for i in range(frozen.KEY_TABLE_SIZE + 4):  # the table is cleared when full: later keys still get new ints
+        key(("filler", i))
+    c = key(("scene", 1, ("union", 2)))
+    assert c not in (a, b) and key(("scene", 1, ("union", 2))) == c
 
 
 def test_readme_loop_with_a_mitsuba_optimizer(variant):
