@@ -10,7 +10,7 @@
    - |float|
    - Relative hit tolerance: a ray stops when ``f < eps * t`` (default: 1e-4). A stop with no
      solid just behind it (a graze within the tolerance, a zero set without interior such as
-     ``a - a``) is not a hit: the ray marches on, up to 16 times (``RETRIES``).
+     ``a - a``) is not a hit: the ray marches on, up to 16 times (``surface.RETRIES``).
  * - min_step
    - |float|
    - Smallest march step, so grazing rays make progress (default: 1e-4).
@@ -70,7 +70,7 @@ unless ``near_clip`` is set; Mitsuba's own default is 0.01), 0 on a miss.
 Far from the world origin float32 coordinates are coarse: each frame floors ``eps``,
 ``min_step``, ``normal_eps`` and ``shadow_bias`` by the resolution of the scene's coordinates
 (no change within about 100 units of the origin) and refuses bodies smaller than 256 of its
-steps (``PRECISION_CELLS``), e.g. a unit sphere 1e6 from the origin. Hit distances are
+steps (``frame.PRECISION_CELLS``), e.g. a unit sphere 1e6 from the origin. Hit distances are
 re-attached with a refined implicit step, so ``mi.render`` differentiates w.r.t. those
 parameters; silhouettes (and the mask AOV) get the soft boundary term of
 :mod:`sdfcsg.tracer.visibility`, creases a pixel-wide normal for the shading's derivative,
