@@ -54,7 +54,7 @@ class _Gathered:
     def _f(self, key, p):
         return self.values[key]
 
-    _v = _f
+    _v = param = _f
 
 
 class Program:
@@ -113,8 +113,8 @@ class Program:
         """The body's distance at ``p`` (Array3f), by one loop over the instructions."""
         n = dr.width(p)
         prims = [self._primitive(cls) for cls in self.types]
-        # The hard combinations, as the boolean nodes make them (their _combine without albedo).
-        combines = [lambda a, b, cls=cls: cls._combine(None, a, b, None, None, None)[0] for cls in BOOLEANS]
+        # The hard combinations, as the boolean nodes make them (their combine without albedo).
+        combines = [lambda a, b, cls=cls: cls.combine(None, a, b, None, None, None)[0] for cls in BOOLEANS]
         first_boolean = len(self.types)
 
         def step(i, sp, stack):
@@ -164,7 +164,7 @@ def bench(n: int, points: int, repeats: int) -> dict:
     p = Array3f(P[morton_order(P, lo, hi)].T.copy())
     prims = count_primitives(body)
     out = {"n": n, "primitives": prims, "instructions": prog.count}
-    evaluators = {"inlined": body._eval, "pruned": accel.PrunedSDF(body), "interpreted": prog}
+    evaluators = {"inlined": body.distance, "pruned": accel.PrunedSDF(body), "interpreted": prog}
     ref = None
     for name, f in evaluators.items():
         v, ops, compile_s = _compile(f, p)

@@ -120,7 +120,7 @@ def numpy_sdf(node: sc.Node, P: np.ndarray) -> np.ndarray:
         dz = np.abs(q[:, 2]) - np.float32(0.5 * node.value("height"))
         return np.minimum(np.maximum(dxy, dz), 0) + np.sqrt(np.maximum(dxy, 0) ** 2 + np.maximum(dz, 0) ** 2)
     if isinstance(node, Translate):
-        return numpy_sdf(node.child, P - sc.program.nodes.to_numpy(node._params["offset"]).astype(np.float32))
+        return numpy_sdf(node.child, P - node.value("offset").astype(np.float32))
     if isinstance(node, (Union, Intersection, Difference)) and not node.smooth:
         d = numpy_sdf(node.children[0], P)
         for c in node.children[1:]:
@@ -227,12 +227,12 @@ def bench_eval(body, n_points: int, repeats: int, warmup: int, seed: int = 1) ->
     cut = accel.PrunedSDF(body, cutoff=accel.tracing_cutoff(body))
     t_np, _ = timed(lambda: numpy_sdf(body, P), max(1, repeats // 2), 1 if n_points <= 1 << 18 or n < 64 else 0)
     out = {"n": n, "points": n_points, "numpy_s": t_np}
-    for name, fn, pts in (("plain", body._eval, p), ("plain_sorted", body._eval, ps), ("pruned", exact, ps),
+    for name, fn, pts in (("plain", body.distance, p), ("plain_sorted", body.distance, ps), ("pruned", exact, ps),
                           ("pruned_unsorted", exact, p), ("pruned_cutoff", cut, ps)):
         t, _ = timed(lambda fn=fn, pts=pts: _finish(fn(pts)), repeats, warmup)
         out[f"{name}_s"] = t
     # Values agree: exact pruning bit for bit; the cutoff version where f < cutoff.
-    f, g = np.array(body._eval(ps)), np.array(exact(ps))
+    f, g = np.array(body.distance(ps)), np.array(exact(ps))
     out["pruned_equal"] = bool(np.array_equal(f, g))
     for k in ("numpy", "plain", "plain_sorted", "pruned", "pruned_unsorted", "pruned_cutoff"):
         out[f"{k}_gprim_s"] = n * n_points / out[f"{k}_s"] / 1e9

@@ -502,7 +502,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
              "body": body}
         q["attached"] = q["grad"]  # per sample() call: only where derivatives are wanted
         if not self.prune:
-            q.update(sdf=body._eval, reach=body._eval, reach_cutoff=None, albedo=body.sdf_albedo, vars=[])
+            q.update(sdf=body.distance, reach=body.distance, reach_cutoff=None, albedo=body.sdf_albedo, vars=[])
             return q
         from sdfcsg.program import accel
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from .camera import Camera
 from .program.nodes import Node, to_numpy
-from .scene import Scene, load_scene, node_from_dict, save_scene, scene_to_dict
+from .scene import Scene, load_scene, save_scene
 
 #: Loss names; "mask" is an alias of "silhouette".
 LOSSES = ("l1", "l2", "silhouette", "mask")
@@ -386,10 +386,10 @@ def fit(body, targets, params, iterations: int = 200, lr: float = 0.02, loss: st
     else:
         raise TypeError(f"body: expected an sdfcsg node or Scene, got {type(body).__name__}")
     keys = _resolve_keys(src.body, params)
-    # The body copied through its scene-file dict (shared nodes stay shared), the rest of the
+    # The body cloned (Node.copy: shared nodes stay shared), the rest of the
     # scene as it is (native shapes may hold Mitsuba objects): the input is never touched.
     with PARAMS_LOCK:
-        work = node_from_dict(scene_to_dict(src.body)["body"])
+        work = src.body.copy()
     scene = Scene(body=work, camera=src.camera, lights=copy.deepcopy(src.lights), background=src.background,
                   extra_shapes=dict(src.extra_shapes))
     mask_loss = loss in ("silhouette", "mask")

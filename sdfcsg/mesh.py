@@ -128,7 +128,7 @@ def evaluate_grid(node: Node, grid: Grid, chunk_samples: int = DEFAULT_CHUNK_SAM
             j = Int32((idx // nx) % ny) + sy
             k = Int32(idx // layer) + dr.opaque(Int32, k0 + sz)  # opaque: one kernel for all slabs
             p = Array3f(Float(i) * h, Float(j) * h, Float(k) * h)
-            d = node._eval(p)
+            d = node.distance(p)
             s = np.asarray(d, dtype=np.float32).reshape(nk, ny, nx)
             del d
             bad = int(np.count_nonzero(~np.isfinite(s)))

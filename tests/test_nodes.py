@@ -625,3 +625,75 @@ def test_too_deep_trees_are_refused_by_depth():
         chain.translate((0, 0, 1e-3))
     with pytest.raises(ValueError, match="MAX_DEPTH"):
         chain | sc.box(1.0).translate((0, 0, 1)) - chain
+
+
+# ---------------------------------------------------------------------------------------------
+# copy()
+# ---------------------------------------------------------------------------------------------
+
+def _copy_example():
+    shared = sc.sphere(0.4, center=(0.2, 0.0, 0.1), name="ball")
+    return shared, sc.union(shared.translate((0.5, 0.0, 0.0)), shared.rotate(30.0, (0, 1, 0)),
+                            sc.box(0.5, name="brick") - sc.cylinder(0.2, 2.0).scale(1.1), k=0.1)
+
+
+def test_copy_has_the_same_structure_and_values(rng):
+    _, body = _copy_example()
+    twin = body.copy()
+    assert twin is not body and type(twin) is type(body)
+    assert twin.to_dict() == body.to_dict()
+    assert list(twin.params()) == list(body.params())
+    pts = rng.uniform(-1.5, 1.5, (300, 3))
+    np.testing.assert_array_equal(twin.sdf(pts), body.sdf(pts))
+    np.testing.assert_array_equal(twin.sdf(pts.astype(np.float32)), body.sdf(pts.astype(np.float32)))
+
+
+def test_copy_keeps_shared_subtrees_shared_and_new():
+    shared, body = _copy_example()
+    twin = body.copy()
+    a, b = twin.children[0].child, twin.children[1].child
+    assert a is b and a is not shared
+    assert len(list(twin.walk())) == len(list(body.walk()))
+    assert not {id(n) for n in twin.walk()} & {id(n) for n in body.walk()}
+
+
+def test_copy_has_independent_parameters():
+    _, body = _copy_example()
+    twin = body.copy()
+    assert all(twin.params()[k] is not v for k, v in body.params().items())
+    twin.set_params({"ball.radius": 0.3, "brick.center": (0.1, 0.2, 0.3)})
+    assert to_numpy(body.params()["ball.radius"]) == pytest.approx(0.4)
+    assert to_numpy(body.params()["brick.center"]).tolist() == [0.0, 0.0, 0.0]
+    body.set_params({"translate0.offset": (0.0, 1.0, 0.0)})
+    assert to_numpy(twin.params()["translate0.offset"]).tolist() == [0.5, 0.0, 0.0]
+
+
+def test_copy_replaces_parameters_as_set_params_checks_them():
+    _, body = _copy_example()
+    other = body.copy({"ball.radius": 0.25})
+    assert to_numpy(other.params()["ball.radius"]) == pytest.approx(0.25)
+    assert to_numpy(body.params()["ball.radius"]) == pytest.approx(0.4)
+    with pytest.raises(ValueError, match="ball.radius"):
+        body.copy({"ball.radius": -1.0})
+    with pytest.raises(KeyError):
+        body.copy({"nothing.radius": 1.0})
+
+
+def test_copy_detaches_gradients_and_chains_like_the_original():
+    body = sc.sphere(0.5, name="a") | sc.box(0.4, center=(0.6, 0, 0))
+    r = body.params()["a.radius"]
+    dr.enable_grad(r)
+    twin = body.copy()
+    assert not dr.grad_enabled(twin.params()["a.radius"])
+    c = sc.sphere(0.2, center=(0, 0.6, 0))
+    # An unnamed hard union of no tree stays flattened by | as the original is.
+    assert (twin | c).to_dict() == (body | c).to_dict()
+
+
+def test_copy_of_a_deep_tree():
+    chain = sc.sphere(0.5)
+    for _ in range(300):
+        chain = chain.translate((0.0, 0.0, 1e-3))
+    twin = chain.copy()
+    assert twin.depth() == chain.depth() == 301
+    np.testing.assert_array_equal(twin.sdf(np.zeros((1, 3))), chain.sdf(np.zeros((1, 3))))

@@ -322,3 +322,65 @@ def test_tiled_trace_equals_untiled(rng):
     assert a[1].any() and not a[1].all()
     for u, v in zip(a, b):
         assert np.array_equal(u, v)
+
+
+# ---------------------------------------------------------------------------------------------
+# SDF programs and the first-hit query
+# ---------------------------------------------------------------------------------------------
+
+def _dense_union(rng, n=12):
+    parts = [sc.sphere(float(r), center=tuple(c)) for r, c in
+             zip(rng.uniform(0.15, 0.3, n), rng.uniform(-1.0, 1.0, (n, 3)))]
+    return sc.union(*parts, sc.box(0.4, center=(0.0, 0.0, 1.2)) - sc.sphere(0.25, center=(0.0, 0.0, 1.4)))
+
+
+def test_programs_evaluate_the_tree(rng):
+    from sdfcsg.program import accel, atoms
+    from sdfcsg.program.program import PlainProgram, SDFProgram
+
+    body = _dense_union(rng)
+    P = Array3f(rng.uniform(-1.5, 1.5, (500, 3)).astype(np.float32).T.copy())
+    f = np.array(body.distance(P))
+    plain, pruned, tracing = PlainProgram(body), accel.PrunedSDF(body), accel.tracing_sdf(body)
+    for prog in (plain, pruned, tracing):
+        assert isinstance(prog, SDFProgram) and prog.body is body
+        g, idx, _ = prog.sdf_index(P, None, True)
+        exact = f < (tracing.cutoff if prog is tracing else np.inf)  # (its own cutoff: exact below it)
+        assert exact.sum() > 20
+        np.testing.assert_array_equal(np.array(g)[exact], f[exact])
+        np.testing.assert_array_equal(np.array(idx)[exact], np.array(atoms.indexed_eval(body, P)[1])[exact])
+        assert all(a is b for a, b in zip(prog.param_values(), body.param_values()))
+    np.testing.assert_array_equal(np.array(plain(P)), f)
+    np.testing.assert_array_equal(np.array(pruned(P)), f)
+    D = tracing.cutoff  # exact below the cutoff, a lower bound of at least the cutoff above
+    g = np.array(tracing(P))
+    np.testing.assert_array_equal(np.minimum(g, D), np.minimum(f, D))
+    assert np.all(g <= f)
+    assert plain.box_variables() == [] and not plain.prunes and plain.cast(P, P, 0.0, 1.0, True) is None
+    assert pruned.box_variables() and pruned.prunes
+    assert pruned.attached() is pruned.attached() and pruned.attached().body is body
+
+
+def test_first_hit_is_the_march_with_the_surface_test(rng):
+    from sdfcsg.program import accel
+    from sdfcsg.program.program import PlainProgram
+
+    body = _dense_union(rng)
+    o = np.tile([0.0, -5.0, 0.0], (400, 1)) + rng.uniform(-1.2, 1.2, (400, 3)) * [1, 0, 1]
+    O, D, _ = _rays(o, [[0.0, 1.0, 0.0]] * 400)
+    want_t, _, (want_hit, _, _) = trace.sphere_trace(
+        body.distance, O, D, Float(0.0), Float(20.0), retries=trace.RETRIES,
+        then=lambda o_, d_, t_, h_: trace.surface_ahead(body.distance, o_, d_, t_, h_))
+    want_t, want_hit = np.array(want_t), np.array(want_hit)
+    assert 50 < want_hit.sum() < 400
+    for prog in (PlainProgram(body), accel.tracing_sdf(body)):
+        t, hit = trace.first_hit(prog, O, D, Float(0.0), Float(20.0))
+        t, hit = np.array(t), np.array(hit)
+        np.testing.assert_array_equal(hit, want_hit)
+        np.testing.assert_allclose(t[hit], want_t[hit], atol=2e-3)
+    # The ghost of a zero set without interior is passed, as the integrator's primary rays do.
+    ghost = _ghost_before_wall()
+    O, D, _ = _rays([[-5.0, y, 0.0] for y in (0.0, 0.3, -0.6, 1.5)], [[1.0, 0.0, 0.0]] * 4)
+    t, hit = trace.first_hit(PlainProgram(ghost), O, D, Float(0.0), Float(20.0))
+    np.testing.assert_array_equal(np.array(hit), [True] * 4)
+    np.testing.assert_allclose(np.array(t), 7.9, atol=2e-3)

@@ -1058,7 +1058,7 @@ def resolve_atom(node, p, path: list) -> list:
             q = _points(p)
             for m in maps:
                 if isinstance(m, Transform):
-                    q = m._inverse(q)
+                    q = m.child_point(q)
             p = np.asarray(q, dtype=np.float64).reshape(3, -1)[:, 0]
             node, path = atom, path + sub
         elif isinstance(node, Boolean) and node.smooth and node.children:

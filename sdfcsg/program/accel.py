@@ -1,11 +1,11 @@
 """Pruned SDF evaluation: a box hierarchy over the hard unions of a CSG tree.
 
-``PrunedSDF(body)`` is a callable ``Array3f -> Float`` (like ``body._eval``) that skips subtrees
-whose bounding box is provably farther than the current distance bound. Skipping happens per SIMD
-packet: each hierarchy node becomes a symbolic ``dr.if_stmt`` whose body the LLVM backend jumps
-over when no lane of the packet needs it.
+``PrunedSDF(body)`` is an :class:`sdfcsg.program.program.SDFProgram` (callable ``Array3f ->
+Float``, like ``body.distance``) that skips subtrees whose bounding box is provably farther than
+the current distance bound. Skipping happens per SIMD packet: each hierarchy node becomes a
+symbolic ``dr.if_stmt`` whose body the LLVM backend jumps over when no lane of the packet needs it.
 
-Contract (``g = PrunedSDF(body, cutoff=D)(p)``, ``f = body._eval(p)``, ``D >= 0``):
+Contract (``g = PrunedSDF(body, cutoff=D)(p)``, ``f = body.distance(p)``, ``D >= 0``):
 
 * ``g == f`` wherever ``f < D`` (so everywhere inside the solid: the sign is exact);
 * ``D <= g <= f`` wherever ``f >= D``: a lower bound of ``f`` that is still at least ``D``, so a
@@ -13,15 +13,11 @@ Contract (``g = PrunedSDF(body, cutoff=D)(p)``, ``f = body._eval(p)``, ``D >= 0`
 
 ``cutoff=None`` (the default) is exact everywhere: only the running minimum of a union prunes.
 Up to float32 rounding of the box tests (boxes are padded by :data:`sdfcsg.program.cast.PAD`).
-
-Lower bounds: every node gets a box ``B`` and ``(alpha, beta)`` such that for every point outside
-``B``, ``f(p) >= alpha * dist(p, B) - beta``. Exact primitives have ``(1, 0)``; the ellipsoid
-bound ``(rmin/rmax, 0)`` over the cube of ``rmax``; round/shell add their offset to ``beta``;
-smooth unions add ``(n-1) k/4``; intersections and differences take the box of one (the first)
-child, which is conservative. The plane and unknown node types are never pruned.
+The boxes are the lower bounds of :mod:`sdfcsg.program.bounds`.
 
 Only hard unions skip work. Subtracted subtrees, shells and smooth booleans are evaluated exactly
-(``cutoff=None`` below them) because they need the distance on both sides of zero.
+(``cutoff=None`` below them) because they need the distance on both sides of zero; a one-child
+map passes the cutoff its ``child_cutoff`` gives (:mod:`sdfcsg.program.walk`).
 
 Boxes depend on parameter values: call :meth:`PrunedSDF.refresh` after changing parameters (the
 hierarchy topology is kept; boxes are refitted, so the kernels do not change).
@@ -37,129 +33,23 @@ import numpy as np
 from ..backend import Array3f, Float, UInt32
 from . import cast
 from .atoms import NO_ATOM, atom_count, takes_second
+from .bounds import BIG, _bound_box, _finite, _map_box, _primitive_box, atom_bounds, bound_box  # noqa: F401
 from .cast import padded_f32
 from .fastmath import fmax, fmin
-from .nodes import Node, elementwise_max, elementwise_min, to_numpy
-from .ops import Difference, Intersection, Round, Shell, Union
-from .primitives import Box, Capsule, Cylinder, Ellipsoid, Plane, Primitive, RoundedBox, Sphere
-from .transforms import Mirror, Rotate, Scale, Transform, Translate
+from .geometry import elementwise_max, elementwise_min
+from .nodes import Node
+from .ops import Difference, Union
+from .primitives import Box, Capsule, Cylinder, Ellipsoid, RoundedBox, Sphere
+from .program import SDFProgram
+from .walk import Walker, evaluate
 
 #: Items per hierarchy leaf: a box test costs about as much as a simple primitive.
 LEAF_SIZE = 8
-#: Coordinates beyond this are treated as unbounded.
-BIG = 1e30
 
 
 # ---------------------------------------------------------------------------------------------
-# Lower-bound boxes (numpy, from the current parameter values)
+# Anchors: interior points, for an upper bound of a union
 # ---------------------------------------------------------------------------------------------
-
-def _finite(lo, hi) -> bool:
-    return bool(np.all(np.abs(lo) < BIG) and np.all(np.abs(hi) < BIG) and np.all(lo <= hi))
-
-
-def bound_box(node: Node, memo: dict | None = None):
-    """``(lo, hi, alpha, beta)`` with ``f(p) >= alpha dist(p, [lo, hi]) - beta`` outside the box,
-    or None when the node gives no such bound (unbounded, unknown type). ``memo``: id -> result,
-    shared across calls that see the same parameter values."""
-    if memo is None:
-        return _bound_box(node, {})
-    return _bound_box(node, memo)
-
-
-def _bound_box(node: Node, memo: dict):
-    key = id(node)
-    if key not in memo:
-        memo[key] = _bound_box_uncached(node, memo)
-    return memo[key]
-
-
-def _bound_box_uncached(node: Node, memo: dict):
-    bound_box = _bound_box  # noqa: F811  (children go through the memo)
-    if isinstance(node, Primitive):
-        return node.memo("bound_box", lambda: _primitive_box(node))
-    if isinstance(node, Union):
-        boxes = [bound_box(c, memo) for c in node.children]
-        if any(b is None for b in boxes):
-            return None
-        grow = (len(node.children) - 1) * node.k() / 4.0
-        return (elementwise_min(x[0] for x in boxes), elementwise_max(x[1] for x in boxes),
-                min(b[2] for b in boxes), max(b[3] for b in boxes) + grow)
-    if isinstance(node, (Intersection, Difference)):
-        # max(a, ...) >= a, and the smooth versions are >= the hard ones.
-        return bound_box(node.children[0], memo)
-    if isinstance(node, (Round, Shell, Translate, Rotate, Mirror, Scale)):
-        return _map_box(node, bound_box(node.child, memo))
-    return None
-
-
-def _map_box(node: Node, b):
-    """The bound of a one-child map ``node`` (round, shell, transform) whose child has bound ``b``
-    (None: none, also for maps of other types)."""
-    if b is None:
-        return None
-    lo, hi, a, beta = b
-    if isinstance(node, (Round, Shell)):
-        return lo, hi, a, beta + node._growth()
-    if isinstance(node, Translate):
-        t = to_numpy(node._params["offset"])
-        return lo + t, hi + t, a, beta
-    if isinstance(node, Scale):
-        s = to_numpy(node._params["factor"])
-        return lo * s, hi * s, a, beta * s
-    if isinstance(node, (Rotate, Mirror)):
-        from .nodes import transform_bounds
-        lo2, hi2 = transform_bounds(lo, hi, node.matrix())
-        return lo2, hi2, a, beta
-    return None
-
-
-def atom_bounds(body: Node, memo: dict | None = None) -> list:
-    """Per atom of ``body`` (in :func:`sdfcsg.program.atoms.atoms` order) ``(lo, hi, alpha, beta)`` or
-    None: at every point where the atom is the one the hard booleans select and its value ``v``
-    (through its path) is below ``r``, ``alpha dist(p, [lo, hi]) - beta < r``. The atom's own
-    bound, moved by the maps above it (as :func:`bound_box`), except past a subtraction: the
-    subtracted value ``-P_b`` is selected only where it is at least the kept child's, so there the
-    difference's bound (its first child's) holds instead."""
-    from .atoms import is_map, is_selector
-
-    memo = {} if memo is None else memo
-    out = []
-
-    def walk(node, chain):
-        if is_selector(node):
-            for j, c in enumerate(node.children):
-                negated = isinstance(node, Difference) and j > 0
-                walk(c, chain + ((node,),) if negated else chain)
-        elif is_map(node):
-            walk(node.children[0], chain + (node,))
-        else:
-            # Start at the subtraction nearest the root, if any: what lies below it is replaced by
-            # its bound (and is not read: the atom's own parameters may be changing every step).
-            start = min((j for j, m in enumerate(chain) if isinstance(m, tuple)), default=None)
-            if start is None:
-                b, above = _bound_box(node, memo), chain
-            else:
-                b, above = _bound_box(chain[start][0], memo), chain[:start]
-            for m in reversed(above):
-                b = _map_box(m, b)
-            out.append(b)
-    walk(body, ())
-    return out
-
-
-def _primitive_box(node: Primitive):
-    if isinstance(node, Plane):
-        return None
-    if isinstance(node, Ellipsoid):
-        r = node.value("radii")
-        c = node.value("center")
-        return c - r.max(), c + r.max(), float(r.min() / r.max()), 0.0
-    if type(node)._eval_albedo is not Primitive._eval_albedo or not node.exact:
-        return None
-    lo, hi = node.bounds()
-    return (lo, hi, 1.0, 0.0) if _finite(lo, hi) else None
-
 
 def interior_point(node: Node):
     """``(a, fa)``: a point inside a primitive and an upper bound of its SDF there, or None.
@@ -327,7 +217,7 @@ def box_distance(p, lo, hi):
     return dr.sqrt(dr.squared_norm(q))
 
 
-class PrunedSDF:
+class PrunedSDF(SDFProgram, Walker):
     """``Array3f -> Float`` evaluator of ``body`` that skips far subtrees (see the module doc).
 
     ``cutoff``: the bound D (a number, or a callable ``p -> Float`` evaluated per call); None is
@@ -399,18 +289,18 @@ class PrunedSDF:
 
     def __call__(self, p, cutoff=None):
         """``g(p)``; ``cutoff`` overrides the instance's bound (a Float per lane is fine)."""
-        return self._ev(self.body, p, self._cutoff(p, cutoff), False)[0]
+        return self.visit(self.body, p, self.cutoff_at(p, cutoff), False, None)[0]
 
     def sdf_albedo(self, p, cutoff=None):
         """``(g(p), albedo)`` like ``body.sdf_albedo``; the albedo is exact wherever ``f < cutoff``
         (ties between union items may pick another, equally near, item than the plain tree)."""
-        return self._ev(self.body, p, self._cutoff(p, cutoff), True)[:2]
+        return self.visit(self.body, p, self.cutoff_at(p, cutoff), True, None)[:2]
 
     def sdf_index(self, p, cutoff=None, albedo=False):
         """``(g(p), atom index, albedo or None)``: the index (``sdfcsg.program.atoms.atoms`` order) of the
         atom whose value ``g`` is, or ``sdfcsg.program.atoms.NO_ATOM`` where ``g`` is a skipped box's bound
         (only where ``f >= cutoff``)."""
-        g, c, i = self._ev(self.body, p, self._cutoff(p, cutoff), albedo, 0)
+        g, c, i = self.visit(self.body, p, self.cutoff_at(p, cutoff), albedo, 0)
         return g, i, c
 
     def _atom_bases(self, kids, base):
@@ -420,59 +310,54 @@ class PrunedSDF:
             base += atom_count(k, self._atom_counts)
         return out
 
-    def _cutoff(self, p, cutoff):
+    def cutoff_at(self, p, cutoff=None):
+        """The cutoff at the points ``p``: ``cutoff``, else the instance's (a Float, or None: exact)."""
         D = cutoff if cutoff is not None else self.cutoff
         if callable(D):
             return D(p)
         return None if D is None else Float(D)
 
-    # Each _ev returns (g, albedo or None, atom index or None) with: g = f where f < D,
-    # D <= g <= f elsewhere (D None: g = f everywhere). ``base``: the index of the node's first
-    # atom (sdfcsg.program.atoms), or None for no index.
-    def _ev(self, node, p, D, alb, base=None):
+    # The walk (sdfcsg.program.walk.Walker): visit(node, p, D, alb, base) returns
+    # (g, albedo or None, atom index or None) with: g = f where f < D, D <= g <= f elsewhere
+    # (D None: g = f everywhere). ``base``: the index of the node's first atom
+    # (sdfcsg.program.atoms), or None for no index.
+    def boolean(self, node, p, D, alb, base):
         if isinstance(node, Union) and id(node) in self.plans:
             return self._union(self.plans[id(node)], p, D, alb, base)
-        if isinstance(node, (Union, Intersection, Difference)):
-            hard = not node.smooth
-            k = None if hard else node._f("k", p)
-            kids = _union_items(node) if isinstance(node, Union) and hard else node.children
-            # A smooth boolean is one atom: its children carry no index.
-            bases = self._atom_bases(kids, base) if hard and base is not None else [None] * len(kids)
-            d, c, i = self._ev(kids[0], p, D if hard else None, alb, bases[0])
+        hard = not node.smooth
+        k = node.blend_radius(p)
+        kids = _union_items(node) if isinstance(node, Union) and hard else node.children
+        # A smooth boolean is one atom: its children carry no index.
+        bases = self._atom_bases(kids, base) if hard and base is not None else [None] * len(kids)
+        d, c, i = self.visit(kids[0], p, D if hard else None, alb, bases[0])
 
-            def rest(d, c, i):
-                for child, b in zip(kids[1:], bases[1:]):
-                    # Subtracted shapes need f on both sides of zero: evaluate them exactly.
-                    Dc = D if hard and not isinstance(node, Difference) else None
-                    d2, c2, i2 = self._ev(child, p, Dc, alb, b)
-                    if i is not None:
-                        i = dr.select(takes_second(node, d, d2), i2, i)
-                    d, c = node._combine(d, d2, c, c2, k)
-                return d, c, i
-
-            if hard and D is not None and not isinstance(node, Union):
-                # A hard intersection or difference is >= its first child: where that is already
-                # >= D, it is a valid result (D <= g <= f), and the other children are skipped.
-                return dr.if_stmt((d, c, i), d < D, rest, lambda d, c, i: (d, c, i), arg_labels=("d", "c", "i"),
-                                  label="sdfcsg.prune_rest")
-            d, c, i = rest(d, c, i)
-            if not hard and base is not None:
-                i = dr.full(UInt32, base, dr.width(d))
+        def rest(d, c, i):
+            for child, b in zip(kids[1:], bases[1:]):
+                # Subtracted shapes need f on both sides of zero: evaluate them exactly.
+                Dc = D if hard and not isinstance(node, Difference) else None
+                d2, c2, i2 = self.visit(child, p, Dc, alb, b)
+                if i is not None:
+                    i = dr.select(takes_second(node, d, d2), i2, i)
+                d, c = node.combine(d, d2, c, c2, k)
             return d, c, i
-        if isinstance(node, Round):
-            r = node._f("radius", p)
-            d, c, i = self._ev(node.child, p, None if D is None else D + r, alb, base)
-            return d - r, c, i
-        if isinstance(node, Shell):
-            d, c, i = self._ev(node.child, p, None, alb, base)
-            return node._apply(d, p), c, i
-        if isinstance(node, Transform):
-            Dc = D if isinstance(node, (Translate, Rotate, Mirror)) else None
-            if isinstance(node, Scale) and D is not None:
-                Dc = D / node._f("factor", p)
-            d, c, i = self._ev(node.child, node._inverse(p), Dc, alb, base)
-            return node._post(d, p), c, i
-        d, c = node._eval_albedo(p) if alb else (node._eval(p), None)
+
+        if hard and D is not None and not isinstance(node, Union):
+            # A hard intersection or difference is >= its first child: where that is already
+            # >= D, it is a valid result (D <= g <= f), and the other children are skipped.
+            return dr.if_stmt((d, c, i), d < D, rest, lambda d, c, i: (d, c, i), arg_labels=("d", "c", "i"),
+                              label="sdfcsg.prune_rest")
+        d, c, i = rest(d, c, i)
+        if not hard and base is not None:
+            i = dr.full(UInt32, base, dr.width(d))
+        return d, c, i
+
+    def map(self, node, p, D, alb, base):
+        Dc = None if D is None else node.child_cutoff(D, p)
+        d, c, i = self.visit(node.child, node.child_point(p), Dc, alb, base)
+        return node.parent_distance(d, p), c, i
+
+    def leaf(self, node, p, D, alb, base):
+        d, c = evaluate(node, p, alb)
         return d, c, None if base is None else dr.full(UInt32, base, dr.width(d))
 
     def _union(self, plan: _UnionPlan, p, D, alb, base=None):
@@ -482,7 +367,7 @@ class PrunedSDF:
         c = Array3f(0.0) if alb else None
         ix = dr.full(UInt32, base, dr.width(p)) if base is not None else None
         for i in plan.loose:
-            v, c, ix = _pick_min(v, c, ix, *self._ev(items[i], p, D, alb, bases[i]))
+            v, c, ix = _pick_min(v, c, ix, *self.visit(items[i], p, D, alb, bases[i]))
         # Lower bounds of skipped subtrees: plain boxes (alpha 1, beta 0) as squared distances,
         # so their tests need no square root (the bottleneck); the others as distances.
         if D is None and plan.anchors:
@@ -520,7 +405,7 @@ class PrunedSDF:
                         v, m_lb, m2, c, ix = visit(k, v, m_lb, m2, c, ix)
                     return v, m_lb, m2, c, ix
                 for i in b.items:
-                    g, ci, gi = self._ev(items[i], p, v if D is None else fmin(v, D), alb, bases[i])
+                    g, ci, gi = self.visit(items[i], p, v if D is None else fmin(v, D), alb, bases[i])
                     v, c, ix = _pick_min(v, c, ix, g, ci, gi)
                 return v, m_lb, m2, c, ix
 
@@ -551,7 +436,6 @@ def pruned(body: Node, cutoff=None, **kw) -> PrunedSDF:
     """Shorthand for :class:`PrunedSDF`."""
     return PrunedSDF(body, cutoff=cutoff, **kw)
 
-
 # ---------------------------------------------------------------------------------------------
 # Tracing helpers
 # ---------------------------------------------------------------------------------------------
@@ -569,22 +453,14 @@ def tracing_cutoff(body: Node, bounds=None) -> float:
     return max(CUTOFF_FRACTION * min(diag, 1e3), 1e-3)
 
 
-_CACHE: "dict[int, tuple[object, PrunedSDF]]" = {}
-
-
 def tracing_sdf(body: Node, refresh: bool = True, bounds=None, values_key=None) -> PrunedSDF:
-    """The cached :class:`PrunedSDF` of ``body`` with :func:`tracing_cutoff`, boxes refitted to
-    the current parameters (``refresh``). One per body node, kept while the node lives.
-    ``values_key``: ``body.values_key()`` where the caller has it."""
-    import weakref
-
-    entry = _CACHE.get(id(body))
-    if entry is None or entry[0]() is not body:
-        pr = PrunedSDF(body, cutoff=tracing_cutoff(body, bounds))
-        key = id(body)
-        _CACHE[key] = (weakref.ref(body, lambda _, k=key, c=_CACHE: c.pop(k, None)), pr)
+    """The :class:`PrunedSDF` of ``body`` with :func:`tracing_cutoff`, kept with the node (one
+    per body node), boxes refitted to the current parameters (``refresh``). ``values_key``:
+    ``body.values_key()`` where the caller has it."""
+    pr = body.__dict__.get("_tracing_sdf")
+    if pr is None or pr.body is not body:  # (a shallow copy of a node shares its __dict__ entries)
+        pr = body.__dict__["_tracing_sdf"] = PrunedSDF(body, cutoff=tracing_cutoff(body, bounds))
         return pr
-    pr = entry[1]
     if refresh:
         # Refitted only when a parameter changed: the boxes are kernel inputs shared by every
         # frame (and integrator) that traces this body, and unchanged values keep their variables.

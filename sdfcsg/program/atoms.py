@@ -22,23 +22,13 @@ import drjit as dr
 
 from ..backend import Array3f, Bool, Float, UInt32
 from .nodes import Node
-from .ops import Difference, Intersection, Modifier, Union
-from .transforms import Transform
+from .ops import Difference, Intersection, Union
+from .walk import Walker, evaluate, is_map, is_selector  # noqa: F401  (is_map, is_selector re-exported)
 
 #: Path marker: the subtracted child of a hard difference (its value enters negated).
 NEGATE = "negate"
 #: Atom index of values that are no atom's (a pruned evaluator's box bounds): no derivative.
 NO_ATOM = 0xFFFFFFFF
-
-
-def is_selector(node: Node) -> bool:
-    """Whether ``node`` picks one child's value (a hard union, intersection or difference)."""
-    return isinstance(node, (Union, Intersection, Difference)) and not node.smooth
-
-
-def is_map(node: Node) -> bool:
-    """Whether ``node`` maps its one child's value (a transform, round or shell)."""
-    return isinstance(node, (Transform, Modifier))
 
 
 def atom_count(node: Node, memo: dict | None = None) -> int:
@@ -49,7 +39,7 @@ def atom_count(node: Node, memo: dict | None = None) -> int:
         if is_selector(node):
             memo[key] = sum(atom_count(c, memo) for c in node.children)
         elif is_map(node):
-            memo[key] = atom_count(node.children[0], memo)
+            memo[key] = atom_count(node.child, memo)
         else:
             memo[key] = 1
     return memo[key]
@@ -65,7 +55,7 @@ def atoms(body: Node) -> list[tuple[Node, tuple]]:
             for j, c in enumerate(node.children):
                 walk(c, path + ((NEGATE,) if isinstance(node, Difference) and j > 0 else ()))
         elif is_map(node):
-            walk(node.children[0], path + (node,))
+            walk(node.child, path + (node,))
         else:
             out.append((node, path))
     walk(body, ())
@@ -78,16 +68,11 @@ def path_eval(atom: Node, path: tuple, p, albedo: bool = False):
     q = p
     for m in path:
         points.append(q)
-        if isinstance(m, Transform):
-            q = m._inverse(q)
-    d, c = atom._eval_albedo(q) if albedo else (atom._eval(q), None)
+        if m is not NEGATE:
+            q = m.child_point(q)
+    d, c = evaluate(atom, q, albedo)
     for m, pm in zip(reversed(path), reversed(points)):
-        if m is NEGATE:
-            d = -d
-        elif isinstance(m, Transform):
-            d = m._post(d, pm)
-        else:
-            d = m._apply(d, pm)
+        d = -d if m is NEGATE else m.parent_distance(d, pm)
     return d, c
 
 
@@ -101,28 +86,38 @@ def takes_second(node: Node, a, b):
     return -b > a
 
 
-def indexed_eval(node: Node, p, albedo: bool = False, base: int = 0, memo: dict | None = None):
-    """``(f(p), atom index, albedo or None)`` of the plain tree (``node._eval``'s value and
-    ``sdf_albedo``'s albedo, the same selections)."""
-    memo = {} if memo is None else memo
-    if is_selector(node):
+class _Indexed(Walker):
+    """:func:`indexed_eval`'s walk; arguments ``(p, base)``, results ``(f, index, albedo)``."""
+
+    def __init__(self, albedo: bool, memo: dict):
+        self.albedo, self.memo = albedo, memo
+
+    def boolean(self, node, p, base):
+        if node.smooth:  # one atom
+            return self.leaf(node, p, base)
         kids = node.children
-        d, i, c = indexed_eval(kids[0], p, albedo, base, memo)
-        b = base + atom_count(kids[0], memo)
+        d, i, c = self.visit(kids[0], p, base)
+        b = base + atom_count(kids[0], self.memo)
         for child in kids[1:]:
-            d2, i2, c2 = indexed_eval(child, p, albedo, b, memo)
-            b += atom_count(child, memo)
+            d2, i2, c2 = self.visit(child, p, b)
+            b += atom_count(child, self.memo)
             i = dr.select(takes_second(node, d, d2), i2, i)
-            d, c = node._combine(d, d2, c, c2, None)
+            d, c = node.combine(d, d2, c, c2, None)
         return d, i, c
-    if isinstance(node, Transform):
-        d, i, c = indexed_eval(node.child, node._inverse(p), albedo, base, memo)
-        return node._post(d, p), i, c
-    if isinstance(node, Modifier):
-        d, i, c = indexed_eval(node.child, p, albedo, base, memo)
-        return node._apply(d, p), i, c
-    d, c = node._eval_albedo(p) if albedo else (node._eval(p), None)
-    return d, dr.full(UInt32, base, dr.width(d)), c
+
+    def map(self, node, p, base):
+        d, i, c = self.visit(node.child, node.child_point(p), base)
+        return node.parent_distance(d, p), i, c
+
+    def leaf(self, node, p, base):
+        d, c = evaluate(node, p, self.albedo)
+        return d, dr.full(UInt32, base, dr.width(d)), c
+
+
+def indexed_eval(node: Node, p, albedo: bool = False, base: int = 0, memo: dict | None = None):
+    """``(f(p), atom index, albedo or None)`` of the plain tree (``node.distance``'s value and
+    ``sdf_albedo``'s albedo, the same selections)."""
+    return _Indexed(albedo, {} if memo is None else memo).visit(node, p, base)
 
 
 def _grad_enabled(nodes) -> bool:
@@ -201,10 +196,9 @@ class AttachedSDF:
 def _dispatch(dense, targets, p, active, albedo):
     """``targets[dense](p)`` per lane (0 where not ``active``), by a balanced tree of symbolic ifs
     on ``dense``: a SIMD packet takes the branches its lanes need, and the backward pass runs
-    only those atoms too. Not ``dr.switch``: measured slower here (a frozen N=64 step 80 against
-    58 ms), a one-target switch beside another holding the same function emits it twice (LLVM
-    rejects the kernel), and a first version of this module built on it replayed wrong, varying
-    gradients from ``dr.freeze`` recordings (Dr.Jit 1.5)."""
+    only those atoms too. Not ``dr.switch``: it was slower in frozen steps, a one-target switch
+    beside another holding the same function emits it twice (LLVM rejects the kernel), and it
+    replayed wrong, varying gradients from ``dr.freeze`` recordings."""
     def node(lo, hi, p):
         if hi - lo == 1:
             return targets[lo](p)

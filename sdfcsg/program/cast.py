@@ -12,13 +12,10 @@ only satisfy ``f < eps t`` inside its lower-bound box grown by ``(beta + eps t) 
 covered by the empty spheres of the items whose interval holds it, and it never passes the start
 of a later interval.
 
-When it pays (measured on 2 cores, 512^2 depth frames of the integrator with ``cast`` on and off,
-the seeded bodies of ``benchmarks/bench_perf.py``): 1.2x at 12 items, 1.3x at 48, 1.25x at 104,
-1.3-1.45x at 190 (full frames: 1.2x at 48 and 190). Its cost is compile time: the kernel holds
-each item's SDF twice (the cast and the union for the surface test): LLVM time for the full
-frame 0.7 -> 0.95-1.3 s at 48 items, 3.8 -> 7.8 s at 190. The hierarchy is walked
-in a fixed order, not front to back; :data:`MAX_ITEMS` keeps larger unions, not measured, on the
-union march.
+It pays in dense bodies (many items near the surface); its cost is compile time: the kernel
+holds each item's SDF twice (the cast and the union for the surface test). The hierarchy is
+walked in a fixed order, not front to back; :data:`MAX_ITEMS` keeps larger unions, not measured,
+on the union march.
 """
 
 from __future__ import annotations
@@ -91,7 +88,7 @@ def cast(pr, o, d, t_min, t_max, active, *, max_steps=256, eps=1e-4, min_step=1e
         inv = safe_rcp(d)
         oi = o * inv  # slab planes as fma(plane, inv, -o inv)
         tol_far = eps * fmax(t_max, 1e-3)  # the largest hit tolerance of each lane
-        D = pr._cutoff(o, None)
+        D = pr.cutoff_at(o)
         ray = (o, d, inv, oi, t_min, tol_far)
 
         def visit(b, best, hit, steps):
@@ -143,8 +140,8 @@ def _leaf(pr, plan, idx, ray, D, best, hit, steps, max_steps, eps, min_step):
         for i, t0, t1 in spans:
             inside = (t0 <= t) & (t <= t1)
             # Blended, not branched: as fast (the items of a leaf are cheap against a branch per
-            # item) and ~1.5x less LLVM time at 190 items.
-            dist = dr.select(inside, fmin(dist, pr._ev(plan.items[i], p, D, False)[0]), dist)
+            # item), and less LLVM time.
+            dist = dr.select(inside, fmin(dist, pr.visit(plan.items[i], p, D, False, None)[0]), dist)
             nxt = dr.select(t0 > t, fmin(nxt, t0), nxt)
         h_now = act & (dist < eps * fmax(t, 1e-3))
         h |= h_now

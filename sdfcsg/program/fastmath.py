@@ -2,10 +2,9 @@
 
 ``dr.minimum``/``dr.maximum`` follow IEEE 754-2019 (``llvm.minimum``/``llvm.maximum``: NaN
 propagating, ``-0 < +0``), which the x86 backend expands to several instructions per call; in the
-SDF kernels, made of little else, that is measurable (a chain of fma + max runs 2.4x faster as
-compare + blend). These helpers are that compare + blend. A NaN in the second argument returns
-the first; a NaN in the first propagates. Gradients follow the selected argument, as for
-``dr.minimum``/``dr.maximum`` (at exact ties the first argument).
+SDF kernels, made of little else, that is measurable. These helpers are that compare + blend.
+A NaN in the second argument returns the first; a NaN in the first propagates. Gradients follow
+the selected argument, as for ``dr.minimum``/``dr.maximum`` (at exact ties the first argument).
 """
 
 from __future__ import annotations

@@ -1,48 +1,59 @@
-"""The CSG node base class, parameter handling and the name -> class registry.
+"""The CSG node base class and the name -> class registry.
 
 Every node holds its differentiable parameters as opaque Dr.Jit variables (float32, size 1) in
-``self._params``; evaluation casts them to the precision of the query points, so the same tree
-evaluates in float32 (rendering) or float64 (finite-difference checks).
+``self._params``; evaluation casts them to the precision of the query points (:meth:`Node.param`),
+so the same tree evaluates in float32 (rendering) or float64 (finite-difference checks).
+Evaluators walk a tree by the nodes' roles and public protocol (:mod:`sdfcsg.program.walk`).
 
-Constructors and ``set_params`` check parameters by one path (``check_scalar``/``check_vec3``
-with the node's ``constraints``), on the float32 values stored: lengths and coordinates within
-+-:data:`MAX_LENGTH`, positive lengths at least :data:`MIN_LENGTH`, so that the formulas'
-float32 squares stay finite and the smallest solid has an inside. Nodes are immutable once built
-(except ``name``), and trees at most :data:`MAX_DEPTH` deep (:func:`deep_tree`).
+Constructors and ``set_params`` check parameters by one path (:mod:`sdfcsg.program.checks`, with
+the node's ``constraints``). Nodes are immutable once built (except ``name``), and trees at most
+:data:`MAX_DEPTH` deep (:mod:`sdfcsg.program.deep`). This module also re-exports the names of
+those modules and of :mod:`sdfcsg.program.geometry` that callers import from here.
 """
 
 from __future__ import annotations
 
-import contextlib
-import copy
-import functools
-import math
-import sys
-import threading
+import copy as _copy
 from typing import Any, ClassVar, Iterator
 
 import drjit as dr
 import numpy as np
 
 from ..backend import Array3f, Array3f64, Float, Float64
-from .fastmath import fmax
+from .checks import (  # noqa: F401  (re-exported)
+    FLOAT32_MAX,
+    FLOAT32_TINY,
+    MAX_LENGTH,
+    MIN_LENGTH,
+    _as_float,
+    _current_indices,
+    cached,
+    check_scalar,
+    check_vec3,
+    scalar_param,
+    to_numpy,
+    unit_vector,
+    value_key,
+    vec3_param,
+)
+from .deep import _SHALLOW, MAX_DEPTH, _deep, deep_tree  # noqa: F401  (re-exported)
+from .geometry import (  # noqa: F401  (re-exported)
+    elementwise_max,
+    elementwise_min,
+    empty_bounds,
+    infinite_bounds,
+    max3,
+    points_like,
+    rotation_matrix,
+    safe_len2,
+    safe_norm,
+    transform_bounds,
+)
+from .params import PARAMS_LOCK, ParamsMixin  # noqa: F401  (re-exported)
+from .walk import LEAF, evaluate
 
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)
 DEFAULT_SEGMENTS = 128
-FLOAT32_MAX = float(np.finfo(np.float32).max)
-#: Smallest normal float32: a non-zero parameter below it would be stored as a subnormal or 0.
-FLOAT32_TINY = float(np.finfo(np.float32).tiny)
-#: Largest magnitude of a length or coordinate parameter (radii, sizes, centres, offsets, ...).
-#: The formulas square coordinates in float32 (squared norms of differences of a few such
-#: values): ``3 * (4 * MAX_LENGTH)**2`` stays far below ``FLOAT32_MAX`` (3.4e38).
-MAX_LENGTH = 1e18
-#: Smallest positive length (radii, sizes, smooth radius ``k``, shell thickness, scale factor):
-#: well above :func:`safe_norm`'s floor (1e-15), which would leave a smaller solid no inside,
-#: and with a square (1e-24) in float32's normal range.
-MIN_LENGTH = 1e-12
-#: Lock held by :meth:`Node.set_params` while it validates and swaps parameter values; renderers
-#: hold it while they read them, so a ``set_params`` from another thread waits for the frame.
-PARAMS_LOCK = threading.RLock()
 
 #: name -> Node subclass; serves the scene file and the CLI.
 REGISTRY: dict[str, type["Node"]] = {}
@@ -65,313 +76,6 @@ class NoExactMeshError(TypeError):
         self.node = node
 
 
-# ---------------------------------------------------------------------------------------------
-# Parameter validation and conversion
-# ---------------------------------------------------------------------------------------------
-
-def _as_float(value, name: str) -> float:
-    if isinstance(value, (Float, Float64)):
-        value = dr.detach(value)
-        if dr.width(value) != 1:
-            raise ValueError(f"{name}: expected a scalar, got an array of width {dr.width(value)}")
-        value = value[0]
-    if value is None:
-        raise TypeError(f"{name}: expected a number, got null/None")
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise TypeError(f"{name}: expected a number, got {type(value).__name__}")
-    try:
-        v = float(value)
-    except OverflowError:  # a Python int beyond float64
-        raise ValueError(f"{name}: {_digits(value)} is out of float32 range (|x| <= {FLOAT32_MAX:.3g})") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{name}: expected a finite number, got {v}")
-    if abs(v) > FLOAT32_MAX:
-        # Parameters are float32: a larger value would silently become infinite.
-        raise ValueError(f"{name}: {v} is out of float32 range (|x| <= {FLOAT32_MAX:.3g})")
-    return v
-
-
-def _tiny(v: np.ndarray) -> np.ndarray:
-    """Where a non-zero value would be stored as a float32 subnormal or 0."""
-    return (v != 0) & (np.abs(v) < FLOAT32_TINY)
-
-
-def _refuse_tiny(v, name: str) -> None:
-    # A positive parameter stored as 0 or a subnormal: a radius of 0, a blend radius dividing by 0.
-    raise ValueError(f"{name}: {v} rounds to 0 or a subnormal in float32 (positive values need "
-                     f">= {FLOAT32_TINY:.3g})")
-
-
-def _digits(value) -> str:
-    return f"an integer of {len(str(abs(int(value))))} digits"
-
-
-def _as_vec3(value, name: str) -> np.ndarray:
-    if isinstance(value, (Array3f, Array3f64)):
-        if dr.width(value) != 1:
-            raise ValueError(f"{name}: expected one 3-vector, got an array of width {dr.width(value)}")
-        value = np.array(dr.detach(value), dtype=np.float64).reshape(3)
-    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
-        raise TypeError(f"{name}: expected 3 numbers, got {type(value).__name__}")
-    if len(value) != 3:
-        raise ValueError(f"{name}: expected 3 numbers, got {len(value)}")
-    return np.array([_as_float(v, f"{name}[{i}]") for i, v in enumerate(value)])
-
-
-def _check_length(v32: np.ndarray, v, name: str, positive: bool, what: str) -> None:
-    if np.any(np.abs(v32) > MAX_LENGTH):
-        raise ValueError(f"{name}: {what} must lie within +-{MAX_LENGTH:g} (MAX_LENGTH: float32 squares of "
-                         f"coordinates must stay finite), got {v}")
-    if positive and np.any(v32 < float(np.float32(MIN_LENGTH))):  # MIN_LENGTH itself passes
-        raise ValueError(f"{name}: {what} must be >= {MIN_LENGTH:g} (MIN_LENGTH: smaller solids have no "
-                         f"float32 inside), got {v}")
-
-
-def check_scalar(value, name: str, *, positive=False, nonnegative=False, length=False) -> float:
-    """Validate a scalar parameter; errors name ``name``.
-
-    Every number must be finite and within the float32 range; the rules hold for the float32
-    value a parameter stores. A non-zero value below the normal float32 range is refused where it
-    must be positive, and returned as 0 elsewhere (not stored as a subnormal). ``length``: a
-    length or coordinate, within +-:data:`MAX_LENGTH`, and with ``positive`` at least
-    :data:`MIN_LENGTH`.
-    """
-    v = _as_float(value, name)
-    if _tiny(np.array(v)):
-        if positive:
-            _refuse_tiny(v, name)
-        v = 0.0  # closer to 0 than any normal float32: stored as 0, not as a subnormal
-    v32 = float(np.float32(v))
-    if positive and not v32 > 0:
-        raise ValueError(f"{name}: must be > 0, got {v}")
-    if nonnegative and not v32 >= 0:
-        raise ValueError(f"{name}: must be >= 0, got {v}")
-    if length:
-        _check_length(np.array(v32), v, name, positive, "the value")
-    return v
-
-
-def check_vec3(value, name: str, *, positive=False, unit_interval=False, nonzero=False,
-               scalar_ok=False, length=False) -> np.ndarray:
-    """Validate a 3-vector parameter (``scalar_ok`` broadcasts a number); errors name ``name``.
-
-    The rules hold for the float32 values stored, as in :func:`check_scalar` (``length``:
-    every component; the components of a ``nonzero`` direction are returned as given).
-    """
-    if scalar_ok and isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool):
-        value = [value] * 3
-    v = _as_vec3(value, name)
-    tiny = _tiny(v)
-    if positive and np.any(tiny):
-        _refuse_tiny(v.tolist(), name)
-    if not nonzero:  # (a direction is normalized from its float64 components)
-        v[tiny] = 0.0
-    v32 = v.astype(np.float32).astype(np.float64)
-    if positive and not np.all(v32 > 0):
-        raise ValueError(f"{name}: all components must be > 0, got {v.tolist()}")
-    if unit_interval and not np.all((v32 >= 0) & (v32 <= 1)):
-        raise ValueError(f"{name}: components must lie in [0, 1], got {v.tolist()}")
-    if nonzero and not np.linalg.norm(v) > 0:
-        raise ValueError(f"{name}: must be a non-zero vector")
-    if length:
-        _check_length(v32, v.tolist(), name, positive, "components")
-    return v
-
-
-def unit_vector(v) -> np.ndarray:
-    """``v / |v|`` computed in float64 (a float32 norm of tiny or huge components underflows or
-    overflows). A vector already unit to float32 precision is kept as it is: normalizing a stored
-    float32 unit vector again can move its last bit, and a saved scene must reload exactly."""
-    v = np.asarray(v, dtype=np.float64)
-    n = float(np.linalg.norm(v))
-    if abs(n - 1.0) <= 1e-6:
-        return v
-    u = v / n
-    u[np.abs(u) < FLOAT32_TINY] = 0.0  # would be float32 subnormals
-    return u
-
-
-def scalar_param(v: float) -> Float:
-    """An opaque (never baked into kernels) float32 Dr.Jit scalar."""
-    return dr.opaque(Float, float(v))
-
-
-def vec3_param(v) -> Array3f:
-    a = Array3f(*[float(x) for x in v])
-    dr.make_opaque(a)
-    return a
-
-
-def value_key(arrays) -> tuple[list, list]:
-    """``(kept, indices)``: references to the Dr.Jit variables of ``arrays`` and their JIT indices.
-
-    While ``kept`` lives, equal indices mean equal values: the kept references stop the indices
-    from being recycled, and make in-place writes (``x[0] = v`` writes in place when nothing else
-    holds the variable) copy to a new index instead."""
-    kept = [type(a)(dr.detach(a)) for a in arrays]
-    return kept, dr.detail.collect_indices(kept)
-
-
-def _current_indices(arrays) -> list:
-    # AD + JIT indices: equal to the kept JIT indices only for the same variables (where no
-    # gradients are enabled); with gradients a key misses, which is safe.
-    return dr.detail.collect_indices(arrays)
-
-
-#: id(array) -> (kept variables, their indices, value): reads of unchanged parameters (every
-#: frame reads every parameter for bounds and boxes). See :func:`value_key`.
-_READS: dict = {}
-_READS_MAX = 1 << 14
-
-
-def cached(store: dict, key, arrays, compute, current=None):
-    """``compute()`` kept in ``store[key]`` until one of the Dr.Jit ``arrays`` it derives from
-    changes (see :func:`value_key`). ``current``: ``value_key(arrays)`` where the caller keeps
-    one for these arrays (it is then only made once for several memos of the same values)."""
-    hit = store.get(key)
-    idx = _current_indices(arrays) if current is None else current[1]
-    if hit is not None and hit[1] == idx:
-        return hit[2]
-    kept, idx = value_key(arrays) if current is None else current
-    value = compute()
-    store[key] = (kept, idx, value)
-    return value
-
-
-def to_numpy(x) -> np.ndarray | float:
-    """Detached numpy copy of a parameter (float for scalars, shape (3,) for vectors)."""
-    if dr.width(x) == 1 and isinstance(x, (Float, Float64, Array3f, Array3f64)):
-        if len(_READS) >= _READS_MAX:
-            _READS.clear()
-        v = cached(_READS, id(x), (x,), lambda: _read(x))
-        return v if isinstance(v, float) else v.copy()
-    return _read(x)
-
-
-def _read(x):
-    x = dr.detach(x)
-    if isinstance(x, (Float, Float64)):
-        return float(x[0])
-    if dr.width(x) == 1:  # per-component reads: 5x faster than np.array (per-frame box refits)
-        return np.array([x.x[0], x.y[0], x.z[0]], dtype=np.float64)
-    return np.array(x, dtype=np.float64).reshape(3)
-
-
-# ---------------------------------------------------------------------------------------------
-# Small SDF helpers, generic over float32/float64 Dr.Jit types
-# ---------------------------------------------------------------------------------------------
-
-def safe_norm(v):
-    """|v| with finite gradients at v = 0 (``dr.norm`` gives NaN there)."""
-    return dr.sqrt(fmax(dr.squared_norm(v), 1e-30))
-
-
-def safe_len2(x, y):
-    return dr.sqrt(fmax(x * x + y * y, 1e-30))
-
-
-def _fold(ufunc, arrays) -> np.ndarray:
-    it = iter(arrays)
-    out = np.array(next(it), dtype=np.float64)
-    for a in it:
-        ufunc(out, a, out=out)
-    return out
-
-
-def elementwise_min(arrays) -> np.ndarray:
-    """Componentwise minimum of a sequence of small numpy arrays (``np.min(list, axis=0)`` first
-    converts the list to an array, which dominates for the 3-vectors of boxes)."""
-    return _fold(np.minimum, arrays)
-
-
-def elementwise_max(arrays) -> np.ndarray:
-    """Componentwise maximum, as :func:`elementwise_min`."""
-    return _fold(np.maximum, arrays)
-
-
-def max3(v):
-    return fmax(fmax(v.x, v.y), v.z)
-
-
-def points_like(p):
-    """(Float type, Array3 type) matching the precision of ``p``."""
-    if dr.type_v(p) == dr.VarType.Float64:
-        return Float64, Array3f64
-    return Float, Array3f
-
-
-# ---------------------------------------------------------------------------------------------
-# Deep trees
-# ---------------------------------------------------------------------------------------------
-
-#: Deepest tree (nodes on the longest root-to-leaf path) that the constructors build (and
-#: evaluation, bounds, meshing and serialization walk). The walks recurse once per level, a few
-#: Python frames each; some callers' walks also use C stack (about 0.5 KB per level where
-#: Python re-enters through C): 2,000 levels stay well within a thread's 8 MB stack. Dr.Jit
-#: traces such kernels (5,000-deep chains were checked); LLVM compiles them slowly (seconds at
-#: 1,000 levels).
-MAX_DEPTH = 2000
-_FRAMES_PER_LEVEL = 12  # the node walks use 2-4 frames per level; upper layers' walks more
-_SHALLOW = 40  # trees up to this depth need no raised limit
-_LIMIT_LOCK = threading.Lock()
-_LIMIT_STATE = {"active": 0, "saved": None}
-
-
-@contextlib.contextmanager
-def deep_tree(*nodes: "Node"):
-    """Context manager (or, called, decorator) letting recursive walks of the trees of ``nodes``
-    run at their depth: Python's recursion limit is raised (for all threads, restored when the
-    last such context exits) to cover the deepest one's walks; without nodes, to cover any tree
-    (:data:`MAX_DEPTH`, which constructors enforce). The node entry points (``sdf``,
-    ``sdf_albedo``, ``bounds``, ``to_dict``, ``to_manifold``) use it; upper layers wrap their own
-    walks (rendering, scene files) in it: ``with deep_tree(body): ...`` or ``@deep_tree()``.
-    """
-    depth = max((n.depth() for n in nodes), default=MAX_DEPTH)
-    if depth > MAX_DEPTH:
-        raise ValueError(f"body: the tree is {depth} nodes deep, more than MAX_DEPTH ({MAX_DEPTH}); "
-                         f"balance it (e.g. union(*parts) instead of chained |)")
-    if depth <= _SHALLOW:
-        yield
-        return
-    need = _stack_depth() + _FRAMES_PER_LEVEL * depth + 1000
-    with _LIMIT_LOCK:
-        st = _LIMIT_STATE
-        if st["active"] == 0:
-            st["saved"] = sys.getrecursionlimit()
-        st["active"] += 1
-        if sys.getrecursionlimit() < need:
-            sys.setrecursionlimit(need)
-    try:
-        yield
-    finally:
-        with _LIMIT_LOCK:
-            st["active"] -= 1
-            if st["active"] == 0:
-                sys.setrecursionlimit(st["saved"])
-
-
-def _stack_depth() -> int:
-    f, n = sys._getframe(), 0
-    while f is not None:
-        f, n = f.f_back, n + 1
-    return n
-
-
-def _deep(method):
-    """Runs a node entry point under :func:`deep_tree` when its tree is deep."""
-    @functools.wraps(method)
-    def wrapper(self, *args, **kw):
-        if self.depth() <= _SHALLOW:
-            return method(self, *args, **kw)
-        with deep_tree(self):
-            return method(self, *args, **kw)
-    return wrapper
-
-
-# ---------------------------------------------------------------------------------------------
-# Node base class
-# ---------------------------------------------------------------------------------------------
-
 def _check_name(name) -> None:
     if name is not None and (not isinstance(name, str) or not name or "." in name):
         raise ValueError(f"name: expected a non-empty string without '.', got {name!r}")
@@ -386,17 +90,17 @@ class _Sealed(type):
         return node
 
 
-class Node(metaclass=_Sealed):
+class Node(ParamsMixin, metaclass=_Sealed):
     """Base class of all CSG nodes (primitives, booleans, transforms, modifiers).
 
-    Subclasses set ``type_name`` and implement ``_eval``, ``bounds``, ``_to_manifold`` and
+    Subclasses set ``type_name`` and ``role`` and implement that role's evaluation protocol
+    (:mod:`sdfcsg.program.walk`), ``bounds`` or ``sublevel_bounds``, ``_to_manifold`` and
     ``_fields`` (the JSON fields besides ``type``, ``name`` and children).
 
     A node is immutable once built (renders and caches keep what they derived from it): the
     attributes its constructor set cannot be assigned or deleted, except its ``name``, which may
     be changed (the keys follow); :meth:`set_params` replaces its parameter values.
     """
-
     def __setattr__(self, attr: str, value) -> None:
         if attr not in self.__dict__.get("_sealed", ()):
             object.__setattr__(self, attr, value)
@@ -417,7 +121,7 @@ class Node(metaclass=_Sealed):
         """A shallow copy with new ``children`` and attributes (``attrs``, existing ones only),
         sharing this node's parameter variables less ``drop_params``: for derived trees such as
         :func:`sdfcsg.compare.hard_version`. This node is unchanged."""
-        m = copy.copy(self)
+        m = _copy.copy(self)
         d = m.__dict__
         d["_params"] = {k: v for k, v in self._params.items() if k not in drop_params}
         d.pop("_depth", None)
@@ -476,43 +180,28 @@ class Node(metaclass=_Sealed):
             stack.pop()
         return self.__dict__["_depth"]
 
-    def memo(self, name: str, compute):
-        """``compute()``, kept until one of this node's own parameters changes (values derived
-        from parameters that every frame needs, such as primitive boxes; see :func:`cached`)."""
-        return cached(self._memo, name, tuple(self._params.values()), compute)
 
-    def subtree_memo(self, name: str, compute, values=None, key=None):
-        """``compute()``, kept until a parameter of this node or below changes (values a frame
-        derives from the whole subtree: its bounds, its pruning boxes; see :func:`cached`).
-        ``values``: ``self.param_values()`` where the caller already has it; ``key``:
-        ``self.values_key(values)``, where it has that too (one look at the variables for
-        several memos)."""
-        # id(self) in the key: shallow copies of a node share its memo dict (sdfcsg.compare).
-        values = self.param_values() if values is None else values
-        return cached(self._memo, ("subtree", name, id(self)), values, compute,
-                      self.values_key(values) if key is None else key)
+    # -- evaluation (see sdfcsg.program.walk for the protocol of each role) ----------------------
+    #: How evaluators walk this node: :data:`sdfcsg.program.walk.LEAF`, ``BOOLEAN`` or ``MAP``.
+    role: ClassVar[str] = LEAF
 
-    def values_key(self, values=None) -> tuple[list, list]:
-        """:func:`value_key` of ``self.param_values()`` (or ``values``, the same list), made once
-        per state of the subtree's parameters and shared by its memos."""
-        values = self.param_values() if values is None else values
-        k = ("values_key", id(self))
-        hit = self._memo.get(k)
-        if hit is None or hit[1] != _current_indices(values):
-            hit = self._memo[k] = value_key(values)
-        return hit
+    def distance(self, p):
+        """Signed distance of this subtree at Dr.Jit points ``p`` (``Array3f``/``Array3f64``),
+        in their precision: the plain tree, as the kernels inline it."""
+        return evaluate(self, p)[0]
 
-    def param_values(self) -> list:
-        """The parameter arrays of this subtree, in the order of ``params()`` (without building
-        the keys: per-frame code needs only the variables)."""
-        return [v for n in self._subtree() for v in n._params.values()]
+    def distance_albedo(self, p):
+        """``(distance, albedo)`` at Dr.Jit points, as :meth:`distance`."""
+        return evaluate(self, p, True)
 
-    def grad_enabled(self, values=None) -> bool:
-        """Whether a parameter of this node or below has gradients enabled (``values``:
-        ``self.param_values()`` where the caller already has it)."""
-        return any(dr.grad_enabled(v) for v in (self.param_values() if values is None else values))
+    def leaf_distance(self, p):
+        """A leaf's own signed distance at Dr.Jit points (role ``LEAF``)."""
+        raise NotImplementedError
 
-    # -- evaluation ---------------------------------------------------------------------------
+    def leaf_distance_albedo(self, p):
+        """A leaf's ``(distance, albedo)`` (role ``LEAF``)."""
+        raise NotImplementedError
+
     @_deep
     def sdf(self, points):
         """Signed distance (negative inside).
@@ -530,42 +219,27 @@ class Node(metaclass=_Sealed):
                 p = Array3f(arr.T.copy())
             else:
                 p = Array3f64(np.ascontiguousarray(arr.T, dtype=np.float64))
-            d = self._eval(p)
+            d = self.distance(p)
             return np.array(d)
         if not dr.is_array_v(points) or dr.size_v(points) != 3:
             raise TypeError(f"points: expected numpy (N, 3) or a Dr.Jit 3-vector, got {type(points).__name__}")
         _, A = points_like(points)
-        return self._eval(A(points))
+        return self.distance(A(points))
 
-    def _eval(self, p):
-        raise NotImplementedError
 
     @_deep
     def sdf_albedo(self, p):
         """(distance, albedo) for Dr.Jit points: a boolean shows the albedo of the surface it picks."""
         _, A = points_like(p)
-        return self._eval_albedo(A(p))
+        return self.distance_albedo(A(p))
 
-    def _eval_albedo(self, p):
-        raise NotImplementedError
-
-    def _f(self, key: str, p):
-        """Scalar parameter ``key`` cast to the precision of ``p``."""
-        v = self._params[key]
-        F, _ = points_like(p)
-        return v if F is Float else F(v)
-
-    def _v(self, key: str, p):
-        v = self._params[key]
-        _, A = points_like(p)
-        return v if A is Array3f else A(v)
 
     # -- geometry -----------------------------------------------------------------------------
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Conservative axis-aligned bounding box (lo, hi); may be infinite or empty (lo > hi)."""
         raise NotImplementedError
 
-    def _sublevel_bounds(self, level: float) -> tuple[np.ndarray, np.ndarray]:
+    def sublevel_bounds(self, level: float) -> tuple[np.ndarray, np.ndarray]:
         """A box holding ``{p : f(p) < level}`` (``level >= 0``), for parents that offset ``f``.
 
         This default grows ``bounds()`` by ``level``, valid where ``f`` is at least the distance to
@@ -598,7 +272,7 @@ class Node(metaclass=_Sealed):
     def _to_manifold(self, segments: int):
         raise NoExactMeshError(self._no_mesh_message(self, self.label()), self)
 
-    # -- parameters ---------------------------------------------------------------------------
+    # -- structure ----------------------------------------------------------------------------
     def label(self) -> str:
         return self.name or self.type_name
 
@@ -663,85 +337,29 @@ class Node(metaclass=_Sealed):
             out[key] = n
         return out
 
-    def params(self) -> dict[str, Any]:
-        """Differentiable parameters by dotted key (``"ball.radius"``): the live Dr.Jit variables."""
-        return {f"{k}.{pk}": pv for k, n in self.node_keys().items() for pk, pv in n._params.items()}
 
-    def set_params(self, values: dict[str, Any]) -> None:
-        """Replace parameters by dotted key; values are numbers/vectors or Dr.Jit variables.
-
-        Constraints (positive radii, ...) are checked as the constructors check them; nothing is
-        changed if any value is bad. Holds :data:`PARAMS_LOCK` while it checks and swaps.
-        """
-        if not isinstance(values, dict):
-            raise TypeError(f"values: expected a dict of dotted key -> value (as body.params() gives), "
-                            f"got {type(values).__name__}")
-        with PARAMS_LOCK:
-            self._set_params(values)
-
-    def _set_params(self, values: dict[str, Any]) -> None:
-        nodes = self.node_keys()
-        staged = []
-        for key, value in values.items():
-            if not isinstance(key, str):
-                raise TypeError(f"values: keys must be dotted parameter names, got {key!r}")
-            prefix, _, pname = key.rpartition(".")
-            node = nodes.get(prefix)
-            if node is None or pname not in node._params:
-                raise KeyError(f"{key!r}: no such parameter (have {sorted(self.params())})")
-            staged.append((node, pname, node._coerce_param(pname, value, key)))
-        old = [(node, pname, node._params[pname]) for node, pname, _ in staged]
-        for node, pname, v in staged:
-            node._params[pname] = v
-        # Cross-parameter rules (torus minor < major, ...) need the new values together; rules on
-        # a subtree (a scale's extent) see a change anywhere below.
-        prefix = {id(n): k for k, n in nodes.items()}
-        check = {id(n): n for n, _, _ in staged}
-        check.update((id(n), n) for n in nodes.values() if n.checks_subtree)
-        for node in check.values():
-            try:
-                node._check()
-            except ValueError as e:
-                for n, pname, v in old:
-                    n._params[pname] = v
-                raise ValueError(f"{prefix[id(node)]}.{e}") from None
-
-    #: Whether :meth:`_check` reads the subtree's parameters (``set_params`` then runs it on any change).
-    checks_subtree: ClassVar[bool] = False
-
-    def _check(self):
-        """Cross-parameter checks, run on construction and by ``set_params`` (raise ValueError)."""
-
-    def _adjust(self, pname: str, v):
-        """The value stored for the checked float64 value ``v`` of ``pname`` (a plane normal is
-        normalized, an angle reduced): done in float64 before the float32 rounding. For a vector,
-        the adjusted value must be a positive multiple of ``v``."""
-        return v
-
-    def _store(self, pname: str, kind: str, value, **extra) -> None:
-        """Check and store parameter ``pname`` (``kind``: ``"scalar"`` or ``"vec3"``) as
-        ``set_params`` does (``extra``: constructor-only rules, such as ``scalar_ok``)."""
-        self._params[pname] = self._coerce(pname, kind, value, pname, extra)
-
-    def _coerce_param(self, pname: str, value, key: str):
-        kind = "scalar" if isinstance(self._params[pname], Float) else "vec3"
-        return self._coerce(pname, kind, value, key, {})
-
-    def _coerce(self, pname: str, kind: str, value, key: str, extra: dict):
-        rules = {**self.constraints.get(pname, {}), **extra}
-        check = check_scalar if kind == "scalar" else check_vec3
-        if dr.is_array_v(value) and dr.width(value) == 1 and dr.grad_enabled(value):
-            # An attached variable (e.g. from an optimizer): keep it, so gradients flow.
-            val = check(to_numpy(value), key, **rules)
-            new = self._adjust(pname, val)
-            var = Float(value) if kind == "scalar" else Array3f(value)
-            if kind == "scalar" and new != val:  # same derivative, shifted value
-                var = Float(new) + (var - dr.detach(var))
-            elif kind == "vec3" and not np.array_equal(new, val):
-                var = var * Float(float(np.linalg.norm(new) / np.linalg.norm(val)))
-            return var
-        v = self._adjust(pname, check(value, key, **rules))
-        return scalar_param(v) if kind == "scalar" else vec3_param(v)
+    def copy(self, params: dict[str, Any] | None = None) -> "Node":
+        """A clone of this tree: the same structure, names and parameter values in new
+        variables (set_params on one leaves the other as it is; no gradients attached). Subtrees
+        the tree shares are shared by the clone too. ``params``: values to replace, by dotted key
+        as :meth:`set_params` takes them (checked as it checks them)."""
+        clones: dict[int, Node] = {}
+        for n in _children_first(self):
+            m = _copy.copy(n)
+            d = m.__dict__
+            for k in _DERIVED:
+                d.pop(k, None)
+            d["_params"] = {k: _fresh(v) for k, v in n._params.items()}
+            d["_memo"] = {}
+            kids = tuple(clones[id(c)] for c in n.children)
+            for c in kids:  # (see _flat_operands)
+                c.__dict__["_parents"] = c.__dict__.get("_parents", 0) + 1
+            d["children"] = kids
+            clones[id(n)] = m
+        out = clones[id(self)]
+        if params:
+            out.set_params(params)
+        return out
 
     # -- serialization ------------------------------------------------------------------------
     @_deep
@@ -821,34 +439,29 @@ class CompositeNode(Node):
 
     @_deep
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._sublevel_bounds(0.0)
+        return self.sublevel_bounds(0.0)
 
 
-def empty_bounds() -> tuple[np.ndarray, np.ndarray]:
-    return np.full(3, np.inf), np.full(3, -np.inf)
+#: Values a node keeps of its tree or derives for a renderer, dropped by :meth:`Node.copy`.
+_DERIVED = ("_subtree_cache", "_keys_cache", "_parents", "_tracing_sdf")
 
 
-def infinite_bounds() -> tuple[np.ndarray, np.ndarray]:
-    return np.full(3, -np.inf), np.full(3, np.inf)
+def _children_first(root: Node) -> list[Node]:
+    """The unique nodes of the tree of ``root``, each after all of its children (no recursion)."""
+    out, done, stack = [], set(), [(root, False)]
+    while stack:
+        n, expanded = stack.pop()
+        if id(n) in done:
+            continue
+        if expanded:
+            done.add(id(n))
+            out.append(n)
+            continue
+        stack.append((n, True))
+        stack.extend((c, False) for c in reversed(n.children) if id(c) not in done)
+    return out
 
 
-def rotation_matrix(axis, angle_degrees: float) -> np.ndarray:
-    """3x3 rotation by ``angle_degrees`` about unit ``axis`` (right-handed)."""
-    k = np.asarray(axis, dtype=np.float64)
-    k = k / np.linalg.norm(k)
-    a = math.radians(angle_degrees)
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * (K @ K)
-
-
-def transform_bounds(lo, hi, M: np.ndarray, t=None):
-    """AABB of the box (lo, hi) under x -> M x + t (infinite stays infinite)."""
-    t = np.zeros(3) if t is None else np.asarray(t, dtype=np.float64)
-    if np.any(lo > hi):
-        return lo.copy(), hi.copy()
-    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-        return infinite_bounds()
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    c = corners @ M.T + t
-    return c.min(axis=0), c.max(axis=0)
-
+def _fresh(v):
+    """A new opaque variable holding the (detached) value of the parameter ``v``."""
+    return scalar_param(to_numpy(v)) if isinstance(v, (Float, Float64)) else vec3_param(to_numpy(v))

@@ -12,6 +12,7 @@ import drjit as dr
 
 from .fastmath import fclip, fmax, fmin
 from .nodes import CompositeNode, Node, _as_float, check_scalar, elementwise_max, elementwise_min, register, to_numpy
+from .walk import BOOLEAN, MAP
 
 
 def smin(a, b, k):
@@ -44,26 +45,17 @@ class Boolean(CompositeNode):
     def k(self) -> float:
         return to_numpy(self._params["k"]) if self.smooth else 0.0
 
-    # The hard and smooth combination of two child results (distance, albedo or None).
-    def _combine(self, a, b, ca, cb, k):
+    # -- the BOOLEAN protocol (sdfcsg.program.walk) ----------------------------------------------
+    role = BOOLEAN
+
+    def blend_radius(self, p):
+        """``k`` in the precision of ``p`` for a smooth boolean, None for a hard one."""
+        return self.param("k", p) if self.smooth else None
+
+    def combine(self, a, b, ca, cb, k):
+        """``(distance, albedo or None)`` of the result so far ``a`` (albedo ``ca``, or None)
+        with the next child's ``b`` (``cb``); ``k``: :meth:`blend_radius` (None: hard)."""
         raise NotImplementedError
-
-    def _fold(self, p, with_albedo: bool):
-        k = self._f("k", p) if self.smooth else None
-        d, c = self._child_eval(self.children[0], p, with_albedo)
-        for child in self.children[1:]:
-            d2, c2 = self._child_eval(child, p, with_albedo)
-            d, c = self._combine(d, d2, c, c2, k)
-        return d, c
-
-    def _child_eval(self, child, p, with_albedo):
-        return child._eval_albedo(p) if with_albedo else (child._eval(p), None)
-
-    def _eval(self, p):
-        return self._fold(p, False)[0]
-
-    def _eval_albedo(self, p):
-        return self._fold(p, True)
 
     def _fields(self):
         out = {"k": self.k()} if self.smooth else {}
@@ -87,17 +79,17 @@ def _pick(mask, ca, cb):
 class Union(Boolean):
     type_name = "union"
 
-    def _combine(self, a, b, ca, cb, k):
+    def combine(self, a, b, ca, cb, k):
         if k is None:
             return fmin(a, b), _pick(a <= b, ca, cb)
         d, h = smin(a, b, k)
         return d, None if ca is None else _mix(ca, cb, h)
 
-    def _sublevel_bounds(self, level):
+    def sublevel_bounds(self, level):
         # Each pairwise smin fold is >= min - k/4, so {f < level} lies in the children's
         # {f < level + (n-1) k/4}.
         grow = (len(self.children) - 1) * self.k() / 4.0
-        boxes = [c._sublevel_bounds(level + grow) for c in self.children]
+        boxes = [c.sublevel_bounds(level + grow) for c in self.children]
         return elementwise_min(x[0] for x in boxes), elementwise_max(x[1] for x in boxes)
 
     def _to_manifold(self, segments):
@@ -110,15 +102,15 @@ class Union(Boolean):
 class Intersection(Boolean):
     type_name = "intersection"
 
-    def _combine(self, a, b, ca, cb, k):
+    def combine(self, a, b, ca, cb, k):
         if k is None:
             return fmax(a, b), _pick(a >= b, ca, cb)
         d, h = smin(-a, -b, k)
         return -d, None if ca is None else _mix(ca, cb, h)
 
-    def _sublevel_bounds(self, level):
+    def sublevel_bounds(self, level):
         # The smooth intersection is >= the hard one (max), so no growth is needed.
-        boxes = [c._sublevel_bounds(level) for c in self.children]
+        boxes = [c.sublevel_bounds(level) for c in self.children]
         return elementwise_max(x[0] for x in boxes), elementwise_min(x[1] for x in boxes)
 
     def _to_manifold(self, segments):
@@ -139,14 +131,14 @@ class Difference(Boolean):
                             f"subtract a union of the others instead")
         super().__init__(a, b, k=k, name=name)
 
-    def _combine(self, a, b, ca, cb, k):
+    def combine(self, a, b, ca, cb, k):
         if k is None:
             return fmax(a, -b), _pick(a >= -b, ca, cb)
         d, h = smin(-a, b, k)
         return -d, None if ca is None else _mix(ca, cb, h)
 
-    def _sublevel_bounds(self, level):
-        return self.children[0]._sublevel_bounds(level)
+    def sublevel_bounds(self, level):
+        return self.children[0].sublevel_bounds(level)
 
     def _to_manifold(self, segments):
         self._check_hard()
@@ -180,17 +172,27 @@ class Modifier(CompositeNode):
     def build(cls, children, fields):
         return cls(children[0], **fields)
 
-    def _eval_albedo(self, p):
-        d, c = self.child._eval_albedo(p)
-        return self._apply(d, p), c
+    # -- the MAP protocol (sdfcsg.program.walk): the child sees the same point --------------------
+    role = MAP
 
-    def _eval(self, p):
-        return self._apply(self.child._eval(p), p)
+    def child_point(self, p):
+        return p
 
-    def _sublevel_bounds(self, level):
+    def parent_distance(self, d, p):
+        raise NotImplementedError
+
+    def child_cutoff(self, D, p):
+        """None: the child must be exact (a shell needs its distance on both sides of zero)."""
+        return None
+
+    def growth(self) -> float:
+        """How far the modified distance may fall below the child's: ``f_mod >= f_child - growth``."""
+        raise NotImplementedError
+
+    def sublevel_bounds(self, level):
         # Both modifiers satisfy f_mod >= f_child - growth; a distance bound (ellipsoid) below
         # may reach further out than ``growth`` past its box, so ask the child.
-        return self.child._sublevel_bounds(level + self._growth())
+        return self.child.sublevel_bounds(level + self.growth())
 
 
 @register
@@ -203,10 +205,14 @@ class Round(Modifier):
     def __init__(self, child, radius, name=None):
         super().__init__(child, radius, name=name)
 
-    def _apply(self, d, p):
-        return d - self._f("radius", p)
+    def parent_distance(self, d, p):
+        return d - self.param("radius", p)
 
-    def _growth(self):
+    def child_cutoff(self, D, p):
+        # f_child < D + r  <=>  f < D: the child's pruned value under D + r, minus r, is this one's.
+        return D + self.param("radius", p)
+
+    def growth(self):
         return to_numpy(self._params["radius"])
 
 
@@ -220,10 +226,10 @@ class Shell(Modifier):
     def __init__(self, child, thickness, name=None):
         super().__init__(child, thickness, name=name)
 
-    def _apply(self, d, p):
-        return dr.abs(d) - 0.5 * self._f("thickness", p)
+    def parent_distance(self, d, p):
+        return dr.abs(d) - 0.5 * self.param("thickness", p)
 
-    def _growth(self):
+    def growth(self):
         return 0.5 * to_numpy(self._params["thickness"])
 
 

@@ -57,11 +57,11 @@ class Primitive(Node):
     def value(self, key):
         return to_numpy(self._params[key])
 
-    def _eval(self, p):
+    def leaf_distance(self, p):
         return self._local(p - self._v("center", p), p)
 
-    def _eval_albedo(self, p):
-        d = self._eval(p)
+    def leaf_distance_albedo(self, p):
+        d = self.leaf_distance(p)
         _, A = type(d), type(p)
         return d, A(self._v("albedo", p))
 
@@ -290,7 +290,7 @@ class Ellipsoid(Primitive):
         r = self.value("radii")
         return -r, r
 
-    def _sublevel_bounds(self, level):
+    def sublevel_bounds(self, level):
         # f < level  <=>  |q/r| < 1 + level/rmin: the ellipsoid scaled by that factor.
         r = self.value("radii")
         h = r * (1.0 + level / r.min())

@@ -17,6 +17,7 @@ from .nodes import (
     to_numpy,
     transform_bounds,
 )
+from .walk import MAP
 
 
 def _unit(a: np.ndarray) -> np.ndarray:
@@ -36,15 +37,19 @@ class Transform(CompositeNode):
     def child(self) -> Node:
         return self.children[0]
 
-    def _eval(self, p):
-        return self._post(self.child._eval(self._inverse(p)), p)
+    # -- the MAP protocol (sdfcsg.program.walk) -------------------------------------------------
+    role = MAP
 
-    def _eval_albedo(self, p):
-        d, c = self.child._eval_albedo(self._inverse(p))
-        return self._post(d, p), c
+    def child_point(self, p):
+        """The point the child is evaluated at: the inverse map of ``p``."""
+        raise NotImplementedError
 
-    def _post(self, d, p):
+    def parent_distance(self, d, p):
         return d
+
+    def child_cutoff(self, D, p):
+        """Rigid maps keep distances: the child's cutoff is ``D`` (None, exact, by default)."""
+        return None
 
     def _fields(self):
         return {**self._own_fields(), "child": self.child.to_dict()}
@@ -60,8 +65,8 @@ class _Linear(Transform):
     def matrix(self) -> np.ndarray:
         raise NotImplementedError
 
-    def _sublevel_bounds(self, level):
-        lo, hi = self.child._sublevel_bounds(level)
+    def sublevel_bounds(self, level):
+        lo, hi = self.child.sublevel_bounds(level)
         return transform_bounds(lo, hi, self.matrix())
 
 
@@ -74,16 +79,19 @@ class Translate(Transform):
         super().__init__(child, name=name)
         self._store("offset", "vec3", offset)
 
-    def _inverse(self, p):
-        return p - self._v("offset", p)
+    def child_point(self, p):
+        return p - self.param("offset", p)
 
-    def _sublevel_bounds(self, level):
-        lo, hi = self.child._sublevel_bounds(level)
+    def sublevel_bounds(self, level):
+        lo, hi = self.child.sublevel_bounds(level)
         t = to_numpy(self._params["offset"])
         return lo + t, hi + t
 
     def _to_manifold(self, segments):
         return self.child._to_manifold(segments).translate(tuple(to_numpy(self._params["offset"])))
+
+    def child_cutoff(self, D, p):
+        return D
 
     def _own_fields(self):
         return {"offset": to_numpy(self._params["offset"]).tolist()}
@@ -109,10 +117,10 @@ class Rotate(_Linear):
     def matrix(self) -> np.ndarray:
         return rotation_matrix(self.axis, to_numpy(self._params["angle"]))
 
-    def _inverse(self, p):
+    def child_point(self, p):
         # Rodrigues with -angle: the child is evaluated at R^-1 p.
         A = type(p)
-        theta = self._f("angle", p) * (np.pi / 180.0)
+        theta = self.param("angle", p) * (np.pi / 180.0)
         c, s = dr.cos(theta), -dr.sin(theta)
         k = A(*[float(x) for x in self.axis])
         return p * c + dr.cross(k, p) * s + k * (dr.dot(k, p) * (1.0 - c))
@@ -120,6 +128,9 @@ class Rotate(_Linear):
     def _to_manifold(self, segments):
         M = np.hstack([self.matrix(), np.zeros((3, 1))])
         return self.child._to_manifold(segments).transform(M)
+
+    def child_cutoff(self, D, p):
+        return D
 
     def _own_fields(self):
         return {"angle": to_numpy(self._params["angle"]), "axis": self.axis.tolist()}
@@ -152,20 +163,24 @@ class Scale(Transform):
             raise ValueError(f"factor: {s:g} scales the child (extent {extent:g}) beyond +-{MAX_LENGTH:g} "
                              f"(MAX_LENGTH: float32 squares of coordinates must stay finite)")
 
-    def _inverse(self, p):
-        return p / self._f("factor", p)
+    def child_point(self, p):
+        return p / self.param("factor", p)
 
-    def _post(self, d, p):
-        return d * self._f("factor", p)
+    def parent_distance(self, d, p):
+        return d * self.param("factor", p)
 
-    def _sublevel_bounds(self, level):
+    def sublevel_bounds(self, level):
         # s f(p/s) < level  <=>  p/s in {f < level/s}.
         s = to_numpy(self._params["factor"])
-        lo, hi = self.child._sublevel_bounds(level / s)
+        lo, hi = self.child.sublevel_bounds(level / s)
         return lo * s, hi * s
 
     def _to_manifold(self, segments):
         return self.child._to_manifold(segments).scale(to_numpy(self._params["factor"]))
+
+    def child_cutoff(self, D, p):
+        # s f(p/s) < D  <=>  f(p/s) < D/s.
+        return D / self.param("factor", p)
 
     def _own_fields(self):
         return {"factor": to_numpy(self._params["factor"])}
@@ -185,12 +200,15 @@ class Mirror(_Linear):
         n = self.axis
         return np.eye(3) - 2.0 * np.outer(n, n)
 
-    def _inverse(self, p):
+    def child_point(self, p):
         n = type(p)(*[float(x) for x in self.axis])
         return p - n * (2.0 * dr.dot(p, n))
 
     def _to_manifold(self, segments):
         return self.child._to_manifold(segments).mirror(tuple(self.axis))
+
+    def child_cutoff(self, D, p):
+        return D
 
     def _own_fields(self):
         return {"axis": self.axis.tolist()}

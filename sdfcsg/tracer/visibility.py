@@ -523,7 +523,7 @@ def silhouette_bands(integrator, bodies, ray, t_first, active, *, width_px=WIDTH
     store = getattr(integrator, "_store", None)
     parts = []
     for i, (body, _) in enumerate(bodies):
-        sdf, sdf_albedo = body._eval, body.sdf_albedo
+        sdf, sdf_albedo = body.distance, body.sdf_albedo
         if frame is not None:  # the per-frame boxes (opaque variables: fine for frozen renders)
             if not frame["fast"][i]["nonempty"]:
                 continue
@@ -629,7 +629,7 @@ def _near_miss_sdf(pruned, body, o, pix, width_px, fallback_width):
     elsewhere, which keeps the march safe and adds no minimum that could count.
     """
     if not callable(getattr(pruned, "box_variables", None)):
-        return body._eval, body.sdf_albedo, None  # not pruned (``prune=false``): the plain tree
+        return body.distance, body.sdf_albedo, None  # not pruned (``prune=false``): the plain tree
 
     c = pruned.cutoff
     base = Float(c) if isinstance(c, (int, float)) else Float(0.0)
