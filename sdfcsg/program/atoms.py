@@ -23,7 +23,7 @@ import drjit as dr
 from ..backend import Array3f, Bool, Float, UInt32
 from .nodes import Node
 from .ops import Difference, Intersection, Union
-from .walk import Walker, evaluate, is_map, is_selector  # noqa: F401  (is_map, is_selector re-exported)
+from .walk import AtomWalker, evaluate, is_map, is_selector  # noqa: F401  (is_map, is_selector re-exported)
 
 #: Path marker: the subtracted child of a hard difference (its value enters negated).
 NEGATE = "negate"
@@ -31,35 +31,54 @@ NEGATE = "negate"
 NO_ATOM = 0xFFFFFFFF
 
 
+class _Count(AtomWalker):
+    def __init__(self, memo: dict):
+        self.memo = memo
+
+    def visit(self, node):
+        key = id(node)
+        n = self.memo.get(key)
+        if n is None:
+            n = self.memo[key] = super().visit(node)
+        return n
+
+    def selector(self, node):
+        return sum(self.visit(c) for c in node.children)
+
+    def map(self, node):
+        return self.visit(node.child)
+
+    def atom(self, node):
+        return 1
+
+
 def atom_count(node: Node, memo: dict | None = None) -> int:
-    """Number of atoms of ``node`` (1 unless it is a selector or a map)."""
-    memo = {} if memo is None else memo
-    key = id(node)
-    if key not in memo:
-        if is_selector(node):
-            memo[key] = sum(atom_count(c, memo) for c in node.children)
-        elif is_map(node):
-            memo[key] = atom_count(node.child, memo)
-        else:
-            memo[key] = 1
-    return memo[key]
+    """Number of atoms of ``node`` (1 unless it is a selector or a map); ``memo``: id -> count,
+    shared by calls on parts of one tree."""
+    return _Count({} if memo is None else memo).visit(node)
+
+
+class _Atoms(AtomWalker):
+    def __init__(self):
+        self.out: list[tuple[Node, tuple]] = []
+
+    def selector(self, node, path):
+        for j, c in enumerate(node.children):
+            self.visit(c, path + ((NEGATE,) if isinstance(node, Difference) and j > 0 else ()))
+
+    def map(self, node, path):
+        self.visit(node.child, path + (node,))
+
+    def atom(self, node, path):
+        self.out.append((node, path))
 
 
 def atoms(body: Node) -> list[tuple[Node, tuple]]:
     """``[(atom, path)]`` in depth-first order (the order of the atom indices); ``path``: the maps
     and :data:`NEGATE` markers from the root down to the atom."""
-    out: list[tuple[Node, tuple]] = []
-
-    def walk(node, path):
-        if is_selector(node):
-            for j, c in enumerate(node.children):
-                walk(c, path + ((NEGATE,) if isinstance(node, Difference) and j > 0 else ()))
-        elif is_map(node):
-            walk(node.child, path + (node,))
-        else:
-            out.append((node, path))
-    walk(body, ())
-    return out
+    w = _Atoms()
+    w.visit(body, ())
+    return w.out
 
 
 def path_eval(atom: Node, path: tuple, p, albedo: bool = False):
@@ -86,15 +105,13 @@ def takes_second(node: Node, a, b):
     return -b > a
 
 
-class _Indexed(Walker):
+class _Indexed(AtomWalker):
     """:func:`indexed_eval`'s walk; arguments ``(p, base)``, results ``(f, index, albedo)``."""
 
     def __init__(self, albedo: bool, memo: dict):
         self.albedo, self.memo = albedo, memo
 
-    def boolean(self, node, p, base):
-        if node.smooth:  # one atom
-            return self.leaf(node, p, base)
+    def selector(self, node, p, base):
         kids = node.children
         d, i, c = self.visit(kids[0], p, base)
         b = base + atom_count(kids[0], self.memo)
@@ -109,7 +126,7 @@ class _Indexed(Walker):
         d, i, c = self.visit(node.child, node.child_point(p), base)
         return node.parent_distance(d, p), i, c
 
-    def leaf(self, node, p, base):
+    def atom(self, node, p, base):
         d, c = evaluate(node, p, self.albedo)
         return d, dr.full(UInt32, base, dr.width(d)), c
 

@@ -17,7 +17,7 @@ from .nodes import Node
 from .ops import Difference, Intersection, Round, Shell, Union
 from .primitives import Ellipsoid, Plane, Primitive
 from .transforms import Mirror, Rotate, Scale, Translate
-from .walk import is_map, is_selector
+from .walk import AtomWalker
 
 #: Coordinates beyond this are treated as unbounded.
 BIG = 1e30
@@ -89,29 +89,37 @@ def atom_bounds(body: Node, memo: dict | None = None) -> list:
     bound, moved by the maps above it (as :func:`bound_box`), except past a subtraction: the
     subtracted value ``-P_b`` is selected only where it is at least the kept child's, so there the
     difference's bound (its first child's) holds instead."""
-    memo = {} if memo is None else memo
-    out = []
+    w = _AtomBounds({} if memo is None else memo)
+    w.visit(body, ())
+    return w.out
 
-    def walk(node, chain):
-        if is_selector(node):
-            for j, c in enumerate(node.children):
-                negated = isinstance(node, Difference) and j > 0
-                walk(c, chain + ((node,),) if negated else chain)
-        elif is_map(node):
-            walk(node.children[0], chain + (node,))
+
+class _AtomBounds(AtomWalker):
+    """:func:`atom_bounds`' walk; ``chain``: the maps above, and ``(difference,)`` for each
+    subtraction passed."""
+
+    def __init__(self, memo: dict):
+        self.memo, self.out = memo, []
+
+    def selector(self, node, chain):
+        for j, c in enumerate(node.children):
+            negated = isinstance(node, Difference) and j > 0
+            self.visit(c, chain + ((node,),) if negated else chain)
+
+    def map(self, node, chain):
+        self.visit(node.child, chain + (node,))
+
+    def atom(self, node, chain):
+        # Start at the subtraction nearest the root, if any: what lies below it is replaced by
+        # its bound (and is not read: the atom's own parameters may be changing every step).
+        start = min((j for j, m in enumerate(chain) if isinstance(m, tuple)), default=None)
+        if start is None:
+            b, above = _bound_box(node, self.memo), chain
         else:
-            # Start at the subtraction nearest the root, if any: what lies below it is replaced by
-            # its bound (and is not read: the atom's own parameters may be changing every step).
-            start = min((j for j, m in enumerate(chain) if isinstance(m, tuple)), default=None)
-            if start is None:
-                b, above = _bound_box(node, memo), chain
-            else:
-                b, above = _bound_box(chain[start][0], memo), chain[:start]
-            for m in reversed(above):
-                b = _map_box(m, b)
-            out.append(b)
-    walk(body, ())
-    return out
+            b, above = _bound_box(chain[start][0], self.memo), chain[:start]
+        for m in reversed(above):
+            b = _map_box(m, b)
+        self.out.append(b)
 
 
 def _primitive_box(node: Primitive):

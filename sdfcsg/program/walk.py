@@ -19,8 +19,8 @@ Every node has a ``role`` (a class attribute) and implements the methods of that
 Parameters are read with ``node.param(key, p)``: the Dr.Jit variable cast to ``p``'s precision.
 
 :func:`evaluate` is the plain evaluation (``Node.distance``); :class:`Walker` is the recursion
-that the other evaluators (indexed, pruned, benchmarks' references) specialize: one hook per
-role, children visited through :meth:`Walker.visit`.
+that the other evaluators (the pruned one, the atoms' walks through :class:`AtomWalker`)
+specialize: one hook per role, children visited through :meth:`Walker.visit`.
 """
 
 from __future__ import annotations
@@ -69,6 +69,24 @@ class Walker:
     def map(self, node, p, albedo=False):
         d, c = self.visit(node.child, node.child_point(p), albedo)
         return node.parent_distance(d, p), c
+
+
+class AtomWalker(Walker):
+    """A walk over the *atoms* of a tree (:mod:`sdfcsg.program.atoms`): hard booleans go to
+    :meth:`selector`, one-child maps to :meth:`map`, every other node (a leaf, a smooth boolean
+    with all it holds) to :meth:`atom`."""
+
+    def boolean(self, node, *args):
+        return self.atom(node, *args) if node.smooth else self.selector(node, *args)
+
+    def leaf(self, node, *args):
+        return self.atom(node, *args)
+
+    def selector(self, node, *args):
+        raise NotImplementedError
+
+    def atom(self, node, *args):
+        raise NotImplementedError
 
 
 _PLAIN = Walker()
