@@ -148,3 +148,47 @@ def test_large_attached_angle_keeps_its_gradient():
         grads.append((f[0], dr.grad(a)[0]))
     assert grads[0][0] == pytest.approx(grads[1][0], abs=1e-5)
     assert grads[0][1] == pytest.approx(grads[1][1], rel=1e-4) and grads[1][1] != 0
+
+
+class _SwapXY(sc.program.transforms.Transform):
+    """A map written against the public MAP protocol only (sdfcsg.program.walk): x <-> y."""
+    type_name = "swap_xy"  # (not registered: a local node type)
+
+    def child_point(self, p):
+        return type(p)(p.y, p.x, p.z)
+
+    def child_cutoff(self, D, p):
+        return D  # a reflection keeps distances
+
+    def sublevel_bounds(self, level):
+        lo, hi = self.child.sublevel_bounds(level)
+        return lo[[1, 0, 2]], hi[[1, 0, 2]]
+
+    def _own_fields(self):
+        return {}
+
+
+def test_a_new_map_node_is_evaluated_by_every_evaluator(rng):
+    from sdfcsg.backend import Array3f
+    from sdfcsg.program import accel, atoms
+
+    swapped = _SwapXY(chiral())
+    p = pts(rng)
+    np.testing.assert_array_equal(swapped.sdf(p), chiral().sdf(p[:, [1, 0, 2]]))
+    body = sc.union(swapped, sc.sphere(0.3, center=(1.2, 0.0, 0.0)), sc.box(0.2, center=(0.0, -1.2, 0.0)),
+                    sc.sphere(0.2, center=(0.0, 0.0, 1.3)))
+    P = Array3f(p.astype(np.float32).T.copy())
+    f = np.array(body.distance(P))
+    np.testing.assert_array_equal(np.array(accel.PrunedSDF(body, min_items=2)(P)), f)
+    D = 0.1
+    g = np.array(accel.PrunedSDF(body, cutoff=D, min_items=2)(P))
+    np.testing.assert_array_equal(np.minimum(g, D), np.minimum(f, D))
+    d, idx, _ = atoms.indexed_eval(body, P)
+    np.testing.assert_array_equal(np.array(d), f)
+    parts, idx = atoms.atoms(body), np.array(idx)
+    assert any(swapped in path for _, path in parts)
+    for i, (atom, path) in enumerate(parts):
+        sel = idx == i
+        if sel.any():
+            q = Array3f(p[sel].astype(np.float32).T.copy())
+            np.testing.assert_array_equal(np.array(atoms.path_eval(atom, path, q)[0]), f[sel])

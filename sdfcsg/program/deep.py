@@ -11,8 +11,7 @@ import threading
 #: evaluation, bounds, meshing and serialization walk). The walks recurse once per level, a few
 #: Python frames each; some callers' walks also use C stack (about 0.5 KB per level where
 #: Python re-enters through C): 2,000 levels stay well within a thread's 8 MB stack. Dr.Jit
-#: traces such kernels (5,000-deep chains were checked); LLVM compiles them slowly (seconds at
-#: 1,000 levels).
+#: traces deeper kernels than that; LLVM compiles such deep ones slowly.
 MAX_DEPTH = 2000
 _FRAMES_PER_LEVEL = 12  # the node walks use 2-4 frames per level; upper layers' walks more
 _SHALLOW = 40  # trees up to this depth need no raised limit
