@@ -220,8 +220,8 @@ def body_frame(integ, st, i, body, proxy) -> BodyFrame:
     box = body.subtree_memo("frame_box", lambda: trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD), values, key)
     nonempty, grad = bool(np.all(lo <= hi)), body.grad_enabled(values)
     if not integ.prune:
-        return BodyFrame(body, proxy, (lo, hi), box, nonempty, grad, body._eval, body._eval, None, body.sdf_albedo,
-                         [], attached=grad)
+        return BodyFrame(body, proxy, (lo, hi), box, nonempty, grad, body.distance, body.distance, None,
+                         body.sdf_albedo, [], attached=grad)
     pr = accel.tracing_sdf(body, bounds=bounds, values_key=key)
     # AO taps need f exactly below their height, soft shadows below t / k (t < the diagonal).
     # Fixed when first computed: it is a literal of the kernels, which edits should not change.

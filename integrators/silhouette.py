@@ -101,7 +101,7 @@ def _near_miss_sdf(pruned, body, o, pix, width_px, fallback_width):
     elsewhere, which keeps the march safe and adds no minimum that could count.
     """
     if not callable(getattr(pruned, "box_variables", None)):
-        return body._eval, body.sdf_albedo, None  # not pruned (``prune=false``): the plain tree
+        return body.distance, body.sdf_albedo, None  # not pruned (``prune=false``): the plain tree
 
     c = pruned.cutoff
     base = mi.Float(c) if isinstance(c, (int, float)) else mi.Float(0.0)

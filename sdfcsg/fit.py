@@ -36,7 +36,7 @@ from .limits import check_seed, check_spp
 from .program.constraints import MIN_POSITIVE, STRICT_MARGIN, clamp_params  # noqa: F401 (part of this API)
 from .program.nodes import PARAMS_LOCK, Node, to_numpy
 from .render import load_dict, mitsuba, param_key, render_loaded, scene_dict
-from .scene import Scene, node_from_dict, scene_to_dict
+from .scene import Scene
 
 #: Loss names; "mask" is an alias of "silhouette".
 LOSSES = ("l1", "l2", "silhouette", "mask")
@@ -378,10 +378,10 @@ def fit(body, targets, params, *, config: FitConfig | None = None, **options) ->
     else:
         raise TypeError(f"body: expected an sdfcsg node or Scene, got {type(body).__name__}")
     keys = _resolve_keys(src.body, params)
-    # The body copied through its scene-file dict (shared nodes stay shared), the rest of the
+    # The body cloned (Node.copy: shared nodes stay shared), the rest of the
     # scene as it is (native shapes may hold Mitsuba objects): the input is never touched.
     with PARAMS_LOCK:
-        work = node_from_dict(scene_to_dict(src.body)["body"])
+        work = src.body.copy()
     scene = Scene(body=work, camera=src.camera, lights=copy.deepcopy(src.lights), background=src.background,
                   extra_shapes=dict(src.extra_shapes))
     mask_loss = cfg.mask_loss

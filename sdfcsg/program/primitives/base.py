@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ..constraints import Below
-from ..nodes import DEFAULT_ALBEDO, Node, to_numpy
+from ..nodes import DEFAULT_ALBEDO, Node
 
 #: A positive length (in [MIN_LENGTH, MAX_LENGTH]), a non-negative one, a coordinate.
 POS = {"positive": True, "length": True}
@@ -50,9 +50,6 @@ class Primitive(Node):
         super().__init_subclass__(**kw)
         cls.constraints = {**Primitive.constraints, **{k: r for k, (_, r, _) in cls.spec.items()}}
 
-    def value(self, key):
-        return to_numpy(self._params[key])
-
     def _check(self):
         for rule in self.cross_rules:
             rule.check(self)
@@ -62,11 +59,11 @@ class Primitive(Node):
         where the type gives none. Unions bound their SDF from above with them."""
         return None
 
-    def _eval(self, p):
+    def leaf_distance(self, p):
         return self._local(p - self._v("center", p), p)
 
-    def _eval_albedo(self, p):
-        d = self._eval(p)
+    def leaf_distance_albedo(self, p):
+        d = self.leaf_distance(p)
         _, A = type(d), type(p)
         return d, A(self._v("albedo", p))
 

@@ -30,7 +30,7 @@ class Ellipsoid(Primitive):
         r = self.value("radii")
         return -r, r
 
-    def _sublevel_bounds(self, level):
+    def sublevel_bounds(self, level):
         # f < level  <=>  |q/r| < 1 + level/rmin: the ellipsoid scaled by that factor.
         r = self.value("radii")
         h = r * (1.0 + level / r.min())
