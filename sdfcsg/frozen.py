@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import sys
+import threading
 import weakref
 
 from .backend import mitsuba
@@ -180,16 +181,37 @@ def _attached(frame) -> bool:
     return any(q.grad for q in frame.bodies)
 
 
+class _NoCycleCollection:
+    """No cyclic garbage collection while any thread is inside a frozen call: freeing some Dr.Jit
+    objects (numpy-mapped buffers of dead scenes) enqueues host callbacks, which abort a recording,
+    and freeing Mitsuba objects changes the registry another thread's frozen call reads. Counted,
+    so the first call to end does not switch collection back on under a call still running."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._inside = 0
+        self._was_on = False
+
+    def __enter__(self):
+        with self._lock:
+            if self._inside == 0:
+                self._was_on = gc.isenabled()
+                gc.disable()
+            self._inside += 1
+
+    def __exit__(self, *exc):
+        with self._lock:
+            self._inside -= 1
+            if self._inside == 0 and self._was_on:
+                gc.enable()
+
+
+_NO_GC = _NoCycleCollection()
+
+
 def _call(f, *args):
-    # No cyclic garbage collection inside the call: freeing some Dr.Jit objects (numpy-mapped
-    # buffers of dead scenes) enqueues host callbacks, which abort a recording.
-    gc_was_on = gc.isenabled()
-    gc.disable()
-    try:
+    with _NO_GC:
         return f(*args)
-    finally:
-        if gc_was_on:
-            gc.enable()
 
 
 def _render_frozen(key, scene, state, seed, spp):
