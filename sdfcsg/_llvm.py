@@ -67,7 +67,7 @@ def _best(paths: list[str]) -> str | None:
 
 
 def best_candidate() -> str | None:
-    # The usual folders first: asking ldconfig costs a process (about 10 ms of every import).
+    # The usual folders first: asking ldconfig starts a process at every import.
     return _best(candidates(ldconfig=False)) or _best(candidates())
 
 

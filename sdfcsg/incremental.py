@@ -219,11 +219,11 @@ def _edit_frozen(key, scene, state, data, image, t, boxes, shadow, seed):
 def _parts(body):
     """(parts, number of JIT indices of each part's parameters): the items of the top-level hard
     union, or the whole body; kept with the body while its structure is the same."""
-    from .program.accel import _union_items
+    from .program.accel import union_items
     from .program.ops import Union
 
     def compute():
-        items = _union_items(body) if isinstance(body, Union) and not body.smooth else [body]
+        items = union_items(body) if isinstance(body, Union) and not body.smooth else [body]
         sizes = [len(dr.detail.collect_indices(item.param_values())) for item in items]
         # Parameters shared between parts (a node used twice) break the split: one part then.
         if sum(sizes) != len(dr.detail.collect_indices(body.param_values())):

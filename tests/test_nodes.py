@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 import sdfcsg as sc
 from sdfcsg.backend import Array3f64, Float64
 from sdfcsg.program.nodes import REGISTRY, to_numpy
+from sdfcsg.program.primitives import Primitive
 
 E = lambda: sc.ellipsoid((0.9, 0.5, 0.3), center=(0.1, 0, 0), name="egg")  # noqa: E731
 S = lambda: sc.sphere(0.7, center=(0.2, -0.1, 0.1), name="ball")  # noqa: E731
@@ -29,7 +30,6 @@ EXAMPLES = {
     "torus": lambda: sc.torus(0.7, 0.2, center=(0, 0, 0.1)),
     "cone": lambda: sc.cone(0.5, 1.0, center=(0, 0, 0.1)),
     "cone/frustum": lambda: sc.cone(0.6, 0.9, top_radius=0.25),
-    "octahedron": lambda: sc.octahedron(0.9, center=(0.1, 0, -0.1)),
     "ellipsoid": E,
     "plane": lambda: sc.plane((0.3, -0.5, 1.0), offset=0.2, center=(0.1, 0, 0)),
     "plane/axis": lambda: sc.plane((0, 0, -1.0), offset=0.3, center=(0.1, 0, 0.2)),
@@ -53,6 +53,11 @@ EXAMPLES = {
     "scale/round_ellipsoid": lambda: E().round(0.2).scale(0.6),
     "mirror": lambda: sc.rounded_box((1.0, 0.5, 0.7), radius=0.1, center=(0.4, 0, 0)).mirror((1, 1, 0)),
 }
+#: A primitive type without a hand-written example gets one from its defaults, off the origin, so a
+#: new primitive is checked here without an edit to this file.
+for _type, _cls in REGISTRY.items():
+    if issubclass(_cls, Primitive) and not any(k.split("/")[0] == _type for k in EXAMPLES):
+        EXAMPLES[_type] = lambda cls=_cls: cls(center=(0.1, -0.05, 0.08))
 IDS = sorted(EXAMPLES)
 
 

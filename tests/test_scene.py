@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 import sdfcsg as sc
 from sdfcsg import scene as scene_mod
+from sdfcsg.program.primitives import Primitive
 
 
 def _shared_named():
@@ -35,7 +36,6 @@ EXAMPLES = {
     "torus": lambda: sc.torus(0.77, 0.19),
     "cone": lambda: sc.cone(0.6, 1.3, top_radius=0.1),
     "cone-pointed": lambda: sc.cone(0.6, 1.3),
-    "octahedron": lambda: sc.octahedron(0.83, center=(0.1, -0.2, 0.05)),
     "ellipsoid": lambda: sc.ellipsoid((0.9, 0.45, 0.3)),
     "plane": lambda: sc.plane((0.2, 0.3, 1.0), offset=0.11) & sc.sphere(1.0),
     "union": lambda: sc.sphere(0.5) | sc.box(0.7, center=(0.4, 0, 0)),
@@ -57,6 +57,12 @@ EXAMPLES = {
         sc.cylinder(0.2, 2.0).rotate(90, (0, 1, 0)), sc.sphere(0.5, center=(0, 0, 0.6)), k=0.05)
     ).round(0.02).translate((0, 0, 0.5)).scale(0.9),
 }
+#: A primitive type without a hand-written example gets one from its defaults, off the origin, so a
+#: new primitive is checked here without an edit to this file.
+_named = {n.type_name for make in EXAMPLES.values() for n in make().walk()}
+for _type, _cls in sc.REGISTRY.items():
+    if issubclass(_cls, Primitive) and _type not in _named:
+        EXAMPLES[_type] = lambda cls=_cls: cls(center=(0.1, -0.2, 0.05))
 
 
 def _points(rng, n=2000):

@@ -32,11 +32,6 @@ CATALOGUE = {"primitives": list(PRIMITIVES), "booleans": list(BOOLEANS),
 OPS = ("set", "set_field", "add", "wrap", "delete", "duplicate", "move", "rename", "select",
        "lights", "set_values", "restore", "discard_recovery")
 
-#: The parameter a gizmo wheel scales or turns, by node type (a vec3 is scaled uniformly).
-MAIN_PARAM = {"sphere": "radius", "box": "size", "rounded_box": "size", "cylinder": "radius",
-              "capsule": "radius", "torus": "major_radius", "cone": "radius", "ellipsoid": "radii",
-              "plane": "offset", "round": "radius", "shell": "thickness", "scale": "factor",
-              "rotate": "angle", "union": "k", "intersection": "k", "difference": "k"}
 #: Non-parameter fields the page may set (``set_field``), by node type.
 FIELDS = {"rotate": ("axis",), "mirror": ("axis",), "union": ("k",), "intersection": ("k",),
           "difference": ("k",)}

@@ -37,7 +37,6 @@ from ..scene_checks import json_kind
 from .document import (
     CATALOGUE,
     FIELDS,
-    MAIN_PARAM,
     MAX_KEY_CHARS,
     OPS,
     EditError,
@@ -308,6 +307,6 @@ class EditorModel(History, Files, ValueEdits, TreeEdits):
             else:
                 fields.append({"key": f"{key}.{field}", "name": field, "kind": "vec3",
                                "value": [float(x) for x in getattr(node, field)]})
-        main = MAIN_PARAM.get(node.type_name, getattr(node, "main_param", None))
+        main = node.main_param
         main = f"{key}.{main}" if main is not None and main in node._params else None
         return params, fields, main

@@ -33,7 +33,7 @@ import numpy as np
 from ..backend import Array3f, Float, UInt32
 from . import cast
 from .atoms import NO_ATOM, atom_count, takes_second
-from .bounds import BIG, _bound_box, _finite, _map_box, _primitive_box, atom_bounds, bound_box  # noqa: F401
+from .bounds import BIG, atom_bounds, bound_box  # noqa: F401  (atom_bounds, bound_box: re-exported)
 from .cast import padded_f32
 from .fastmath import fmax, fmin
 from .geometry import elementwise_max, elementwise_min
@@ -69,12 +69,12 @@ MAX_ANCHORS = 16
 # Hierarchy over the items of a (flattened) hard union
 # ---------------------------------------------------------------------------------------------
 
-def _union_items(node: Union) -> list[Node]:
+def union_items(node: Union) -> list[Node]:
     """Children of nested hard unions, flattened (min is associative)."""
     out = []
     for c in node.children:
         if isinstance(c, Union) and not c.smooth:
-            out.extend(_union_items(c))
+            out.extend(union_items(c))
         else:
             out.append(c)
     return out
@@ -126,7 +126,7 @@ class _UnionPlan:
 
     def __init__(self, node: Union, leaf_size: int, memo: dict):
         self.node = node
-        self.items = _union_items(node)
+        self.items = union_items(node)
         self.leaf_size = leaf_size
         self.anchors = []
         self.item_buf = None
@@ -313,7 +313,7 @@ class PrunedSDF(SDFProgram, Walker):
             return self._union(self.plans[id(node)], p, D, alb, base)
         hard = not node.smooth
         k = node.blend_radius(p)
-        kids = _union_items(node) if isinstance(node, Union) and hard else node.children
+        kids = union_items(node) if isinstance(node, Union) and hard else node.children
         # A smooth boolean is one atom: its children carry no index.
         bases = self._atom_bases(kids, base) if hard and base is not None else [None] * len(kids)
         d, c, i = self.visit(kids[0], p, D if hard else None, alb, bases[0])

@@ -10,6 +10,14 @@ import numpy as np
 from ..backend import Array3f, Array3f64, Float, Float64
 from .fastmath import fmax
 
+#: Coordinates beyond this are treated as unbounded.
+BIG = 1e30
+
+
+def finite_box(lo, hi) -> bool:
+    """Whether ``[lo, hi]`` is a non-empty box with finite corners (below :data:`BIG`)."""
+    return bool(np.all(np.abs(lo) < BIG) and np.all(np.abs(hi) < BIG) and np.all(lo <= hi))
+
 
 def safe_norm(v):
     """|v| with finite gradients at v = 0 (``dr.norm`` gives NaN there)."""

@@ -142,6 +142,8 @@ class Node(ParamsMixin, metaclass=_Sealed):
     exact: ClassVar[bool] = True
     #: Parameter constraints re-checked by :meth:`set_params`: name -> checker kwargs.
     constraints: ClassVar[dict[str, dict]] = {}
+    #: The parameter that stands for the node's size (the editor's Alt+wheel scales it), or None.
+    main_param: ClassVar[str | None] = None
 
     def __init__(self, *, name: str | None = None, children: tuple["Node", ...] = ()):
         _check_name(name)
@@ -235,6 +237,12 @@ class Node(ParamsMixin, metaclass=_Sealed):
 
 
     # -- geometry -----------------------------------------------------------------------------
+    def lower_bound(self, child_bounds: list):
+        """``(lo, hi, alpha, beta)`` with ``f(p) >= alpha dist(p, [lo, hi]) - beta`` outside the
+        box, given the children's such bounds (None where a child has none), or None: no bound
+        (the default, so an unknown node type is never pruned). See :mod:`sdfcsg.program.bounds`."""
+        return None
+
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Conservative axis-aligned bounding box (lo, hi); may be infinite or empty (lo > hi)."""
         raise NotImplementedError

@@ -78,6 +78,15 @@ def _pick(mask, ca, cb):
 @register
 class Union(Boolean):
     type_name = "union"
+    main_param = "k"
+
+    def lower_bound(self, child_bounds):
+        """The children's boxes joined; a smooth union falls up to ``(n-1) k/4`` below the min."""
+        if any(b is None for b in child_bounds):
+            return None
+        grow = (len(self.children) - 1) * self.k() / 4.0
+        return (elementwise_min(b[0] for b in child_bounds), elementwise_max(b[1] for b in child_bounds),
+                min(b[2] for b in child_bounds), max(b[3] for b in child_bounds) + grow)
 
     def combine(self, a, b, ca, cb, k):
         if k is None:
@@ -101,6 +110,10 @@ class Union(Boolean):
 @register
 class Intersection(Boolean):
     type_name = "intersection"
+    main_param = "k"
+
+    def lower_bound(self, child_bounds):
+        return child_bounds[0]  # max(a, ...) >= a, and the smooth version is >= the hard one
 
     def combine(self, a, b, ca, cb, k):
         if k is None:
@@ -123,6 +136,10 @@ class Intersection(Boolean):
 class Difference(Boolean):
     """``a`` minus ``b`` (exactly two children); the cut surface shows ``b``'s albedo."""
     type_name = "difference"
+    main_param = "k"
+
+    def lower_bound(self, child_bounds):
+        return child_bounds[0]  # max(a, -b) >= a, and the smooth version is >= the hard one
 
     def __init__(self, a: Node, b: Node, k=0.0, name=None):
         if isinstance(k, Node) or isinstance(name, Node):
@@ -189,6 +206,16 @@ class Modifier(CompositeNode):
         """How far the modified distance may fall below the child's: ``f_mod >= f_child - growth``."""
         raise NotImplementedError
 
+    def map_bound(self, b):
+        """The bound of this node given its child's bound ``b`` (None: none)."""
+        if b is None:
+            return None
+        lo, hi, a, beta = b
+        return lo, hi, a, beta + self.growth()
+
+    def lower_bound(self, child_bounds):
+        return self.map_bound(child_bounds[0])
+
     def sublevel_bounds(self, level):
         # Both modifiers satisfy f_mod >= f_child - growth; a distance bound (ellipsoid) below
         # may reach further out than ``growth`` past its box, so ask the child.
@@ -199,6 +226,7 @@ class Modifier(CompositeNode):
 class Round(Modifier):
     """Offset outward by ``radius``: ``f - r``."""
     type_name = "round"
+    main_param = "radius"
     pname = "radius"
     constraints = {"radius": {"nonnegative": True, "length": True}}
 
@@ -220,6 +248,7 @@ class Round(Modifier):
 class Shell(Modifier):
     """Onion: a wall of total ``thickness`` centred on the child's surface, ``|f| - t/2``."""
     type_name = "shell"
+    main_param = "thickness"
     pname = "thickness"
     constraints = {"thickness": {"positive": True, "length": True}}
 

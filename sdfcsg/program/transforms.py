@@ -51,6 +51,13 @@ class Transform(CompositeNode):
         """Rigid maps keep distances: the child's cutoff is ``D`` (None, exact, by default)."""
         return None
 
+    def map_bound(self, b):
+        """The bound of this node given its child's bound ``b`` (None: none, also by default)."""
+        return None
+
+    def lower_bound(self, child_bounds):
+        return self.map_bound(child_bounds[0])
+
     def _fields(self):
         return {**self._own_fields(), "child": self.child.to_dict()}
 
@@ -68,6 +75,13 @@ class _Linear(Transform):
     def sublevel_bounds(self, level):
         lo, hi = self.child.sublevel_bounds(level)
         return transform_bounds(lo, hi, self.matrix())
+
+    def map_bound(self, b):
+        if b is None:
+            return None
+        lo, hi, a, beta = b
+        lo2, hi2 = transform_bounds(lo, hi, self.matrix())
+        return lo2, hi2, a, beta
 
 
 @register
@@ -93,6 +107,13 @@ class Translate(Transform):
     def child_cutoff(self, D, p):
         return D
 
+    def map_bound(self, b):
+        if b is None:
+            return None
+        lo, hi, a, beta = b
+        t = self.value("offset")
+        return lo + t, hi + t, a, beta
+
     def _own_fields(self):
         return {"offset": to_numpy(self._params["offset"]).tolist()}
 
@@ -104,6 +125,7 @@ class Rotate(_Linear):
     An angle beyond +-360 is stored reduced modulo 360 (in float64, exactly: the float32 kernels
     would lose its fraction, or overflow in ``sin``/``cos``)."""
     type_name = "rotate"
+    main_param = "angle"
 
     def __init__(self, child, angle, axis=(0, 0, 1), name=None):
         super().__init__(child, name=name)
@@ -144,6 +166,7 @@ class Scale(Transform):
     within +-MAX_LENGTH. The child sees ``p / s``: a small factor enlarges far points (with
     ``s = 1e-12``, world points beyond about 1e7 overflow the child's float32 squares)."""
     type_name = "scale"
+    main_param = "factor"
     constraints = {"factor": {"positive": True, "length": True}}
     checks_subtree = True
 
@@ -181,6 +204,13 @@ class Scale(Transform):
     def child_cutoff(self, D, p):
         # s f(p/s) < D  <=>  f(p/s) < D/s.
         return D / self.param("factor", p)
+
+    def map_bound(self, b):
+        if b is None:
+            return None
+        lo, hi, a, beta = b
+        s = self.value("factor")
+        return lo * s, hi * s, a, beta * s
 
     def _own_fields(self):
         return {"factor": to_numpy(self._params["factor"])}

@@ -8,6 +8,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ..constraints import Below
+from ..geometry import finite_box
 from ..nodes import DEFAULT_ALBEDO, Node
 
 #: A positive length (in [MIN_LENGTH, MAX_LENGTH]), a non-negative one, a coordinate.
@@ -32,8 +33,6 @@ class Primitive(Node):
                                               "center": {"length": True}}
     #: Rules between parameters, checked together after every change (see :class:`Below`).
     cross_rules: ClassVar[tuple[Below, ...]] = ()
-    #: The parameter the editor's gizmo wheel scales (a vector is scaled uniformly).
-    main_param: ClassVar[str | None] = None
 
     def __init__(self, *, center=(0.0, 0.0, 0.0), albedo=DEFAULT_ALBEDO, name=None, **kw):
         super().__init__(name=name)
@@ -72,6 +71,13 @@ class Primitive(Node):
 
     def _local_bounds(self):
         raise NotImplementedError
+
+    def lower_bound(self, child_bounds=()):
+        """An exact primitive with finite bounds: ``f >= dist(p, box)`` outside its box."""
+        if type(self).leaf_distance_albedo is not Primitive.leaf_distance_albedo or not self.exact:
+            return None
+        lo, hi = self.bounds()
+        return (lo, hi, 1.0, 0.0) if finite_box(lo, hi) else None
 
     def bounds(self):
         lo, hi = self.memo("bounds", self._bounds)

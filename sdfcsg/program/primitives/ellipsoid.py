@@ -26,6 +26,12 @@ class Ellipsoid(Primitive):
         # overflows far from a thin ellipsoid.
         return safe_norm(q * (rmin / r)) - rmin
 
+    def lower_bound(self, child_bounds=()):
+        """A distance bound: ``f >= (rmin / rmax) dist(p, cube of rmax)``."""
+        r = self.value("radii")
+        c = self.value("center")
+        return c - r.max(), c + r.max(), float(r.min() / r.max()), 0.0
+
     def _local_bounds(self):
         r = self.value("radii")
         return -r, r

@@ -31,6 +31,9 @@ class Plane(Primitive):
         n = self._v("normal", p)
         return dr.dot(q, n) / safe_norm(n) - self._f("offset", p)
 
+    def lower_bound(self, child_bounds=()):
+        return None  # unbounded: no box
+
     def _local_bounds(self):
         n = self.value("normal")
         n = n / np.linalg.norm(n)
