@@ -19,7 +19,7 @@ from .backend import mitsuba
 from .camera import Camera
 from .frozen import render_frame
 from .images import aov_for_display, load_image, save_image, srgb_decode, srgb_encode  # noqa: F401  (re-exported)
-from .limits import (  # noqa: F401  (README names render.MAX_*)
+from .limits import (  # noqa: F401  (re-exported: render.MAX_*)
     MAX_FRAME_SAMPLES,
     MAX_PIXELS,
     MAX_SPP,

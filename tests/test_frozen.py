@@ -267,7 +267,7 @@ def test_frame_keys_stand_for_their_structure_and_are_never_reused():
 
 
 def test_readme_loop_with_a_mitsuba_optimizer(variant):
-    # The README's own-loop example: mi.ad.Adam over mi.traverse parameters, frozen steps.
+    # The own-loop example of docs/fitting.md: mi.ad.Adam over mi.traverse parameters, frozen steps.
     mi = mitsuba()
     target = mi.render(_scene(_body()), spp=1, seed=0)
     body = _body()
