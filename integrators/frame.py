@@ -93,7 +93,7 @@ class IntegratorState:
     derivative_only: bool = False  #: inside render_backward / render_forward
     frozen: dict = field(default_factory=dict)  #: kind -> dr.freeze function (sdfcsg.frozen)
     frozen_finalizer: bool = False  #: sdfcsg.frozen parks ``frozen`` when the integrator dies
-    keys: dict = field(default_factory=dict)  #: frame key -> int (sdfcsg.frozen._key)
+    keys: dict = field(default_factory=dict)  #: frame key -> int (sdfcsg.frozen.frame_int)
     key_count: int = 0  #: the next int of ``keys``
 
 

@@ -51,13 +51,13 @@ def _functions(integ) -> dict:
     return st.frozen
 
 
-def _drop_frozen(integ, kind: str) -> None:
+def drop_frozen(integ, kind: str) -> None:
     f = _functions(integ).pop(kind, None)
     if f is not None:
         _DROPPED.append(f)
 
 
-def _frozen(kind: str, integ, fn):
+def frozen_function(kind: str, integ, fn):
     """The frozen version of ``fn`` for this integrator (one per integrator, so per scene, dropped
     with it).
 
@@ -79,11 +79,11 @@ def recordings(scene, kind: str = "frame") -> int:
     return 0 if f is None else f.n_recordings
 
 
-#: Frame keys an integrator's table holds before it is cleared (see _key).
+#: Frame keys an integrator's table holds before it is cleared (see frame_int).
 KEY_TABLE_SIZE = 4096
 
 
-def _key(integ, key) -> int:
+def frame_int(integ, key) -> int:
     """An int standing for the hashable ``key`` in the integrator's frozen functions (the frame's
     structure: hundreds of Python values, which dr.freeze would otherwise traverse and compare on
     every call). Never reused for another key of this integrator: when its table
@@ -100,10 +100,10 @@ def _key(integ, key) -> int:
     return k
 
 
-_NOTICED: set = set()  # (kind, structure) pairs announced by _compile_notice
+_NOTICED: set = set()  # (kind, structure) pairs announced by compile_notice
 
 
-def _compile_notice(kind: str, integ, frame) -> None:
+def compile_notice(kind: str, integ, frame) -> None:
     """Say on stderr that a large body's kernels are about to compile (once per structure and
     kind of frame), so a first frame that takes minutes is not a silent hang."""
     from .program.atoms import atom_count
@@ -166,7 +166,7 @@ def recording_error(e: BaseException, what: str) -> BaseException:
 
 
 @contextlib.contextmanager
-def _prepared(integ, scene):
+def prepared(integ, scene):
     """The integrator's prepared frame (``prepare_frame``), cleared again afterwards."""
     _DROPPED.clear()
     frame = integ.prepare_frame(scene)
@@ -176,7 +176,7 @@ def _prepared(integ, scene):
         integ.end_frame()
 
 
-def _attached(frame) -> bool:
+def has_gradients(frame) -> bool:
     """Whether a body of the prepared frame has a parameter with gradients enabled."""
     return any(q.grad for q in frame.bodies)
 
@@ -209,13 +209,13 @@ class _NoCycleCollection:
 _NO_GC = _NoCycleCollection()
 
 
-def _call(f, *args):
+def call_frozen(f, *args):
     with _NO_GC:
         return f(*args)
 
 
 def _render_frozen(key, scene, state, seed, spp):
-    # ``key`` (an int standing for the scene and the frame's structure, see _key) and ``state``
+    # ``key`` (an int standing for the scene and the frame's structure, see frame_int) and ``state``
     # (the variables the frame reads) are inputs only, so that dr.freeze re-traces when they change.
     return mitsuba().render(scene, spp=spp, seed=seed)
 
@@ -242,16 +242,16 @@ def render_frame(scene, spp: int = 1, seed: int = 0, params=None):
         integ = scene.integrator()
         if params is not None or not FREEZE or not hasattr(integ, "prepare_frame"):
             return mi.render(scene, params=params, spp=spp, seed=seed)
-        with _prepared(integ, scene) as frame:
-            if _attached(frame):
+        with prepared(integ, scene) as frame:
+            if has_gradients(frame):
                 return mi.render(scene, spp=spp, seed=seed)
-            frozen = _frozen("frame", integ, _render_frozen)
-            _compile_notice("frame", integ, frame)
+            frozen = frozen_function("frame", integ, _render_frozen)
+            compile_notice("frame", integ, frame)
             try:
-                return _call(frozen, _key(integ, (id(scene), integ.frame_key())), scene, integ.frame_state(),
+                return call_frozen(frozen, frame_int(integ, (id(scene), integ.frame_key())), scene, integ.frame_state(),
                              mi.UInt32(seed), spp)
             except RuntimeError as e:
-                _drop_frozen(integ, "frame")
+                drop_frozen(integ, "frame")
                 _reset_films(scene)
                 if registry_race(e):  # the frame has no side effect: render it in Python
                     return mi.render(scene, spp=spp, seed=seed)
@@ -341,18 +341,18 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0, de
     with PARAMS_LOCK:
         if not FREEZE or not hasattr(integ, "prepare_frame"):  # traced in Python, as the plain calls
             return _backward_frozen(None, scene, params, None, seed, spp, loss, args, decorrelate)
-        with _prepared(integ, scene) as frame:
-            if not _attached(frame):
+        with prepared(integ, scene) as frame:
+            if not has_gradients(frame):
                 raise ValueError("params: no body parameter has gradients enabled (dr.enable_grad(params[key]) and "
                                  "params.update() before the step)")
-            frozen = _frozen("backward", integ, _backward_frozen)
-            _compile_notice("backward", integ, frame)
+            frozen = frozen_function("backward", integ, _backward_frozen)
+            compile_notice("backward", integ, frame)
             try:
-                value = _call(frozen, _key(integ, (id(scene), id(params), integ.frame_key())), scene, params,
+                value = call_frozen(frozen, frame_int(integ, (id(scene), id(params), integ.frame_key())), scene, params,
                               integ.frame_state(), mi.UInt32(seed), spp, loss, args, decorrelate)
             except RuntimeError as e:
                 # Nothing of a failed recording is kept: the next step records afresh, on clean films.
-                _drop_frozen(integ, "backward")
+                drop_frozen(integ, "backward")
                 _reset_films(scene)
                 if registry_race(e):  # (gradients may have accumulated: not run again)
                     raise RuntimeError(f"backward_frame(): {REGISTRY_RACE}") from e

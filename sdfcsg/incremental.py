@@ -25,7 +25,7 @@ SLOTS = 1
 class _ViewState:
     """What an :class:`EditView` keeps of its last frame for the next one."""
 
-    key: int  #: the frame's structure (sdfcsg.frozen._key)
+    key: int  #: the frame's structure (sdfcsg.frozen.frame_int)
     outside: tuple  #: the sensors', emitters' and native shapes' parameters (_outside_key)
     keys: list  #: per body, per part: the JIT indices of its parameters
     kept: tuple  #: the variables those keys refer to, held
@@ -98,7 +98,7 @@ class EditView:
         """The next frame, as a Dr.Jit tensor like ``mi.render``'s."""
         with frozen.PARAMS_LOCK:  # against renders and set_params from other threads
             scene, integ = self.scene, self.scene.integrator()
-            with frozen._prepared(integ, scene) as frame:
+            with frozen.prepared(integ, scene) as frame:
                 if self._supported(integ, frame):
                     return self._render(integ, frame)
             self._state = self._mask = None
@@ -117,7 +117,7 @@ class EditView:
         w, h = (int(v) for v in film.crop_size())
         ok_emitters = all(mi.has_flag(em.flags(), mi.EmitterFlags.Delta) or is_environment(em)
                           for em in self.scene.emitters())
-        return (not frozen._attached(frame) and direct_film(film) and w % TILE == 0 and h % TILE == 0
+        return (not frozen.has_gradients(frame) and direct_film(film) and w % TILE == 0 and h % TILE == 0
                 and ok_emitters)
 
     def _render(self, integ, frame):
@@ -125,7 +125,7 @@ class EditView:
 
         mi = mitsuba()
         scene = self.scene
-        key = frozen._key(integ, (id(scene), integ.frame_key()))
+        key = frozen.frame_int(integ, (id(scene), integ.frame_key()))
         outside, outside_kept = _outside_key(mi, scene, frame)
         parts = [_parts(q.body) for q in frame.bodies]
         kept, keys = [], []
@@ -155,14 +155,14 @@ class EditView:
             from .tracer.trace import box_param
 
             shadow["union_grown"] = [box_param(lo - margin, hi + margin) for lo, hi in grown]
-        f = frozen._frozen("edit", integ, _edit_frozen) if frozen.FREEZE else _edit_frozen
+        f = frozen.frozen_function("edit", integ, _edit_frozen) if frozen.FREEZE else _edit_frozen
         if not incremental:
-            frozen._compile_notice("edit", integ, frame)
+            frozen.compile_notice("edit", integ, frame)
         try:
-            img, data, image, t, mask = frozen._call(f, key, scene, integ.frame_state(), data, image, t, slots,
+            img, data, image, t, mask = frozen.call_frozen(f, key, scene, integ.frame_state(), data, image, t, slots,
                                                      shadow, mi.UInt32(self.seed))
         except RuntimeError as e:
-            frozen._drop_frozen(integ, "edit")
+            frozen.drop_frozen(integ, "edit")
             if not frozen.registry_race(e):
                 err = frozen.recording_error(e, "EditView.render()")
                 if err is e:

@@ -310,7 +310,7 @@ def _body_dict(body: Node) -> dict:
             visit(c)
 
     def annotate(n, d):
-        for k in n._params:
+        for k in n.own_params():
             if k in d:
                 d[k] = _mark_f32(d[k])
         if count[id(n)] > 1 and not n.name:

@@ -1,7 +1,5 @@
 """Frozen frames and differentiable steps (sdfcsg.frozen) against the plain Mitsuba calls."""
 
-# Private: frozen._key (no public key table).
-
 import drjit as dr
 import numpy as np
 import pytest
@@ -257,7 +255,7 @@ def test_frame_keys_stand_for_their_structure_and_are_never_reused():
     integ = _scene(_body()).integrator()
 
     def key(k):
-        return frozen._key(integ, k)
+        return frozen.frame_int(integ, k)
     a, b = key(("scene", 1, ("union", 2))), key(("scene", 2))
     assert a != b and key(("scene", 1, ("union", 2))) == a
     for i in range(frozen.KEY_TABLE_SIZE + 4):  # the table is cleared when full: later keys still get new ints

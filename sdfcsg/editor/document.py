@@ -134,11 +134,11 @@ def _number_or_vec(value, key: str):
 def _affine(node) -> tuple[np.ndarray, np.ndarray] | None:
     """(M, t) with child-frame point q -> parent-frame point M q + t, for transforms."""
     if isinstance(node, Translate):
-        return np.eye(3), np.asarray(to_numpy(node._params["offset"]))
+        return np.eye(3), np.asarray(node.value("offset"))
     if isinstance(node, (Rotate, Mirror)):
         return node.matrix(), np.zeros(3)
     if isinstance(node, Scale):
-        return np.eye(3) * to_numpy(node._params["factor"]), np.zeros(3)
+        return np.eye(3) * node.value("factor"), np.zeros(3)
     return None
 
 
@@ -201,7 +201,7 @@ def _index(doc: dict, body) -> tuple[dict, dict, dict, dict]:
         walk(doc["body"], body)
     values = {}
     for key, n in keys.items():
-        for pname, var in n._params.items():
+        for pname, var in n.own_params().items():
             v = values[f"{key}.{pname}"] = _plain(to_numpy(var))
             for d in occ[id(n)]:  # the document shows the same short numbers
                 d[pname] = v if isinstance(v, float) else list(v)

@@ -228,7 +228,8 @@ class EditorModel(History, Files, ValueEdits, TreeEdits):
         body = self._scene.body
 
         def strip(d, n):
-            out = {k: (None if k in n._params else v) for k, v in d.items() if k not in ("children", "child", "id")}
+            own = n.own_params()
+            out = {k: (None if k in own else v) for k, v in d.items() if k not in ("children", "child", "id")}
             kids = [strip(cd, cn) for cd, cn in zip(_kids(d), n.children)]
             if kids:
                 out["children"] = kids
@@ -289,7 +290,7 @@ class EditorModel(History, Files, ValueEdits, TreeEdits):
         node = nodes[-1]
         key = self._key_of[id(node)]
         params = []
-        for pname in node._params:
+        for pname in node.own_params():
             pkey = f"{key}.{pname}"
             value = self._values[pkey]
             if isinstance(value, float):
@@ -308,5 +309,5 @@ class EditorModel(History, Files, ValueEdits, TreeEdits):
                 fields.append({"key": f"{key}.{field}", "name": field, "kind": "vec3",
                                "value": [float(x) for x in getattr(node, field)]})
         main = node.main_param
-        main = f"{key}.{main}" if main is not None and main in node._params else None
+        main = f"{key}.{main}" if main is not None and main in node.own_params() else None
         return params, fields, main

@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from ..program.nodes import check_scalar, check_vec3, to_numpy
+from ..program.nodes import check_scalar, check_vec3
 from ..render import DEFAULT_LIGHTS
 from ..scene import SceneError
 from ..scene_checks import check_lights, json_kind
@@ -22,7 +22,7 @@ class ValueEdits:
                 raise EditError(f"key: expected a parameter key, got {repr(key)[:80]}", "key")
             prefix, _, pname = key.rpartition(".")
             node = self._nodes.get(prefix)
-            if node is None or pname not in node._params:
+            if node is None or pname not in node.own_params():
                 raise EditError(f"{key}: no such parameter", key)
             out[key] = _number_or_vec(value, key)
         return out
@@ -40,7 +40,7 @@ class ValueEdits:
         for key in values:
             prefix, _, pname = key.rpartition(".")
             node = self._nodes[prefix]
-            new = _plain(to_numpy(node._params[pname]))
+            new = _plain(node.value(pname))
             old = self._values[key]
             if new == old:
                 continue

@@ -43,6 +43,11 @@ class ParamsMixin:
         """Parameter ``key`` read back: a float for scalars, a numpy (3,) array for vectors."""
         return to_numpy(self._params[key])
 
+    def own_params(self) -> dict:
+        """This node's own parameters, name -> Dr.Jit variable (a new dict; :meth:`params` has the
+        whole subtree's by dotted key)."""
+        return dict(self._params)
+
     def memo(self, name: str, compute):
         """``compute()``, kept until one of this node's own parameters changes (values derived
         from parameters that every frame needs, such as primitive boxes; see :func:`cached`)."""

@@ -88,7 +88,7 @@ def surface_loop(sdf, o, d, t, hit, eps=1e-4, h=1e-3, sdf_albedo=None, ahead=Tru
         def body(i, g, f0, f, c):
             glen = dr.sqrt(fmax(dr.squared_norm(g), 1e-20))
             delta = (dr.abs(f0) + 4.0 * tol + 1e-5) / fmax(glen, 0.1)
-            k = _tetra(i)
+            k = tetra(i)
             q = dr.select(i < 4, dr.fma(k, h, p), dr.select(i == 4, p, p - g * (delta / glen)))
             q = dr.select(i == 6, q_ahead, q)
             if sdf_albedo is None:
@@ -124,7 +124,7 @@ def surface_ahead(sdf, o, d, t, hit, eps=1e-4, h=1e-3):
         return ahead | rest, None, None
 
 
-def _tap_loop(point, weight, count, sdf, acc, label, active=True):
+def tap_loop(point, weight, count, sdf, acc, label, active=True):
     """``acc + sum_i weight(i, sdf(point(i)))`` for i < count in a symbolic loop (detached): the
     SDF is emitted once instead of once per tap, which keeps kernels of large trees small.
     Inactive lanes keep ``acc`` (SIMD packets without active lanes skip the loop)."""
@@ -138,7 +138,7 @@ def _tap_loop(point, weight, count, sdf, acc, label, active=True):
     return acc
 
 
-def _tetra(i):
+def tetra(i):
     """``_TETRA[i]`` for a Dr.Jit index."""
     return Array3f(dr.select((i == 0) | (i == 3), 1.0, -1.0), dr.select(i >= 2, 1.0, -1.0),
                    dr.select((i == 1) | (i == 3), 1.0, -1.0))
@@ -152,7 +152,7 @@ def gradient(sdf, p, h=1e-3, loop=False, active=True):
     ``active`` get 0.
     """
     if loop:
-        g = _tap_loop(lambda i: dr.fma(_tetra(i), h, p), lambda i, f: _tetra(i) * f, 4, sdf, Array3f(0.0),
+        g = tap_loop(lambda i: dr.fma(tetra(i), h, p), lambda i, f: tetra(i) * f, 4, sdf, Array3f(0.0),
                       "sdfcsg.gradient", active)
         return g * (0.25 / h)
     g = Array3f(0.0)
@@ -201,7 +201,7 @@ def ambient_occlusion(sdf, p, n, samples=5, step=0.05, strength=1.0, loop=False,
             h = Float(i + 1) * step
             return fmax(h - f, 0.0) / h
 
-        occ = _tap_loop(lambda i: dr.fma(n, Float(i + 1) * step, p), weight, samples, sdf, Float(0.0), "sdfcsg.ao",
+        occ = tap_loop(lambda i: dr.fma(n, Float(i + 1) * step, p), weight, samples, sdf, Float(0.0), "sdfcsg.ao",
                         active)
         return fclip(1.0 - strength * occ / samples, 0.0, 1.0)
     occ = Float(0.0)

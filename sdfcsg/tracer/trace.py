@@ -23,8 +23,6 @@ from .surface import (  # noqa: F401  (re-exported)
     AHEAD,
     _ahead_depth,
     _probe_loop,
-    _tap_loop,
-    _tetra,
     ambient_occlusion,
     gradient,
     is_surface,
@@ -34,6 +32,8 @@ from .surface import (  # noqa: F401  (re-exported)
     soft_shadow,
     surface_ahead,
     surface_loop,
+    tap_loop,
+    tetra,
     unit,
 )
 

@@ -64,11 +64,11 @@ def pixel_normal(sdf, p, h, min_h=1e-3, active=None, batched=None):
         return trace.unit(_batched_gradient(sdf, p, h))
     if active is not None and not dr.grad_enabled(p):
         def point(i):
-            return dr.fma(trace._tetra(i >> 1), dr.select((i & 1) == 0, h, -h), p)
+            return dr.fma(trace.tetra(i >> 1), dr.select((i & 1) == 0, h, -h), p)
 
         def weight(i, f):
-            return trace._tetra(i >> 1) * dr.select((i & 1) == 0, f, -f)
-        return trace.unit(trace._tap_loop(point, weight, 8, sdf, Array3f(0.0), "sdfcsg.pixel_normal", active))
+            return trace.tetra(i >> 1) * dr.select((i & 1) == 0, f, -f)
+        return trace.unit(trace.tap_loop(point, weight, 8, sdf, Array3f(0.0), "sdfcsg.pixel_normal", active))
     # Attached taps unrolled (in recordings, for bodies of few atoms): with atom-wise derivatives
     # (sdfcsg.program.atoms) each tap is one small dispatch; batched on 8 lanes per point they cost more
     # in the kernels (gathers, 8x wide gradient buffers), unrolled more Python to trace (which
@@ -90,7 +90,7 @@ def _batched_gradient(sdf, p, h):
     n = dr.width(p)
     tap, src = _tap_lanes(n, 8)  # lanes [2j n, (2j+1) n): +k_j taps, then the -k_j taps
     sign = dr.select((tap & 1) == 0, 1.0, -1.0)
-    off = trace._tetra(tap >> 1) * (sign * dr.gather(Float, h, src))
+    off = trace.tetra(tap >> 1) * (sign * dr.gather(Float, h, src))
     y = sdf(_gather3(p, src) + off)
     g = Array3f(0.0)
     for j, k in enumerate(trace._TETRA):
@@ -335,7 +335,7 @@ def _refine(sdf, o, d, t, h, newton, min_cos, tol, active):
 
     def body(i, tr, p, f, g, go):
         tap = i % 5  # 0: f(p); 1-4: the gradient taps
-        k = trace._tetra(tap - 1)
+        k = trace.tetra(tap - 1)
         q = dr.select(tap == 0, p, dr.fma(k, h, p))
         fq = sdf(q)
         f = dr.select(tap == 0, fq, f)
