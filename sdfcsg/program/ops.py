@@ -41,6 +41,12 @@ class Boolean(CompositeNode):
             self._store("k", "scalar", k)
 
     min_children = 2
+    main_param = "k"
+
+    def lower_bound(self, child_bounds):
+        """The first child's bound: max(a, ...) >= a, max(a, -b) >= a, and the smooth versions are
+        >= the hard ones (the union overrides this)."""
+        return child_bounds[0]
 
     def k(self) -> float:
         return to_numpy(self._params["k"]) if self.smooth else 0.0
@@ -78,7 +84,6 @@ def _pick(mask, ca, cb):
 @register
 class Union(Boolean):
     type_name = "union"
-    main_param = "k"
 
     def lower_bound(self, child_bounds):
         """The children's boxes joined; a smooth union falls up to ``(n-1) k/4`` below the min."""
@@ -110,10 +115,6 @@ class Union(Boolean):
 @register
 class Intersection(Boolean):
     type_name = "intersection"
-    main_param = "k"
-
-    def lower_bound(self, child_bounds):
-        return child_bounds[0]  # max(a, ...) >= a, and the smooth version is >= the hard one
 
     def combine(self, a, b, ca, cb, k):
         if k is None:
@@ -136,10 +137,6 @@ class Intersection(Boolean):
 class Difference(Boolean):
     """``a`` minus ``b`` (exactly two children); the cut surface shows ``b``'s albedo."""
     type_name = "difference"
-    main_param = "k"
-
-    def lower_bound(self, child_bounds):
-        return child_bounds[0]  # max(a, -b) >= a, and the smooth version is >= the hard one
 
     def __init__(self, a: Node, b: Node, k=0.0, name=None):
         if isinstance(k, Node) or isinstance(name, Node):
