@@ -69,6 +69,11 @@ class Transform(CompositeNode):
 class _Linear(Transform):
     """A transform x -> M x with an orthogonal ``matrix()``: bounds are the mapped child box."""
 
+    def axis_vector(self, p):
+        """The fixed unit ``axis`` in ``p``'s precision (a kernel constant here; the tape
+        evaluator, :mod:`sdfcsg.program.tape`, reads it from its buffer instead)."""
+        return type(p)(*[float(x) for x in self.axis])
+
     def matrix(self) -> np.ndarray:
         raise NotImplementedError
 
@@ -141,10 +146,9 @@ class Rotate(_Linear):
 
     def child_point(self, p):
         # Rodrigues with -angle: the child is evaluated at R^-1 p.
-        A = type(p)
         theta = self.param("angle", p) * (np.pi / 180.0)
         c, s = dr.cos(theta), -dr.sin(theta)
-        k = A(*[float(x) for x in self.axis])
+        k = self.axis_vector(p)
         return p * c + dr.cross(k, p) * s + k * (dr.dot(k, p) * (1.0 - c))
 
     def _to_manifold(self, segments):
@@ -231,7 +235,7 @@ class Mirror(_Linear):
         return np.eye(3) - 2.0 * np.outer(n, n)
 
     def child_point(self, p):
-        n = type(p)(*[float(x) for x in self.axis])
+        n = self.axis_vector(p)
         return p - n * (2.0 * dr.dot(p, n))
 
     def _to_manifold(self, segments):

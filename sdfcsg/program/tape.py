@@ -1,0 +1,495 @@
+"""A structure-independent evaluator: a CSG tree compiled to instruction and parameter buffers.
+
+The plain and pruned evaluators inline each node's formula into the kernels, so a kernel is
+specialised on the tree's structure: a structural edit (a node added, removed, re-parented, an
+operator changed) is a new kernel and a new LLVM compile. :class:`TapeProgram` compiles the tree
+in Python (no kernel) into
+
+* an instruction buffer: ``ops`` (UInt32 opcode per instruction), ``args`` (UInt32 offset of the
+  node's parameters in the parameter buffer) and ``atom_ids`` (UInt32, for :meth:`sdf_index`);
+* one parameter buffer (Float): every node's parameters, once per node (a subtree that the tree
+  holds twice is evaluated twice and read from one place), in the order of its :data:`layout`,
+  followed by the fixed axes of rotations and mirrors (data, not parameters).
+
+One kernel per evaluator kind (distance, distance and albedo, distance and atom index) loops over
+the instructions: a leaf pushes its value on a per-lane stack (``dr.alloc_local``), a boolean
+combines the top two, a map (transform, round, shell) saves the point on a point stack and maps
+it for its child (``enter``), then maps the child's value and restores the point (``exit``). The
+kernel depends only on the registered node types and on the stack capacities (powers of two,
+at least :data:`MIN_STACK` / :data:`MIN_POINT_STACK`); the instruction count is an opaque
+variable and the buffers grow geometrically (capacity a power of two, at least
+:data:`MIN_CAPACITY`), so another tree of similar size reuses the compiled kernel.
+
+The formulas are the nodes' own: a primitive's ``leaf_distance``, a boolean's ``combine``, a
+map's ``child_point`` / ``parent_distance`` run on a stand-in (:class:`_Gathered`) whose
+parameters are gathered from the buffer.
+
+Gradients flow to the nodes' own variables, not through the buffer: Dr.Jit (1.5) does not
+differentiate local memory (the stacks), so the tape's values are detached. As for the other
+programs, :meth:`TapeProgram.attached` is the differentiable evaluator
+(:class:`sdfcsg.program.atoms.AttachedSDF`): the value and the deciding atom's index come from
+the tape (:meth:`TapeProgram.sdf_index`), the derivative from that atom's own formula on its
+path, inlined. Those derivative kernels are specialised on the tree, as today's; the values'
+kernel is not. The buffer is rebuilt from the nodes' values (:meth:`TapeProgram.refresh`).
+
+Only float32 points (``Array3f``) are evaluated.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import numpy as np
+
+from ..backend import Array3f, Float, UInt32
+from .nodes import REGISTRY, Node
+from .primitives import Primitive
+from .program import SDFProgram
+from .walk import BOOLEAN, LEAF, MAP
+
+#: Smallest capacity of the instruction and parameter buffers (they grow by doubling).
+MIN_CAPACITY = 64
+#: Smallest capacity of the per-lane value stack and of the point stack.
+MIN_STACK = 16
+MIN_POINT_STACK = 8
+#: Largest stack capacity (per lane, in float32 values, times 4 with the albedo): deeper trees
+#: are refused with a clear error (the kernel's local memory would not fit a thread's stack).
+MAX_STACK = 4096
+
+#: The booleans the tape combines, by type name (each hard and smooth).
+BOOLEANS = ("union", "intersection", "difference")
+#: The maps the tape knows: type name -> (parameters, kinds), fixed data read from the node.
+MAPS = {
+    "translate": ((("offset", "vec3"),), ()),
+    "rotate": ((("angle", "scalar"),), ("axis",)),
+    "scale": ((("factor", "scalar"),), ()),
+    "mirror": ((), ("axis",)),
+    "round": ((("radius", "scalar"),), ()),
+    "shell": ((("thickness", "scalar"),), ()),
+}
+
+
+class UnsupportedNodeError(TypeError):
+    """A node type that the tape cannot evaluate; ``node`` is the node."""
+
+    def __init__(self, msg: str, node=None):
+        super().__init__(msg)
+        self.node = node
+
+
+def _pow2(n: int, lo: int) -> int:
+    c = lo
+    while c < n:
+        c *= 2
+    return c
+
+
+def _size(kind: str) -> int:
+    return 1 if kind == "scalar" else 3
+
+
+class _Gathered:
+    """Stands in for a node of type ``cls`` in its own formulas: ``param``/``_f``/``_v`` return
+    the values gathered from the buffer, ``axis_vector`` the gathered axis; other attributes are
+    the class's (methods bound to the stand-in)."""
+
+    def __init__(self, cls, values: dict):
+        self._cls = cls
+        self._values = values
+
+    def param(self, key, p):
+        return self._values[key]
+
+    _f = _v = param
+
+    def axis_vector(self, p):
+        return self._values["axis"]
+
+    def __getattr__(self, name):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        attr = getattr(self._cls, name)
+        return attr.__get__(self, self._cls) if callable(attr) and hasattr(attr, "__get__") else attr
+
+
+class _Table:
+    """The opcodes of the registered node types (the same for every tree: what the kernel
+    holds): leaves first, then the hard/smooth booleans, then the maps' enters and exits."""
+
+    def __init__(self):
+        self.registered = tuple(sorted(REGISTRY))
+        self.leaves = [REGISTRY[n] for n in self.registered
+                       if REGISTRY[n].role is LEAF and issubclass(REGISTRY[n], Primitive)]
+        self.booleans = [REGISTRY[n] for n in BOOLEANS if n in REGISTRY]
+        self.maps = [REGISTRY[n] for n in MAPS if n in REGISTRY]
+        # type -> ([(key, kind)], [constant]) in buffer order.
+        self.layout: dict[type, tuple[list, list]] = {}
+        for cls in self.leaves:
+            keys = [("center", "vec3")] + [(k, kind) for k, (kind, _, _) in cls.spec.items()] + [("albedo", "vec3")]
+            self.layout[cls] = (keys, [])
+        for cls in self.maps:
+            keys, consts = MAPS[cls.type_name]
+            self.layout[cls] = (list(keys), list(consts))
+        self.leaf_op = {cls: i for i, cls in enumerate(self.leaves)}
+        self.combine0 = len(self.leaves)
+        # Boolean j: opcode combine0 + 2 j (hard), + 1 (smooth).
+        self.bool_op = {cls: self.combine0 + 2 * j for j, cls in enumerate(self.booleans)}
+        self.enter0 = self.combine0 + 2 * len(self.booleans)
+        self.exit0 = self.enter0 + len(self.maps)
+        self.map_op = {cls: j for j, cls in enumerate(self.maps)}
+        self.count = self.exit0 + len(self.maps)
+
+
+_TABLE: list = [None]
+
+
+def _table() -> _Table:
+    t = _TABLE[0]
+    if t is None or t.registered != tuple(sorted(REGISTRY)):
+        t = _TABLE[0] = _Table()
+    return t
+
+
+def _unsupported(node) -> UnsupportedNodeError:
+    return UnsupportedNodeError(f"tape: node type {node.type_name!r} ({type(node).__name__}) is not supported by the "
+                                f"tape evaluator (supported: the registered primitives, "
+                                f"{', '.join(BOOLEANS)}, {', '.join(MAPS)}); use the inlined evaluator",
+                                node)
+
+
+class Tape:
+    """A tree compiled to buffers (numpy; see the module doc): ``ops``, ``args``, ``atom_ids``
+    (instructions), ``values`` (float32 parameters and constants), ``slices`` (node id ->
+    ``{key: (offset, size)}``), ``nodes`` (the unique nodes, in buffer order), ``max_stack``,
+    ``max_points`` (stack depths the instructions need) and ``atoms`` (atom count)."""
+
+    def __init__(self, body: Node):
+        if not isinstance(body, Node):
+            raise TypeError(f"body: expected an sdfcsg node, got {type(body).__name__}")
+        t = _table()
+        ops: list[int] = []
+        args: list[int] = []
+        atom_ids: list[int] = []
+        values: list[float] = []
+        self.slices: dict[int, dict[str, tuple[int, int]]] = {}
+        self.nodes: list[Node] = []
+        base: dict[int, int] = {}
+        sp = psp = max_sp = max_psp = 0
+        atoms = 0
+
+        def place(node) -> int:
+            b = base.get(id(node))
+            if b is not None:
+                return b
+            cls = type(node)
+            if node.role is BOOLEAN:
+                keys, consts = ([("k", "scalar")] if node.smooth else []), []
+            else:
+                keys, consts = t.layout[cls]
+            b = base[id(node)] = len(values)
+            sl = self.slices[id(node)] = {}
+            for key, kind in keys:
+                v = node.value(key)
+                sl[key] = (len(values), _size(kind))
+                values.extend([v] if kind == "scalar" else list(v))
+            for key in consts:
+                values.extend(float(x) for x in getattr(node, key))
+            self.nodes.append(node)
+            return b
+
+        # An explicit stack (trees are up to MAX_DEPTH deep): ("visit", node, in_smooth) or
+        # ("emit", op, base, atom id).
+        todo: list[tuple] = [("visit", body, False)]
+        while todo:
+            item = todo.pop()
+            if item[0] == "emit":
+                _, op, b, a = item
+                ops.append(op)
+                args.append(b)
+                atom_ids.append(a)
+                if op < t.combine0:
+                    sp += 1
+                    max_sp = max(max_sp, sp)
+                elif op < t.enter0:
+                    sp -= 1
+                elif op < t.exit0:
+                    psp += 1
+                    max_psp = max(max_psp, psp)
+                else:
+                    psp -= 1
+                continue
+            _, node, inside = item
+            cls = type(node)
+            role = node.role
+            if role is BOOLEAN:
+                if cls not in t.bool_op:
+                    raise _unsupported(node)
+                b = place(node)
+                op = t.bool_op[cls] + (1 if node.smooth else 0)
+                a = 0
+                if node.smooth and not inside:
+                    a, atoms = atoms, atoms + 1
+                kids = node.children
+                seq: list[tuple] = [("visit", kids[0], inside or node.smooth)]
+                for c in kids[1:]:
+                    seq += [("visit", c, inside or node.smooth), ("emit", op, b, a)]
+                todo.extend(reversed(seq))
+            elif role is MAP:
+                if cls not in t.map_op:
+                    raise _unsupported(node)
+                b = place(node)
+                j = t.map_op[cls]
+                todo.extend(reversed([("emit", t.enter0 + j, b, 0), ("visit", node.child, inside),
+                                      ("emit", t.exit0 + j, b, 0)]))
+            else:
+                if cls not in t.leaf_op:
+                    raise _unsupported(node)
+                a = 0
+                if not inside:
+                    a, atoms = atoms, atoms + 1
+                todo.append(("emit", t.leaf_op[cls], place(node), a))
+        self.ops = np.asarray(ops, dtype=np.uint32)
+        self.args = np.asarray(args, dtype=np.uint32)
+        self.atom_ids = np.asarray(atom_ids, dtype=np.uint32)
+        self.values = np.asarray(values, dtype=np.float32)
+        self.max_stack = max_sp
+        self.max_points = max_psp
+        self.atoms = atoms
+        self.table = t
+
+    def __len__(self) -> int:
+        return len(self.ops)
+
+    def read_values(self) -> np.ndarray:
+        """The parameter buffer's contents from the nodes' current values (same layout)."""
+        out = self.values.copy()
+        for node in self.nodes:
+            for key, (off, n) in self.slices[id(node)].items():
+                out[off:off + n] = node.value(key)
+        return out
+
+
+def _padded(a: np.ndarray, capacity: int) -> np.ndarray:
+    out = np.zeros(capacity, dtype=a.dtype)
+    out[:len(a)] = a
+    return out
+
+
+class TapeProgram(SDFProgram):
+    """A body evaluated by the structure-independent kernel (see the module doc).
+
+    Implements the :class:`sdfcsg.program.program.SDFProgram` interface (the cutoff is ignored:
+    the values are exact everywhere): call with points for distances, :meth:`sdf_albedo`,
+    :meth:`sdf_index`, :meth:`param_values`, :meth:`refresh` after ``set_params`` (re-fills the
+    parameter buffer, no new kernel), :meth:`rebuild` after a structural edit (new buffer
+    contents; the same kernel where the capacities hold)."""
+
+    cutoff = None
+
+    def __init__(self, body: Node):
+        self._capacity = MIN_CAPACITY
+        self._value_capacity = MIN_CAPACITY
+        self._stack = MIN_STACK
+        self._points = MIN_POINT_STACK
+        self.rebuild(body)
+
+    # -- buffers ----------------------------------------------------------------------------------
+    def rebuild(self, body: Node) -> None:
+        """Compile ``body`` (a new structure) into the buffers; capacities only grow."""
+        tape = Tape(body)
+        if tape.max_stack > MAX_STACK or tape.max_points > MAX_STACK:
+            raise ValueError(f"body: the tape needs a stack of {max(tape.max_stack, tape.max_points)} values per "
+                             f"point, more than MAX_STACK ({MAX_STACK}); balance the tree")
+        self.body = body
+        self.tape = tape
+        self._capacity = _pow2(max(len(tape), 1), self._capacity)
+        self._value_capacity = _pow2(max(len(tape.values), 1), self._value_capacity)
+        self._stack = _pow2(tape.max_stack, self._stack)
+        self._points = _pow2(tape.max_points, self._points)
+        self.ops = UInt32(_padded(tape.ops, self._capacity))
+        self.args = UInt32(_padded(tape.args, self._capacity))
+        self.atom_ids = UInt32(_padded(tape.atom_ids, self._capacity))
+        self.count = dr.opaque(UInt32, len(tape))
+        self._fill(tape.values)
+
+    def _fill(self, values: np.ndarray) -> None:
+        self.buffer = Float(_padded(values, self._value_capacity))
+        self._values = values
+
+    def refresh(self) -> None:
+        """Re-fill the parameter buffer from the nodes' current values (after ``set_params``);
+        the kernel and the instructions stay."""
+        self._fill(self.tape.read_values())
+
+    def slice(self, node: Node, key: str) -> tuple[int, int]:
+        """``(offset, size)`` of parameter ``key`` of ``node`` (a node of the body) in :attr:`buffer`."""
+        sl = self.tape.slices.get(id(node))
+        if sl is None or key not in sl:
+            raise KeyError(f"{key!r}: no such parameter of {node.label()!r} in this tape")
+        return sl[key]
+
+    def offsets(self) -> dict[str, tuple[int, int]]:
+        """Dotted parameter key (as ``body.params()``) -> ``(offset, size)`` in :attr:`buffer`."""
+        out = {}
+        for k, n in self.body.node_keys().items():
+            for pk, sl in self.tape.slices.get(id(n), {}).items():
+                out[f"{k}.{pk}"] = sl
+        return out
+
+    def param_values(self) -> list:
+        """The variables the kernels read: the body's parameters (the derivative kernels of
+        :meth:`attached` read them) and the tape's buffers (after :meth:`refresh`)."""
+        return self.body.param_values() + [self.ops, self.args, self.atom_ids, self.count, self.buffer]
+
+    def box_variables(self) -> list:
+        return []
+
+    @property
+    def prunes(self) -> bool:
+        return False
+
+    def cast(self, o, d, t_min, t_max, active, **kw):
+        return None
+
+    # -- evaluation -------------------------------------------------------------------------------
+    def __call__(self, p, cutoff=None):
+        return self._run(p, False, False)[0]
+
+    def distance(self, p, cutoff=None):
+        return self(p, cutoff)
+
+    def sdf_albedo(self, p, cutoff=None):
+        d, _, c = self._run(p, True, False)
+        return d, c
+
+    def sdf_index(self, p, cutoff=None, albedo=False):
+        """``(f(p), atom index, albedo or None)``, the atoms in :func:`sdfcsg.program.atoms.atoms` order."""
+        return self._run(p, albedo, True)
+
+    def _run(self, p, albedo: bool, index: bool):
+        if not isinstance(p, Array3f):
+            raise TypeError(f"p: the tape evaluates float32 points (Array3f), got {type(p).__name__}")
+        with dr.suspend_grad():  # (local memory is not differentiable: see the module doc)
+            return _evaluate(self, Array3f(dr.detach(p)), albedo, index)
+
+
+def _reader(buf, base, keys, consts):
+    values = {}
+    k = 0
+    for key, kind in keys:
+        if kind == "scalar":
+            values[key] = dr.gather(Float, buf, base + k)
+        else:
+            values[key] = Array3f(*[dr.gather(Float, buf, base + k + j) for j in range(3)])
+        k += _size(kind)
+    for key in consts:
+        values[key] = Array3f(*[dr.gather(Float, buf, base + k + j) for j in range(3)])
+        k += 3
+    return values
+
+
+def _evaluate(prog: TapeProgram, p, albedo: bool, index: bool):
+    t = prog.tape.table
+    buf = prog.buffer
+    n = dr.width(p)
+
+    def leaf_fn(cls):
+        keys, consts = t.layout[cls]
+
+        def f(p, base):
+            g = _Gathered(cls, _reader(buf, base, keys, consts))
+            if albedo:
+                d, c = g.leaf_distance_albedo(p)
+                return d, Array3f(c)
+            return g.leaf_distance(p)
+        return f
+
+    def enter_fn(cls):
+        keys, consts = t.layout[cls]
+        return lambda p, base: Array3f(_Gathered(cls, _reader(buf, base, keys, consts)).child_point(p))
+
+    def exit_fn(cls):
+        keys, consts = t.layout[cls]
+        return lambda d, p, base: Float(_Gathered(cls, _reader(buf, base, keys, consts)).parent_distance(d, p))
+
+    leaves = [leaf_fn(c) for c in t.leaves]
+    enters = [enter_fn(c) for c in t.maps]
+    exits = [exit_fn(c) for c in t.maps]
+    booleans = [_Gathered(c, {}) for c in t.booleans]
+    n_leaf, n_map = len(t.leaves), len(t.maps)
+
+    def leaf(op, base, atom, sp, psp, p, ds, cs, ix, ps):
+        r = dr.switch(dr.minimum(op, n_leaf - 1), leaves, p, base)
+        d = r[0] if albedo else r
+        ds.write(d, sp)
+        if albedo:
+            cs.write(r[1], sp)
+        if index:
+            ix.write(atom, sp)
+        return sp + 1, psp, p, ds, cs, ix, ps
+
+    def combine(op, base, atom, sp, psp, p, ds, cs, ix, ps):
+        a, b = ds.read(sp - 2), ds.read(sp - 1)
+        ca = cs.read(sp - 2) if albedo else None
+        cb = cs.read(sp - 1) if albedo else None
+        ia = ix.read(sp - 2) if index else None
+        ib = ix.read(sp - 1) if index else None
+        smooth = ((op - t.combine0) & 1) == 1
+        k = dr.select(smooth, dr.gather(Float, buf, base), 1.0)
+        d, c, i = None, None, None
+        for j, g in enumerate(booleans):
+            for s in (False, True):
+                dj, cj = g.combine(a, b, ca, cb, k if s else None)
+                ij = g.combine(a, b, ia, ib, None)[1] if index else None
+                if index and s:
+                    ij = atom
+                if d is None:
+                    d, c, i = dj, cj, ij
+                else:
+                    hit = op == t.combine0 + 2 * j + s
+                    d = dr.select(hit, dj, d)
+                    c = dr.select(hit, cj, c) if albedo else None
+                    i = dr.select(hit, ij, i) if index else None
+        ds.write(d, sp - 2)
+        if albedo:
+            cs.write(c, sp - 2)
+        if index:
+            ix.write(i, sp - 2)
+        return sp - 1, psp, p, ds, cs, ix, ps
+
+    def enter(op, base, atom, sp, psp, p, ds, cs, ix, ps):
+        ps.write(p, psp)
+        q = dr.switch(dr.minimum(op - t.enter0, n_map - 1), enters, p, base)
+        return sp, psp + 1, q, ds, cs, ix, ps
+
+    def leave(op, base, atom, sp, psp, p, ds, cs, ix, ps):
+        p0 = ps.read(psp - 1)
+        d = dr.switch(dr.minimum(op - t.exit0, n_map - 1), exits, ds.read(sp - 1), p0, base)
+        ds.write(d, sp - 1)
+        return sp, psp - 1, p0, ds, cs, ix, ps
+
+    def not_leaf(op, base, atom, *s):
+        return dr.if_stmt((op, base, atom, *s), op < t.enter0, combine, not_combine)
+
+    def not_combine(op, base, atom, *s):
+        return dr.if_stmt((op, base, atom, *s), op < t.exit0, enter, leave)
+
+    def step(i, sp, psp, p, ds, cs, ix, ps):
+        op = dr.gather(UInt32, prog.ops, i)
+        base = dr.gather(UInt32, prog.args, i)
+        atom = dr.gather(UInt32, prog.atom_ids, i) if index else UInt32(0)
+        s = dr.if_stmt((op, base, atom, sp, psp, p, ds, cs, ix, ps), op < t.combine0, leaf, not_leaf)
+        return (i + 1, *s)
+
+    ds = dr.alloc_local(Float, prog._stack, dr.zeros(Float, n))
+    cs = dr.alloc_local(Array3f, prog._stack, dr.zeros(Array3f, n)) if albedo else None
+    ix = dr.alloc_local(UInt32, prog._stack, dr.zeros(UInt32, n)) if index else None
+    ps = dr.alloc_local(Array3f, prog._points, dr.zeros(Array3f, n))
+    state = (dr.zeros(UInt32, n), dr.zeros(UInt32, n), dr.zeros(UInt32, n), Array3f(p), ds, cs, ix, ps)
+    count = prog.count
+    out = dr.while_loop(state, lambda i, *s: i < count, step, label="sdfcsg.tape")
+    ds, cs, ix = out[4], out[5], out[6]
+    zero = UInt32(0)
+    d = ds.read(zero)
+    c = cs.read(zero) if albedo else None
+    k = ix.read(zero) if index else None
+    return d, k if index else None, c
