@@ -187,10 +187,10 @@ class Tape:
                 keys, consts = t.layout[cls]
             b = base[id(node)] = len(values)
             sl = self.slices[id(node)] = {}
+            own = node.own_params()
             for key, kind in keys:
-                v = node.value(key)
                 sl[key] = (len(values), _size(kind))
-                values.extend([v] if kind == "scalar" else list(v))
+                values.extend(_read(own[key]))
             for key in consts:
                 values.extend(float(x) for x in getattr(node, key))
             self.nodes.append(node)
@@ -263,9 +263,17 @@ class Tape:
         """The parameter buffer's contents from the nodes' current values (same layout)."""
         out = self.values.copy()
         for node in self.nodes:
+            own = node.own_params()
             for key, (off, n) in self.slices[id(node)].items():
-                out[off:off + n] = node.value(key)
+                out[off:off + n] = _read(own[key])
         return out
+
+
+def _read(v) -> list:
+    """The float32 value(s) of a parameter variable (a direct read: ~0.2 us a component)."""
+    if isinstance(v, Float):
+        return [v[0]]
+    return [v.x[0], v.y[0], v.z[0]]
 
 
 def _padded(a: np.ndarray, capacity: int) -> np.ndarray:

@@ -1,0 +1,186 @@
+"""The structure-independent evaluator (``sdfcsg.program.tape``) against the inlined one.
+
+    python benchmarks/bench_tape.py [--n 8 64 256 1000] [--points 20] [--repeats 7] [--write-results | --json PATH]
+
+For each N, one subprocess with an empty kernel cache (``DRJIT_CACHE_DIR`` a fresh folder) on
+``bench_perf.make_body(N)`` (hard unions and differences of spheres, boxes and cylinders):
+
+* ``tape build``: the tree compiled to the buffers in Python (``TapeProgram(body)``), median;
+* first evaluation of a *new structure*, wall time and LLVM time (Dr.Jit's kernel history,
+  ``backend_time``): for the tape, once as the process's very first tape evaluation (the tape
+  kernel compiles, once for every tree) and once for a new structure after another tree
+  (``make_body(N, seed=1)``) ran (the kernel is reused: no compile); for the inlined evaluator
+  (``body.distance``), the new structure's first evaluation (it compiles);
+* evaluation time at ``2^points`` points uniform in the bounds box (medians of ``--repeats``,
+  timed in turns), and the ratio tape / inlined; the values are checked equal.
+
+Results go to ``benchmarks/output/results.json`` under ``"tape"`` (``--write-results``: the
+tracked ``benchmarks/results.json``, other keys kept). Quote the CPU (printed: model and whether
+it has AVX-512; LLVM targets the host's vector width).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _cpu() -> dict:
+    import platform
+
+    model, flags = "", ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for ln in f:
+                if ln.startswith("model name") and not model:
+                    model = ln.split(":", 1)[1].strip()
+                if ln.startswith("flags") and not flags:
+                    flags = ln
+    except OSError:
+        pass
+    return {"model": model, "arch": platform.machine(), "cpus": os.cpu_count(), "avx512f": " avx512f" in flags,
+            "avx2": " avx2" in flags, "python": platform.python_version()}
+
+
+def one(n: int, points: int, repeats: int) -> dict:
+    """The measurements of one N (run in a process of its own, empty kernel cache)."""
+    # isort: off
+    import sdfcsg  # noqa: F401  (first: picks libLLVM before drjit loads)
+    import drjit as dr
+    # isort: on
+
+    was = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        return _one(n, points, repeats)
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, was)
+
+
+def _one(n: int, points: int, repeats: int) -> dict:
+    import drjit as dr
+    import numpy as np
+
+    from sdfcsg.backend import Array3f
+    from sdfcsg.program.tape import TapeProgram
+
+    sys.path.insert(0, HERE)
+    from bench_perf import _finish, count_primitives, make_body, timed_turns
+
+    def first(f, p):
+        """``(values, wall seconds, LLVM seconds, kernels)`` of the first run of ``f(p)``."""
+        _finish(p)
+        dr.kernel_history()
+        t0 = time.perf_counter()
+        v = f(p)
+        _finish(v)
+        wall = time.perf_counter() - t0
+        ks = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+        return np.asarray(v), wall, sum(k.get("backend_time", 0.0) for k in ks) / 1e3, len(ks)
+
+    body = make_body(n)
+    other = make_body(n, seed=1)
+    lo, hi = body.bounds()
+    P = np.random.default_rng(1).uniform(lo, hi, size=(1 << points, 3)).astype(np.float32)
+    p = Array3f(P.T.copy())
+    out = {"n": n, "primitives": count_primitives(body)}
+    builds = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        prog = TapeProgram(body)
+        builds.append(time.perf_counter() - t0)
+    out["instructions"] = len(prog.tape)
+    out["tape_build_s"] = float(np.median(builds))
+    # The very first tape evaluation (the tape kernel compiles) on another structure, then the
+    # new structure's.
+    t0 = time.perf_counter()
+    prog_other = TapeProgram(other)
+    _, wall, llvm, _ = first(prog_other, p)
+    out["tape_first_ever"] = {"wall_s": time.perf_counter() - t0, "llvm_s": llvm}
+    t0 = time.perf_counter()
+    prog = TapeProgram(body)
+    v_tape, wall, llvm, k = first(prog, p)
+    out["tape_new_structure"] = {"wall_s": time.perf_counter() - t0, "llvm_s": llvm, "kernels": k}
+    t0 = time.perf_counter()
+    v_inl, wall, llvm, k = first(body.distance, p)
+    out["inlined_new_structure"] = {"wall_s": time.perf_counter() - t0, "llvm_s": llvm, "kernels": k}
+    out["max_abs_diff"] = float(np.max(np.abs(v_tape - v_inl)))
+    t_inl, t_tape = timed_turns([lambda: _finish(body.distance(p)), lambda: _finish(prog(p))], repeats, 1)
+    out["inlined_eval_s"], out["tape_eval_s"] = t_inl, t_tape
+    out["eval_ratio"] = t_tape / t_inl
+    return out
+
+
+def run(ns, points: int, repeats: int, log=print) -> dict:
+    rows = []
+    for n in ns:
+        cache = tempfile.mkdtemp(prefix="sdfcsg_tape_")
+        try:
+            env = {**os.environ, "DRJIT_CACHE_DIR": cache}
+            cmd = [sys.executable, os.path.abspath(__file__), "--one", str(n), "--points", str(points),
+                   "--repeats", str(repeats)]
+            r = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+            if r.returncode != 0:
+                raise SystemExit(f"N={n}: the measuring process failed:\n{r.stderr[-3000:]}")
+            rows.append(json.loads(r.stdout.strip().splitlines()[-1]))
+        finally:
+            shutil.rmtree(cache, True)
+        log(_row(rows[-1]))
+    return {"method": __doc__.split("\n\n")[2].strip(), "machine": _cpu(), "points": 1 << points,
+            "repeats": repeats, "rows": rows}
+
+
+HEAD = (f"{'N':>5} {'instr':>6} {'build ms':>8} | {'tape 1st ever s':>15} {'llvm s':>7} | "
+        f"{'tape new s':>10} {'llvm s':>7} | {'inlined new s':>13} {'llvm s':>7} | "
+        f"{'tape eval ms':>12} {'inl eval ms':>11} {'ratio':>6} {'max|diff|':>9}")
+
+
+def _row(r: dict) -> str:
+    a, b, c = r["tape_first_ever"], r["tape_new_structure"], r["inlined_new_structure"]
+    return (f"{r['n']:>5} {r['instructions']:>6} {1e3 * r['tape_build_s']:>8.2f} | {a['wall_s']:>15.3f} "
+            f"{a['llvm_s']:>7.3f} | {b['wall_s']:>10.3f} {b['llvm_s']:>7.3f} | {c['wall_s']:>13.3f} "
+            f"{c['llvm_s']:>7.3f} | {1e3 * r['tape_eval_s']:>12.1f} {1e3 * r['inlined_eval_s']:>11.1f} "
+            f"{r['eval_ratio']:>5.1f}x {r['max_abs_diff']:>9.2g}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, nargs="+", default=[8, 64, 256, 1000])
+    ap.add_argument("--points", type=int, default=20, help="log2 of the number of points")
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--one", type=int, default=None, help=argparse.SUPPRESS)
+    where = ap.add_mutually_exclusive_group()
+    where.add_argument("--json", default=None, help="results file (default: benchmarks/output/results.json)")
+    where.add_argument("--write-results", action="store_true", help="write the tracked benchmarks/results.json")
+    a = ap.parse_args(argv)
+    if a.one is not None:
+        print(json.dumps(one(a.one, a.points, a.repeats)))
+        return 0
+    m = _cpu()
+    print(f"CPU: {m['model']} ({m['cpus']} cores, {'AVX-512' if m['avx512f'] else 'AVX2' if m['avx2'] else 'no AVX2'})"
+          f"; 2^{a.points} points, medians of {a.repeats}")
+    print(HEAD)
+    res = run(a.n, a.points, a.repeats)
+    sys.path.insert(0, HERE)
+    from bench_perf import results_path, write_results
+
+    path = write_results({"tape": res}, results_path(a.json, a.write_results), keep_others=True,
+                         own=frozenset(("tape",)))
+    print(f"\nwrote {path}")
+    bad = [r["n"] for r in res["rows"] if r["max_abs_diff"] > 1e-5]
+    if bad:
+        print(f"the tape's values differ from the inlined ones at N={bad}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
