@@ -245,3 +245,21 @@ def test_unsupported_types_and_points_are_refused_by_name():
         TapeProgram(sc.sphere(1.0))(sc.backend.Array3f64(0, 0, 0))
     with pytest.raises(TypeError, match="sdfcsg node"):
         TapeProgram("sphere")
+
+
+def test_the_tracer_takes_the_program():
+    from sdfcsg.backend import Float
+    from sdfcsg.program.program import PlainProgram
+    from sdfcsg.tracer import trace
+
+    rng = np.random.default_rng(21)
+    body = random_tree(rng, 7, hard_only=False)
+    o = np.tile([0.0, -5.0, 0.0], (300, 1)) + rng.uniform(-1.2, 1.2, (300, 3)) * [1, 0, 1]
+    O = Array3f(o.T.astype(np.float32).copy())
+    D = Array3f(np.tile([[0.0], [1.0], [0.0]], (1, 300)).astype(np.float32))
+    want_t, want_hit = trace.first_hit(PlainProgram(body), O, D, Float(0.0), Float(20.0))
+    t, hit = trace.first_hit(TapeProgram(body), O, D, Float(0.0), Float(20.0))
+    want_hit = np.array(want_hit)
+    assert 20 < want_hit.sum() < 300
+    np.testing.assert_array_equal(np.array(hit), want_hit)
+    np.testing.assert_allclose(np.array(t)[want_hit], np.array(want_t)[want_hit], rtol=0, atol=1e-5)
