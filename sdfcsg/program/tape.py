@@ -395,6 +395,20 @@ def _reader(buf, base, keys, consts):
     return values
 
 
+def _dispatch(index, fns, *args):
+    """``fns[index](*args)`` for an ``index`` in range, by a balanced tree of symbolic ifs on it.
+    Every lane of a SIMD packet runs the same instruction, so a packet takes one path; measured
+    as fast as ``dr.switch`` here (N=64), and without its troubles in frozen recordings (see
+    :func:`sdfcsg.program.atoms._dispatch`)."""
+    def node(lo, hi, *a):
+        if hi - lo == 1:
+            return fns[lo](*a)
+        mid = (lo + hi) // 2
+        return dr.if_stmt(a, index < mid, lambda *a: node(lo, mid, *a), lambda *a: node(mid, hi, *a),
+                          label="sdfcsg.tape.dispatch")
+    return node(0, len(fns), *args)
+
+
 def _evaluate(prog: TapeProgram, p, albedo: bool, index: bool):
     t = prog.tape.table
     buf = prog.buffer
@@ -426,7 +440,7 @@ def _evaluate(prog: TapeProgram, p, albedo: bool, index: bool):
     n_leaf, n_map = len(t.leaves), len(t.maps)
 
     def leaf(op, base, atom, sp, psp, p, ds, cs, ix, ps):
-        r = dr.switch(dr.minimum(op, n_leaf - 1), leaves, p, base)
+        r = _dispatch(dr.minimum(op, n_leaf - 1), leaves, p, base)
         d = r[0] if albedo else r
         ds.write(d, sp)
         if albedo:
@@ -466,12 +480,12 @@ def _evaluate(prog: TapeProgram, p, albedo: bool, index: bool):
 
     def enter(op, base, atom, sp, psp, p, ds, cs, ix, ps):
         ps.write(p, psp)
-        q = dr.switch(dr.minimum(op - t.enter0, n_map - 1), enters, p, base)
+        q = _dispatch(dr.minimum(op - t.enter0, n_map - 1), enters, p, base)
         return sp, psp + 1, q, ds, cs, ix, ps
 
     def leave(op, base, atom, sp, psp, p, ds, cs, ix, ps):
         p0 = ps.read(psp - 1)
-        d = dr.switch(dr.minimum(op - t.exit0, n_map - 1), exits, ds.read(sp - 1), p0, base)
+        d = _dispatch(dr.minimum(op - t.exit0, n_map - 1), exits, ds.read(sp - 1), p0, base)
         ds.write(d, sp - 1)
         return sp, psp - 1, p0, ds, cs, ix, ps
 
@@ -501,3 +515,4 @@ def _evaluate(prog: TapeProgram, p, albedo: bool, index: bool):
     c = cs.read(zero) if albedo else None
     k = ix.read(zero) if index else None
     return d, k if index else None, c
+
