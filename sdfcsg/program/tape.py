@@ -5,20 +5,25 @@ specialised on the tree's structure: a structural edit (a node added, removed, r
 operator changed) is a new kernel and a new LLVM compile. :class:`TapeProgram` compiles the tree
 in Python (no kernel) into
 
-* an instruction buffer: ``ops`` (UInt32 opcode per instruction), ``args`` (UInt32 offset of the
-  node's parameters in the parameter buffer) and ``atom_ids`` (UInt32, for :meth:`sdf_index`);
+* an instruction buffer: one UInt32 per instruction, ``opcode | offset << 8`` (the opcode, and
+  the offset of the node's parameters in the parameter buffer: :attr:`TapeProgram.code`), and
+  the atom index of each (``atom_ids``, for :meth:`TapeProgram.sdf_index`);
 * one parameter buffer (Float): every node's parameters, once per node (a subtree that the tree
-  holds twice is evaluated twice and read from one place), in the order of its :data:`layout`,
-  followed by the fixed axes of rotations and mirrors (data, not parameters).
+  holds twice is evaluated twice and read from one place), in the order of its type's layout
+  (a primitive's centre, its ``spec`` parameters, its albedo; a map's parameters of
+  :data:`MAPS`; a smooth boolean's ``k``), then the fixed axes of rotations and mirrors (data,
+  not parameters). :meth:`TapeProgram.offsets` gives each parameter's place.
 
 One kernel per evaluator kind (distance, distance and albedo, distance and atom index) loops over
 the instructions: a leaf pushes its value on a per-lane stack (``dr.alloc_local``), a boolean
 combines the top two, a map (transform, round, shell) saves the point on a point stack and maps
 it for its child (``enter``), then maps the child's value and restores the point (``exit``). The
 kernel depends only on the registered node types and on the stack capacities (powers of two,
-at least :data:`MIN_STACK` / :data:`MIN_POINT_STACK`); the instruction count is an opaque
-variable and the buffers grow geometrically (capacity a power of two, at least
-:data:`MIN_CAPACITY`), so another tree of similar size reuses the compiled kernel.
+at least :data:`MIN_STACK` / :data:`MIN_POINT_STACK`: a tree needs at most one value slot per
+level, so the first covers every tree up to 16 levels deep, a balanced union of 30,000 parts,
+and the second 8 nested maps; deeper trees use one more kernel per power of two); the
+instruction count is an opaque variable and the buffers grow geometrically (capacity a power of
+two, at least :data:`MIN_CAPACITY`), so any other tree reuses the compiled kernel.
 
 The formulas are the nodes' own: a primitive's ``leaf_distance``, a boolean's ``combine``, a
 map's ``child_point`` / ``parent_distance`` run on a stand-in (:class:`_Gathered`) whose
@@ -41,7 +46,7 @@ import drjit as dr
 import numpy as np
 
 from ..backend import Array3f, Float, UInt32
-from .nodes import REGISTRY, Node
+from .nodes import PARAMS_LOCK, REGISTRY, Node
 from .primitives import Primitive
 from .program import SDFProgram
 from .walk import BOOLEAN, LEAF, MAP
@@ -51,13 +56,12 @@ MIN_CAPACITY = 64
 #: Smallest capacity of the per-lane value stack and of the point stack.
 MIN_STACK = 16
 MIN_POINT_STACK = 8
-#: Largest stack capacity (per lane, in float32 values, times 4 with the albedo): deeper trees
-#: are refused with a clear error (the kernel's local memory would not fit a thread's stack).
+#: Largest stack capacity (per lane): a guard, above what trees of MAX_DEPTH levels need (2,048).
 MAX_STACK = 4096
 
 #: The booleans the tape combines, by type name (each hard and smooth).
 BOOLEANS = ("union", "intersection", "difference")
-#: The maps the tape knows: type name -> (parameters, kinds), fixed data read from the node.
+#: The maps the tape knows: type name -> ((parameter, kind), ...), (fixed vector attribute, ...).
 MAPS = {
     "translate": ((("offset", "vec3"),), ()),
     "rotate": ((("angle", "scalar"),), ("axis",)),
@@ -313,8 +317,9 @@ class TapeProgram(SDFProgram):
         self._value_capacity = _pow2(max(len(tape.values), 1), self._value_capacity)
         self._stack = _pow2(tape.max_stack, self._stack)
         self._points = _pow2(tape.max_points, self._points)
-        self.ops = UInt32(_padded(tape.ops, self._capacity))
-        self.args = UInt32(_padded(tape.args, self._capacity))
+        if len(tape.values) >= 1 << 24:
+            raise ValueError(f"body: {len(tape.values)} parameter values, more than the tape addresses (2^24)")
+        self.code = UInt32(_padded(tape.args * 256 + tape.ops, self._capacity))
         self.atom_ids = UInt32(_padded(tape.atom_ids, self._capacity))
         self.count = dr.opaque(UInt32, len(tape))
         self._fill(tape.values)
@@ -326,7 +331,9 @@ class TapeProgram(SDFProgram):
     def refresh(self) -> None:
         """Re-fill the parameter buffer from the nodes' current values (after ``set_params``);
         the kernel and the instructions stay."""
-        self._fill(self.tape.read_values())
+        with PARAMS_LOCK:
+            values = self.tape.read_values()
+        self._fill(values)
 
     def slice(self, node: Node, key: str) -> tuple[int, int]:
         """``(offset, size)`` of parameter ``key`` of ``node`` (a node of the body) in :attr:`buffer`."""
@@ -346,7 +353,7 @@ class TapeProgram(SDFProgram):
     def param_values(self) -> list:
         """The variables the kernels read: the body's parameters (the derivative kernels of
         :meth:`attached` read them) and the tape's buffers (after :meth:`refresh`)."""
-        return self.body.param_values() + [self.ops, self.args, self.atom_ids, self.count, self.buffer]
+        return self.body.param_values() + [self.code, self.atom_ids, self.count, self.buffer]
 
     def box_variables(self) -> list:
         return []
@@ -410,6 +417,9 @@ def _dispatch(index, fns, *args):
 
 
 def _evaluate(prog: TapeProgram, p, albedo: bool, index: bool):
+    """``(f, atom index or None, albedo or None)`` at ``p`` by the tape's loop. The top of the
+    stack stays in registers (``d``, ``c``, ``k``): a leaf spills the old top to local memory, a
+    boolean reads one value back, a map none (13% faster than both operands in memory, N=64)."""
     t = prog.tape.table
     buf = prog.buffer
     n = dr.width(p)
@@ -439,31 +449,27 @@ def _evaluate(prog: TapeProgram, p, albedo: bool, index: bool):
     booleans = [_Gathered(c, {}) for c in t.booleans]
     n_leaf, n_map = len(t.leaves), len(t.maps)
 
-    def leaf(op, base, atom, sp, psp, p, ds, cs, ix, ps):
-        r = _dispatch(dr.minimum(op, n_leaf - 1), leaves, p, base)
-        d = r[0] if albedo else r
+    def leaf(op, base, atom, sp, psp, p, d, c, k, ds, cs, ix, ps):
         ds.write(d, sp)
         if albedo:
-            cs.write(r[1], sp)
+            cs.write(c, sp)
         if index:
-            ix.write(atom, sp)
-        return sp + 1, psp, p, ds, cs, ix, ps
+            ix.write(k, sp)
+        r = _dispatch(dr.minimum(op, n_leaf - 1), leaves, p, base)
+        d, c = (r[0], r[1]) if albedo else (r, c)
+        return sp + 1, psp, p, d, c, (atom if index else k), ds, cs, ix, ps
 
-    def combine(op, base, atom, sp, psp, p, ds, cs, ix, ps):
-        a, b = ds.read(sp - 2), ds.read(sp - 1)
-        ca = cs.read(sp - 2) if albedo else None
-        cb = cs.read(sp - 1) if albedo else None
-        ia = ix.read(sp - 2) if index else None
-        ib = ix.read(sp - 1) if index else None
+    def combine(op, base, atom, sp, psp, p, b, cb, kb, ds, cs, ix, ps):
+        a = ds.read(sp - 1)
+        ca = cs.read(sp - 1) if albedo else None
+        ia = ix.read(sp - 1) if index else None
         smooth = ((op - t.combine0) & 1) == 1
-        k = dr.select(smooth, dr.gather(Float, buf, base), 1.0)
+        r = dr.select(smooth, dr.gather(Float, buf, base), 1.0)
         d, c, i = None, None, None
         for j, g in enumerate(booleans):
             for s in (False, True):
-                dj, cj = g.combine(a, b, ca, cb, k if s else None)
-                ij = g.combine(a, b, ia, ib, None)[1] if index else None
-                if index and s:
-                    ij = atom
+                dj, cj = g.combine(a, b, ca, cb if albedo else None, r if s else None)
+                ij = (atom if s else g.combine(a, b, ia, kb, None)[1]) if index else None
                 if d is None:
                     d, c, i = dj, cj, ij
                 else:
@@ -471,23 +477,17 @@ def _evaluate(prog: TapeProgram, p, albedo: bool, index: bool):
                     d = dr.select(hit, dj, d)
                     c = dr.select(hit, cj, c) if albedo else None
                     i = dr.select(hit, ij, i) if index else None
-        ds.write(d, sp - 2)
-        if albedo:
-            cs.write(c, sp - 2)
-        if index:
-            ix.write(i, sp - 2)
-        return sp - 1, psp, p, ds, cs, ix, ps
+        return sp - 1, psp, p, d, (c if albedo else cb), (i if index else kb), ds, cs, ix, ps
 
-    def enter(op, base, atom, sp, psp, p, ds, cs, ix, ps):
+    def enter(op, base, atom, sp, psp, p, d, c, k, ds, cs, ix, ps):
         ps.write(p, psp)
         q = _dispatch(dr.minimum(op - t.enter0, n_map - 1), enters, p, base)
-        return sp, psp + 1, q, ds, cs, ix, ps
+        return sp, psp + 1, q, d, c, k, ds, cs, ix, ps
 
-    def leave(op, base, atom, sp, psp, p, ds, cs, ix, ps):
+    def leave(op, base, atom, sp, psp, p, d, c, k, ds, cs, ix, ps):
         p0 = ps.read(psp - 1)
-        d = _dispatch(dr.minimum(op - t.exit0, n_map - 1), exits, ds.read(sp - 1), p0, base)
-        ds.write(d, sp - 1)
-        return sp, psp - 1, p0, ds, cs, ix, ps
+        d = _dispatch(dr.minimum(op - t.exit0, n_map - 1), exits, d, p0, base)
+        return sp, psp - 1, p0, d, c, k, ds, cs, ix, ps
 
     def not_leaf(op, base, atom, *s):
         return dr.if_stmt((op, base, atom, *s), op < t.enter0, combine, not_combine)
@@ -495,24 +495,20 @@ def _evaluate(prog: TapeProgram, p, albedo: bool, index: bool):
     def not_combine(op, base, atom, *s):
         return dr.if_stmt((op, base, atom, *s), op < t.exit0, enter, leave)
 
-    def step(i, sp, psp, p, ds, cs, ix, ps):
-        op = dr.gather(UInt32, prog.ops, i)
-        base = dr.gather(UInt32, prog.args, i)
+    def step(i, *s):
+        word = dr.gather(UInt32, prog.code, i)
+        op, base = word & 255, word >> 8
         atom = dr.gather(UInt32, prog.atom_ids, i) if index else UInt32(0)
-        s = dr.if_stmt((op, base, atom, sp, psp, p, ds, cs, ix, ps), op < t.combine0, leaf, not_leaf)
+        s = dr.if_stmt((op, base, atom, *s), op < t.combine0, leaf, not_leaf)
         return (i + 1, *s)
 
-    ds = dr.alloc_local(Float, prog._stack, dr.zeros(Float, n))
-    cs = dr.alloc_local(Array3f, prog._stack, dr.zeros(Array3f, n)) if albedo else None
+    z = dr.zeros(Float, n)
+    ds = dr.alloc_local(Float, prog._stack, z)
+    cs = dr.alloc_local(Array3f, prog._stack, Array3f(z)) if albedo else None
     ix = dr.alloc_local(UInt32, prog._stack, dr.zeros(UInt32, n)) if index else None
-    ps = dr.alloc_local(Array3f, prog._points, dr.zeros(Array3f, n))
-    state = (dr.zeros(UInt32, n), dr.zeros(UInt32, n), dr.zeros(UInt32, n), Array3f(p), ds, cs, ix, ps)
+    ps = dr.alloc_local(Array3f, prog._points, Array3f(z))
+    u = dr.zeros(UInt32, n)
+    state = (u, u, u, Array3f(p), z, Array3f(z) if albedo else z, u, ds, cs, ix, ps)
     count = prog.count
     out = dr.while_loop(state, lambda i, *s: i < count, step, label="sdfcsg.tape")
-    ds, cs, ix = out[4], out[5], out[6]
-    zero = UInt32(0)
-    d = ds.read(zero)
-    c = cs.read(zero) if albedo else None
-    k = ix.read(zero) if index else None
-    return d, k if index else None, c
-
+    return out[4], (out[6] if index else None), (out[5] if albedo else None)
