@@ -5,7 +5,9 @@ specialised on the tree's structure: a structural edit (a node added, removed, r
 operator changed) is a new kernel and a new LLVM compile. :class:`TapeProgram` compiles the tree
 in Python (no kernel) into
 
-* an instruction buffer: one UInt32 per instruction, ``opcode | offset << 8`` (the opcode, and
+* an instruction buffer: one UInt32 per instruction, ``opcode | fuse << 6 | offset << 8`` (the
+  opcode; for a leaf, 1 + the hard boolean that combines it with the value below, where the
+  boolean's instruction would directly follow the leaf's, 0 otherwise: one instruction for both;
   the offset of the node's parameters in the parameter buffer: :attr:`TapeProgram.code`), and
   the atom index of each (``atom_ids``, for :meth:`TapeProgram.sdf_index`);
 * one parameter buffer (Float): every node's parameters, once per node (a subtree that the tree
@@ -141,6 +143,8 @@ class _Table:
         self.exit0 = self.enter0 + len(self.maps)
         self.map_op = {cls: j for j, cls in enumerate(self.maps)}
         self.count = self.exit0 + len(self.maps)
+        if self.count > 64 or len(self.booleans) > 3:
+            raise RuntimeError(f"tape: {self.count} opcodes, more than an instruction word holds (64)")
 
 
 _TABLE: list = [None]
@@ -171,6 +175,7 @@ class Tape:
             raise TypeError(f"body: expected an sdfcsg node, got {type(body).__name__}")
         t = _table()
         ops: list[int] = []
+        fuse: list[int] = []
         args: list[int] = []
         atom_ids: list[int] = []
         values: list[float] = []
@@ -207,7 +212,15 @@ class Tape:
             item = todo.pop()
             if item[0] == "emit":
                 _, op, b, a = item
+                if (t.combine0 <= op < t.enter0 and (op - t.combine0) % 2 == 0 and ops
+                        and ops[-1] < t.combine0 and not fuse[-1]):
+                    # A hard boolean right after a leaf: one instruction (the leaf's value
+                    # combined with the top of the stack, see _evaluate).
+                    fuse[-1] = 1 + (op - t.combine0) // 2
+                    sp -= 1
+                    continue
                 ops.append(op)
+                fuse.append(0)
                 args.append(b)
                 atom_ids.append(a)
                 if op < t.combine0:
@@ -252,6 +265,8 @@ class Tape:
                     a, atoms = atoms, atoms + 1
                 todo.append(("emit", t.leaf_op[cls], place(node), a))
         self.ops = np.asarray(ops, dtype=np.uint32)
+        #: Per instruction: 0, or for a leaf, 1 + the hard boolean it is combined with (fused).
+        self.fuse = np.asarray(fuse, dtype=np.uint32)
         self.args = np.asarray(args, dtype=np.uint32)
         self.atom_ids = np.asarray(atom_ids, dtype=np.uint32)
         self.values = np.asarray(values, dtype=np.float32)
@@ -319,7 +334,7 @@ class TapeProgram(SDFProgram):
         self._points = _pow2(tape.max_points, self._points)
         if len(tape.values) >= 1 << 24:
             raise ValueError(f"body: {len(tape.values)} parameter values, more than the tape addresses (2^24)")
-        self.code = UInt32(_padded(tape.args * 256 + tape.ops, self._capacity))
+        self.code = UInt32(_padded(tape.args * 256 + tape.fuse * 64 + tape.ops, self._capacity))
         self.atom_ids = UInt32(_padded(tape.atom_ids, self._capacity))
         self.count = dr.opaque(UInt32, len(tape))
         self._fill(tape.values)
@@ -449,17 +464,29 @@ def _evaluate(prog: TapeProgram, p, albedo: bool, index: bool):
     booleans = [_Gathered(c, {}) for c in t.booleans]
     n_leaf, n_map = len(t.leaves), len(t.maps)
 
-    def leaf(op, base, atom, sp, psp, p, d, c, k, ds, cs, ix, ps):
+    def leaf(op, fuse, base, atom, sp, psp, p, d, c, k, ds, cs, ix, ps):
+        # Pushed: the old top spilled (above the live entries, harmless where fused).
         ds.write(d, sp)
         if albedo:
             cs.write(c, sp)
         if index:
             ix.write(k, sp)
         r = _dispatch(dr.minimum(op, n_leaf - 1), leaves, p, base)
-        d, c = (r[0], r[1]) if albedo else (r, c)
-        return sp + 1, psp, p, d, c, (atom if index else k), ds, cs, ix, ps
+        b, cb = (r[0], r[1]) if albedo else (r, c)
+        # Fused with hard boolean j (fuse = j + 1): the top combined with the leaf's value.
+        dn, cn, kn = b, cb, atom
+        for j, g in enumerate(booleans):
+            hit = fuse == j + 1
+            dj, cj = g.combine(d, b, c if albedo else None, cb if albedo else None, None)
+            dn = dr.select(hit, dj, dn)
+            if albedo:
+                cn = dr.select(hit, cj, cn)
+            if index:
+                kn = dr.select(hit, g.combine(d, b, k, atom, None)[1], kn)
+        sp = dr.select(fuse == 0, sp + 1, sp)
+        return sp, psp, p, dn, cn, (kn if index else k), ds, cs, ix, ps
 
-    def combine(op, base, atom, sp, psp, p, b, cb, kb, ds, cs, ix, ps):
+    def combine(op, fuse, base, atom, sp, psp, p, b, cb, kb, ds, cs, ix, ps):
         a = ds.read(sp - 1)
         ca = cs.read(sp - 1) if albedo else None
         ia = ix.read(sp - 1) if index else None
@@ -479,27 +506,27 @@ def _evaluate(prog: TapeProgram, p, albedo: bool, index: bool):
                     i = dr.select(hit, ij, i) if index else None
         return sp - 1, psp, p, d, (c if albedo else cb), (i if index else kb), ds, cs, ix, ps
 
-    def enter(op, base, atom, sp, psp, p, d, c, k, ds, cs, ix, ps):
+    def enter(op, fuse, base, atom, sp, psp, p, d, c, k, ds, cs, ix, ps):
         ps.write(p, psp)
         q = _dispatch(dr.minimum(op - t.enter0, n_map - 1), enters, p, base)
         return sp, psp + 1, q, d, c, k, ds, cs, ix, ps
 
-    def leave(op, base, atom, sp, psp, p, d, c, k, ds, cs, ix, ps):
+    def leave(op, fuse, base, atom, sp, psp, p, d, c, k, ds, cs, ix, ps):
         p0 = ps.read(psp - 1)
         d = _dispatch(dr.minimum(op - t.exit0, n_map - 1), exits, d, p0, base)
         return sp, psp - 1, p0, d, c, k, ds, cs, ix, ps
 
-    def not_leaf(op, base, atom, *s):
-        return dr.if_stmt((op, base, atom, *s), op < t.enter0, combine, not_combine)
+    def not_leaf(op, *s):
+        return dr.if_stmt((op, *s), op < t.enter0, combine, not_combine)
 
-    def not_combine(op, base, atom, *s):
-        return dr.if_stmt((op, base, atom, *s), op < t.exit0, enter, leave)
+    def not_combine(op, *s):
+        return dr.if_stmt((op, *s), op < t.exit0, enter, leave)
 
     def step(i, *s):
         word = dr.gather(UInt32, prog.code, i)
-        op, base = word & 255, word >> 8
+        op, fuse, base = word & 63, (word >> 6) & 3, word >> 8
         atom = dr.gather(UInt32, prog.atom_ids, i) if index else UInt32(0)
-        s = dr.if_stmt((op, base, atom, *s), op < t.combine0, leaf, not_leaf)
+        s = dr.if_stmt((op, fuse, base, atom, *s), op < t.combine0, leaf, not_leaf)
         return (i + 1, *s)
 
     z = dr.zeros(Float, n)
