@@ -58,7 +58,7 @@ def one(n: int, points: int, repeats: int) -> dict:
     # isort: on
 
     was = dr.flag(dr.JitFlag.KernelHistory)
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.set_flag(dr.JitFlag.KernelHistory, False)  # (on, it slows the build's reads of the parameters 4x)
     try:
         return _one(n, points, repeats)
     finally:
@@ -78,12 +78,14 @@ def _one(n: int, points: int, repeats: int) -> dict:
     def first(f, p):
         """``(values, wall seconds, LLVM seconds, kernels)`` of the first run of ``f(p)``."""
         _finish(p)
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
         dr.kernel_history()
         t0 = time.perf_counter()
         v = f(p)
         _finish(v)
         wall = time.perf_counter() - t0
         ks = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
         return np.asarray(v), wall, sum(k.get("backend_time", 0.0) for k in ks) / 1e3, len(ks)
 
     body = make_body(n)

@@ -136,6 +136,9 @@ class _Table:
             keys, consts = MAPS[cls.type_name]
             self.layout[cls] = (list(keys), list(consts))
         self.leaf_op = {cls: i for i, cls in enumerate(self.leaves)}
+        # type -> (((key, scalar?), ...), (constant, ...)): what the compiler reads per node.
+        self.plans = {cls: (tuple((k, kind == "scalar") for k, kind in keys), tuple(consts))
+                      for cls, (keys, consts) in self.layout.items()}
         self.combine0 = len(self.leaves)
         # Boolean j: opcode combine0 + 2 j (hard), + 1 (smooth).
         self.bool_op = {cls: self.combine0 + 2 * j for j, cls in enumerate(self.booleans)}
@@ -179,91 +182,107 @@ class Tape:
         args: list[int] = []
         atom_ids: list[int] = []
         values: list[float] = []
-        self.slices: dict[int, dict[str, tuple[int, int]]] = {}
-        self.nodes: list[Node] = []
+        slices: dict[int, dict[str, tuple[int, int]]] = {}
+        nodes: list[Node] = []
         base: dict[int, int] = {}
-        sp = psp = max_sp = max_psp = 0
-        atoms = 0
+        state = [0, 0, 0, 0]  # value stack, its most, point stack, its most
+        combine0, enter0, exit0 = t.combine0, t.enter0, t.exit0
+        plans = t.plans
 
-        def place(node) -> int:
+        def place(node, plan) -> int:
             b = base.get(id(node))
             if b is not None:
                 return b
-            cls = type(node)
-            if node.role is BOOLEAN:
-                keys, consts = ([("k", "scalar")] if node.smooth else []), []
-            else:
-                keys, consts = t.layout[cls]
             b = base[id(node)] = len(values)
-            sl = self.slices[id(node)] = {}
+            sl = slices[id(node)] = {}
             own = node.own_params()
-            for key, kind in keys:
-                sl[key] = (len(values), _size(kind))
-                values.extend(_read(own[key]))
-            for key in consts:
+            for key, scalar in plan[0]:
+                v = own[key]
+                if scalar:
+                    sl[key] = (len(values), 1)
+                    values.append(v[0])
+                else:
+                    sl[key] = (len(values), 3)
+                    values.extend((v[0][0], v[1][0], v[2][0]))
+            for key in plan[1]:
                 values.extend(float(x) for x in getattr(node, key))
-            self.nodes.append(node)
+            nodes.append(node)
             return b
 
-        # An explicit stack (trees are up to MAX_DEPTH deep): ("visit", node, in_smooth) or
-        # ("emit", op, base, atom id).
-        todo: list[tuple] = [("visit", body, False)]
-        while todo:
-            item = todo.pop()
-            if item[0] == "emit":
-                _, op, b, a = item
-                if (t.combine0 <= op < t.enter0 and (op - t.combine0) % 2 == 0 and ops
-                        and ops[-1] < t.combine0 and not fuse[-1]):
+        def emit(op, b, a):
+            if combine0 <= op < enter0:
+                state[0] -= 1
+                if (op - combine0) % 2 == 0 and ops[-1] < combine0 and not fuse[-1]:
                     # A hard boolean right after a leaf: one instruction (the leaf's value
                     # combined with the top of the stack, see _evaluate).
-                    fuse[-1] = 1 + (op - t.combine0) // 2
-                    sp -= 1
-                    continue
-                ops.append(op)
-                fuse.append(0)
-                args.append(b)
-                atom_ids.append(a)
-                if op < t.combine0:
-                    sp += 1
-                    max_sp = max(max_sp, sp)
-                elif op < t.enter0:
-                    sp -= 1
-                elif op < t.exit0:
-                    psp += 1
-                    max_psp = max(max_psp, psp)
-                else:
-                    psp -= 1
+                    fuse[-1] = 1 + (op - combine0) // 2
+                    return
+            elif op >= exit0:
+                state[2] -= 1
+            elif op >= enter0:
+                state[2] += 1
+                state[3] = max(state[3], state[2])
+            ops.append(op)
+            fuse.append(0)
+            args.append(b)
+            atom_ids.append(a)
+
+        _NO_SMOOTH = ((), ())
+        _SMOOTH = ((("k", True),), ())
+        atoms = 0
+        # An explicit stack (trees are up to MAX_DEPTH deep): (node, in_smooth) to visit, or
+        # (None, (op, base, atom id)) to emit.
+        todo: list[tuple] = [(body, False)]
+        pop, push = todo.pop, todo.append
+        while todo:
+            node, inside = pop()
+            if node is None:
+                emit(*inside)
                 continue
-            _, node, inside = item
             cls = type(node)
             role = node.role
-            if role is BOOLEAN:
-                if cls not in t.bool_op:
-                    raise _unsupported(node)
-                b = place(node)
-                op = t.bool_op[cls] + (1 if node.smooth else 0)
-                a = 0
-                if node.smooth and not inside:
-                    a, atoms = atoms, atoms + 1
-                kids = node.children
-                seq: list[tuple] = [("visit", kids[0], inside or node.smooth)]
-                for c in kids[1:]:
-                    seq += [("visit", c, inside or node.smooth), ("emit", op, b, a)]
-                todo.extend(reversed(seq))
-            elif role is MAP:
-                if cls not in t.map_op:
-                    raise _unsupported(node)
-                b = place(node)
-                j = t.map_op[cls]
-                todo.extend(reversed([("emit", t.enter0 + j, b, 0), ("visit", node.child, inside),
-                                      ("emit", t.exit0 + j, b, 0)]))
-            else:
-                if cls not in t.leaf_op:
+            if role is LEAF:
+                op = t.leaf_op.get(cls)
+                if op is None:
                     raise _unsupported(node)
                 a = 0
                 if not inside:
                     a, atoms = atoms, atoms + 1
-                todo.append(("emit", t.leaf_op[cls], place(node), a))
+                ops.append(op)
+                fuse.append(0)
+                args.append(place(node, plans[cls]))
+                atom_ids.append(a)
+                state[0] += 1
+                state[1] = max(state[1], state[0])
+            elif role is BOOLEAN:
+                op = t.bool_op.get(cls)
+                if op is None:
+                    raise _unsupported(node)
+                smooth = node.smooth
+                b = place(node, _SMOOTH if smooth else _NO_SMOOTH)
+                op += 1 if smooth else 0
+                a = 0
+                if smooth and not inside:
+                    a, atoms = atoms, atoms + 1
+                kids = node.children
+                inner = inside or smooth
+                for c in reversed(kids[1:]):
+                    push((None, (op, b, a)))
+                    push((c, inner))
+                push((kids[0], inner))
+            elif role is MAP:
+                j = t.map_op.get(cls)
+                if j is None:
+                    raise _unsupported(node)
+                b = place(node, plans[cls])
+                push((None, (exit0 + j, b, 0)))
+                push((node.child, inside))
+                push((None, (enter0 + j, b, 0)))
+            else:
+                raise _unsupported(node)
+        sp, max_sp, psp, max_psp = state
+        self.slices = slices
+        self.nodes = nodes
         self.ops = np.asarray(ops, dtype=np.uint32)
         #: Per instruction: 0, or for a leaf, 1 + the hard boolean it is combined with (fused).
         self.fuse = np.asarray(fuse, dtype=np.uint32)
