@@ -168,8 +168,8 @@ def _unsupported(node) -> UnsupportedNodeError:
 
 
 class Tape:
-    """A tree compiled to buffers (numpy; see the module doc): ``ops``, ``args``, ``atom_ids``
-    (instructions), ``values`` (float32 parameters and constants), ``slices`` (node id ->
+    """A tree compiled to buffers (numpy; see the module doc): ``ops``, ``fuse``, ``args``,
+    ``atom_ids`` (instructions), ``values`` (float32 parameters and constants), ``slices`` (node id ->
     ``{key: (offset, size)}``), ``nodes`` (the unique nodes, in buffer order), ``max_stack``,
     ``max_points`` (stack depths the instructions need) and ``atoms`` (atom count)."""
 
