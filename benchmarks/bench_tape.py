@@ -1,6 +1,7 @@
 """The structure-independent evaluator (``sdfcsg.program.tape``) against the inlined one.
 
-    python benchmarks/bench_tape.py [--n 8 64 256 1000] [--points 20] [--repeats 7] [--write-results | --json PATH]
+    python benchmarks/bench_tape.py [--n 8 64 256 1000] [--points 20] [--repeats 7] [--rays 256]
+                                    [--write-results | --json PATH]
 
 For each N, one subprocess with an empty kernel cache (``DRJIT_CACHE_DIR`` a fresh folder) on
 ``bench_perf.make_body(N)`` (hard unions and differences of spheres, boxes and cylinders):
@@ -12,7 +13,11 @@ For each N, one subprocess with an empty kernel cache (``DRJIT_CACHE_DIR`` a fre
   (``make_body(N, seed=1)``) ran (the kernel is reused: no compile); for the inlined evaluator
   (``body.distance``), the new structure's first evaluation (it compiles);
 * evaluation time at ``2^points`` points uniform in the bounds box (medians of ``--repeats``,
-  timed in turns), and the ratio tape / inlined; the values are checked equal.
+  timed in turns), and the ratio tape / inlined; the values are checked equal;
+* the tracer's first hits (``trace.first_hit``: the march and its surface test, the kernel that
+  inlines the SDF more than once) of ``--rays`` x ``--rays`` parallel rays through the body's box:
+  the new structure's first run for both (the tape's kernels compiled on another tree before),
+  the run time after (medians), the hits compared.
 
 Results go to ``benchmarks/output/results.json`` under ``"tape"`` (``--write-results``: the
 tracked ``benchmarks/results.json``, other keys kept). Quote the CPU (printed: model and whether
@@ -50,7 +55,7 @@ def _cpu() -> dict:
             "avx2": " avx2" in flags, "python": platform.python_version()}
 
 
-def one(n: int, points: int, repeats: int) -> dict:
+def one(n: int, points: int, repeats: int, rays: int = 0) -> dict:
     """The measurements of one N (run in a process of its own, empty kernel cache)."""
     # isort: off
     import sdfcsg  # noqa: F401  (first: picks libLLVM before drjit loads)
@@ -60,12 +65,12 @@ def one(n: int, points: int, repeats: int) -> dict:
     was = dr.flag(dr.JitFlag.KernelHistory)
     dr.set_flag(dr.JitFlag.KernelHistory, False)  # (on, it slows the build's reads of the parameters 4x)
     try:
-        return _one(n, points, repeats)
+        return _one(n, points, repeats, rays)
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, was)
 
 
-def _one(n: int, points: int, repeats: int) -> dict:
+def _one(n: int, points: int, repeats: int, rays: int) -> dict:
     import drjit as dr
     import numpy as np
 
@@ -87,6 +92,17 @@ def _one(n: int, points: int, repeats: int) -> dict:
         ks = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
         dr.set_flag(dr.JitFlag.KernelHistory, False)
         return np.asarray(v), wall, sum(k.get("backend_time", 0.0) for k in ks) / 1e3, len(ks)
+
+    def first_hit_kernels(f):
+        """``(f(), {wall_s, llvm_s, kernels})`` of a run of ``f`` that finishes its work."""
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        dr.kernel_history()
+        t0 = time.perf_counter()
+        v = f()
+        wall = time.perf_counter() - t0
+        ks = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+        return v, {"wall_s": wall, "llvm_s": sum(k.get("backend_time", 0.0) for k in ks) / 1e3, "kernels": len(ks)}
 
     body = make_body(n)
     other = make_body(n, seed=1)
@@ -118,17 +134,55 @@ def _one(n: int, points: int, repeats: int) -> dict:
     t_inl, t_tape = timed_turns([lambda: _finish(body.distance(p)), lambda: _finish(prog(p))], repeats, 1)
     out["inlined_eval_s"], out["tape_eval_s"] = t_inl, t_tape
     out["eval_ratio"] = t_tape / t_inl
+    if rays:
+        out["trace"] = _trace(body, other, rays, repeats, first_hit_kernels)
     return out
 
 
-def run(ns, points: int, repeats: int, log=print) -> dict:
+def _trace(body, other, rays: int, repeats: int, measure) -> dict:
+    """The tracer's first hits (``trace.first_hit``, the march and its surface test) of
+    ``rays x rays`` parallel rays through the body's box, with the tape and with the plain
+    (inlined) program: the new structure's first run (after the tape's kernels compiled on
+    ``other``), the run after (medians), the hits compared."""
+    import numpy as np
+    from bench_perf import _finish, timed_turns
+
+    from sdfcsg.backend import Array3f, Float
+    from sdfcsg.program.program import PlainProgram
+    from sdfcsg.program.tape import TapeProgram
+    from sdfcsg.tracer import trace
+
+    lo, hi = body.bounds()
+    x, z = np.meshgrid(np.linspace(lo[0], hi[0], rays), np.linspace(lo[2], hi[2], rays))
+    O = Array3f(np.stack([x.ravel(), np.full(x.size, lo[1] - 1.0), z.ravel()]).astype(np.float32))
+    D = Array3f(np.tile([[0.0], [1.0], [0.0]], (1, x.size)).astype(np.float32))
+    t_max = Float(float(hi[1] - lo[1]) + 2.0)
+
+    def hits(prog):
+        t, hit = trace.first_hit(prog, O, D, Float(0.0), t_max)
+        _finish(t, hit)
+        return np.asarray(hit)
+
+    out = {"rays": rays * rays}
+    measure(lambda: hits(TapeProgram(other)))  # (the tape's trace kernels compile here)
+    tape_hits, out["tape_new_structure"] = measure(lambda: hits(TapeProgram(body)))
+    plain_hits, out["inlined_new_structure"] = measure(lambda: hits(PlainProgram(body)))
+    out["hits"] = int(tape_hits.sum())
+    out["hits_differ"] = int(np.sum(tape_hits != plain_hits))
+    tape, plain = TapeProgram(body), PlainProgram(body)
+    out["inlined_s"], out["tape_s"] = timed_turns([lambda: hits(plain), lambda: hits(tape)], max(1, repeats // 2), 0)
+    out["ratio"] = out["tape_s"] / out["inlined_s"]
+    return out
+
+
+def run(ns, points: int, repeats: int, rays: int = 0, log=print) -> dict:
     rows = []
     for n in ns:
         cache = tempfile.mkdtemp(prefix="sdfcsg_tape_")
         try:
             env = {**os.environ, "DRJIT_CACHE_DIR": cache}
             cmd = [sys.executable, os.path.abspath(__file__), "--one", str(n), "--points", str(points),
-                   "--repeats", str(repeats)]
+                   "--repeats", str(repeats), "--rays", str(rays)]
             r = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
             if r.returncode != 0:
                 raise SystemExit(f"N={n}: the measuring process failed:\n{r.stderr[-3000:]}")
@@ -137,7 +191,7 @@ def run(ns, points: int, repeats: int, log=print) -> dict:
             shutil.rmtree(cache, True)
         log(_row(rows[-1]))
     return {"method": __doc__.split("\n\n")[2].strip(), "machine": _cpu(), "points": 1 << points,
-            "repeats": repeats, "rows": rows}
+            "repeats": repeats, "rays": rays * rays, "rows": rows}
 
 
 HEAD = (f"{'N':>5} {'instr':>6} {'build ms':>8} | {'tape 1st ever s':>15} {'llvm s':>7} | "
@@ -153,33 +207,50 @@ def _row(r: dict) -> str:
             f"{r['eval_ratio']:>5.1f}x {r['max_abs_diff']:>9.2g}")
 
 
+TRACE_HEAD = (f"{'N':>5} | {'tape new s':>10} {'llvm s':>7} | {'inlined new s':>13} {'llvm s':>7} | "
+              f"{'tape s':>7} {'inlined s':>9} {'ratio':>6} | {'hits':>6} {'differ':>6}")
+
+
+def _trace_row(r: dict) -> str:
+    t = r["trace"]
+    a, b = t["tape_new_structure"], t["inlined_new_structure"]
+    return (f"{r['n']:>5} | {a['wall_s']:>10.3f} {a['llvm_s']:>7.3f} | {b['wall_s']:>13.3f} {b['llvm_s']:>7.3f} | "
+            f"{t['tape_s']:>7.3f} {t['inlined_s']:>9.3f} {t['ratio']:>5.1f}x | {t['hits']:>6} {t['hits_differ']:>6}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, nargs="+", default=[8, 64, 256, 1000])
     ap.add_argument("--points", type=int, default=20, help="log2 of the number of points")
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--rays", type=int, default=256, help="rays per side of the first-hit section (0: none)")
     ap.add_argument("--one", type=int, default=None, help=argparse.SUPPRESS)
     where = ap.add_mutually_exclusive_group()
     where.add_argument("--json", default=None, help="results file (default: benchmarks/output/results.json)")
     where.add_argument("--write-results", action="store_true", help="write the tracked benchmarks/results.json")
     a = ap.parse_args(argv)
     if a.one is not None:
-        print(json.dumps(one(a.one, a.points, a.repeats)))
+        print(json.dumps(one(a.one, a.points, a.repeats, a.rays)))
         return 0
     m = _cpu()
     print(f"CPU: {m['model']} ({m['cpus']} cores, {'AVX-512' if m['avx512f'] else 'AVX2' if m['avx2'] else 'no AVX2'})"
           f"; 2^{a.points} points, medians of {a.repeats}")
     print(HEAD)
-    res = run(a.n, a.points, a.repeats)
+    res = run(a.n, a.points, a.repeats, a.rays)
+    if a.rays:
+        print(f"\nfirst hits of {a.rays}x{a.rays} rays (trace.first_hit), seconds:")
+        print(TRACE_HEAD)
+        for r in res["rows"]:
+            print(_trace_row(r))
     sys.path.insert(0, HERE)
     from bench_perf import results_path, write_results
 
     path = write_results({"tape": res}, results_path(a.json, a.write_results), keep_others=True,
                          own=frozenset(("tape",)))
     print(f"\nwrote {path}")
-    bad = [r["n"] for r in res["rows"] if r["max_abs_diff"] > 1e-5]
+    bad = [r["n"] for r in res["rows"] if r["max_abs_diff"] > 1e-5 or r.get("trace", {}).get("hits_differ")]
     if bad:
-        print(f"the tape's values differ from the inlined ones at N={bad}", file=sys.stderr)
+        print(f"the tape's values or hits differ from the inlined ones at N={bad}", file=sys.stderr)
         return 1
     return 0
 

@@ -67,9 +67,10 @@ def test_benchmark_interpreter_matches_the_nodes(rng):
 def test_benchmark_tape_measures_at_toy_size():
     """bench_tape's measurement of one N runs, and its tape values are the inlined ones."""
     _bench()  # (puts benchmarks/ on the path)
-    r = importlib.import_module("bench_tape").one(4, 10, 1)
+    r = importlib.import_module("bench_tape").one(4, 10, 1, rays=16)
     assert r["primitives"] == 4 and r["instructions"] >= 4 and r["max_abs_diff"] == 0.0
     assert r["tape_new_structure"]["kernels"] >= 1 and r["inlined_eval_s"] > 0 and r["tape_eval_s"] > 0
+    assert r["trace"]["hits"] > 0 and r["trace"]["hits_differ"] == 0 and r["trace"]["tape_s"] > 0
 
 
 def test_committed_tables_are_generated_from_results():
