@@ -327,7 +327,8 @@ class TapeProgram(SDFProgram):
     the values are exact everywhere): call with points for distances, :meth:`sdf_albedo`,
     :meth:`sdf_index`, :meth:`param_values`, :meth:`refresh` after ``set_params`` (re-fills the
     parameter buffer, no new kernel), :meth:`rebuild` after a structural edit (new buffer
-    contents; the same kernel where the capacities hold)."""
+    contents; the same kernel where the capacities hold). Its values are detached (unlike
+    :class:`sdfcsg.program.program.PlainProgram`'s): derivatives come from :meth:`attached`."""
 
     cutoff = None
 
