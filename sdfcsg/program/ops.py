@@ -171,6 +171,10 @@ class Modifier(CompositeNode):
 
     pname = ""
 
+    @property
+    def main_param(self) -> str:
+        return self.pname
+
     def __init__(self, child: Node, value, name=None):
         super().__init__(name=name, children=(child,))
         self._store(self.pname, "scalar", value)
@@ -223,7 +227,6 @@ class Modifier(CompositeNode):
 class Round(Modifier):
     """Offset outward by ``radius``: ``f - r``."""
     type_name = "round"
-    main_param = "radius"
     pname = "radius"
     constraints = {"radius": {"nonnegative": True, "length": True}}
 
@@ -245,7 +248,6 @@ class Round(Modifier):
 class Shell(Modifier):
     """Onion: a wall of total ``thickness`` centred on the child's surface, ``|f| - t/2``."""
     type_name = "shell"
-    main_param = "thickness"
     pname = "thickness"
     constraints = {"thickness": {"positive": True, "length": True}}
 
