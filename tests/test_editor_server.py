@@ -12,16 +12,13 @@ import time
 
 import numpy as np
 import pytest
+from PIL import Image
+from starlette.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
 
-pytest.importorskip("starlette")
-pytest.importorskip("httpx")
-from PIL import Image  # noqa: E402
-from starlette.testclient import TestClient  # noqa: E402
-from starlette.websockets import WebSocketDisconnect  # noqa: E402
-
-from sdfcsg.editor.model import EditorModel  # noqa: E402
-from sdfcsg.editor.server import create_app  # noqa: E402
-from sdfcsg.editor.viewer import Frame  # noqa: E402
+from sdfcsg.editor.model import EditorModel
+from sdfcsg.editor.server import create_app
+from sdfcsg.editor.viewer import Frame
 
 HOLES = os.path.join(os.path.dirname(__file__), "..", "examples", "holes.json")
 TOKEN = "test-token-0123456789"
