@@ -1,7 +1,7 @@
 """The structure-independent evaluator (``sdfcsg.program.tape``) against the inlined one.
 
     python benchmarks/bench_tape.py [--n 8 64 256 1000] [--points 20] [--repeats 7] [--rays 256]
-                                    [--write-results | --json PATH]
+                                    [--avx2] [--write-results | --json PATH]
 
 For each N, one subprocess with an empty kernel cache (``DRJIT_CACHE_DIR`` a fresh folder) on
 ``bench_perf.make_body(N)`` (hard unions and differences of spheres, boxes and cylinders):
@@ -21,7 +21,9 @@ For each N, one subprocess with an empty kernel cache (``DRJIT_CACHE_DIR`` a fre
 
 Results go to ``benchmarks/output/results.json`` under ``"tape"`` (``--write-results``: the
 tracked ``benchmarks/results.json``, other keys kept). Quote the CPU (printed: model and whether
-it has AVX-512; LLVM targets the host's vector width).
+it has AVX-512; LLVM targets the host's vector width). ``--avx2``: LLVM generates AVX2 code of
+width 8 instead (``llvm_target.force_avx2``), as on the AVX2-only machines; results under
+``"tape_avx2"``.
 """
 
 from __future__ import annotations
@@ -55,12 +57,18 @@ def _cpu() -> dict:
             "avx2": " avx2" in flags, "python": platform.python_version()}
 
 
-def one(n: int, points: int, repeats: int, rays: int = 0) -> dict:
+def one(n: int, points: int, repeats: int, rays: int = 0, avx2: bool = False) -> dict:
     """The measurements of one N (run in a process of its own, empty kernel cache)."""
     # isort: off
     import sdfcsg  # noqa: F401  (first: picks libLLVM before drjit loads)
     import drjit as dr
     # isort: on
+
+    if avx2:
+        sys.path.insert(0, HERE)
+        from llvm_target import force_avx2
+
+        force_avx2()
 
     was = dr.flag(dr.JitFlag.KernelHistory)
     dr.set_flag(dr.JitFlag.KernelHistory, False)  # (on, it slows the build's reads of the parameters 4x)
@@ -175,14 +183,14 @@ def _trace(body, other, rays: int, repeats: int, measure) -> dict:
     return out
 
 
-def run(ns, points: int, repeats: int, rays: int = 0, log=print) -> dict:
+def run(ns, points: int, repeats: int, rays: int = 0, log=print, avx2: bool = False) -> dict:
     rows = []
     for n in ns:
         cache = tempfile.mkdtemp(prefix="sdfcsg_tape_")
         try:
             env = {**os.environ, "DRJIT_CACHE_DIR": cache}
             cmd = [sys.executable, os.path.abspath(__file__), "--one", str(n), "--points", str(points),
-                   "--repeats", str(repeats), "--rays", str(rays)]
+                   "--repeats", str(repeats), "--rays", str(rays)] + (["--avx2"] if avx2 else [])
             r = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
             if r.returncode != 0:
                 raise SystemExit(f"N={n}: the measuring process failed:\n{r.stderr[-3000:]}")
@@ -190,7 +198,8 @@ def run(ns, points: int, repeats: int, rays: int = 0, log=print) -> dict:
         finally:
             shutil.rmtree(cache, True)
         log(_row(rows[-1]))
-    return {"method": __doc__.split("\n\n")[2].strip(), "machine": _cpu(), "points": 1 << points,
+    return {"method": __doc__.split("\n\n")[2].strip(), "machine": _cpu(), "code": "AVX2, width 8" if avx2 else "host",
+            "points": 1 << points,
             "repeats": repeats, "rays": rays * rays, "rows": rows}
 
 
@@ -224,19 +233,21 @@ def main(argv=None) -> int:
     ap.add_argument("--points", type=int, default=20, help="log2 of the number of points")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--rays", type=int, default=256, help="rays per side of the first-hit section (0: none)")
+    ap.add_argument("--avx2", action="store_true", help="LLVM generates AVX2 code of width 8 (as on AVX2-only CPUs)")
     ap.add_argument("--one", type=int, default=None, help=argparse.SUPPRESS)
     where = ap.add_mutually_exclusive_group()
     where.add_argument("--json", default=None, help="results file (default: benchmarks/output/results.json)")
     where.add_argument("--write-results", action="store_true", help="write the tracked benchmarks/results.json")
     a = ap.parse_args(argv)
     if a.one is not None:
-        print(json.dumps(one(a.one, a.points, a.repeats, a.rays)))
+        print(json.dumps(one(a.one, a.points, a.repeats, a.rays, a.avx2)))
         return 0
     m = _cpu()
     print(f"CPU: {m['model']} ({m['cpus']} cores, {'AVX-512' if m['avx512f'] else 'AVX2' if m['avx2'] else 'no AVX2'})"
+          f"; code: {'AVX2, width 8 (--avx2)' if a.avx2 else 'the host CPU'}"
           f"; 2^{a.points} points, medians of {a.repeats}")
     print(HEAD)
-    res = run(a.n, a.points, a.repeats, a.rays)
+    res = run(a.n, a.points, a.repeats, a.rays, avx2=a.avx2)
     if a.rays:
         print(f"\nfirst hits of {a.rays}x{a.rays} rays (trace.first_hit), seconds:")
         print(TRACE_HEAD)
@@ -245,8 +256,8 @@ def main(argv=None) -> int:
     sys.path.insert(0, HERE)
     from bench_perf import results_path, write_results
 
-    path = write_results({"tape": res}, results_path(a.json, a.write_results), keep_others=True,
-                         own=frozenset(("tape",)))
+    key = "tape_avx2" if a.avx2 else "tape"
+    path = write_results({key: res}, results_path(a.json, a.write_results), keep_others=True, own=frozenset((key,)))
     print(f"\nwrote {path}")
     bad = [r["n"] for r in res["rows"] if r["max_abs_diff"] > 1e-5 or r.get("trace", {}).get("hits_differ")]
     if bad:

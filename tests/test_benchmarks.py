@@ -3,6 +3,7 @@ evaluators (numpy, the interpreter) agree with the nodes. Timings are not checke
 
 import importlib
 import os
+import subprocess
 import sys
 
 import numpy as np
@@ -71,6 +72,20 @@ def test_benchmark_tape_measures_at_toy_size():
     assert r["primitives"] == 4 and r["instructions"] >= 4 and r["max_abs_diff"] == 0.0
     assert r["tape_new_structure"]["kernels"] >= 1 and r["inlined_eval_s"] > 0 and r["tape_eval_s"] > 0
     assert r["trace"]["hits"] > 0 and r["trace"]["hits_differ"] == 0 and r["trace"]["tape_s"] > 0
+
+
+def test_avx2_code_generation_on_any_cpu(tmp_path):
+    """``llvm_target.force_avx2`` (the benchmarks' ``--avx2``) switches the LLVM backend to AVX2
+    code of width 8, and kernels then still compute the same values (a fresh process: the target
+    stays for the whole process)."""
+    code = ("import sys; sys.path.insert(0, 'benchmarks'); import sdfcsg as sc, numpy as np; "
+            "from llvm_target import force_avx2; w = force_avx2(); "
+            "d = sc.sphere(1.0).sdf(np.array([[0.0, 0, 0], [2.0, 0, 0]], np.float32)); print(w, d.tolist())")
+    env = {**os.environ, "DRJIT_CACHE_DIR": str(tmp_path)}
+    root = os.path.join(os.path.dirname(__file__), "..")
+    r = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split()[0] == "8" and r.stdout.strip().endswith("[-1.0, 1.0]")
 
 
 def test_committed_tables_are_generated_from_results():
