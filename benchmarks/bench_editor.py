@@ -41,7 +41,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(ROOT, "tests"))
-from bench_perf import make_body, results_path, write_results  # noqa: E402
+from bench_perf import cpu_info, make_body, results_path, simd_name, write_results  # noqa: E402
 from editor_browser import CHROMIUM_ARGS, chromium_path, start_editor, stop_editor  # noqa: E402
 
 TARGETS = {"edit_median_ms": 50.0, "edit_p95_ms": 100.0, "edit_busy_median_ms": 50.0, "edit_busy_p95_ms": 100.0,
@@ -224,9 +224,8 @@ def main(argv=None) -> int:
         return 0
     from playwright.sync_api import sync_playwright
 
-    flags = open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else ""
-    simd = "AVX-512" if " avx512f" in flags else "AVX2" if " avx2" in flags else "no AVX2"
-    res = {"machine": f"{os.cpu_count()} cores, {simd}, chromium headless (software compositing)",
+    m = cpu_info()
+    res = {"machine": f"{m['cpus']} cores, {simd_name(m)}, chromium headless (software compositing)",
            "resolution": "512x384", "targets": TARGETS}
     repeats = 6 if a.quick else 30
     seconds = 1.5 if a.quick else 4.0

@@ -39,7 +39,7 @@ from sdfcsg import mesh as M
 from sdfcsg.compare import hard_version, is_smooth
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_perf import results_path, write_results  # noqa: E402
+from bench_perf import cpu_info, results_path, write_results  # noqa: E402
 
 EDGE_ANGLE_DEG = 30.0
 
@@ -191,19 +191,6 @@ def _version(dist):
         return None
 
 
-def _machine():
-    import platform
-
-    flags = ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = next((ln for ln in f if ln.startswith("flags")), "")
-    except OSError:
-        pass
-    return {"arch": platform.machine(), "cpus": os.cpu_count(), "avx512f": " avx512f" in flags,
-            "python": platform.python_version()}
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--depth", type=int, nargs="+", default=[6, 7])
@@ -223,7 +210,7 @@ def main(argv=None) -> int:
             rows.append(bench(name, body, d, a.repeats, isomesh))
             print_row(rows[-1])
     res = {"mesh": {"method": METHOD, "isomesh": _version("isomesh") if isomesh else None,
-                    "machine": _machine(), "rows": rows}}
+                    "machine": cpu_info(), "rows": rows}}
     path = write_results(res, results_path(a.json, a.write_results), keep_others=True, own=frozenset(("mesh",)))
     print(f"\nwrote {path}")
     return 0

@@ -888,6 +888,29 @@ OUTPUT = os.path.join(HERE, "output")
 OWN_KEYS = frozenset(("config", "machine", "render_compare", "targets", *SECTIONS))
 
 
+def cpu_info() -> dict:
+    """The machine of a benchmark run: CPU model, architecture, cores, AVX-512 / AVX2, Python."""
+    import platform
+
+    model, flags = "", ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for ln in f:
+                if ln.startswith("model name") and not model:
+                    model = ln.split(":", 1)[1].strip()
+                if ln.startswith("flags") and not flags:
+                    flags = ln
+    except OSError:
+        pass
+    return {"model": model, "arch": platform.machine(), "cpus": os.cpu_count(), "avx512f": " avx512f" in flags,
+            "avx2": " avx2" in flags, "python": platform.python_version()}
+
+
+def simd_name(machine: dict) -> str:
+    """``AVX-512``, ``AVX2`` or ``no AVX2`` for a :func:`cpu_info` dict."""
+    return "AVX-512" if machine["avx512f"] else "AVX2" if machine["avx2"] else "no AVX2"
+
+
 def results_path(json_path=None, tracked: bool = False) -> str:
     """``json_path`` if given, the tracked results.json if ``tracked``, else output/results.json."""
     if json_path:

@@ -38,23 +38,8 @@ import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-
-
-def _cpu() -> dict:
-    import platform
-
-    model, flags = "", ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for ln in f:
-                if ln.startswith("model name") and not model:
-                    model = ln.split(":", 1)[1].strip()
-                if ln.startswith("flags") and not flags:
-                    flags = ln
-    except OSError:
-        pass
-    return {"model": model, "arch": platform.machine(), "cpus": os.cpu_count(), "avx512f": " avx512f" in flags,
-            "avx2": " avx2" in flags, "python": platform.python_version()}
+sys.path.insert(0, HERE)
+from bench_perf import cpu_info, results_path, simd_name, write_results  # noqa: E402  (imports sdfcsg first)
 
 
 def one(n: int, points: int, repeats: int, rays: int = 0, avx2: bool = False) -> dict:
@@ -198,9 +183,9 @@ def run(ns, points: int, repeats: int, rays: int = 0, log=print, avx2: bool = Fa
         finally:
             shutil.rmtree(cache, True)
         log(_row(rows[-1]))
-    return {"method": __doc__.split("\n\n")[2].strip(), "machine": _cpu(), "code": "AVX2, width 8" if avx2 else "host",
-            "points": 1 << points,
-            "repeats": repeats, "rays": rays * rays, "rows": rows}
+    return {"method": __doc__.split("\n\n")[2].strip(), "machine": cpu_info(),
+            "code": "AVX2, width 8" if avx2 else "host", "points": 1 << points, "repeats": repeats,
+            "rays": rays * rays, "rows": rows}
 
 
 HEAD = (f"{'N':>5} {'instr':>6} {'build ms':>8} | {'tape 1st ever s':>15} {'llvm s':>7} | "
@@ -242,8 +227,8 @@ def main(argv=None) -> int:
     if a.one is not None:
         print(json.dumps(one(a.one, a.points, a.repeats, a.rays, a.avx2)))
         return 0
-    m = _cpu()
-    print(f"CPU: {m['model']} ({m['cpus']} cores, {'AVX-512' if m['avx512f'] else 'AVX2' if m['avx2'] else 'no AVX2'})"
+    m = cpu_info()
+    print(f"CPU: {m['model']} ({m['cpus']} cores, {simd_name(m)})"
           f"; code: {'AVX2, width 8 (--avx2)' if a.avx2 else 'the host CPU'}"
           f"; 2^{a.points} points, medians of {a.repeats}")
     print(HEAD)
@@ -253,9 +238,6 @@ def main(argv=None) -> int:
         print(TRACE_HEAD)
         for r in res["rows"]:
             print(_trace_row(r))
-    sys.path.insert(0, HERE)
-    from bench_perf import results_path, write_results
-
     key = "tape_avx2" if a.avx2 else "tape"
     path = write_results({key: res}, results_path(a.json, a.write_results), keep_others=True, own=frozenset((key,)))
     print(f"\nwrote {path}")

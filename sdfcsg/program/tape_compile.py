@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..backend import Float
 from .nodes import REGISTRY, Node
 from .primitives import Primitive
 from .walk import BOOLEAN, LEAF, MAP
@@ -154,13 +153,9 @@ class Tape:
             sl = slices[id(node)] = {}
             own = node.own_params()
             for key, scalar in plan[0]:
-                v = own[key]
-                if scalar:
-                    sl[key] = (len(values), 1)
-                    values.append(v[0])
-                else:
-                    sl[key] = (len(values), 3)
-                    values.extend((v[0][0], v[1][0], v[2][0]))
+                comps = _components(own[key], scalar)
+                sl[key] = (len(values), len(comps))
+                values.extend(comps)
             for key in plan[1]:
                 values.extend(float(x) for x in getattr(node, key))
             nodes.append(node)
@@ -260,15 +255,13 @@ class Tape:
         for node in self.nodes:
             own = node.own_params()
             for key, (off, n) in self.slices[id(node)].items():
-                out[off:off + n] = _read(own[key])
+                out[off:off + n] = _components(own[key], n == 1)
         return out
 
 
-def _read(v) -> list:
-    """The float32 value(s) of a parameter variable (a direct read: ~0.2 us a component)."""
-    if isinstance(v, Float):
-        return [v[0]]
-    return [v.x[0], v.y[0], v.z[0]]
+def _components(v, scalar: bool) -> list:
+    """The float32 value(s) of a parameter variable (a scalar or a 3-vector), read directly."""
+    return [v[0]] if scalar else [v.x[0], v.y[0], v.z[0]]
 
 
 def padded(a: np.ndarray, capacity: int) -> np.ndarray:
