@@ -105,7 +105,7 @@ def clamp_params(body: Node, values: dict[str, Any]) -> dict[str, Any]:
         prefix, _, pname = key.rpartition(".")
         node = nodes[prefix]
         get = _Getter(node, prefix, simple)
-        for rule in getattr(node, "cross_rules", ()):
+        for rule in node.cross_rules:
             v = rule.clamp(pname, v, get, STRICT_MARGIN)
         out[key] = v
     return out

@@ -144,6 +144,8 @@ class Node(ParamsMixin, metaclass=_Sealed):
     constraints: ClassVar[dict[str, dict]] = {}
     #: The parameter that stands for the node's size (the editor's Alt+wheel scales it), or None.
     main_param: ClassVar[str | None] = None
+    #: Rules between this node's parameters (:class:`sdfcsg.program.constraints.Below`).
+    cross_rules: ClassVar[tuple] = ()
 
     def __init__(self, *, name: str | None = None, children: tuple["Node", ...] = ()):
         _check_name(name)

@@ -7,7 +7,6 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..constraints import Below
 from ..geometry import finite_box
 from ..nodes import DEFAULT_ALBEDO, Node
 
@@ -20,7 +19,8 @@ COORD = {"length": True}
 class Primitive(Node):
     """A leaf solid. ``spec`` lists its own parameters: name -> (kind, rules, default); the rules
     are :func:`check_scalar`/:func:`check_vec3` keywords, applied by the constructor and by
-    ``set_params`` alike, as are the :class:`Below` rules between parameters in ``cross_rules``.
+    ``set_params`` alike, as are the :class:`~sdfcsg.program.constraints.Below` rules between
+    parameters in ``cross_rules``.
 
     A primitive type fills in ``_local(q, p)`` (the distance at ``q``, the query point ``p``
     relative to the centre), ``_local_bounds()`` and ``_local_manifold(segments)`` (box and
@@ -31,8 +31,6 @@ class Primitive(Node):
     spec: ClassVar[dict[str, tuple[str, dict, Any]]] = {}
     constraints: ClassVar[dict[str, dict]] = {"albedo": {"unit_interval": True, "scalar_ok": True},
                                               "center": {"length": True}}
-    #: Rules between parameters, checked together after every change (see :class:`Below`).
-    cross_rules: ClassVar[tuple[Below, ...]] = ()
 
     def __init__(self, *, center=(0.0, 0.0, 0.0), albedo=DEFAULT_ALBEDO, name=None, **kw):
         super().__init__(name=name)
