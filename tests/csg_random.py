@@ -117,6 +117,19 @@ def fill_fraction(node: sc.Node, rng, n: int = _CHECK_POINTS) -> tuple[float, fl
     return float(np.mean(node.sdf(pts) < 0)), float(np.prod(hi - lo))
 
 
+def sample_points(body: sc.Node, rng, n: int, clip: float | None = None) -> np.ndarray:
+    """float32 points: ``n`` uniform in ``body``'s bounds box grown by 30 % + 0.2 (the box first
+    clipped to ``[-clip, clip]`` for unbounded bodies), plus those of them near the surface
+    (``|f| < 0.1``) once more, where tracing needs the values."""
+    lo, hi = body.bounds()
+    if clip is not None:
+        lo, hi = np.maximum(lo, -clip), np.minimum(hi, clip)
+    pad = 0.3 * (hi - lo) + 0.2
+    p = rng.uniform(lo - pad, hi + pad, size=(n, 3))
+    near = p[np.abs(body.sdf(p)) < 0.1]
+    return np.concatenate([p, near]).astype(np.float32)
+
+
 def random_tree(rng, n_prims: int, hard_only: bool = True, with_transforms: bool = True) -> sc.Node:
     """A random CSG tree of ``n_prims`` primitives (>= 1).
 

@@ -3,7 +3,7 @@
 import drjit as dr
 import numpy as np
 import pytest
-from csg_random import random_tree
+from csg_random import random_tree, sample_points
 
 import sdfcsg as sc
 from sdfcsg.backend import Array3f
@@ -11,13 +11,7 @@ from sdfcsg.program import accel
 
 
 def _points(body, rng, n=20_000):
-    """Points in the grown bounds box plus points near the surface (where tracing needs f)."""
-    lo, hi = body.bounds()
-    pad = 0.3 * (hi - lo) + 0.2
-    p = rng.uniform(lo - pad, hi + pad, size=(n, 3))
-    f = body.sdf(p)
-    near = p[np.abs(f) < 0.1]
-    return np.concatenate([p, near]).astype(np.float32)
+    return sample_points(body, rng, n)
 
 
 def _eval(fn, pts):

@@ -9,7 +9,7 @@ largest coordinate or distance involved, about 2-4 here); in practice they are e
 import drjit as dr
 import numpy as np
 import pytest
-from csg_random import random_tree
+from csg_random import random_tree, sample_points
 
 import sdfcsg as sc
 from sdfcsg.backend import Array3f
@@ -25,13 +25,7 @@ EPS32 = float(np.finfo(np.float32).eps)
 
 
 def _points(body, rng, n=4000):
-    """Points in the grown bounds box, plus points near the surface."""
-    lo, hi = body.bounds()
-    lo, hi = np.maximum(lo, -3.0), np.minimum(hi, 3.0)
-    pad = 0.3 * (hi - lo) + 0.2
-    p = rng.uniform(lo - pad, hi + pad, size=(n, 3))
-    near = p[np.abs(body.sdf(p)) < 0.1]
-    return np.concatenate([p, near]).astype(np.float32)
+    return sample_points(body, rng, n, clip=3.0)
 
 
 def _p(pts):
