@@ -22,20 +22,19 @@ class History:
     def undo(self) -> bool:
         """Undo the last edit; False when there is none. EditError (nothing changed) where the
         earlier document no longer loads (a mesh file it names was removed meanwhile)."""
-        if not self._undo:
-            return False
-        self._revert(self._undo[-1], "old")
-        self._redo.append(self._undo.pop())
-        self._group = None
-        self.version += 1
-        return True
+        return self._step(self._undo, self._redo, "old")
 
     def redo(self) -> bool:
         """Redo the last undone edit; False when there is none (EditError as :meth:`undo`)."""
-        if not self._redo:
+        return self._step(self._redo, self._undo, "new")
+
+    def _step(self, source: list, target: list, side: str) -> bool:
+        """Restore the ``side`` document of the last entry of ``source`` and move it to ``target``
+        (after the restore, so a refused one stays where it was)."""
+        if not source:
             return False
-        self._revert(self._redo[-1], "new")
-        self._undo.append(self._redo.pop())
+        self._revert(source[-1], side)
+        target.append(source.pop())
         self._group = None
         self.version += 1
         return True
