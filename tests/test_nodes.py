@@ -643,6 +643,17 @@ def _copy_example():
                             sc.box(0.5, name="brick") - sc.cylinder(0.2, 2.0).scale(1.1), k=0.1)
 
 
+def test_own_params_are_the_node_s_own_and_a_new_dict():
+    ball = sc.sphere(0.7, name="ball")
+    body = (ball - sc.box(0.5, name="cut")).translate((1, 0, 0), name="moved")
+    assert sorted(ball.own_params()) == ["albedo", "center", "radius"]
+    assert sorted(body.own_params()) == ["offset"]
+    own = ball.own_params()
+    own.clear()  # a copy: the node keeps its parameters
+    assert sorted(ball.own_params()) == ["albedo", "center", "radius"]
+    assert float(to_numpy(ball.own_params()["radius"])) == pytest.approx(0.7)
+
+
 def test_copy_has_the_same_structure_and_values(rng):
     _, body = _copy_example()
     twin = body.copy()
