@@ -10,8 +10,6 @@ which is conservative. The plane and unknown node types get no box. The pruned e
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 from .geometry import BIG, finite_box  # noqa: F401  (BIG: re-exported)
 from .nodes import Node
 from .ops import Difference
@@ -25,27 +23,13 @@ def bound_box(node: Node, memo: dict | None = None):
     return _bound_box(node, {} if memo is None else memo)
 
 
-class _ChildBounds(Sequence):
-    """The children's bounds, each computed when a node type's ``lower_bound`` reads it (an
-    intersection or a difference reads only its first child's)."""
-
-    def __init__(self, children, memo: dict):
-        self.children, self.memo = children, memo
-
-    def __len__(self) -> int:
-        return len(self.children)
-
-    def __getitem__(self, i: int):
-        return _bound_box(self.children[i], self.memo)
-
-
 def _bound_box(node: Node, memo: dict):
     key = id(node)
     if key not in memo:
         if node.role == LEAF:
             memo[key] = node.memo("bound_box", lambda: node.lower_bound(()))
         else:
-            memo[key] = node.lower_bound(_ChildBounds(node.children, memo))
+            memo[key] = node.lower_bound([_bound_box(c, memo) for c in node.children])
     return memo[key]
 
 

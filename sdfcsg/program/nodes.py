@@ -239,7 +239,7 @@ class Node(ParamsMixin, metaclass=_Sealed):
 
 
     # -- geometry -----------------------------------------------------------------------------
-    def lower_bound(self, child_bounds):
+    def lower_bound(self, child_bounds: list):
         """``(lo, hi, alpha, beta)`` with ``f(p) >= alpha dist(p, [lo, hi]) - beta`` outside the
         box, given the children's such bounds (None where a child has none), or None: no bound
         (the default, so an unknown node type is never pruned). See :mod:`sdfcsg.program.bounds`."""
