@@ -200,7 +200,8 @@ def _dispatch(index, fns, *args):
 def _evaluate(prog: TapeProgram, p, albedo: bool, index: bool):
     """``(f, atom index or None, albedo or None)`` at ``p`` by the tape's loop. The top of the
     stack stays in registers (``d``, ``c``, ``k``): a leaf spills the old top to local memory, a
-    boolean reads one value back, a map none (13% faster than both operands in memory, N=64)."""
+    boolean reads one value back, a map none (fewer local-memory accesses than both operands in
+    memory)."""
     t = prog.tape.table
     buf = prog.buffer
     n = dr.width(p)
