@@ -16,6 +16,7 @@ import contextlib
 import gc
 import sys
 import threading
+import time
 import weakref
 
 from .backend import mitsuba
@@ -29,6 +30,8 @@ FREEZE_LIMIT = 4
 #: Bodies of at least this many primitives get a one-line notice on stderr before the first
 #: frame of a new structure, whose kernels can take minutes to compile.
 COMPILE_NOTICE_PRIMITIVES = 200
+#: How long a frozen call waits for a garbage collection that another thread has under way.
+COLLECTION_WAIT_S = 5.0
 _DROPPED: list = []  # frozen functions of dead integrators, freed outside any recording
 
 
@@ -126,11 +129,6 @@ def compile_notice(kind: str, integ, frame) -> None:
           f"({n:,} primitives): this can take {when} (once per structure)", file=sys.stderr, flush=True)
 
 
-#: What a registry mismatch of a frozen call means.
-REGISTRY_RACE = ("another thread created or freed Mitsuba objects (mi.load_dict, a dropped scene) during this "
-                 "step; load scenes through sdfcsg (render, fit) or while holding sdfcsg.program.nodes.PARAMS_LOCK")
-
-
 #: Dr.Jit's messages for inputs of a frozen call that differ from its recording's: the registry's
 #: entries, their variables or their layout (seen when another thread loads a scene meanwhile).
 _RACE_MESSAGES = ("registry entries", "number of variables to assign", "different input layout")
@@ -191,6 +189,13 @@ class _NoCycleCollection:
         self._lock = threading.Lock()
         self._inside = 0
         self._was_on = False
+        # Collections under way (gc.disable does not stop one that another thread started, and
+        # its finalizers can switch threads): counted by a gc callback, waited for on entry.
+        self._collecting = 0
+        gc.callbacks.append(self._track)
+
+    def _track(self, phase, info):
+        self._collecting += 1 if phase == "start" else -1
 
     def __enter__(self):
         with self._lock:
@@ -198,6 +203,9 @@ class _NoCycleCollection:
                 self._was_on = gc.isenabled()
                 gc.disable()
             self._inside += 1
+        deadline = time.monotonic() + COLLECTION_WAIT_S
+        while self._collecting > 0 and time.monotonic() < deadline:
+            time.sleep(0.001)
 
     def __exit__(self, *exc):
         with self._lock:
@@ -232,9 +240,11 @@ def render_frame(scene, spp: int = 1, seed: int = 0, params=None):
     (see :func:`backward_frame` for differentiable steps).
 
     Frames, steps and ``set_params`` hold :data:`sdfcsg.program.nodes.PARAMS_LOCK`, so threads rendering
-    or editing the same bodies take turns (Dr.Jit recordings cannot interleave). Scenes loaded
-    with ``mi.load_dict`` from another thread during a frame are not covered: load them through
-    ``sdfcsg.render`` or hold the lock.
+    or editing the same bodies take turns (Dr.Jit recordings cannot interleave). Mitsuba objects
+    made or freed by another thread during a frame (``mi.load_dict`` outside the lock, a dropped
+    scene) make Dr.Jit refuse the frozen call: the frame is then rendered by ``mi.render``, as
+    without freezing. Load scenes through ``sdfcsg.render`` or while holding the lock to keep
+    the fast path.
     """
     mi = mitsuba()
     _check_loaded_frame(scene, spp)
@@ -254,7 +264,10 @@ def render_frame(scene, spp: int = 1, seed: int = 0, params=None):
                 drop_frozen(integ, "frame")
                 _reset_films(scene)
                 if registry_race(e):  # the frame has no side effect: render it in Python
-                    return mi.render(scene, spp=spp, seed=seed)
+                    try:
+                        return mi.render(scene, spp=spp, seed=seed)
+                    except RuntimeError as e2:
+                        e = e2  # (its cause named as a failed recording's is)
                 err = recording_error(e, "render_frame()")
                 if err is e:
                     raise
@@ -282,6 +295,22 @@ def _backward_frozen(key, scene, params, state, seed, spp, loss, args, decorrela
     _check_loss_value(value)
     dr.backward(value)
     return dr.detach(value)
+
+
+def _gradients(params) -> list:
+    """``[(variable, its gradient)]`` of the grad-enabled entries of ``params`` (a ``mi.traverse``)."""
+    import drjit as dr
+
+    props = getattr(params, "properties", None)
+    values = (v[0] for v in props.values()) if isinstance(props, dict) else (v for _, v in params.items())
+    return [(v, dr.grad(v)) for v in values if dr.grad_enabled(v)]
+
+
+def _restore_gradients(saved: list) -> None:
+    import drjit as dr
+
+    for v, g in saved:
+        dr.set_grad(v, g)
 
 
 def _check_loss_value(value):
@@ -327,6 +356,10 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0, de
     step; with the same samples in both, the step estimates the gradient of the expected loss,
     which adds the image's sampling variance (``Var/spp`` per pixel: at edges, pixel jitter) to
     what is minimised.
+
+    When Dr.Jit refuses the frozen call because another thread made or freed Mitsuba objects
+    meanwhile (see :func:`render_frame`), the gradients of ``params`` are put back as they were
+    and the step is taken by the plain calls.
     """
     mi = mitsuba()
     if not callable(loss):
@@ -347,6 +380,7 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0, de
                                  "params.update() before the step)")
             frozen = frozen_function("backward", integ, _backward_frozen)
             compile_notice("backward", integ, frame)
+            before = _gradients(params)
             try:
                 value = call_frozen(frozen, frame_int(integ, (id(scene), id(params), integ.frame_key())), scene, params,
                               integ.frame_state(), mi.UInt32(seed), spp, loss, args, decorrelate)
@@ -354,8 +388,14 @@ def backward_frame(scene, params, loss, args=(), spp: int = 1, seed: int = 0, de
                 # Nothing of a failed recording is kept: the next step records afresh, on clean films.
                 drop_frozen(integ, "backward")
                 _reset_films(scene)
-                if registry_race(e):  # (gradients may have accumulated: not run again)
-                    raise RuntimeError(f"backward_frame(): {REGISTRY_RACE}") from e
+                if registry_race(e):
+                    # A recording may have accumulated gradients before it failed: put them back
+                    # and take the step in Python, as the plain calls do.
+                    _restore_gradients(before)
+                    try:
+                        return _backward_frozen(None, scene, params, None, seed, spp, loss, args, decorrelate)
+                    except RuntimeError as e2:
+                        e = e2
                 err = recording_error(e, "backward_frame()")
                 raise err from (None if isinstance(err, (ValueError, TypeError)) else e)
     return value

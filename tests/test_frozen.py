@@ -447,6 +447,75 @@ def test_frames_of_a_loaded_scene_and_steps_from_threads(variant):
         np.testing.assert_array_equal(img, ref)
 
 
+def _racing(monkeypatch, before_raising=None):
+    """Frozen calls that fail as Dr.Jit's do when another thread changes the Mitsuba registry
+    meanwhile, after running ``before_raising(*args)`` (what a recording did before it failed)."""
+    def call(f, *args):
+        if before_raising is not None:
+            before_raising(*args)
+        raise RuntimeError("record(): error (see above)") from RuntimeError(
+            "replay(): the registry entries of the domain differ from the recording's")
+    monkeypatch.setattr(frozen, "call_frozen", call)
+
+
+def test_a_step_refused_for_a_registry_change_is_taken_once_by_the_plain_calls(variant, monkeypatch):
+    mi = mitsuba()
+    target = mi.TensorXf(np.array(frozen.render_frame(_scene(_body()), spp=1, seed=3)))
+    key, value = param_key("ball.center"), (0.0, 0.1, 0.9)
+    scene, sp = _with_grad("ball.center")
+    want = _step(scene, sp, key, value, target, seed=2, plain=True)
+    scene, sp = _with_grad("ball.center")
+    # The refused recording had accumulated a gradient already: it must not count.
+    _racing(monkeypatch, lambda k, s, params, st, seed, spp, loss, args, dec: frozen._backward_frozen(
+        k, s, params, st, seed, spp, loss, args, dec))
+    got = _step(scene, sp, key, value, target, seed=2)
+    assert got[0] == pytest.approx(want[0], rel=1e-5)
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-7)
+
+
+def test_a_frame_refused_for_a_registry_change_renders_or_names_its_error(variant, monkeypatch):
+    from sdfcsg import limits
+
+    scene = _scene(_body())
+    ref = np.array(frozen.render_frame(scene, spp=1, seed=4))
+    _racing(monkeypatch)
+    np.testing.assert_array_equal(np.array(frozen.render_frame(scene, spp=1, seed=4)), ref)
+    monkeypatch.setattr(limits, "MAX_SPP", 2**24)
+    monkeypatch.setattr(limits, "MAX_FRAME_SAMPLES", 2**40)
+    with pytest.raises(RuntimeError, match=r"render_frame\(\): .*exceeds 2.32"):
+        frozen.render_frame(scene, spp=2**22)
+
+
+def test_a_frozen_call_waits_for_a_collection_another_thread_has_under_way():
+    # gc.disable() does not stop a collection already running; its finalizers (freeing Mitsuba
+    # objects of dead scenes) would change the registry in the middle of the frozen call.
+    import gc
+    import threading
+    import time
+
+    events, started = [], threading.Event()
+
+    class Slow:
+        def __del__(self):
+            events.append("finalizer")
+            started.set()
+            time.sleep(0.3)
+            events.append("finalized")
+
+    def collect():
+        a = Slow()
+        a.cycle = a
+        del a
+        gc.collect()
+
+    t = threading.Thread(target=collect)
+    t.start()
+    assert started.wait(10)
+    frozen.call_frozen(lambda: events.append("call"))
+    t.join()
+    assert events == ["finalizer", "finalized", "call"]
+
+
 def test_compiling_a_large_structure_says_so_once(monkeypatch, capsys):
     monkeypatch.setattr(frozen, "COMPILE_NOTICE_PRIMITIVES", 3)
     big = _body() | sc.torus(0.5, 0.1, center=(0.0, 0.0, -1.2))  # a structure no other test renders
