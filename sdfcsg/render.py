@@ -10,6 +10,7 @@ be mixed with native Mitsuba shapes and emitters in a hand-written dictionary.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 
@@ -29,6 +30,7 @@ from .limits import (  # noqa: F401  (re-exported: render.MAX_*)
     check_spp,
 )
 from .program.nodes import PARAMS_LOCK, Node
+from .render_cache import SceneCache, Unkeyable, body_key, plain_key
 from .scene import Scene
 from .scene_checks import FileRef, SceneError, check_ids, check_lights, check_shapes, file_refs, key_path
 
@@ -271,14 +273,61 @@ def render(body_or_scene, camera: Camera | None = None, resolution=DEFAULT_RESOL
 
     C is 3 (RGB radiance) or the channel count of ``aov`` (depth: ray distance, 0 on a miss;
     normal; mask; albedo; ao). See :func:`scene_dict` for the other arguments.
+
+    Loaded scenes are reused (``render.cache``, a :class:`sdfcsg.render_cache.SceneCache`): a call
+    with a body of the same structure as an earlier one (node types, tree shape, names, fields
+    such as a boolean's smoothness or a rotation's axis) and the same settings (camera,
+    resolution, spp, aov, lights, background, native shapes, integrator options) writes the new
+    values into the scene loaded for the earlier one and replays its recorded frame. The image
+    is the one a fresh scene gives, bit for bit: values that change what the loaded scene holds
+    beyond them (the body's bounds, the pruning hierarchy) load a scene afresh. The cache holds
+    copies of bodies, never the user's nodes. ``render.cache_clear()`` empties it,
+    ``render.cache.size = 0`` turns it off, ``render.cache.info()`` counts hits and misses.
+    Bodies with parameters carrying gradients, lights or shapes holding Mitsuba objects or
+    naming files, and other bodies given through ``shapes`` bypass it.
     """
     seed = check_seed(seed)
     if aov in ("depth", "mask") and isinstance(integrator or {}, dict):
         integrator = {"shading": False, **(integrator or {})}  # only the AOV is returned
+    args = (camera, resolution, spp, lights, background, shapes, aov, integrator)
     with PARAMS_LOCK:  # the body's parameters stay as they are from the dict to the image
-        d = scene_dict(body_or_scene, camera, resolution, spp, lights, background, shapes, aov, integrator)
-        scene = load_dict(d)
+        key = _cache_key(body_or_scene, *args) if SCENE_CACHE.size > 0 else None
+        if key is not None:
+            scene_obj = _as_scene(body_or_scene)
+
+            def load(copy):
+                own = copy if isinstance(body_or_scene, Node) else dataclasses.replace(scene_obj, body=copy)
+                return load_dict(scene_dict(own, *args))
+
+            return SCENE_CACHE.render(scene_obj.body, key, load,
+                                      lambda scene: render_loaded(scene, spp=check_spp(spp), seed=seed, aov=aov))
+        scene = load_dict(scene_dict(body_or_scene, *args))
         return render_loaded(scene, spp=check_spp(spp), seed=seed, aov=aov)
+
+
+def _cache_key(body_or_scene, camera, resolution, spp, lights, background, shapes, aov, integrator) -> tuple | None:
+    """The :data:`SCENE_CACHE` key of a :func:`render` call, or None where it cannot be cached (or
+    the arguments are bad: :func:`scene_dict` then says why)."""
+    try:
+        scene = _as_scene(body_or_scene)
+        body = scene.body
+        camera = camera if camera is not None else (scene.camera or Camera())
+        if not isinstance(camera, Camera) or not isinstance(integrator or {}, dict):
+            return None
+        resolution, spp = check_resolution(resolution), check_spp(spp)
+        check_frame(resolution, spp)
+        check_aov(aov)
+        lights = lights if lights is not None else scene.lights
+        lights = [dict(x) for x in DEFAULT_LIGHTS] if lights is None else lights
+        background = background if background is not None else scene.background
+        shapes = scene.extra_shapes if shapes is None else shapes
+        if body.grad_enabled() or any(isinstance(s, BodyDict) for s in (shapes or {}).values()):
+            return None
+        cam = tuple(getattr(camera, f.name) for f in dataclasses.fields(camera))
+        return (body_key(body), type(camera), plain_key(cam), resolution, spp, aov, plain_key(lights),
+                plain_key(background), plain_key(shapes), plain_key(integrator or {}))
+    except (Unkeyable, TypeError, ValueError, AttributeError):
+        return None
 
 
 def render_loaded(scene, spp: int, seed: int = 0, aov: str | None = None, params=None) -> np.ndarray:
@@ -287,5 +336,11 @@ def render_loaded(scene, spp: int, seed: int = 0, aov: str | None = None, params
     Repeated calls on the same scene replay frozen kernels (see :func:`render_frame`).
     """
     img = render_frame(scene, spp=spp, seed=seed, params=params)
-    arr = np.array(img, dtype=np.float32)
-    return arr[..., 3:3 + AOVS[aov]] if aov else arr[..., :3]
+    arr = np.asarray(img, dtype=np.float32)
+    return (arr[..., 3:3 + AOVS[aov]] if aov else arr[..., :3]).copy()  # (the channels alone, contiguous)
+
+
+#: The one :class:`sdfcsg.render_cache.SceneCache` of :func:`render`.
+SCENE_CACHE = SceneCache()
+render.cache = SCENE_CACHE
+render.cache_clear = SCENE_CACHE.clear

@@ -87,6 +87,22 @@ def test_refresh_keeps_the_variables_of_unchanged_boxes(rng):
     np.testing.assert_allclose(np.minimum(_eval(pr, pts), 0.1), np.minimum(body.sdf(pts), 0.1), atol=1e-5)
 
 
+def test_layout_and_hierarchy_tell_when_a_new_evaluator_would_differ():
+    balls = [sc.sphere(0.2, center=(x, 0, 0), name=f"b{i}") for i, x in enumerate(np.linspace(-2, 2, 16))]
+    body = sc.union(*balls)
+    pr = accel.PrunedSDF(body, cutoff=0.1, leaf_size=2)
+    layout = pr.layout()
+    assert pr.hierarchy_fits() and accel.PrunedSDF(body, cutoff=0.1, leaf_size=2).layout() == layout
+    body.set_params({"b0.radius": 0.25})  # a refit: the same grouping
+    pr.refresh()
+    assert pr.hierarchy_fits() and pr.layout() == layout
+    body.set_params({"b0.center": (2.5, 0.0, 0.0)})  # b0 now sorts last: a new build groups otherwise
+    pr.refresh()
+    assert not pr.hierarchy_fits()
+    assert accel.PrunedSDF(body, cutoff=0.1, leaf_size=2).hierarchy_fits()
+    assert accel.PrunedSDF(body, cutoff=0.2, leaf_size=2).layout() != layout  # (the cutoff is a literal)
+
+
 def test_unbounded_and_unknown_nodes_are_evaluated_not_pruned(rng):
     body = sc.union(sc.plane((0, 0, 1), -1.0), *[sc.box(0.3, center=(x, 0, 0)) for x in range(5)])
     pts = _points(sc.union(*body.children[1:]), rng, 5000)

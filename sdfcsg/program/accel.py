@@ -225,6 +225,7 @@ class PrunedSDF(SDFProgram, Walker):
         self.body = body
         self.cutoff = cutoff
         self.min_items = min_items
+        self.leaf_size = leaf_size
         self.plans: dict[int, _UnionPlan] = {}
         self._atom_counts: dict = {}  # id(node) -> atom count (sdfcsg.program.atoms), for atom indices
         self._plan(body, leaf_size, {})
@@ -245,6 +246,27 @@ class PrunedSDF(SDFProgram, Walker):
         memo: dict = {}
         for plan in self.plans.values():
             plan.refresh(memo=memo)
+
+    def layout(self) -> tuple:
+        """What the kernels of this evaluator inline besides the values of its boxes: the cutoff
+        (a literal), each pruned union's unboxed items and hierarchy (with which box bounds are
+        variables), its anchors and item boxes. Equal layouts of one body: the same kernels."""
+        def bvh(b):
+            return (tuple(b.items), tuple(bvh(k) for k in b.kids), tuple(v is None for v in b.vars))
+
+        return (self.cutoff, tuple((tuple(p.loose), None if p.root is None else bvh(p.root), len(p.anchors),
+                                    p.item_buf is not None) for p in self.plans.values()))
+
+    def hierarchy_fits(self) -> bool:
+        """Whether a PrunedSDF built now, from the current values, would prune the same unions
+        and group their boxed items as this one does: the hierarchies are built from the boxes
+        of the values at construction, and :meth:`refresh` only refits them."""
+        def shape(b):
+            return (tuple(b.items), tuple(shape(k) for k in b.kids))
+
+        now: dict = {}
+        _plan_shapes(self.body, self.leaf_size, self.min_items, {}, now)
+        return now == {k: (tuple(p.loose), shape(p.root)) for k, p in self.plans.items()}
 
     def box_count(self) -> int:
         return sum(1 for plan in self.plans.values() for _ in plan.nodes())
@@ -409,6 +431,25 @@ class PrunedSDF(SDFProgram, Walker):
         if ix is not None:  # a skipped box's bound is no atom's value (and does not move with them)
             ix = dr.select(bound < v, NO_ATOM, ix)
         return fmin(v, bound), c, ix
+
+
+def _plan_shapes(node, leaf_size, min_items, memo, out) -> None:
+    """``out[id(union)] = (unboxed items, hierarchy shape)`` of the unions PrunedSDF._plan would
+    prune at the current values, without making its variables."""
+    def shape(b):
+        return (tuple(b.items), tuple(shape(k) for k in b.kids))
+
+    if isinstance(node, Union) and not node.smooth and id(node) not in out:
+        items = union_items(node)
+        boxes = [bound_box(c, memo) for c in items]
+        boxed = [i for i, b in enumerate(boxes) if b is not None]
+        if len(items) >= min_items and boxed:
+            out[id(node)] = (tuple(i for i, b in enumerate(boxes) if b is None), shape(_build(boxed, boxes, leaf_size)))
+        for c in items:
+            _plan_shapes(c, leaf_size, min_items, memo, out)
+        return
+    for c in node.children:
+        _plan_shapes(c, leaf_size, min_items, memo, out)
 
 
 def _pick_min(v, c, ix, g, cg, ig):
