@@ -23,7 +23,7 @@ ROOT = os.path.dirname(HERE)
 RESULTS = os.path.join(HERE, "results.json")
 #: The files whose tables this script writes, and the tables each holds.
 FILES = {os.path.join(ROOT, "README.md"): ("readme",),
-         os.path.join(HERE, "README.md"): ("perf", "targets", "editor", "mesh")}
+         os.path.join(HERE, "README.md"): ("perf", "targets", "editor", "mesh", "render_loop")}
 #: Frames of the holes/extra comparison against the mesh (``bench_perf.MASK_FRAMES``).
 MASK_FRAMES = 4
 
@@ -199,7 +199,24 @@ def mesh(res: dict, depth: int = 7) -> list[str]:
             _table(["body", "edge distance, cells: mean; max", "faces", "parts (exact)", "volume error", "time"], rows))
 
 
-GENERATORS = {"readme": readme, "perf": perf, "targets": targets, "editor": editor, "mesh": mesh}
+def render_loop(res: dict) -> list[str]:
+    """``bench_render_loop.py``: ``sc.render`` in a loop against ``render_frame`` of a loaded scene."""
+    r = res["render_loop"]
+    m = r["machine"]
+    cpu = f"{m['model']}, {m['cpus']} cores{', AVX-512' if m.get('avx512f') else ''}, code: {r['code']}"
+    names = {"render_frame": "`render_frame`, one loaded scene", "render_loaded": "the same, with the numpy image",
+             "same": "`sc.render`, new bodies, equal values (kept scene)",
+             "recolor": "`sc.render`, new bodies, new values (kept scene)",
+             "moved": "`sc.render`, new bodies, new bounds (loads anew)", "off": "`sc.render`, cache off",
+             "edited": "`render_frame` after `set_params` (new values)"}
+    rows = [[names.get(k, k), _ms(r["median_s"][k]), _x(v) + "x"] for k, v in r["ratio_to_render_frame"].items()]
+    return ([f"`bench_render_loop.py`, N={r['n']}, {r['res']}x{r['res']} depth, 1 spp, medians of {r['repeats']}, "
+             f"{cpu}; ratios to `render_frame` timed in the same turns; cached images equal to fresh ones: "
+             f"{r['bit_identical']}:", ""] + _table(["path", "median", "ratio"], rows))
+
+
+GENERATORS = {"readme": readme, "perf": perf, "targets": targets, "editor": editor, "mesh": mesh,
+              "render_loop": render_loop}
 
 
 def generate(res: dict) -> dict[str, str]:

@@ -12,7 +12,6 @@ the pruned evaluator, :meth:`sdfcsg.program.accel.PrunedSDF.layout`), the scene 
 
 from __future__ import annotations
 
-import struct
 from collections import OrderedDict
 
 import numpy as np
@@ -72,18 +71,18 @@ def body_key(body: Node) -> tuple:
     return tuple(out)
 
 
-def _values(body: Node) -> bytes:
-    """The parameter values of ``body`` as float32 bytes, read element by element (for hundreds
-    of parameters less than keeping them as a memo of the body)."""
-    out, other = [], []
+def _values(body: Node) -> list:
+    """The parameter values of ``body``, one tuple of float32 components (or bytes) per variable,
+    read element by element (for hundreds of parameters less than keeping them as a memo)."""
+    out = []
     for v in body.param_values():
         if isinstance(v, Float):
-            out.append(v[0])
+            out.append((v[0],))
         elif isinstance(v, Array3f):
-            out.extend((v.x[0], v.y[0], v.z[0]))
+            out.append((v.x[0], v.y[0], v.z[0]))
         else:
-            other.append(np.asarray(v).tobytes())
-    return struct.pack(f"<{len(out)}f", *out) + b"".join(other)
+            out.append(np.asarray(v).tobytes())
+    return out
 
 
 def _bounds(body: Node) -> bytes:
@@ -115,8 +114,9 @@ class _Entry:
             return True  # the copy holds these values already
         mi = mitsuba()
         copy = self.body
-        for mine, theirs in zip(copy.param_values(), body.param_values()):
-            mi.set_property(mine, theirs)  # (the variables themselves, as mi.traverse writes them)
+        for mine, theirs, old, new in zip(copy.param_values(), body.param_values(), self.values, values):
+            if old != new:  # (unchanged variables keep the memos of their subtrees: bounds, boxes)
+                mi.set_property(mine, theirs)  # (the variables themselves, as mi.traverse writes them)
         self.values = values
         if _bounds(copy) != self.bounds:
             return False
