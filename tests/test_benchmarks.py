@@ -74,6 +74,16 @@ def test_benchmark_tape_measures_at_toy_size():
     assert r["trace"]["hits"] > 0 and r["trace"]["hits_differ"] == 0 and r["trace"]["tape_s"] > 0
 
 
+def test_benchmark_large_measures_at_toy_size():
+    """bench_large's run of one (N, configuration) measures the frames of both paths and memory."""
+    _bench()
+    r = importlib.import_module("bench_large").one(4, 16, 1, {"max_steps": 64}, mesh=True, avx2=False)
+    assert r["n"] == 4 and r["triangles"] > 0 and r["peak_rss_mb"] > 0
+    assert 0 < r["build_s"] < r["first_from_construction_s"] and r["frame_s"] > 0 and r["mesh_s"] > 0
+    with pytest.raises(SystemExit):
+        importlib.import_module("bench_large").main(["--config", "nojson"])
+
+
 def test_avx2_code_generation_on_any_cpu(tmp_path):
     """``llvm_target.force_avx2`` (the benchmarks' ``--avx2``) switches the LLVM backend to AVX2
     code of width 8, and kernels then still compute the same values (a fresh process: the target
