@@ -12,6 +12,7 @@ outside the kernels, so the render itself can be recorded once and replayed with
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import gc
 import sys
@@ -193,6 +194,9 @@ class _NoCycleCollection:
         # its finalizers can switch threads): counted by a gc callback, waited for on entry.
         self._collecting = 0
         gc.callbacks.append(self._track)
+        # (Removed at exit: Python keeps gc.callbacks to the end, and with them this module's
+        # globals, whose Dr.Jit objects nanobind then reports as leaked.)
+        atexit.register(gc.callbacks.remove, self._track)
 
     def _track(self, phase, info):
         self._collecting += 1 if phase == "start" else -1

@@ -10,6 +10,7 @@ be mixed with native Mitsuba shapes and emitters in a hand-written dictionary.
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import math
 import os
@@ -344,3 +345,13 @@ def render_loaded(scene, spp: int, seed: int = 0, aov: str | None = None, params
 SCENE_CACHE = SceneCache()
 render.cache = SCENE_CACHE
 render.cache_clear = SCENE_CACHE.clear
+
+
+@atexit.register
+def _drop_kept_scenes():
+    # Before Dr.Jit shuts down, which reports variables still alive as leaks (a scene holds
+    # reference cycles: collected here too).
+    import gc
+
+    SCENE_CACHE.clear()
+    gc.collect()
