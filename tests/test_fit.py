@@ -3,6 +3,7 @@
 import importlib
 import json
 import os
+import sys
 
 import drjit as dr
 import numpy as np
@@ -156,8 +157,10 @@ def test_nan_gradient_names_iteration_and_parameter(sphere_target, monkeypatch):
 
     def grad(x):
         g = real(x)
+        if sys._getframe(1).f_globals.get("__name__") != "sdfcsg.fit":
+            return g  # (other readers: backward_frame keeps the gradients it may restore)
         calls["n"] += 1
-        if calls["n"] == 3:  # third gradient read: iteration 2 (one parameter)
+        if calls["n"] == 3:  # the fit's third gradient read: iteration 2 (one parameter)
             g = g * float("nan")
         return g
 
