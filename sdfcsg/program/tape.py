@@ -48,6 +48,7 @@ import drjit as dr
 import numpy as np
 
 from ..backend import Array3f, Float, UInt32
+from .atoms import NO_ATOM
 from .nodes import PARAMS_LOCK, Node
 from .program import SDFProgram
 from .tape_compile import (  # noqa: F401  (BOOLEANS, MAPS, UnsupportedNodeError: re-exported)
@@ -197,11 +198,15 @@ def _dispatch(index, fns, *args):
     return node(0, len(fns), *args)
 
 
-def _evaluate(prog: TapeProgram, p, albedo: bool, index: bool):
+def _evaluate(prog: TapeProgram, p, albedo: bool, index: bool, start=None, end=None, top=None):
     """``(f, atom index or None, albedo or None)`` at ``p`` by the tape's loop. The top of the
     stack stays in registers (``d``, ``c``, ``k``): a leaf spills the old top to local memory, a
     boolean reads one value back, a map none (fewer local-memory accesses than both operands in
-    memory)."""
+    memory).
+
+    ``start``, ``end`` (UInt32 per lane): run instructions ``start`` to ``end`` only (default: 0
+    to ``prog.count``); ``top`` (Float per lane): the value below the first one pushed (albedo 0,
+    atom index ``NO_ATOM``), for instructions that combine with it (``sdfcsg.program.tape_grid``)."""
     t = prog.tape.table
     buf = prog.buffer
     n = dr.width(p)
@@ -302,7 +307,10 @@ def _evaluate(prog: TapeProgram, p, albedo: bool, index: bool):
     ix = dr.alloc_local(UInt32, prog._stack, dr.zeros(UInt32, n)) if index else None
     ps = dr.alloc_local(Array3f, prog._points, Array3f(z))
     u = dr.zeros(UInt32, n)
-    state = (u, u, u, Array3f(p), z, Array3f(z) if albedo else z, u, ds, cs, ix, ps)
-    count = prog.count
+    d0 = z if top is None else Float(top)
+    k0 = u if top is None else dr.full(UInt32, NO_ATOM, n)
+    i0 = u if start is None else UInt32(start)
+    state = (i0, u, u, Array3f(p), d0, Array3f(z) if albedo else z, k0, ds, cs, ix, ps)
+    count = prog.count if end is None else end
     out = dr.while_loop(state, lambda i, *s: i < count, step, label="sdfcsg.tape")
     return out[4], (out[6] if index else None), (out[5] if albedo else None)

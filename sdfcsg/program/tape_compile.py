@@ -127,9 +127,15 @@ class Tape:
     """A tree compiled to buffers (numpy; see the module doc): ``ops``, ``fuse``, ``args``,
     ``atom_ids`` (instructions), ``values`` (float32 parameters and constants), ``slices`` (node id ->
     ``{key: (offset, size)}``), ``nodes`` (the unique nodes, in buffer order), ``max_stack``,
-    ``max_points`` (stack depths the instructions need) and ``atoms`` (atom count)."""
+    ``max_points`` (stack depths the instructions need) and ``atoms`` (atom count).
 
-    def __init__(self, body: Node):
+    ``items``: compile these nodes (the items of ``body``, a hard union, in order) one after the
+    other instead, each to a segment of its own that leaves its value on the stack (nothing joins
+    them); ``segments`` holds each one's ``(start, end)`` in the instructions, the atoms are
+    numbered on across them (the body's atom order) and one node's parameters are stored once.
+    Without ``items``, ``segments`` is ``[(0, len)]``."""
+
+    def __init__(self, body: Node, items: list | None = None):
         if not isinstance(body, Node):
             raise TypeError(f"body: expected an sdfcsg node, got {type(body).__name__}")
         t = _table()
@@ -184,54 +190,61 @@ class Tape:
         atoms = 0
         # An explicit stack (trees are up to MAX_DEPTH deep): (node, in_smooth) to visit, or
         # (None, (op, base, atom id)) to emit.
-        todo: list[tuple] = [(body, False)]
+        todo: list[tuple] = []
         pop, push = todo.pop, todo.append
-        while todo:
-            node, inside = pop()
-            if node is None:
-                emit(*inside)
-                continue
-            cls = type(node)
-            role = node.role
-            if role is LEAF:
-                op = t.leaf_op.get(cls)
-                if op is None:
+        segments = []
+        for root in ([body] if items is None else items):
+            push((root, False))
+            state[0] = 0  # (each segment starts on an empty stack)
+            first = len(ops)
+            while todo:
+                node, inside = pop()
+                if node is None:
+                    emit(*inside)
+                    continue
+                cls = type(node)
+                role = node.role
+                if role is LEAF:
+                    op = t.leaf_op.get(cls)
+                    if op is None:
+                        raise _unsupported(node)
+                    a = 0
+                    if not inside:
+                        a, atoms = atoms, atoms + 1
+                    ops.append(op)
+                    fuse.append(0)
+                    args.append(place(node, plans[cls]))
+                    atom_ids.append(a)
+                    state[0] += 1
+                    state[1] = max(state[1], state[0])
+                elif role is BOOLEAN:
+                    op = t.bool_op.get(cls)
+                    if op is None:
+                        raise _unsupported(node)
+                    smooth = node.smooth
+                    b = place(node, _SMOOTH if smooth else _NO_SMOOTH)
+                    op += 1 if smooth else 0
+                    a = 0
+                    if smooth and not inside:
+                        a, atoms = atoms, atoms + 1
+                    kids = node.children
+                    inner = inside or smooth
+                    for c in reversed(kids[1:]):
+                        push((None, (op, b, a)))
+                        push((c, inner))
+                    push((kids[0], inner))
+                elif role is MAP:
+                    j = t.map_op.get(cls)
+                    if j is None:
+                        raise _unsupported(node)
+                    b = place(node, plans[cls])
+                    push((None, (exit0 + j, b, 0)))
+                    push((node.child, inside))
+                    push((None, (enter0 + j, b, 0)))
+                else:
                     raise _unsupported(node)
-                a = 0
-                if not inside:
-                    a, atoms = atoms, atoms + 1
-                ops.append(op)
-                fuse.append(0)
-                args.append(place(node, plans[cls]))
-                atom_ids.append(a)
-                state[0] += 1
-                state[1] = max(state[1], state[0])
-            elif role is BOOLEAN:
-                op = t.bool_op.get(cls)
-                if op is None:
-                    raise _unsupported(node)
-                smooth = node.smooth
-                b = place(node, _SMOOTH if smooth else _NO_SMOOTH)
-                op += 1 if smooth else 0
-                a = 0
-                if smooth and not inside:
-                    a, atoms = atoms, atoms + 1
-                kids = node.children
-                inner = inside or smooth
-                for c in reversed(kids[1:]):
-                    push((None, (op, b, a)))
-                    push((c, inner))
-                push((kids[0], inner))
-            elif role is MAP:
-                j = t.map_op.get(cls)
-                if j is None:
-                    raise _unsupported(node)
-                b = place(node, plans[cls])
-                push((None, (exit0 + j, b, 0)))
-                push((node.child, inside))
-                push((None, (enter0 + j, b, 0)))
-            else:
-                raise _unsupported(node)
+            segments.append((first, len(ops)))
+        self.segments = segments
         sp, max_sp, psp, max_psp = state
         self.slices = slices
         self.nodes = nodes

@@ -1,0 +1,261 @@
+"""The structure-independent evaluator with spatial pruning: per grid cell, the tape of the
+items near it.
+
+:class:`GridTapeProgram` evaluates a body with the kernel of :mod:`sdfcsg.program.tape` (one
+kernel for any tree), but each point runs only the instructions of the items near it:
+
+* the body's items (:func:`sdfcsg.program.accel.union_items` of a hard union root; any other
+  body is one item) are compiled once each to a segment of instructions
+  (:class:`sdfcsg.program.tape_compile.Tape` with ``items``; one parameter buffer, each node's
+  parameters once);
+* a uniform grid of cubic cells covers the items' lower-bound boxes
+  (:func:`sdfcsg.program.bounds.bound_box`: ``f_i(p) >= alpha_i dist(p, B_i) - beta_i``) grown
+  by the margin; a cell keeps item ``i`` where ``B_i`` comes within ``(m + beta_i) / alpha_i`` of
+  it (per axis), and its instructions are its items' segments, each combined by a hard union
+  with the value below (numpy, vectorised: building is a few array operations per item, not a
+  Python loop over cells);
+* at ``p``: the lane's cell (outside the grid, a cell of the unboxed items only), the loop over
+  that cell's instructions, starting from the lower bound ``b(p)`` of the dropped items below
+  them: ``g = min(b, f_kept)``.
+
+Contract (``g = prog(p)``, ``f = body.distance(p)``, ``m = prog.margin`` (= ``prog.cutoff``)):
+
+* ``g == f`` wherever ``f < m`` (so everywhere inside the solid: the sign is exact), and there
+  the albedo and the atom index (:func:`sdfcsg.program.atoms.atoms` order) are the inlined
+  evaluator's;
+* ``m <= g <= f`` wherever ``f >= m``: a lower bound that is at least ``m``, so a sphere-tracing
+  step by ``g`` is safe and at least ``m`` long; where ``g`` is the bound, the atom index is
+  :data:`sdfcsg.program.atoms.NO_ATOM` and the albedo 0.
+
+Why: for ``p`` in cell ``C``, a dropped item's box is farther than ``r_i = (m + beta_i) /
+alpha_i`` from ``C``, and a path from ``p`` to the box leaves ``C`` first, so ``dist(p, B_i) >=
+s + r_i`` (``s``: ``p``'s distance to ``C``'s faces) and ``f_i(p) >= m + alpha s``
+(``alpha = min alpha_i``); also ``f_i(p) >= alpha dist(p, B) - beta`` (``B`` the union of the
+boxes, ``beta = max beta_i``), which is at least ``m`` outside the grid. ``b`` is the larger of
+the two. Up to float32 rounding (the radii are padded).
+
+The per-call ``cutoff`` is ignored: a caller that needs ``f`` exactly below a larger value
+(ambient occlusion, soft shadows: ``integrators.frame.body_frame``'s ``reach``) builds the
+program with that ``margin``. A larger margin keeps more items per cell.
+
+A structural edit (:meth:`GridTapeProgram.rebuild`) and a parameter change
+(:meth:`GridTapeProgram.refresh`: the boxes move, the cells are binned again) change only the
+buffers' contents: the kernel is the same while the capacities (powers of two, growing) hold.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import numpy as np
+
+from ..backend import Array3f, Float, UInt32
+from .accel import box_distance, tracing_cutoff, union_items
+from .bounds import BIG, bound_box
+from .nodes import PARAMS_LOCK, Node
+from .ops import Union
+from .tape import TapeProgram, _evaluate
+from .tape_compile import MAX_STACK, MIN_CAPACITY, Tape, padded, pow2
+
+#: Grid cells per boxed item (before the cap): about 2 per axis per cube root of the count.
+CELLS_PER_ITEM = 8
+#: Most grid cells.
+MAX_CELLS = 1 << 18
+#: Slack of the binning radii for float32 rounding, in cell sizes.
+RADIUS_PAD = 1e-4
+
+
+class GridTapeProgram(TapeProgram):
+    """A body evaluated by the tape kernel, each point over the items of its grid cell only (see
+    the module doc for the contract).
+
+    ``margin``: the distance below which values are exact (default
+    :func:`sdfcsg.program.accel.tracing_cutoff` of the body, computed again by :meth:`rebuild`);
+    also the program's ``cutoff``. ``cells_per_item``, ``max_cells``: the grid's resolution.
+
+    The :class:`sdfcsg.program.tape.TapeProgram` interface: call with points,
+    :meth:`sdf_albedo`, :meth:`sdf_index`, :meth:`param_values`, :meth:`refresh` after
+    ``set_params`` (re-fills the parameters and bins the cells again), :meth:`rebuild` after a
+    structural edit; the values are detached (derivatives: :meth:`attached`)."""
+
+    def __init__(self, body: Node, margin: float | None = None, cells_per_item: float = CELLS_PER_ITEM,
+                 max_cells: int = MAX_CELLS):
+        if margin is not None and not (float(margin) > 0 and np.isfinite(margin)):
+            raise ValueError(f"margin: expected a finite number > 0, got {margin!r}")
+        self._margin_arg = None if margin is None else float(margin)
+        self.cells_per_item = float(cells_per_item)
+        self.max_cells = int(max_cells)
+        self._cell_capacity = MIN_CAPACITY
+        super().__init__(body)
+
+    @property
+    def cutoff(self) -> float:
+        return self.margin
+
+    # -- buffers ----------------------------------------------------------------------------------
+    def rebuild(self, body: Node) -> None:
+        """Compile ``body`` (a new structure) into the buffers and bin its items; capacities only grow."""
+        if not isinstance(body, Node):
+            raise TypeError(f"body: expected an sdfcsg node, got {type(body).__name__}")
+        items = union_items(body) if isinstance(body, Union) and not body.smooth else [body]
+        tape = Tape(body, items)
+        # One value below every segment (the bound), and one for the segments' joins.
+        stack = tape.max_stack + 1
+        if stack > MAX_STACK or tape.max_points > MAX_STACK:
+            raise ValueError(f"body: the tape needs a stack of {max(stack, tape.max_points)} values per "
+                             f"point, more than MAX_STACK ({MAX_STACK}); balance the tree")
+        if len(tape.values) >= 1 << 24:
+            raise ValueError(f"body: {len(tape.values)} parameter values, more than the tape addresses (2^24)")
+        self.body, self.tape, self.items = body, tape, items
+        self.margin = self._margin_arg if self._margin_arg is not None else tracing_cutoff(body)
+        self._stack = pow2(stack, self._stack)
+        self._points = pow2(tape.max_points, self._points)
+        self._value_capacity = pow2(max(len(tape.values), 1), self._value_capacity)
+        self._segments(tape)
+        self._fill(tape.values)
+        self._bin()
+
+    def _segments(self, tape: Tape) -> None:
+        """Each item's instructions joined to the value below: its segment and a hard union, or
+        a lone leaf fused with the union (one instruction)."""
+        t = tape.table
+        words = tape.args * 256 + tape.fuse * 64 + tape.ops
+        union = np.uint32(t.bool_op[Union])
+        fused = np.uint32((1 + (t.bool_op[Union] - t.combine0) // 2) << 6)  # (fuse: 1 + the boolean's index)
+        seg = np.asarray(tape.segments, dtype=np.int64).reshape(-1, 2)
+        n = seg[:, 1] - seg[:, 0]
+        lone = (n == 1) & (tape.ops[seg[:, 0]] < t.combine0) & (tape.fuse[seg[:, 0]] == 0)
+        lens = np.where(lone, 1, n + 1)
+        off = np.concatenate([[0], np.cumsum(lens)])
+        total = int(off[-1])
+        # Item i's joined words at off[i]: its segment, then the union (not for a lone leaf).
+        pos = np.repeat(off[:-1], n) + (np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n))
+        jw = np.full(total, union, dtype=np.uint32)
+        ja = np.zeros(total, dtype=np.uint32)
+        src = np.concatenate([np.arange(a, b) for a, b in seg]) if len(seg) else np.zeros(0, np.int64)
+        jw[pos] = words[src]
+        ja[pos] = tape.atom_ids[src]
+        jw[off[:-1][lone]] |= fused
+        self._joined, self._joined_atoms, self._item_off, self._item_len = jw, ja, off[:-1], lens
+
+    def refresh(self) -> None:
+        """Re-fill the parameter buffer from the nodes' current values (after ``set_params``) and
+        bin the cells again (the boxes move); no new kernel while the capacities hold."""
+        with PARAMS_LOCK:
+            values = self.tape.read_values()
+        self._fill(values)
+        self._bin()
+
+    def _bin(self) -> None:
+        """The grid of the items' current boxes: per cell its instructions (``code``,
+        ``atom_ids``: ``cell_start``, ``cell_end``), and the grid's numbers (``grid``)."""
+        m = self.margin
+        memo: dict = {}
+        boxes = [bound_box(it, memo) for it in self.items]
+        n = len(boxes)
+        lo = np.full((n, 3), np.nan)
+        hi = np.full((n, 3), np.nan)
+        ab = np.zeros((n, 2))
+        for i, b in enumerate(boxes):
+            if b is not None:
+                lo[i], hi[i], ab[i] = b[0], b[1], (b[2], b[3])
+        boxed = (np.all(np.isfinite(lo) & np.isfinite(hi) & (np.abs(lo) < 0.5 * BIG) & (np.abs(hi) < 0.5 * BIG)
+                        & (lo <= hi), axis=1) & (ab[:, 0] > 0))
+        loose = np.flatnonzero(~boxed)
+        idx = np.flatnonzero(boxed)
+        if len(idx):
+            alpha, beta = float(min(ab[idx, 0].min(), 1.0)), float(max(ab[idx, 1].max(), 0.0))
+            b_lo, b_hi = lo[idx].min(axis=0), hi[idx].max(axis=0)
+        else:
+            alpha, beta, b_lo, b_hi = 1.0, 0.0, np.zeros(3), np.zeros(3)
+        pad = (m + beta) / alpha
+        g_lo, g_hi = b_lo - pad, b_hi + pad
+        ext = g_hi - g_lo
+        target = min(max(self.cells_per_item * len(idx), 1.0), self.max_cells)
+        h = max(float(np.prod(ext) / target) ** (1 / 3), float(ext.max()) / 1024, 1e-6)
+        dims = np.maximum(np.ceil(ext / h - 1e-9).astype(np.int64), 1)
+        while np.prod(dims) > self.max_cells:
+            h *= 1.1
+            dims = np.maximum(np.ceil(ext / h - 1e-9).astype(np.int64), 1)
+        ncells = int(np.prod(dims))
+        r = (m + ab[idx, 1]) / ab[idx, 0] + RADIUS_PAD * h + 1e-6 * pad
+        i0 = np.clip(np.floor((lo[idx] - r[:, None] - g_lo) / h), 0, dims - 1).astype(np.int64)
+        i1 = np.clip(np.floor((hi[idx] + r[:, None] - g_lo) / h), 0, dims - 1).astype(np.int64)
+        span = i1 - i0 + 1
+        cnt = np.prod(span, axis=1)
+        owner = np.repeat(np.arange(len(idx)), cnt)
+        local = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        sz, syz = span[owner, 2], span[owner, 1] * span[owner, 2]
+        cx = i0[owner, 0] + local // syz
+        cy = i0[owner, 1] + (local % syz) // sz
+        cz = i0[owner, 2] + local % sz
+        cell = (cx * dims[1] + cy) * dims[2] + cz
+        item = idx[owner]
+        if len(loose):  # in every cell, and in the cell of the points outside the grid (ncells)
+            cell = np.concatenate([cell, np.repeat(np.arange(ncells + 1), len(loose))])
+            item = np.concatenate([item, np.tile(loose, ncells + 1)])
+        order = np.lexsort((item, cell))  # by cell, the items in the body's order
+        cell, item = cell[order], item[order]
+        lens = self._item_len[item]
+        per_cell = np.bincount(cell, weights=lens, minlength=ncells + 1).astype(np.int64)
+        ends = np.cumsum(per_cell)
+        starts = ends - per_cell
+        total = int(ends[-1]) if len(ends) else 0
+        out_off = np.cumsum(lens) - lens
+        src = np.repeat(self._item_off[item] - out_off, lens) + np.arange(total)
+        if total >= 1 << 32:
+            raise ValueError(f"body: {total} instructions in the grid's cells, more than it addresses")
+        self._capacity = pow2(max(total, 1), self._capacity)
+        self._cell_capacity = pow2(ncells + 1, self._cell_capacity)
+        self.code = UInt32(padded(self._joined[src], self._capacity))
+        self.atom_ids = UInt32(padded(self._joined_atoms[src], self._capacity))
+        self.cell_start = UInt32(padded(starts.astype(np.uint32), self._cell_capacity))
+        self.cell_end = UInt32(padded(ends.astype(np.uint32), self._cell_capacity))
+        # origin, 1/h, h, dims (as floats), the boxes' union, m, alpha, beta, the outer cell
+        grid = np.concatenate([g_lo, [1.0 / h, h], dims, b_lo, b_hi, [m, alpha, beta, ncells]])
+        self.grid = Float(grid.astype(np.float32))
+        self.count = dr.opaque(UInt32, total)
+        self.cells = ncells
+        self.instructions = total
+        self.dims = tuple(int(x) for x in dims)
+
+    def param_values(self) -> list:
+        """The variables the kernels read: the body's parameters and the buffers (after :meth:`refresh`)."""
+        return self.body.param_values() + [self.code, self.atom_ids, self.buffer] + self.box_variables()
+
+    def box_variables(self) -> list:
+        """The grid's buffers (its cells' instruction ranges and its numbers)."""
+        return [self.cell_start, self.cell_end, self.grid]
+
+    @property
+    def prunes(self) -> bool:
+        """True: the work per SIMD packet depends on how many cells its lanes are in."""
+        return True
+
+    # -- evaluation -------------------------------------------------------------------------------
+    def _run(self, p, albedo: bool, index: bool):
+        if not isinstance(p, Array3f):
+            raise TypeError(f"p: the tape evaluates float32 points (Array3f), got {type(p).__name__}")
+        with dr.suspend_grad():  # (local memory is not differentiable: see sdfcsg.program.tape)
+            p = Array3f(dr.detach(p))
+            start, end, top = self._cell(p)
+            return _evaluate(self, p, albedo, index, start, end, top)
+
+    def _cell(self, p):
+        """``(start, end, bound)`` per lane: its cell's instructions, the dropped items' lower bound."""
+        def g(k):
+            return dr.gather(Float, self.grid, k)
+
+        origin = Array3f(g(0), g(1), g(2))
+        inv_h, h = g(3), g(4)
+        dims = Array3f(g(5), g(6), g(7))
+        b_lo, b_hi = Array3f(g(8), g(9), g(10)), Array3f(g(11), g(12), g(13))
+        m, alpha, beta, outer = g(14), g(15), g(16), g(17)
+        q = (p - origin) * inv_h
+        inside = dr.all((q >= 0.0) & (q < dims))
+        f = dr.clip(dr.floor(q), 0.0, dims - 1.0)
+        ix, iy, iz = UInt32(f.x), UInt32(f.y), UInt32(f.z)
+        cell = dr.select(inside, (ix * UInt32(dims.y) + iy) * UInt32(dims.z) + iz, UInt32(outer))
+        lo = dr.fma(f, h, origin)
+        s = dr.min(dr.minimum(p - lo, lo + h - p))
+        bound = dr.maximum(dr.fma(alpha, dr.maximum(s, 0.0), m), dr.fma(alpha, box_distance(p, b_lo, b_hi), -beta))
+        return dr.gather(UInt32, self.cell_start, cell), dr.gather(UInt32, self.cell_end, cell), bound
