@@ -1,23 +1,32 @@
-"""The structure-independent evaluator (``sdfcsg.program.tape``) against the inlined one.
+"""The structure-independent evaluators (plain tape, grid tape) against the inlined ones.
+
+``sdfcsg.program.tape.TapeProgram`` runs every instruction at every point,
+``sdfcsg.program.tape_grid.GridTapeProgram`` those of the items near it (a grid's cell).
 
     python benchmarks/bench_tape.py [--n 8 64 256 1000] [--points 20] [--repeats 7] [--rays 256]
-                                    [--avx2] [--write-results | --json PATH]
+                                    [--tape-max 2000] [--avx2] [--write-results | --json PATH]
 
 For each N, one subprocess with an empty kernel cache (``DRJIT_CACHE_DIR`` a fresh folder) on
 ``bench_perf.make_body(N)`` (hard unions and differences of spheres, boxes and cylinders):
 
-* ``tape build``: the tree compiled to the buffers in Python (``TapeProgram(body)``), median;
+* ``tape build``, ``grid build``: the tree compiled to the buffers in Python (``TapeProgram(body)``;
+  ``GridTapeProgram(body)``: its items' segments and the grid's cells, default margin), medians;
 * first evaluation of a *new structure*, wall time and LLVM time (Dr.Jit's kernel history,
-  ``backend_time``): for the tape, once as the process's very first tape evaluation (the tape
+  ``backend_time``): for the tapes, once as the process's very first evaluation of that kind (its
   kernel compiles, once for every tree) and once for a new structure after another tree
   (``make_body(N, seed=1)``) ran (the kernel is reused: no compile); for the inlined evaluator
   (``body.distance``), the new structure's first evaluation (it compiles);
 * evaluation time at ``2^points`` points uniform in the bounds box (medians of ``--repeats``,
-  timed in turns), and the ratio tape / inlined; the values are checked equal;
+  timed in turns): the inlined evaluator, the inlined pruned one
+  (``sdfcsg.program.accel.tracing_sdf``), the plain tape (only up to ``--tape-max`` primitives:
+  it runs every instruction at every point) and the grid tape, and the ratios to the inlined
+  one; the plain tape's values are checked equal to the inlined ones, the grid tape's equal
+  where they are below its margin and at most the inlined ones elsewhere;
 * the tracer's first hits (``trace.first_hit``: the march and its surface test, the kernel that
   inlines the SDF more than once) of ``--rays`` x ``--rays`` parallel rays through the body's box:
-  the new structure's first run for both (the tape's kernels compiled on another tree before),
-  the run time after (medians), the hits compared.
+  the new structure's first run for the plain program and the tapes (the tapes' kernels compiled
+  on another tree before), the run time after (medians) of the plain program, the pruned one,
+  the tapes, the hits compared with the plain program's.
 
 Results go to ``benchmarks/output/results.json`` under ``"tape"`` (``--write-results``: the
 tracked ``benchmarks/results.json``, other keys kept). Quote the CPU (printed: model and whether
@@ -42,7 +51,7 @@ sys.path.insert(0, HERE)
 from bench_perf import cpu_info, results_path, simd_name, write_results  # noqa: E402  (imports sdfcsg first)
 
 
-def one(n: int, points: int, repeats: int, rays: int = 0, avx2: bool = False) -> dict:
+def one(n: int, points: int, repeats: int, rays: int = 0, avx2: bool = False, tape_max: int = 2000) -> dict:
     """The measurements of one N (run in a process of its own, empty kernel cache)."""
     # isort: off
     import sdfcsg  # noqa: F401  (first: picks libLLVM before drjit loads)
@@ -58,91 +67,108 @@ def one(n: int, points: int, repeats: int, rays: int = 0, avx2: bool = False) ->
     was = dr.flag(dr.JitFlag.KernelHistory)
     dr.set_flag(dr.JitFlag.KernelHistory, False)  # (on, it slows the build's reads of the parameters 4x)
     try:
-        return _one(n, points, repeats, rays)
+        return _one(n, points, repeats, rays, n <= tape_max)
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, was)
 
 
-def _one(n: int, points: int, repeats: int, rays: int) -> dict:
+def _measure(f):
+    """``(f(), {wall_s, llvm_s, kernels})`` of a run of ``f`` that finishes its work."""
     import drjit as dr
+
+    dr.eval()
+    dr.sync_thread()
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.kernel_history()
+    t0 = time.perf_counter()
+    v = f()
+    wall = time.perf_counter() - t0
+    ks = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+    dr.set_flag(dr.JitFlag.KernelHistory, False)
+    return v, {"wall_s": wall, "llvm_s": sum(k.get("backend_time", 0.0) for k in ks) / 1e3, "kernels": len(ks)}
+
+
+def _median_build(make, repeats: int = 5):
+    """``(the last program, median seconds)`` of ``repeats`` builds."""
+    import numpy as np
+
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        prog = make()
+        ts.append(time.perf_counter() - t0)
+    return prog, float(np.median(ts))
+
+
+def _one(n: int, points: int, repeats: int, rays: int, plain_tape: bool) -> dict:
     import numpy as np
 
     from sdfcsg.backend import Array3f
+    from sdfcsg.program.accel import tracing_sdf
     from sdfcsg.program.tape import TapeProgram
+    from sdfcsg.program.tape_grid import GridTapeProgram
 
     sys.path.insert(0, HERE)
     from bench_perf import _finish, count_primitives, make_body, timed_turns
 
-    def first(f, p):
-        """``(values, wall seconds, LLVM seconds, kernels)`` of the first run of ``f(p)``."""
-        _finish(p)
-        dr.set_flag(dr.JitFlag.KernelHistory, True)
-        dr.kernel_history()
-        t0 = time.perf_counter()
-        v = f(p)
-        _finish(v)
-        wall = time.perf_counter() - t0
-        ks = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
-        dr.set_flag(dr.JitFlag.KernelHistory, False)
-        return np.asarray(v), wall, sum(k.get("backend_time", 0.0) for k in ks) / 1e3, len(ks)
-
-    def first_hit_kernels(f):
-        """``(f(), {wall_s, llvm_s, kernels})`` of a run of ``f`` that finishes its work."""
-        dr.set_flag(dr.JitFlag.KernelHistory, True)
-        dr.kernel_history()
-        t0 = time.perf_counter()
-        v = f()
-        wall = time.perf_counter() - t0
-        ks = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
-        dr.set_flag(dr.JitFlag.KernelHistory, False)
-        return v, {"wall_s": wall, "llvm_s": sum(k.get("backend_time", 0.0) for k in ks) / 1e3, "kernels": len(ks)}
+    def values(f):
+        def go():
+            v = f(p)
+            _finish(v)
+            return np.asarray(v)
+        return go
 
     body = make_body(n)
     other = make_body(n, seed=1)
     lo, hi = body.bounds()
     P = np.random.default_rng(1).uniform(lo, hi, size=(1 << points, 3)).astype(np.float32)
     p = Array3f(P.T.copy())
+    _finish(p)
     out = {"n": n, "primitives": count_primitives(body)}
-    builds = []
-    for _ in range(5):
-        t0 = time.perf_counter()
-        prog = TapeProgram(body)
-        builds.append(time.perf_counter() - t0)
+    prog, out["tape_build_s"] = _median_build(lambda: TapeProgram(body))
     out["instructions"] = len(prog.tape)
-    out["tape_build_s"] = float(np.median(builds))
-    # The very first tape evaluation (the tape kernel compiles) on another structure, then the
-    # new structure's.
-    t0 = time.perf_counter()
-    prog_other = TapeProgram(other)
-    _, wall, llvm, _ = first(prog_other, p)
-    out["tape_first_ever"] = {"wall_s": time.perf_counter() - t0, "llvm_s": llvm}
-    t0 = time.perf_counter()
-    prog = TapeProgram(body)
-    v_tape, wall, llvm, k = first(prog, p)
-    out["tape_new_structure"] = {"wall_s": time.perf_counter() - t0, "llvm_s": llvm, "kernels": k}
-    t0 = time.perf_counter()
-    v_inl, wall, llvm, k = first(body.distance, p)
-    out["inlined_new_structure"] = {"wall_s": time.perf_counter() - t0, "llvm_s": llvm, "kernels": k}
-    out["max_abs_diff"] = float(np.max(np.abs(v_tape - v_inl)))
-    t_inl, t_tape = timed_turns([lambda: _finish(body.distance(p)), lambda: _finish(prog(p))], repeats, 1)
-    out["inlined_eval_s"], out["tape_eval_s"] = t_inl, t_tape
-    out["eval_ratio"] = t_tape / t_inl
+    grid, out["grid_build_s"] = _median_build(lambda: GridTapeProgram(body))
+    out["grid"] = {"margin": grid.margin, "dims": list(grid.dims), "cells": grid.cells,
+                   "instructions": grid.instructions}
+    # Each tape's very first evaluation (its kernel compiles) on another structure, then the
+    # new structure's (build included).
+    firsts = {}
+    for name, cls in (("tape", TapeProgram), ("grid", GridTapeProgram)):
+        _, out[f"{name}_first_ever"] = _measure(lambda cls=cls: values(cls(other))())
+        firsts[name], out[f"{name}_new_structure"] = _measure(lambda cls=cls: values(cls(body))())
+    v_inl, out["inlined_new_structure"] = _measure(values(body.distance))
+    out["max_abs_diff"] = float(np.max(np.abs(firsts["tape"] - v_inl)))
+    below = v_inl < grid.margin
+    out["grid_max_abs_diff_below_margin"] = float(np.max(np.abs(firsts["grid"] - v_inl)[below], initial=0.0))
+    out["grid_above_exact"] = int(np.sum(firsts["grid"] > v_inl + 1e-6 * np.maximum(1.0, np.abs(v_inl))))
+    pruned = tracing_sdf(body)
+    _finish(pruned(p))
+    fns = [lambda: _finish(body.distance(p)), lambda: _finish(pruned(p)), lambda: _finish(grid(p))]
+    if plain_tape:
+        fns.append(lambda: _finish(prog(p)))
+    ts = timed_turns(fns, repeats, 1)
+    out["inlined_eval_s"], out["pruned_eval_s"], out["grid_eval_s"] = ts[:3]
+    out["tape_eval_s"] = ts[3] if plain_tape else None
+    out["eval_ratio"] = ts[3] / ts[0] if plain_tape else None
+    out["grid_eval_ratio"] = ts[2] / ts[0]
     if rays:
-        out["trace"] = _trace(body, other, rays, repeats, first_hit_kernels)
+        out["trace"] = _trace(body, other, rays, repeats, plain_tape)
     return out
 
 
-def _trace(body, other, rays: int, repeats: int, measure) -> dict:
+def _trace(body, other, rays: int, repeats: int, plain_tape: bool = True) -> dict:
     """The tracer's first hits (``trace.first_hit``, the march and its surface test) of
-    ``rays x rays`` parallel rays through the body's box, with the tape and with the plain
-    (inlined) program: the new structure's first run (after the tape's kernels compiled on
-    ``other``), the run after (medians), the hits compared."""
+    ``rays x rays`` parallel rays through the body's box, with the tapes, the plain (inlined)
+    program and the pruned one: the new structure's first run (after the tapes' kernels compiled
+    on ``other``), the run time after (medians), the hits compared with the plain program's."""
     import numpy as np
     from bench_perf import _finish, timed_turns
 
     from sdfcsg.backend import Array3f, Float
+    from sdfcsg.program.accel import tracing_sdf
     from sdfcsg.program.program import PlainProgram
     from sdfcsg.program.tape import TapeProgram
+    from sdfcsg.program.tape_grid import GridTapeProgram
     from sdfcsg.tracer import trace
 
     lo, hi = body.bounds()
@@ -157,25 +183,38 @@ def _trace(body, other, rays: int, repeats: int, measure) -> dict:
         return np.asarray(hit)
 
     out = {"rays": rays * rays}
-    measure(lambda: hits(TapeProgram(other)))  # (the tape's trace kernels compile here)
-    tape_hits, out["tape_new_structure"] = measure(lambda: hits(TapeProgram(body)))
-    plain_hits, out["inlined_new_structure"] = measure(lambda: hits(PlainProgram(body)))
-    out["hits"] = int(tape_hits.sum())
-    out["hits_differ"] = int(np.sum(tape_hits != plain_hits))
-    tape, plain = TapeProgram(body), PlainProgram(body)
-    out["inlined_s"], out["tape_s"] = timed_turns([lambda: hits(plain), lambda: hits(tape)], max(1, repeats // 2), 0)
-    out["ratio"] = out["tape_s"] / out["inlined_s"]
+    kinds = (("tape", TapeProgram), ("grid", GridTapeProgram)) if plain_tape else (("grid", GridTapeProgram),)
+    got = {}
+    for name, cls in kinds:
+        hits(cls(other))  # (the tape's trace kernels compile here)
+        got[name], out[f"{name}_new_structure"] = _measure(lambda cls=cls: hits(cls(body)))
+    plain_hits, out["inlined_new_structure"] = _measure(lambda: hits(PlainProgram(body)))
+    out["hits"] = int(plain_hits.sum())
+    for name in got:
+        out[f"{name}_hits_differ"] = int(np.sum(got[name] != plain_hits))
+    out["hits_differ"] = out.get("tape_hits_differ", 0)
+    progs = {"inlined": PlainProgram(body), "pruned": tracing_sdf(body), "grid": GridTapeProgram(body)}
+    if plain_tape:
+        progs["tape"] = TapeProgram(body)
+    hits(progs["pruned"])
+    ts = timed_turns([lambda pr=pr: hits(pr) for pr in progs.values()], max(1, repeats // 2), 1)
+    for name, t in zip(progs, ts):
+        out[f"{name}_s"] = t
+    out.setdefault("tape_s", None)
+    out["ratio"] = out["tape_s"] / out["inlined_s"] if plain_tape else None
+    out["grid_ratio"] = out["grid_s"] / out["inlined_s"]
     return out
 
 
-def run(ns, points: int, repeats: int, rays: int = 0, log=print, avx2: bool = False) -> dict:
+def run(ns, points: int, repeats: int, rays: int = 0, log=print, avx2: bool = False, tape_max: int = 2000) -> dict:
     rows = []
     for n in ns:
         cache = tempfile.mkdtemp(prefix="sdfcsg_tape_")
         try:
             env = {**os.environ, "DRJIT_CACHE_DIR": cache}
             cmd = [sys.executable, os.path.abspath(__file__), "--one", str(n), "--points", str(points),
-                   "--repeats", str(repeats), "--rays", str(rays)] + (["--avx2"] if avx2 else [])
+                   "--repeats", str(repeats), "--rays", str(rays), "--tape-max", str(tape_max)]
+            cmd += ["--avx2"] if avx2 else []
             r = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
             if r.returncode != 0:
                 raise SystemExit(f"N={n}: the measuring process failed:\n{r.stderr[-3000:]}")
@@ -183,33 +222,46 @@ def run(ns, points: int, repeats: int, rays: int = 0, log=print, avx2: bool = Fa
         finally:
             shutil.rmtree(cache, True)
         log(_row(rows[-1]))
-    return {"method": __doc__.split("\n\n")[2].strip(), "machine": cpu_info(),
+    return {"method": __doc__.split("\n\n")[3].strip(), "machine": cpu_info(),
             "code": "AVX2, width 8" if avx2 else "host", "points": 1 << points, "repeats": repeats,
-            "rays": rays * rays, "rows": rows}
+            "rays": rays * rays, "tape_max": tape_max, "rows": rows}
 
 
-HEAD = (f"{'N':>5} {'instr':>6} {'build ms':>8} | {'tape 1st ever s':>15} {'llvm s':>7} | "
-        f"{'tape new s':>10} {'llvm s':>7} | {'inlined new s':>13} {'llvm s':>7} | "
-        f"{'tape eval ms':>12} {'inl eval ms':>11} {'ratio':>6} {'max|diff|':>9}")
+
+HEAD = (f"{'N':>5} {'instr':>6} {'grid':>12} {'cells':>6} {'g.instr':>8} | build ms {'tape':>6} {'grid':>7} | "
+        f"first ever s {'tape':>6} {'grid':>6} | new structure s {'tape':>6} {'grid':>6} {'inl':>6} "
+        f"{'inl llvm':>8} | eval ms {'inl':>7} {'pruned':>7} {'tape':>7} {'grid':>7} | grid/inl")
 
 
 def _row(r: dict) -> str:
-    a, b, c = r["tape_first_ever"], r["tape_new_structure"], r["inlined_new_structure"]
-    return (f"{r['n']:>5} {r['instructions']:>6} {1e3 * r['tape_build_s']:>8.2f} | {a['wall_s']:>15.3f} "
-            f"{a['llvm_s']:>7.3f} | {b['wall_s']:>10.3f} {b['llvm_s']:>7.3f} | {c['wall_s']:>13.3f} "
-            f"{c['llvm_s']:>7.3f} | {1e3 * r['tape_eval_s']:>12.1f} {1e3 * r['inlined_eval_s']:>11.1f} "
-            f"{r['eval_ratio']:>5.1f}x {r['max_abs_diff']:>9.2g}")
+    g = r["grid"]
+    dims = "x".join(str(d) for d in g["dims"])
+    tape = f"{1e3 * r['tape_eval_s']:>7.1f}" if r.get("tape_eval_s") is not None else f"{'-':>7}"
+    return (f"{r['n']:>5} {r['instructions']:>6} {dims:>12} {g['cells']:>6} {g['instructions']:>8} | "
+            f"{'':8} {1e3 * r['tape_build_s']:>6.2f} {1e3 * r['grid_build_s']:>7.2f} | "
+            f"{'':12} {r['tape_first_ever']['wall_s']:>6.3f} {r['grid_first_ever']['wall_s']:>6.3f} | "
+            f"{'':15} {r['tape_new_structure']['wall_s']:>6.3f} {r['grid_new_structure']['wall_s']:>6.3f} "
+            f"{r['inlined_new_structure']['wall_s']:>6.3f} {r['inlined_new_structure']['llvm_s']:>8.3f} | "
+            f"{'':7} {1e3 * r['inlined_eval_s']:>7.1f} {1e3 * r['pruned_eval_s']:>7.1f} {tape} "
+            f"{1e3 * r['grid_eval_s']:>7.1f} | {r['grid_eval_ratio']:>7.2f}x")
 
 
-TRACE_HEAD = (f"{'N':>5} | {'tape new s':>10} {'llvm s':>7} | {'inlined new s':>13} {'llvm s':>7} | "
-              f"{'tape s':>7} {'inlined s':>9} {'ratio':>6} | {'hits':>6} {'differ':>6}")
+TRACE_HEAD = (f"{'N':>5} | new structure s {'tape':>6} {'grid':>6} {'inl':>6} | "
+              f"{'inlined s':>9} {'pruned s':>8} {'tape s':>7} {'grid s':>7} {'grid/inl':>8} | "
+              f"{'hits':>6} {'differ tape':>11} {'grid':>5}")
 
 
 def _trace_row(r: dict) -> str:
     t = r["trace"]
-    a, b = t["tape_new_structure"], t["inlined_new_structure"]
-    return (f"{r['n']:>5} | {a['wall_s']:>10.3f} {a['llvm_s']:>7.3f} | {b['wall_s']:>13.3f} {b['llvm_s']:>7.3f} | "
-            f"{t['tape_s']:>7.3f} {t['inlined_s']:>9.3f} {t['ratio']:>5.1f}x | {t['hits']:>6} {t['hits_differ']:>6}")
+
+    def opt(key, w=7, scale=1.0, fmt=".3f"):
+        return f"{scale * t[key]:>{w}{fmt}}" if t.get(key) is not None else f"{'-':>{w}}"
+
+    tape_new = f"{t['tape_new_structure']['wall_s']:>6.3f}" if "tape_new_structure" in t else f"{'-':>6}"
+    return (f"{r['n']:>5} | {'':15} {tape_new} {t['grid_new_structure']['wall_s']:>6.3f} "
+            f"{t['inlined_new_structure']['wall_s']:>6.3f} | {t['inlined_s']:>9.3f} {t['pruned_s']:>8.3f} "
+            f"{opt('tape_s')} {t['grid_s']:>7.3f} {t['grid_ratio']:>7.2f}x | {t['hits']:>6} "
+            f"{opt('tape_hits_differ', 11, 1, 'd')} {t['grid_hits_differ']:>5}")
 
 
 def main(argv=None) -> int:
@@ -218,6 +270,7 @@ def main(argv=None) -> int:
     ap.add_argument("--points", type=int, default=20, help="log2 of the number of points")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--rays", type=int, default=256, help="rays per side of the first-hit section (0: none)")
+    ap.add_argument("--tape-max", type=int, default=2000, help="largest N that times the plain tape")
     ap.add_argument("--avx2", action="store_true", help="LLVM generates AVX2 code of width 8 (as on AVX2-only CPUs)")
     ap.add_argument("--one", type=int, default=None, help=argparse.SUPPRESS)
     where = ap.add_mutually_exclusive_group()
@@ -225,14 +278,14 @@ def main(argv=None) -> int:
     where.add_argument("--write-results", action="store_true", help="write the tracked benchmarks/results.json")
     a = ap.parse_args(argv)
     if a.one is not None:
-        print(json.dumps(one(a.one, a.points, a.repeats, a.rays, a.avx2)))
+        print(json.dumps(one(a.one, a.points, a.repeats, a.rays, a.avx2, a.tape_max)))
         return 0
     m = cpu_info()
     print(f"CPU: {m['model']} ({m['cpus']} cores, {simd_name(m)})"
           f"; code: {'AVX2, width 8 (--avx2)' if a.avx2 else 'the host CPU'}"
           f"; 2^{a.points} points, medians of {a.repeats}")
     print(HEAD)
-    res = run(a.n, a.points, a.repeats, a.rays, avx2=a.avx2)
+    res = run(a.n, a.points, a.repeats, a.rays, avx2=a.avx2, tape_max=a.tape_max)
     if a.rays:
         print(f"\nfirst hits of {a.rays}x{a.rays} rays (trace.first_hit), seconds:")
         print(TRACE_HEAD)
@@ -241,9 +294,11 @@ def main(argv=None) -> int:
     key = "tape_avx2" if a.avx2 else "tape"
     path = write_results({key: res}, results_path(a.json, a.write_results), keep_others=True, own=frozenset((key,)))
     print(f"\nwrote {path}")
-    bad = [r["n"] for r in res["rows"] if r["max_abs_diff"] > 1e-5 or r.get("trace", {}).get("hits_differ")]
+    bad = [r["n"] for r in res["rows"] if r["max_abs_diff"] > 1e-5 or r["grid_max_abs_diff_below_margin"] > 1e-5
+           or r["grid_above_exact"] or r.get("trace", {}).get("hits_differ")
+           or r.get("trace", {}).get("grid_hits_differ")]
     if bad:
-        print(f"the tape's values or hits differ from the inlined ones at N={bad}", file=sys.stderr)
+        print(f"the tapes' values or hits differ from the inlined ones at N={bad}", file=sys.stderr)
         return 1
     return 0
 

@@ -72,6 +72,9 @@ def test_benchmark_tape_measures_at_toy_size():
     assert r["primitives"] == 4 and r["instructions"] >= 4 and r["max_abs_diff"] == 0.0
     assert r["tape_new_structure"]["kernels"] >= 1 and r["inlined_eval_s"] > 0 and r["tape_eval_s"] > 0
     assert r["trace"]["hits"] > 0 and r["trace"]["hits_differ"] == 0 and r["trace"]["tape_s"] > 0
+    # The grid tape: exact below its margin, never above the exact values, the same hits.
+    assert r["grid_max_abs_diff_below_margin"] == 0.0 and r["grid_above_exact"] == 0 and r["grid_eval_s"] > 0
+    assert r["grid"]["cells"] >= 1 and r["trace"]["grid_hits_differ"] == 0 and r["trace"]["grid_s"] > 0
 
 
 def test_avx2_code_generation_on_any_cpu(tmp_path):
