@@ -18,10 +18,11 @@ For each N, one subprocess with an empty kernel cache (``DRJIT_CACHE_DIR`` a fre
   (``body.distance``), the new structure's first evaluation (it compiles);
 * evaluation time at ``2^points`` points uniform in the bounds box (medians of ``--repeats``,
   timed in turns): the inlined evaluator, the inlined pruned one
-  (``sdfcsg.program.accel.tracing_sdf``), the plain tape (only up to ``--tape-max`` primitives:
-  it runs every instruction at every point) and the grid tape, and the ratios to the inlined
-  one; the plain tape's values are checked equal to the inlined ones, the grid tape's equal
-  where they are below its margin and at most the inlined ones elsewhere;
+  (``sdfcsg.program.accel.tracing_sdf``), the plain tape and the grid tape, and the ratios to
+  the inlined one (above ``--tape-max`` primitives, the grid tape only: the inlined kernels
+  take minutes to compile there, the plain tape seconds per evaluation); the plain tape's values
+  are checked equal to the inlined ones, the grid tape's equal where they are below its margin
+  and at most the inlined ones elsewhere;
 * the tracer's first hits (``trace.first_hit``: the march and its surface test, the kernel that
   inlines the SDF more than once) of ``--rays`` x ``--rays`` parallel rays through the body's box:
   the new structure's first run for the plain program and the tapes (the tapes' kernels compiled
@@ -100,7 +101,7 @@ def _median_build(make, repeats: int = 5):
     return prog, float(np.median(ts))
 
 
-def _one(n: int, points: int, repeats: int, rays: int, plain_tape: bool) -> dict:
+def _one(n: int, points: int, repeats: int, rays: int, full: bool) -> dict:
     import numpy as np
 
     from sdfcsg.backend import Array3f
@@ -133,34 +134,34 @@ def _one(n: int, points: int, repeats: int, rays: int, plain_tape: bool) -> dict
     # Each tape's very first evaluation (its kernel compiles) on another structure, then the
     # new structure's (build included).
     firsts = {}
-    for name, cls in (("tape", TapeProgram), ("grid", GridTapeProgram)):
+    for name, cls in (("tape", TapeProgram), ("grid", GridTapeProgram))[0 if full else 1:]:
         _, out[f"{name}_first_ever"] = _measure(lambda cls=cls: values(cls(other))())
         firsts[name], out[f"{name}_new_structure"] = _measure(lambda cls=cls: values(cls(body))())
-    v_inl, out["inlined_new_structure"] = _measure(values(body.distance))
-    out["max_abs_diff"] = float(np.max(np.abs(firsts["tape"] - v_inl)))
-    below = v_inl < grid.margin
-    out["grid_max_abs_diff_below_margin"] = float(np.max(np.abs(firsts["grid"] - v_inl)[below], initial=0.0))
-    out["grid_above_exact"] = int(np.sum(firsts["grid"] > v_inl + 1e-6 * np.maximum(1.0, np.abs(v_inl))))
-    pruned = tracing_sdf(body)
-    _finish(pruned(p))
-    fns = [lambda: _finish(body.distance(p)), lambda: _finish(pruned(p)), lambda: _finish(grid(p))]
-    if plain_tape:
-        fns.append(lambda: _finish(prog(p)))
-    ts = timed_turns(fns, repeats, 1)
-    out["inlined_eval_s"], out["pruned_eval_s"], out["grid_eval_s"] = ts[:3]
-    out["tape_eval_s"] = ts[3] if plain_tape else None
-    out["eval_ratio"] = ts[3] / ts[0] if plain_tape else None
-    out["grid_eval_ratio"] = ts[2] / ts[0]
+    fns = [lambda: _finish(grid(p))]
+    if full:
+        v_inl, out["inlined_new_structure"] = _measure(values(body.distance))
+        out["max_abs_diff"] = float(np.max(np.abs(firsts["tape"] - v_inl)))
+        below = v_inl < grid.margin
+        out["grid_max_abs_diff_below_margin"] = float(np.max(np.abs(firsts["grid"] - v_inl)[below], initial=0.0))
+        out["grid_above_exact"] = int(np.sum(firsts["grid"] > v_inl + 1e-6 * np.maximum(1.0, np.abs(v_inl))))
+        pruned = tracing_sdf(body)
+        _finish(pruned(p))
+        fns += [lambda: _finish(body.distance(p)), lambda: _finish(pruned(p)), lambda: _finish(prog(p))]
+    ts = timed_turns(fns, repeats, 1) + [None] * 3
+    out["grid_eval_s"], out["inlined_eval_s"], out["pruned_eval_s"], out["tape_eval_s"] = ts[:4]
+    out["eval_ratio"] = ts[3] / ts[1] if full else None
+    out["grid_eval_ratio"] = ts[0] / ts[1] if full else None
     if rays:
-        out["trace"] = _trace(body, other, rays, repeats, plain_tape)
+        out["trace"] = _trace(body, other, rays, repeats, full)
     return out
 
 
-def _trace(body, other, rays: int, repeats: int, plain_tape: bool = True) -> dict:
+def _trace(body, other, rays: int, repeats: int, full: bool = True) -> dict:
     """The tracer's first hits (``trace.first_hit``, the march and its surface test) of
     ``rays x rays`` parallel rays through the body's box, with the tapes, the plain (inlined)
-    program and the pruned one: the new structure's first run (after the tapes' kernels compiled
-    on ``other``), the run time after (medians), the hits compared with the plain program's."""
+    program and the pruned one (``full``; else the grid tape only): the new structure's first run
+    (after the tapes' kernels compiled on ``other``), the run time after (medians), the hits
+    compared with the plain program's."""
     import numpy as np
     from bench_perf import _finish, timed_turns
 
@@ -183,26 +184,29 @@ def _trace(body, other, rays: int, repeats: int, plain_tape: bool = True) -> dic
         return np.asarray(hit)
 
     out = {"rays": rays * rays}
-    kinds = (("tape", TapeProgram), ("grid", GridTapeProgram)) if plain_tape else (("grid", GridTapeProgram),)
+    kinds = (("tape", TapeProgram), ("grid", GridTapeProgram)) if full else (("grid", GridTapeProgram),)
     got = {}
     for name, cls in kinds:
         hits(cls(other))  # (the tape's trace kernels compile here)
         got[name], out[f"{name}_new_structure"] = _measure(lambda cls=cls: hits(cls(body)))
-    plain_hits, out["inlined_new_structure"] = _measure(lambda: hits(PlainProgram(body)))
-    out["hits"] = int(plain_hits.sum())
-    for name in got:
-        out[f"{name}_hits_differ"] = int(np.sum(got[name] != plain_hits))
-    out["hits_differ"] = out.get("tape_hits_differ", 0)
-    progs = {"inlined": PlainProgram(body), "pruned": tracing_sdf(body), "grid": GridTapeProgram(body)}
-    if plain_tape:
-        progs["tape"] = TapeProgram(body)
-    hits(progs["pruned"])
+    progs = {"grid": GridTapeProgram(body)}
+    if full:
+        plain_hits, out["inlined_new_structure"] = _measure(lambda: hits(PlainProgram(body)))
+        out["hits"] = int(plain_hits.sum())
+        for name in got:
+            out[f"{name}_hits_differ"] = int(np.sum(got[name] != plain_hits))
+        progs.update(inlined=PlainProgram(body), pruned=tracing_sdf(body), tape=TapeProgram(body))
+        hits(progs["pruned"])
+    else:
+        out["hits"] = int(got["grid"].sum())
     ts = timed_turns([lambda pr=pr: hits(pr) for pr in progs.values()], max(1, repeats // 2), 1)
+    for name in ("grid", "inlined", "pruned", "tape"):
+        out[f"{name}_s"] = None
     for name, t in zip(progs, ts):
         out[f"{name}_s"] = t
-    out.setdefault("tape_s", None)
-    out["ratio"] = out["tape_s"] / out["inlined_s"] if plain_tape else None
-    out["grid_ratio"] = out["grid_s"] / out["inlined_s"]
+    out["hits_differ"] = out.get("tape_hits_differ")
+    out["ratio"] = out["tape_s"] / out["inlined_s"] if full else None
+    out["grid_ratio"] = out["grid_s"] / out["inlined_s"] if full else None
     return out
 
 
@@ -233,17 +237,24 @@ HEAD = (f"{'N':>5} {'instr':>6} {'grid':>12} {'cells':>6} {'g.instr':>8} | build
         f"{'inl llvm':>8} | eval ms {'inl':>7} {'pruned':>7} {'tape':>7} {'grid':>7} | grid/inl")
 
 
+def _v(x, fmt: str, scale: float = 1.0) -> str:
+    """``x`` (times ``scale``) as ``fmt``, or a dash of its width where it was not measured."""
+    width = fmt.split(".")[0].lstrip(">").rstrip("d") or "1"
+    return format(scale * x if scale != 1.0 else x, fmt) if x is not None else format("-", f">{width}")
+
+
 def _row(r: dict) -> str:
-    g = r["grid"]
+    g, w = r["grid"], lambda k: (r.get(k) or {}).get("wall_s")
     dims = "x".join(str(d) for d in g["dims"])
-    tape = f"{1e3 * r['tape_eval_s']:>7.1f}" if r.get("tape_eval_s") is not None else f"{'-':>7}"
     return (f"{r['n']:>5} {r['instructions']:>6} {dims:>12} {g['cells']:>6} {g['instructions']:>8} | "
             f"{'':8} {1e3 * r['tape_build_s']:>6.2f} {1e3 * r['grid_build_s']:>7.2f} | "
-            f"{'':12} {r['tape_first_ever']['wall_s']:>6.3f} {r['grid_first_ever']['wall_s']:>6.3f} | "
-            f"{'':15} {r['tape_new_structure']['wall_s']:>6.3f} {r['grid_new_structure']['wall_s']:>6.3f} "
-            f"{r['inlined_new_structure']['wall_s']:>6.3f} {r['inlined_new_structure']['llvm_s']:>8.3f} | "
-            f"{'':7} {1e3 * r['inlined_eval_s']:>7.1f} {1e3 * r['pruned_eval_s']:>7.1f} {tape} "
-            f"{1e3 * r['grid_eval_s']:>7.1f} | {r['grid_eval_ratio']:>7.2f}x")
+            f"{'':12} {_v(w('tape_first_ever'), '>6.3f')} {_v(w('grid_first_ever'), '>6.3f')} | "
+            f"{'':15} {_v(w('tape_new_structure'), '>6.3f')} {_v(w('grid_new_structure'), '>6.3f')} "
+            f"{_v(w('inlined_new_structure'), '>6.3f')} "
+            f"{_v((r.get('inlined_new_structure') or {}).get('llvm_s'), '>8.3f')} | "
+            f"{'':7} {_v(r['inlined_eval_s'], '>7.1f', 1e3)} {_v(r['pruned_eval_s'], '>7.1f', 1e3)} "
+            f"{_v(r['tape_eval_s'], '>7.1f', 1e3)} {_v(r['grid_eval_s'], '>7.1f', 1e3)} | "
+            f"{_v(r['grid_eval_ratio'], '>7.2f')}x")
 
 
 TRACE_HEAD = (f"{'N':>5} | new structure s {'tape':>6} {'grid':>6} {'inl':>6} | "
@@ -254,14 +265,14 @@ TRACE_HEAD = (f"{'N':>5} | new structure s {'tape':>6} {'grid':>6} {'inl':>6} | 
 def _trace_row(r: dict) -> str:
     t = r["trace"]
 
-    def opt(key, w=7, scale=1.0, fmt=".3f"):
-        return f"{scale * t[key]:>{w}{fmt}}" if t.get(key) is not None else f"{'-':>{w}}"
+    def w(k):
+        return (t.get(k) or {}).get("wall_s")
 
-    tape_new = f"{t['tape_new_structure']['wall_s']:>6.3f}" if "tape_new_structure" in t else f"{'-':>6}"
-    return (f"{r['n']:>5} | {'':15} {tape_new} {t['grid_new_structure']['wall_s']:>6.3f} "
-            f"{t['inlined_new_structure']['wall_s']:>6.3f} | {t['inlined_s']:>9.3f} {t['pruned_s']:>8.3f} "
-            f"{opt('tape_s')} {t['grid_s']:>7.3f} {t['grid_ratio']:>7.2f}x | {t['hits']:>6} "
-            f"{opt('tape_hits_differ', 11, 1, 'd')} {t['grid_hits_differ']:>5}")
+    return (f"{r['n']:>5} | {'':15} {_v(w('tape_new_structure'), '>6.3f')} {_v(w('grid_new_structure'), '>6.3f')} "
+            f"{_v(w('inlined_new_structure'), '>6.3f')} | {_v(t['inlined_s'], '>9.3f')} "
+            f"{_v(t['pruned_s'], '>8.3f')} {_v(t['tape_s'], '>7.3f')} {t['grid_s']:>7.3f} "
+            f"{_v(t['grid_ratio'], '>7.2f')}x | {t['hits']:>6} {_v(t.get('tape_hits_differ'), '>11d')} "
+            f"{_v(t.get('grid_hits_differ'), '>5d')}")
 
 
 def main(argv=None) -> int:
@@ -270,7 +281,8 @@ def main(argv=None) -> int:
     ap.add_argument("--points", type=int, default=20, help="log2 of the number of points")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--rays", type=int, default=256, help="rays per side of the first-hit section (0: none)")
-    ap.add_argument("--tape-max", type=int, default=2000, help="largest N that times the plain tape")
+    ap.add_argument("--tape-max", type=int, default=2000,
+                    help="largest N that measures the plain tape and the inlined evaluators (above: the grid tape)")
     ap.add_argument("--avx2", action="store_true", help="LLVM generates AVX2 code of width 8 (as on AVX2-only CPUs)")
     ap.add_argument("--one", type=int, default=None, help=argparse.SUPPRESS)
     where = ap.add_mutually_exclusive_group()
@@ -294,9 +306,9 @@ def main(argv=None) -> int:
     key = "tape_avx2" if a.avx2 else "tape"
     path = write_results({key: res}, results_path(a.json, a.write_results), keep_others=True, own=frozenset((key,)))
     print(f"\nwrote {path}")
-    bad = [r["n"] for r in res["rows"] if r["max_abs_diff"] > 1e-5 or r["grid_max_abs_diff_below_margin"] > 1e-5
-           or r["grid_above_exact"] or r.get("trace", {}).get("hits_differ")
-           or r.get("trace", {}).get("grid_hits_differ")]
+    bad = [r["n"] for r in res["rows"] if (r.get("max_abs_diff") or 0) > 1e-5
+           or (r.get("grid_max_abs_diff_below_margin") or 0) > 1e-5 or r.get("grid_above_exact")
+           or r.get("trace", {}).get("hits_differ") or r.get("trace", {}).get("grid_hits_differ")]
     if bad:
         print(f"the tapes' values or hits differ from the inlined ones at N={bad}", file=sys.stderr)
         return 1

@@ -56,10 +56,13 @@ from .ops import Union
 from .tape import TapeProgram, _evaluate
 from .tape_compile import MAX_STACK, MIN_CAPACITY, Tape, padded, pow2
 
-#: Grid cells per boxed item (before the cap): about 2 per axis per cube root of the count.
-CELLS_PER_ITEM = 8
+#: Grid cells per boxed item (before the cap): 3 per axis per cube root of the count.
+CELLS_PER_ITEM = 27
 #: Most grid cells.
 MAX_CELLS = 1 << 18
+#: The default margin's most, in cell sizes (of the grid without it): a larger margin keeps more
+#: items per cell, a smaller one makes more, shorter, steps of the march in empty cells.
+CELL_MARGIN = 0.5
 #: Slack of the binning radii for float32 rounding, in cell sizes.
 RADIUS_PAD = 1e-4
 
@@ -68,9 +71,10 @@ class GridTapeProgram(TapeProgram):
     """A body evaluated by the tape kernel, each point over the items of its grid cell only (see
     the module doc for the contract).
 
-    ``margin``: the distance below which values are exact (default
-    :func:`sdfcsg.program.accel.tracing_cutoff` of the body, computed again by :meth:`rebuild`);
-    also the program's ``cutoff``. ``cells_per_item``, ``max_cells``: the grid's resolution.
+    ``margin``: the distance below which values are exact, also the program's ``cutoff``
+    (default: the smaller of :func:`sdfcsg.program.accel.tracing_cutoff` of the items' boxes and
+    :data:`CELL_MARGIN` cells, computed again by :meth:`rebuild`, kept by :meth:`refresh`).
+    ``cells_per_item``, ``max_cells``: the grid's resolution.
 
     The :class:`sdfcsg.program.tape.TapeProgram` interface: call with points,
     :meth:`sdf_albedo`, :meth:`sdf_index`, :meth:`param_values`, :meth:`refresh` after
@@ -106,7 +110,7 @@ class GridTapeProgram(TapeProgram):
         if len(tape.values) >= 1 << 24:
             raise ValueError(f"body: {len(tape.values)} parameter values, more than the tape addresses (2^24)")
         self.body, self.tape, self.items = body, tape, items
-        self.margin = self._margin_arg if self._margin_arg is not None else tracing_cutoff(body)
+        self.margin = self._margin_arg  # (None: set by _bin from the items' boxes)
         self._stack = pow2(stack, self._stack)
         self._points = pow2(tape.max_points, self._points)
         self._value_capacity = pow2(max(len(tape.values), 1), self._value_capacity)
@@ -131,7 +135,7 @@ class GridTapeProgram(TapeProgram):
         pos = np.repeat(off[:-1], n) + (np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n))
         jw = np.full(total, union, dtype=np.uint32)
         ja = np.zeros(total, dtype=np.uint32)
-        src = np.concatenate([np.arange(a, b) for a, b in seg]) if len(seg) else np.zeros(0, np.int64)
+        src = pos - np.repeat(off[:-1] - seg[:, 0], n)
         jw[pos] = words[src]
         ja[pos] = tape.atom_ids[src]
         jw[off[:-1][lone]] |= fused
@@ -148,7 +152,7 @@ class GridTapeProgram(TapeProgram):
     def _bin(self) -> None:
         """The grid of the items' current boxes: per cell its instructions (``code``,
         ``atom_ids``: ``cell_start``, ``cell_end``), and the grid's numbers (``grid``)."""
-        m = self.margin
+        m, body = self.margin, self.body
         memo: dict = {}
         boxes = [bound_box(it, memo) for it in self.items]
         n = len(boxes)
@@ -167,11 +171,14 @@ class GridTapeProgram(TapeProgram):
             b_lo, b_hi = lo[idx].min(axis=0), hi[idx].max(axis=0)
         else:
             alpha, beta, b_lo, b_hi = 1.0, 0.0, np.zeros(3), np.zeros(3)
+        target = min(max(self.cells_per_item * len(idx), 1.0), self.max_cells)
+        if m is None:  # (the boxes' union stands in for body.bounds(): one walk of the tree less)
+            cut = tracing_cutoff(body, (b_lo, b_hi)) if len(idx) else tracing_cutoff(body)
+            m = self.margin = min(cut, max(CELL_MARGIN * _cell_size(b_hi - b_lo, target), 1e-3))
         pad = (m + beta) / alpha
         g_lo, g_hi = b_lo - pad, b_hi + pad
         ext = g_hi - g_lo
-        target = min(max(self.cells_per_item * len(idx), 1.0), self.max_cells)
-        h = max(float(np.prod(ext) / target) ** (1 / 3), float(ext.max()) / 1024, 1e-6)
+        h = _cell_size(ext, target)
         dims = np.maximum(np.ceil(ext / h - 1e-9).astype(np.int64), 1)
         while np.prod(dims) > self.max_cells:
             h *= 1.1
@@ -193,7 +200,8 @@ class GridTapeProgram(TapeProgram):
         if len(loose):  # in every cell, and in the cell of the points outside the grid (ncells)
             cell = np.concatenate([cell, np.repeat(np.arange(ncells + 1), len(loose))])
             item = np.concatenate([item, np.tile(loose, ncells + 1)])
-        order = np.lexsort((item, cell))  # by cell, the items in the body's order
+        # By cell, the items in the body's order (the pairs are in item order but the loose ones).
+        order = np.lexsort((item, cell)) if len(loose) else np.argsort(cell, kind="stable")
         cell, item = cell[order], item[order]
         lens = self._item_len[item]
         per_cell = np.bincount(cell, weights=lens, minlength=ncells + 1).astype(np.int64)
@@ -259,3 +267,9 @@ class GridTapeProgram(TapeProgram):
         s = dr.min(dr.minimum(p - lo, lo + h - p))
         bound = dr.maximum(dr.fma(alpha, dr.maximum(s, 0.0), m), dr.fma(alpha, box_distance(p, b_lo, b_hi), -beta))
         return dr.gather(UInt32, self.cell_start, cell), dr.gather(UInt32, self.cell_end, cell), bound
+
+
+def _cell_size(ext: np.ndarray, cells: float) -> float:
+    """The side of ``cells`` cubes of the volume of a box of sides ``ext`` (at least 1/1024 of the
+    longest side)."""
+    return max(float(np.prod(ext) / cells) ** (1 / 3), float(ext.max()) / 1024, 1e-6)
