@@ -27,7 +27,9 @@ For each N, one subprocess with an empty kernel cache (``DRJIT_CACHE_DIR`` a fre
   inlines the SDF more than once) of ``--rays`` x ``--rays`` parallel rays through the body's box:
   the new structure's first run for the plain program and the tapes (the tapes' kernels compiled
   on another tree before), the run time after (medians) of the plain program, the pruned one,
-  the tapes, the hits compared with the plain program's.
+  the tapes, the hits compared with the plain program's (the plain tape's must be the same; the
+  grid tape's and the pruned evaluator's, lower bounds, march to other stops: a few grazing rays
+  differ).
 
 Results go to ``benchmarks/output/results.json`` under ``"tape"`` (``--write-results``: the
 tracked ``benchmarks/results.json``, other keys kept). Quote the CPU (printed: model and whether
@@ -196,7 +198,9 @@ def _trace(body, other, rays: int, repeats: int, full: bool = True) -> dict:
         for name in got:
             out[f"{name}_hits_differ"] = int(np.sum(got[name] != plain_hits))
         progs.update(inlined=PlainProgram(body), pruned=tracing_sdf(body), tape=TapeProgram(body))
-        hits(progs["pruned"])
+        # (a lower bound's march stops elsewhere than the exact one's: a few grazing rays'
+        # hit tests come out otherwise, for the inlined pruned evaluator too)
+        out["pruned_hits_differ"] = int(np.sum(hits(progs["pruned"]) != plain_hits))
     else:
         out["hits"] = int(got["grid"].sum())
     ts = timed_turns([lambda pr=pr: hits(pr) for pr in progs.values()], max(1, repeats // 2), 1)
@@ -259,7 +263,7 @@ def _row(r: dict) -> str:
 
 TRACE_HEAD = (f"{'N':>5} | new structure s {'tape':>6} {'grid':>6} {'inl':>6} | "
               f"{'inlined s':>9} {'pruned s':>8} {'tape s':>7} {'grid s':>7} {'grid/inl':>8} | "
-              f"{'hits':>6} {'differ tape':>11} {'grid':>5}")
+              f"{'hits':>6} {'differ tape':>11} {'grid':>5} {'pruned':>6}")
 
 
 def _trace_row(r: dict) -> str:
@@ -272,7 +276,7 @@ def _trace_row(r: dict) -> str:
             f"{_v(w('inlined_new_structure'), '>6.3f')} | {_v(t['inlined_s'], '>9.3f')} "
             f"{_v(t['pruned_s'], '>8.3f')} {_v(t['tape_s'], '>7.3f')} {t['grid_s']:>7.3f} "
             f"{_v(t['grid_ratio'], '>7.2f')}x | {t['hits']:>6} {_v(t.get('tape_hits_differ'), '>11d')} "
-            f"{_v(t.get('grid_hits_differ'), '>5d')}")
+            f"{_v(t.get('grid_hits_differ'), '>5d')} {_v(t.get('pruned_hits_differ'), '>6d')}")
 
 
 def main(argv=None) -> int:
@@ -308,7 +312,7 @@ def main(argv=None) -> int:
     print(f"\nwrote {path}")
     bad = [r["n"] for r in res["rows"] if (r.get("max_abs_diff") or 0) > 1e-5
            or (r.get("grid_max_abs_diff_below_margin") or 0) > 1e-5 or r.get("grid_above_exact")
-           or r.get("trace", {}).get("hits_differ") or r.get("trace", {}).get("grid_hits_differ")]
+           or r.get("trace", {}).get("hits_differ")]
     if bad:
         print(f"the tapes' values or hits differ from the inlined ones at N={bad}", file=sys.stderr)
         return 1

@@ -40,6 +40,10 @@ path, inlined. Those derivative kernels are specialised on the tree, as today's;
 kernel is not. The buffer is rebuilt from the nodes' values (:meth:`TapeProgram.refresh`).
 
 Only float32 points (``Array3f``) are evaluated.
+
+Every point runs every instruction. :class:`sdfcsg.program.tape_grid.GridTapeProgram` (the same
+kernel loop, over a range of instructions per point) runs only those of the items near the point,
+with a cutoff (exact below its margin).
 """
 
 from __future__ import annotations

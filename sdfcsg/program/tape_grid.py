@@ -63,7 +63,7 @@ MAX_CELLS = 1 << 18
 #: The default margin's most, in cell sizes (of the grid without it): a larger margin keeps more
 #: items per cell, a smaller one makes more, shorter, steps of the march in empty cells.
 CELL_MARGIN = 0.5
-#: Slack of the binning radii for float32 rounding, in cell sizes.
+#: Slack of the binning radii for float32 rounding, in cell sizes (and 8 ulps of the coordinates).
 RADIUS_PAD = 1e-4
 
 
@@ -184,7 +184,9 @@ class GridTapeProgram(TapeProgram):
             h *= 1.1
             dims = np.maximum(np.ceil(ext / h - 1e-9).astype(np.int64), 1)
         ncells = int(np.prod(dims))
-        r = (m + ab[idx, 1]) / ab[idx, 0] + RADIUS_PAD * h + 1e-6 * pad
+        # (float32 rounding of the lanes' cells and face distances: relative to the coordinates)
+        slack = RADIUS_PAD * h + 8 * float(np.finfo(np.float32).eps) * float(np.max(np.abs([g_lo, g_hi])))
+        r = (m + ab[idx, 1]) / ab[idx, 0] + slack
         i0 = np.clip(np.floor((lo[idx] - r[:, None] - g_lo) / h), 0, dims - 1).astype(np.int64)
         i1 = np.clip(np.floor((hi[idx] + r[:, None] - g_lo) / h), 0, dims - 1).astype(np.int64)
         span = i1 - i0 + 1
