@@ -91,6 +91,15 @@ def test_other_roots_and_unboxed_items(seed):
         _check_contract(GridTapeProgram(body, margin=0.2), body, pts)
 
 
+def test_items_sharing_a_subtree_store_its_parameters_once():
+    part = sc.box((0.5, 0.3, 0.4), name="part") - sc.sphere(0.25, name="hole")
+    body = sc.union(part, part.translate((3.0, 0.0, 0.0)), part.rotate(90.0).translate((0.0, 3.0, 0.0)), name="top")
+    prog = GridTapeProgram(body, margin=0.2)
+    assert len(prog.items) == 3 and sorted(prog.offsets()) == sorted(body.params())
+    assert len(prog.tape.nodes) == 6  # (the box, the sphere, their difference, two translations, the rotation)
+    _check_contract(prog, body, sample_points(body, np.random.default_rng(9), 8000))
+
+
 def test_points_far_outside_the_grid_get_a_bound():
     rng = np.random.default_rng(7)
     body = spread(rng, 10)

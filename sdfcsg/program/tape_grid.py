@@ -12,8 +12,8 @@ kernel for any tree), but each point runs only the instructions of the items nea
   (:func:`sdfcsg.program.bounds.bound_box`: ``f_i(p) >= alpha_i dist(p, B_i) - beta_i``) grown
   by the margin; a cell keeps item ``i`` where ``B_i`` comes within ``(m + beta_i) / alpha_i`` of
   it (per axis), and its instructions are its items' segments, each combined by a hard union
-  with the value below (numpy, vectorised: building is a few array operations per item, not a
-  Python loop over cells);
+  with the value below (numpy: one box per item, then array operations over all items and
+  cells, no Python loop over cells);
 * at ``p``: the lane's cell (outside the grid, a cell of the unboxed items only), the loop over
   that cell's instructions, starting from the lower bound ``b(p)`` of the dropped items below
   them: ``g = min(b, f_kept)``.
@@ -102,7 +102,7 @@ class GridTapeProgram(TapeProgram):
             raise TypeError(f"body: expected an sdfcsg node, got {type(body).__name__}")
         items = union_items(body) if isinstance(body, Union) and not body.smooth else [body]
         tape = Tape(body, items)
-        # One value below every segment (the bound), and one for the segments' joins.
+        # One value more than a segment needs: the one below it (the bound, then the union so far).
         stack = tape.max_stack + 1
         if stack > MAX_STACK or tape.max_points > MAX_STACK:
             raise ValueError(f"body: the tape needs a stack of {max(stack, tape.max_points)} values per "
@@ -144,10 +144,9 @@ class GridTapeProgram(TapeProgram):
     def refresh(self) -> None:
         """Re-fill the parameter buffer from the nodes' current values (after ``set_params``) and
         bin the cells again (the boxes move); no new kernel while the capacities hold."""
-        with PARAMS_LOCK:
-            values = self.tape.read_values()
-        self._fill(values)
-        self._bin()
+        with PARAMS_LOCK:  # (the values and the boxes of one state of the parameters)
+            self._fill(self.tape.read_values())
+            self._bin()
 
     def _bin(self) -> None:
         """The grid of the items' current boxes: per cell its instructions (``code``,
