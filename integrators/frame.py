@@ -15,8 +15,10 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from sdfcsg.backend import Array3f
 from sdfcsg.program import accel, atoms
 from sdfcsg.program.nodes import cached
+from sdfcsg.program.tape import TapeProgram
 from sdfcsg.tracer import trace
 
 from .csg_shape import BOUNDS_PAD, shape_index
@@ -30,6 +32,109 @@ GRAD_BOXES_FILL = 0.5
 UNBOUNDED_DIAGONAL = 1e5
 #: Bodies must span at least this many float32 ulps of their coordinates (see :func:`precision_floors`).
 PRECISION_CELLS = 256
+
+
+#: The structure-independent evaluator's class: the one place that names it, so that a variant
+#: with the same interface (``cls(body)``, ``rebuild``, ``refresh``, ``param_values``, ``sdf_albedo``,
+#: ``sdf_index``, called with points, cutoff ignored) can replace it.
+TAPE_PROGRAM = TapeProgram
+#: Values of the integrator's ``evaluator`` property.
+EVALUATORS = ("auto", "inlined", "tape")
+
+
+class EvaluatorPolicy:
+    """Which evaluator traces and shades a body: the structure-independent tape
+    (:data:`TAPE_PROGRAM`: one kernel for every tree, so a new structure's first frame needs no
+    LLVM compile, but slower frames) or the inlined kernels (compiled per structure, faster).
+
+    ``"tape"`` / ``"inlined"``: always that one. ``"auto"``: the tape for a structure's first
+    :attr:`STABLE_FRAMES` frames (counted per body node: a structural edit makes a new one) and for
+    bodies of more than :attr:`TAPE_ATOMS` atoms (whose inlined kernels take minutes to compile);
+    the inlined kernels once the structure has been stable that long, and for bodies with gradients
+    (their derivative kernels are specialised on the tree anyway)."""
+
+    #: Frames of one structure that "auto" traces with the tape before it compiles the inlined kernels.
+    STABLE_FRAMES = 16
+    #: Bodies with more atoms than this stay on the tape under "auto".
+    TAPE_ATOMS = 256
+
+    def __init__(self, mode: str):
+        if mode not in EVALUATORS:
+            raise ValueError(f"evaluator: expected one of {', '.join(map(repr, EVALUATORS))}, got {mode!r}")
+        self.mode = mode
+
+    def use_tape(self, body, grad: bool) -> bool:
+        """Whether this frame of ``body`` uses the tape (counts the frame under "auto")."""
+        if self.mode != "auto":
+            return self.mode == "tape"
+        if grad:
+            return False
+        seen = body._memo.get(("evaluator_frames", id(body)), 0)
+        body._memo[("evaluator_frames", id(body))] = seen + 1
+        return seen < self.STABLE_FRAMES or _atoms(body) > self.TAPE_ATOMS
+
+
+def _atoms(body) -> int:
+    k = ("atom_count", id(body))
+    n = body._memo.get(k)
+    if n is None:
+        n = body._memo[k] = atoms.atom_count(body)
+    return n
+
+
+def tape_sdf(body, values, key) -> "TapeSDF":
+    """The body's :data:`TAPE_PROGRAM` (as a :class:`TapeSDF`), kept with the node (built for its
+    structure: children are fixed at construction), its parameter buffer refreshed when a
+    parameter changed."""
+    sdf = body.__dict__.get("_tape_program")
+    if sdf is None or sdf.prog.body is not body or type(sdf.prog) is not TAPE_PROGRAM:
+        sdf = body.__dict__["_tape_program"] = TapeSDF(TAPE_PROGRAM(body))
+    body.subtree_memo("tape_refresh", sdf.prog.refresh, values, key)
+    return sdf
+
+
+def tape_buffers(prog, values) -> list:
+    """The variables a tape's kernels read besides the body's parameters ``values`` (its
+    ``param_values()`` lists those first)."""
+    return prog.param_values()[len(values):]
+
+
+class TapeSDF:
+    """A tape program as the frame's evaluator: Mitsuba's points (``mi.Point3f``) taken as the
+    ``Array3f`` the tape evaluates; everything else is the program's."""
+
+    cutoff = None
+    prunes = False
+
+    def __init__(self, prog):
+        self.prog = prog
+
+    def __getattr__(self, name):
+        return getattr(self.prog, name)
+
+    def __call__(self, p, cutoff=None):
+        return self.prog(Array3f(p))
+
+    def distance(self, p, cutoff=None):
+        return self.prog(Array3f(p))
+
+    def sdf_albedo(self, p, cutoff=None):
+        return self.prog.sdf_albedo(Array3f(p))
+
+    def sdf_index(self, p, cutoff=None, albedo=False):
+        return self.prog.sdf_index(Array3f(p), albedo=albedo)
+
+    def cast(self, *args, **kw):
+        return None
+
+
+def tape_layout(prog) -> tuple:
+    """What a tape's kernels depend on besides the node types: its class, its buffers' sizes
+    (capacities) and its stack sizes. Equal for a new structure within those capacities, whose
+    recorded frames then replay with the new buffers."""
+    prog = getattr(prog, "prog", prog)
+    return (type(prog).__name__, tuple(dr.width(v) for v in tape_buffers(prog, prog.body.param_values())),
+            getattr(prog, "_stack", None), getattr(prog, "_points", None))
 
 
 @dataclass(eq=False)
@@ -49,6 +154,7 @@ class BodyFrame:
     vars: list  #: the pruning boxes' variables
     grad_boxes: list | None = None  #: bounds of the atoms with gradients (see :func:`grad_boxes`)
     attached: bool = False  #: per sample() call: derivatives wanted from this body
+    tape: bool = False  #: ``sdf`` is a structure-independent tape (:data:`TAPE_PROGRAM`)
     _att: object = None
 
     def attached_sdf(self):
@@ -219,6 +325,11 @@ def body_frame(integ, st, i, body, proxy) -> BodyFrame:
     lo, hi = np.asarray(bounds[0]), np.asarray(bounds[1])
     box = body.subtree_memo("frame_box", lambda: trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD), values, key)
     nonempty, grad = bool(np.all(lo <= hi)), body.grad_enabled(values)
+    if integ.evaluator_policy.use_tape(body, grad):
+        # Exact everywhere (no cutoff), and no structure- or bounds-derived literal in its kernels.
+        sdf = tape_sdf(body, values, key)
+        return BodyFrame(body, proxy, (lo, hi), box, nonempty, grad, sdf, sdf, None, sdf.sdf_albedo,
+                         tape_buffers(sdf.prog, values), attached=grad, tape=True)
     if not integ.prune:
         return BodyFrame(body, proxy, (lo, hi), box, nonempty, grad, body.distance, body.distance, None,
                          body.sdf_albedo, [], attached=grad)
@@ -279,7 +390,9 @@ def frame_state(frame) -> list:
     """The Dr.Jit variables a prepared frame reads (the inputs of a frozen render)."""
     out = list(frame.union_box or ())
     for q in frame.bodies:
-        out += q.body.param_values() + list(q.box) + q.vars
+        # (A tape's kernels read its buffers, not the parameters, unless derivatives are wanted:
+        # a new structure of the same capacities is then the same list of inputs.)
+        out += ([] if q.tape and not q.grad else q.body.param_values()) + list(q.box) + q.vars
         for b in q.grad_boxes or ():
             out += list(b)
     return out

@@ -41,6 +41,15 @@
    - ``shape_id=key`` pairs naming the scene's ``sdfcsg_body`` shapes (``sdfcsg.render.scene_dict``
      fills it in). Without it the bodies are found when the scene is first rendered, so their
      parameters only show in ``mi.traverse`` after that.
+ * - evaluator
+   - |string|
+   - How bodies are evaluated: ``"inlined"``, kernels with the tree's formulas inlined (compiled
+     per structure: fast frames, a compile after every structural edit); ``"tape"``, the
+     structure-independent evaluator (``sdfcsg.program.tape``: one kernel for every tree, so a
+     new structure's first frame needs no new LLVM compile; slower frames; ``prune`` and ``cast``
+     do not apply); ``"auto"``, the renderer's choice (``frame.EvaluatorPolicy``: the tape for a
+     structure's first frames and for bodies too large to inline, the inlined kernels once the
+     structure is stable and for bodies with gradients). Default: ``"auto"``.
  * - prune
    - |bool|
    - Trace with the pruned evaluator (``sdfcsg.program.accel``: far subtrees are skipped, same image up to
@@ -91,7 +100,7 @@ from sdfcsg.tracer import visibility
 from . import mitsuba_fork
 from .csg_shape import lookup_body, proxies_in, shape_index
 from .edits import EditInput, edit_margin
-from .frame import Frame, frame_state, state_of, structure
+from .frame import EVALUATORS, EvaluatorPolicy, Frame, frame_state, state_of, structure, tape_layout
 from .frame import prepare_frame as _prepare_frame
 from .shading import env_radiance, shade, shading_lanes
 from .silhouette import silhouette_apply, silhouette_bands
@@ -160,6 +169,13 @@ def _bool_prop(props, name, default):
     return v
 
 
+def _choice_prop(props, name, default, choices):
+    v = props.get(name, default)
+    if v not in choices:
+        raise ValueError(f"{name}: must be one of {', '.join(map(repr, choices))}, got {v!r}")
+    return v
+
+
 def _bodies_prop(props):
     text = props.get("bodies", "")
     out = []
@@ -195,6 +211,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         self.prune = _bool_prop(props, "prune", True)
         self.shading = _bool_prop(props, "shading", True)
         self.cast = _bool_prop(props, "cast", True)
+        self.evaluator = _choice_prop(props, "evaluator", "auto", EVALUATORS)
+        self.evaluator_policy = EvaluatorPolicy(self.evaluator)
 
     # -- lengths floored by the float32 resolution of the frame ---------------------------------
     def _length(self, name):
@@ -243,7 +261,7 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
 
     def to_string(self):
         return (f"SphereTracer[bodies={[s for s, _, _ in self.bodies]}, max_steps={self.max_steps}, "
-                f"eps={self.eps}, aovs={self.aovs}]")
+                f"eps={self.eps}, aovs={self.aovs}, evaluator={self.evaluator!r}]")
 
     # -- frames -----------------------------------------------------------------------------------
     def _bind(self, scene):
@@ -285,7 +303,10 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                     self.ao_strength, self.shadow_softness, self.shadow_max_steps, self.shadow_bias,
                     tuple(self.background or ()), tuple(self.aovs), self.prune, self.shading, self.cast,
                     frame.image)
-        return settings + tuple((id(q.body), structure(q.body)) for q in frame.bodies)
+        # A tape's kernels depend on its capacities, not on the tree: a new structure within them
+        # replays the recorded frame with the new buffers.
+        return settings + tuple(("tape", tape_layout(q.sdf)) if q.tape and not q.grad else (id(q.body), structure(q.body))
+                                for q in frame.bodies)
 
     def edit_margin(self) -> float:
         """How far outside a changed region pixels of the prepared frame can change

@@ -44,7 +44,8 @@ def _save_failure(output_dir, name, actual, reference):
                                          ("ao_samples", -1), ("ao_strength", -0.5), ("shadow_softness", -1.0),
                                          ("shadow_max_steps", 0), ("aovs", "depth,colour"),
                                          ("background", [1.0, 2.0]), ("bodies", "nokey"), ("cast", "maybe"),
-                                         ("max_steps", 2**40), ("shadow_max_steps", 2**17), ("ao_samples", 10**6)])
+                                         ("max_steps", 2**40), ("shadow_max_steps", 2**17), ("ao_samples", 10**6),
+                                         ("evaluator", "fast"), ("evaluator", True)])
 def test_bad_plugin_parameters_name_the_property(name, value):
     with pytest.raises(Exception, match=name):
         mi.load_dict({"type": "sdfcsg", name: value})
@@ -668,3 +669,130 @@ def test_preparing_a_frame_launches_no_kernel():
         dr.set_flag(dr.JitFlag.KernelHistory, False)
         integ.end_frame()
     assert kernels == []
+
+
+# ---------------------------------------------------------------------------------------------
+# The ``evaluator`` property: the structure-independent tape against the inlined kernels
+# ---------------------------------------------------------------------------------------------
+
+def _jit_kernels(f):
+    """``(f(), [(hash, cache hit)])`` of the JIT kernels that ``f`` launches (as tests/test_tape.py)."""
+    was = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()
+        out = f()
+        h = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, was)
+    return out, [(k["hash"], bool(k["cache_hit"])) for k in h]
+
+
+def _tape_test_body(seed, n=6):
+    from csg_random import random_tree
+
+    return random_tree(np.random.default_rng(seed), n, hard_only=False)
+
+
+@pytest.mark.parametrize("seed", [3, 8])
+def test_tape_and_inlined_images_agree(seed, output_dir):
+    body = _tape_test_body(seed)
+    lo, hi = body.bounds()
+    c = 0.5 * (lo + hi)
+    cam = sc.Camera(origin=tuple(c + (0.0, -2.5 * float(np.max(hi - lo)), 0.6)), target=tuple(c), up=(0, 0, 1), fov=40)
+    kw = dict(camera=cam, resolution=RES, spp=1)
+    imgs = {}
+    for ev in ("inlined", "tape"):
+        integ = {"evaluator": ev, "aovs": "depth,normal"}
+        scene = mi.load_dict(_centre_sampler(scene_dict(body, integrator=integ, **kw)))
+        imgs[ev] = np.asarray(mi.render(scene, spp=1))
+        frame = scene.integrator().prepare_frame(scene)
+        try:  # each traced its own way
+            assert frame.bodies[0].tape == (ev == "tape")
+        finally:
+            scene.integrator().end_frame()
+    a, b = imgs["tape"], imgs["inlined"]
+    depth_a, depth_b = a[..., 3], b[..., 3]
+    # The same stops up to the march's threshold (eps t; 4 of them for the retries' restarts);
+    # rays grazing a surface within it may stop on either side: a few pixels at most.
+    tol = 4.0 * 1e-4 * np.maximum(depth_b, 1.0) + 1e-5
+    far = np.abs(depth_a - depth_b) > tol
+    off = np.abs(a - b).max(axis=-1) > 1e-3
+    if far.mean() > 0.01 or off.mean() > 0.01:
+        _save_failure(output_dir, f"tape_vs_inlined_{seed}", a[..., :3], b[..., :3])
+    assert (depth_b > 0).mean() > 0.05  # the body is in view
+    assert far.mean() <= 0.01, f"{far.sum()} pixels' depths differ by more than the march's threshold"
+    assert off.mean() <= 0.01, f"{off.sum()} pixels differ by more than 1e-3"
+
+
+@pytest.mark.parametrize("aov", [None, "depth"])
+def test_a_new_structure_on_the_tape_compiles_no_kernel(aov):
+    # A structure's first frame with the tape runs only kernels that another tree's frame ran
+    # (by hash: the on-disk kernel cache makes "cache hits" of compiled ones too); the inlined
+    # kernels of the same new structure are new ones (so the test can tell them apart). Fixed
+    # clip planes and a point light: Mitsuba bakes the derived clip planes and a directional
+    # light's scene bounding sphere into its kernels (the scene's, not the integrator's).
+    first, second = _tape_test_body(21, 5), _tape_test_body(22, 9)
+    cam = sc.Camera(origin=(0, -6, 1), target=(0, 0, 0), up=(0, 0, 1), near_clip=0.01, far_clip=100.0)
+    lights = [{"type": "constant", "radiance": {"type": "rgb", "value": [0.2, 0.22, 0.25]}},
+              {"type": "point", "position": [3.0, -4.0, 5.0], "intensity": {"type": "rgb", "value": [40.0, 40.0, 40.0]}}]
+    kw = dict(camera=cam, resolution=(32, 32), spp=1, aov=aov, lights=lights)
+    _, ks_first = _jit_kernels(lambda: render(first, integrator={"evaluator": "tape"}, **kw))
+    seen = {h for h, _ in ks_first}
+    img, ks = _jit_kernels(lambda: render(second, integrator={"evaluator": "tape"}, **kw))
+    assert ks and {h for h, _ in ks} <= seen, f"{len({h for h, _ in ks} - seen)} new kernels"
+    ref, ks_inl = _jit_kernels(lambda: render(second, integrator={"evaluator": "inlined"}, **kw))
+    assert {h for h, _ in ks_inl} - seen
+    assert np.abs(img - ref).max(axis=-1).mean() < 0.01
+
+
+def test_a_recorded_tape_frame_replays_with_the_new_buffer():
+    # New parameter values re-fill the tape's buffer (a new variable): the recorded frame must
+    # replay reading it, not the buffer it was recorded with.
+    import sdfcsg.frozen as frozen
+
+    first = sc.sphere(0.7, center=(-0.3, 0.0, 0.0), name="ball") | sc.box(0.6, center=(0.3, 0.0, 0.2), name="cube")
+    scene = _load(first, integrator={"evaluator": "tape", "aovs": "depth"})
+    frozen.render_frame(scene, spp=1)
+    first.set_params({"ball.radius": 0.6})
+    a = np.asarray(frozen.render_frame(scene, spp=1))  # (a second call can record once more)
+    n = frozen.recordings(scene)
+    first.set_params({"ball.radius": 0.9, "cube.center": (0.5, 0.0, -0.1)})
+    b = np.asarray(frozen.render_frame(scene, spp=1))
+    assert frozen.recordings(scene) == n  # replayed, not recorded again
+    fresh = np.asarray(mi.render(_load(first, integrator={"evaluator": "tape", "aovs": "depth"}), spp=1))
+    assert np.abs(a - fresh).max() > 0.1
+    np.testing.assert_allclose(b, fresh, atol=1e-5)
+
+
+def test_auto_traces_a_new_structure_with_the_tape_then_inlines_it():
+    from sdfcsg.integrators.frame import EvaluatorPolicy
+
+    body = _tape_test_body(41, 4)
+    scene = _load(body)  # evaluator "auto", the default
+    integ = scene.integrator()
+    kinds = []
+    for _ in range(EvaluatorPolicy.STABLE_FRAMES + 2):
+        frame = integ.prepare_frame(scene)
+        kinds.append(frame.bodies[0].tape)
+        integ.end_frame()
+    assert kinds == [True] * EvaluatorPolicy.STABLE_FRAMES + [False] * 2
+
+
+def test_tape_gradients_match_the_inlined_ones():
+    # With gradients the tape gives the values and the deciding atoms, the atoms' formulas the
+    # derivatives: the same gradients as the inlined evaluator's (same seed, same samples).
+    grads = {}
+    for ev in ("inlined", "tape"):
+        body = sc.sphere(0.8, center=(0.1, 0.0, 0.0), name="ball") - sc.box(0.5, center=(0.4, -0.5, 0.2), name="cut")
+        scene = _load(body, integrator={"evaluator": ev})
+        params = mi.traverse(scene)
+        keys = [param_key("ball.center"), param_key("cut.size"), param_key("ball.albedo")]
+        for k in keys:
+            dr.enable_grad(params[k])
+        params.update()
+        img = mi.render(scene, params, spp=1, seed=3)
+        dr.backward(dr.mean(img[:, :32, :]) - dr.mean(img[32:, :, :]))
+        grads[ev] = np.concatenate([np.array(dr.grad(params[k])).ravel() for k in keys])
+    assert np.abs(grads["inlined"]).max() > 1e-4
+    np.testing.assert_allclose(grads["tape"], grads["inlined"], rtol=1e-3, atol=1e-5)
