@@ -305,8 +305,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
                     frame.image)
         # A tape's kernels depend on its capacities, not on the tree: a new structure within them
         # replays the recorded frame with the new buffers.
-        return settings + tuple(("tape", tape_layout(q.sdf)) if q.tape and not q.grad else (id(q.body), structure(q.body))
-                                for q in frame.bodies)
+        return settings + tuple(("tape", tape_layout(q.sdf)) if q.tape and not q.grad
+                                else (id(q.body), structure(q.body)) for q in frame.bodies)
 
     def edit_margin(self) -> float:
         """How far outside a changed region pixels of the prepared frame can change

@@ -24,9 +24,10 @@ def _body():
         0.25, center=(0.2, 0.3, 0.9), name="ball")
 
 
-def _scene(body, lights=(SUN, SKY), aov=None, **film):
+def _scene(body, lights=(SUN, SKY), aov=None, integrator=None, **film):
     mi = mitsuba()
-    d = scene_dict(body, camera=CAM, resolution=RES, spp=1, aov=aov, lights=[dict(x) for x in lights])
+    d = scene_dict(body, camera=CAM, resolution=RES, spp=1, aov=aov, lights=[dict(x) for x in lights],
+                   integrator=integrator)
     d["sensor"]["film"].update(film)
     return mi.load_dict(d)
 
@@ -262,3 +263,52 @@ def test_gradients_enabled_give_plain_frames(variant):
     got = np.array(view.render())
     assert view.incremental is False
     assert got.shape == (RES[1], RES[0], 3)
+
+
+@pytest.mark.parametrize("aov", [None, "depth"])
+def test_tape_edits_match_fresh_renders(variant, aov):
+    body = _body()
+    scene = _scene(body, aov=aov, integrator={"evaluator": "tape"})
+    view = EditView(scene)
+    view.render()
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        c = np.array([0.2, 0.3, 0.9]) + rng.normal(0.0, 0.08, 3)
+        body.set_params({"ball.center": c.tolist()})
+        _check(view, scene, incremental=True, max_fraction=0.6)
+
+
+def _kernel_hashes(f):
+    was = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()
+        out = f()
+        return out, {k["hash"] for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT}
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, was)
+
+
+def test_a_structural_edit_shows_its_first_frame_without_a_new_kernel(variant):
+    # By default ("auto"), a new structure's frames use the tape: after an edit that adds a part
+    # (a new body, a new scene, as the editor loads it), the view's first frame runs only kernels
+    # that the previous structure's frames ran, and it is the fresh render of the new body.
+    cam = sc.Camera(origin=(3.2, -2.6, 2.4), target=(0.0, 0.0, -0.2), fov=45, near_clip=0.01, far_clip=50.0)
+
+    def scene_of(body):
+        mi = mitsuba()
+        return mi.load_dict(scene_dict(body, camera=cam, resolution=RES, spp=1, lights=[dict(SUN), dict(SKY)]))
+
+    body = _body()
+    view = EditView(scene_of(body))
+    _, seen = _kernel_hashes(lambda: np.array(view.render()))
+    body.set_params({"ball.center": [0.1, 0.3, 0.9]})
+    _, more = _kernel_hashes(lambda: np.array(view.render()))  # (the incremental frame's kernels)
+    seen |= more
+    edited = body | sc.sphere(0.2, center=(-0.4, -0.3, -0.3), name="bead")  # inside the bounds
+    scene = scene_of(edited)
+    got, new = _kernel_hashes(lambda: np.array(EditView(scene).render()))
+    assert new and new <= seen, f"{len(new - seen)} new kernels"
+    want = np.array(render_frame(scene_of(edited), spp=1, seed=0))
+    np.testing.assert_allclose(got, want, rtol=1e-3, atol=1e-3)
+    assert np.abs(got - np.array(render_frame(scene_of(body), spp=1, seed=0))).max() > 0.05  # the bead shows

@@ -735,7 +735,8 @@ def test_a_new_structure_on_the_tape_compiles_no_kernel(aov):
     first, second = _tape_test_body(21, 5), _tape_test_body(22, 9)
     cam = sc.Camera(origin=(0, -6, 1), target=(0, 0, 0), up=(0, 0, 1), near_clip=0.01, far_clip=100.0)
     lights = [{"type": "constant", "radiance": {"type": "rgb", "value": [0.2, 0.22, 0.25]}},
-              {"type": "point", "position": [3.0, -4.0, 5.0], "intensity": {"type": "rgb", "value": [40.0, 40.0, 40.0]}}]
+              {"type": "point", "position": [3.0, -4.0, 5.0],
+               "intensity": {"type": "rgb", "value": [40.0, 40.0, 40.0]}}]
     kw = dict(camera=cam, resolution=(32, 32), spp=1, aov=aov, lights=lights)
     _, ks_first = _jit_kernels(lambda: render(first, integrator={"evaluator": "tape"}, **kw))
     seen = {h for h, _ in ks_first}
