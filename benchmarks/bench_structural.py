@@ -85,7 +85,7 @@ def one(n: int, evaluator: str, size: int, repeats: int, avx2: bool = False) -> 
     out = {"n": n, "evaluator": evaluator, "size": size, "warm": {"wall_s": wall, "llvm_s": llvm, "compiled": k}}
     rng = np.random.default_rng(7)
     edits, seconds = [], []
-    for i in range(repeats):
+    for _ in range(repeats):
         p = rng.uniform(lo + 0.25 * (hi - lo), hi - 0.25 * (hi - lo))
         s = 0.05 * float(np.min(hi - lo))
 
