@@ -23,7 +23,7 @@ ROOT = os.path.dirname(HERE)
 RESULTS = os.path.join(HERE, "results.json")
 #: The files whose tables this script writes, and the tables each holds.
 FILES = {os.path.join(ROOT, "README.md"): ("readme",),
-         os.path.join(HERE, "README.md"): ("perf", "targets", "editor", "mesh")}
+         os.path.join(HERE, "README.md"): ("perf", "targets", "editor", "mesh", "structural")}
 #: Frames of the holes/extra comparison against the mesh (``bench_perf.MASK_FRAMES``).
 MASK_FRAMES = 4
 
@@ -199,7 +199,33 @@ def mesh(res: dict, depth: int = 7) -> list[str]:
             _table(["body", "edge distance, cells: mean; max", "faces", "parts (exact)", "volume error", "time"], rows))
 
 
-GENERATORS = {"readme": readme, "perf": perf, "targets": targets, "editor": editor, "mesh": mesh}
+def structural(res: dict) -> list[str]:
+    """``bench_structural.py``: a structural edit to its finished frame, tape against inlined
+    (the runs on the host's code and with ``--avx2``, where present)."""
+    out = []
+    for key, code in (("structural", "host code"), ("structural_avx2", "AVX2 code (`--avx2`)")):
+        r = res.get(key)
+        if r is None:
+            continue
+        m = r["machine"]
+        cpu = f"{m['model']}, {m['cpus']} cores{', AVX-512' if m.get('avx512f') else ''}"
+        rows = []
+        for row in r["rows"]:
+            if "timeout_s" in row:
+                rows.append([str(row["n"]), row["evaluator"], f"> {_ms(row['timeout_s'])} (timed out)", "-", "-", "-"])
+                continue
+            e = row["edit"]
+            rows.append([str(row["n"]), row["evaluator"], _ms(e["wall_s"]), _ms(e["llvm_s"]), f"{e['compiled']:.0f}",
+                         _ms(row["second_s"])])
+        out += ([f"`bench_structural.py`, {r['size']}x{r['size']}, 1 spp, EditView frames, {code}, {cpu}; "
+                 f"medians of {r['repeats']}, empty kernel cache:", ""] +
+                _table(["N", "evaluator", "edit to finished frame", "LLVM", "kernels compiled", "next frame"], rows)
+                + [""])
+    return out[:-1] if out else ["(no `bench_structural.py` results)"]
+
+
+GENERATORS = {"readme": readme, "perf": perf, "targets": targets, "editor": editor, "mesh": mesh,
+              "structural": structural}
 
 
 def generate(res: dict) -> dict[str, str]:

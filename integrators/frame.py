@@ -47,14 +47,17 @@ class EvaluatorPolicy:
     (:data:`TAPE_PROGRAM`: one kernel for every tree, so a new structure's first frame needs no
     LLVM compile, but slower frames) or the inlined kernels (compiled per structure, faster).
 
-    ``"tape"`` / ``"inlined"``: always that one. ``"auto"``: the tape for a structure's first
-    :attr:`STABLE_FRAMES` frames (counted per body node: a structural edit makes a new one) and for
-    bodies of more than :attr:`TAPE_ATOMS` atoms (whose inlined kernels take minutes to compile);
-    the inlined kernels once the structure has been stable that long, and for bodies with gradients
-    (their derivative kernels are specialised on the tree anyway)."""
+    ``"tape"`` / ``"inlined"``: always that one. ``"auto"``: the tape for the first
+    :attr:`STABLE_FRAMES` interactive frames of a structure (``sdfcsg.incremental.EditView``'s,
+    the editor's; counted per body node: a structural edit makes a new one) and for bodies of
+    more than :attr:`TAPE_ATOMS` atoms (whose inlined kernels take minutes to compile); the
+    inlined kernels for other frames (``mi.render``, ``sc.render``, once an interactive structure
+    is stable) and for bodies with gradients (their derivative kernels are specialised on the
+    tree anyway)."""
 
-    #: Frames of one structure that "auto" traces with the tape before it compiles the inlined kernels.
-    STABLE_FRAMES = 16
+    #: Interactive frames of one structure that "auto" traces with the tape before it compiles the
+    #: inlined kernels (the tape's frames are slower: few).
+    STABLE_FRAMES = 8
     #: Bodies with more atoms than this stay on the tape under "auto".
     TAPE_ATOMS = 256
 
@@ -63,15 +66,19 @@ class EvaluatorPolicy:
             raise ValueError(f"evaluator: expected one of {', '.join(map(repr, EVALUATORS))}, got {mode!r}")
         self.mode = mode
 
-    def use_tape(self, body, grad: bool) -> bool:
-        """Whether this frame of ``body`` uses the tape (counts the frame under "auto")."""
+    def use_tape(self, body, grad: bool, interactive: bool) -> bool:
+        """Whether this frame of ``body`` uses the tape (counts an interactive frame under "auto")."""
         if self.mode != "auto":
             return self.mode == "tape"
         if grad:
             return False
-        seen = body._memo.get(("evaluator_frames", id(body)), 0)
-        body._memo[("evaluator_frames", id(body))] = seen + 1
-        return seen < self.STABLE_FRAMES or _atoms(body) > self.TAPE_ATOMS
+        if _atoms(body) > self.TAPE_ATOMS:
+            return True
+        if not interactive:
+            return False
+        seen = body._memo.get(("interactive_frames", id(body)), 0)
+        body._memo[("interactive_frames", id(body))] = seen + 1
+        return seen < self.STABLE_FRAMES
 
 
 def _atoms(body) -> int:
@@ -199,6 +206,7 @@ class IntegratorState:
     derivative_only: bool = False  #: inside render_backward / render_forward
     frozen: dict = field(default_factory=dict)  #: kind -> dr.freeze function (sdfcsg.frozen)
     frozen_finalizer: bool = False  #: sdfcsg.frozen parks ``frozen`` when the integrator dies
+    interactive: bool = False  #: frames of an edit loop (SphereTracer.interactive_frames)
     keys: dict = field(default_factory=dict)  #: frame key -> int (sdfcsg.frozen.frame_int)
     key_count: int = 0  #: the next int of ``keys``
 
@@ -325,7 +333,7 @@ def body_frame(integ, st, i, body, proxy) -> BodyFrame:
     lo, hi = np.asarray(bounds[0]), np.asarray(bounds[1])
     box = body.subtree_memo("frame_box", lambda: trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD), values, key)
     nonempty, grad = bool(np.all(lo <= hi)), body.grad_enabled(values)
-    if integ.evaluator_policy.use_tape(body, grad):
+    if integ.evaluator_policy.use_tape(body, grad, st.interactive):
         # Exact everywhere (no cutoff), and no structure- or bounds-derived literal in its kernels.
         sdf = tape_sdf(body, values, key)
         return BodyFrame(body, proxy, (lo, hi), box, nonempty, grad, sdf, sdf, None, sdf.sdf_albedo,

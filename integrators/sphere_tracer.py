@@ -48,8 +48,9 @@
      structure-independent evaluator (``sdfcsg.program.tape``: one kernel for every tree, so a
      new structure's first frame needs no new LLVM compile; slower frames; ``prune`` and ``cast``
      do not apply); ``"auto"``, the renderer's choice (``frame.EvaluatorPolicy``: the tape for a
-     structure's first frames and for bodies too large to inline, the inlined kernels once the
-     structure is stable and for bodies with gradients). Default: ``"auto"``.
+     structure's first frames in an edit loop, ``sdfcsg.EditView`` and the editor, and for
+     bodies too large to inline; the inlined kernels for other frames, once the structure is
+     stable and for bodies with gradients). Default: ``"auto"``.
  * - prune
    - |bool|
    - Trace with the pruned evaluator (``sdfcsg.program.accel``: far subtrees are skipped, same image up to
@@ -90,6 +91,7 @@ through its taps.
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import drjit as dr
@@ -286,6 +288,17 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         st.frame = None
         st.frame = _prepare_frame(self, scene, self._bind(scene))
         return st.frame
+
+    @contextlib.contextmanager
+    def interactive_frames(self):
+        """Frames prepared inside are an edit loop's (``sdfcsg.incremental.EditView``): with
+        ``evaluator="auto"`` a new structure's first ones use the tape (``frame.EvaluatorPolicy``)."""
+        st = state_of(self)
+        was, st.interactive = st.interactive, True
+        try:
+            yield
+        finally:
+            st.interactive = was
 
     def end_frame(self) -> None:
         """Forget the prepared frame (the next render prepares its own)."""

@@ -108,7 +108,8 @@ def compile_notice(kind: str, integ, frame) -> None:
     kind of frame), so a first frame that takes minutes is not a silent hang."""
     from .program.atoms import atom_count
 
-    n = sum(atom_count(q.body) for q in frame.bodies)
+    # (Bodies traced by the tape, ``evaluator``, compile no kernel of their structure.)
+    n = sum(atom_count(q.body) for q in frame.bodies if not getattr(q, "tape", False))
     if n < COMPILE_NOTICE_PRIMITIVES:
         return
     fk, nb = integ.frame_key(), len(frame.bodies)

@@ -62,7 +62,9 @@ class EditView:
     set-ups this does not cover (a film other than a box-filtered ``hdrfilm`` whose size is a
     multiple of 4, area emitters, gradients enabled on a body parameter), which render through
     :func:`sdfcsg.frozen.render_frame`. With an RGB(A) film its frames leave the scene's film as
-    it was (the image is what :meth:`render` returns).
+    it was (the image is what :meth:`render` returns). Its frames are interactive: with the
+    integrator's ``evaluator="auto"`` (the default) a new structure's first ones are traced by the
+    structure-independent tape, which needs no new compile (``sdfcsg.integrators.frame.EvaluatorPolicy``).
     """
 
     def __init__(self, scene, seed: int = 0):
@@ -98,12 +100,14 @@ class EditView:
         """The next frame, as a Dr.Jit tensor like ``mi.render``'s."""
         with frozen.PARAMS_LOCK:  # against renders and set_params from other threads
             scene, integ = self.scene, self.scene.integrator()
-            with frozen.prepared(integ, scene) as frame:
-                if self._supported(integ, frame):
-                    return self._render(integ, frame)
-            self._state = self._mask = None
-            self.incremental = False
-            return frozen.render_frame(scene, spp=1, seed=self.seed)
+            # (Edit-loop frames: "auto" shows a new structure's first ones without a new compile.)
+            with integ.interactive_frames():
+                with frozen.prepared(integ, scene) as frame:
+                    if self._supported(integ, frame):
+                        return self._render(integ, frame)
+                self._state = self._mask = None
+                self.incremental = False
+                return frozen.render_frame(scene, spp=1, seed=self.seed)
 
     # -- internals -------------------------------------------------------------------------------
     def _supported(self, integ, frame) -> bool:

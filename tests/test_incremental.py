@@ -13,6 +13,8 @@ from sdfcsg.render import mitsuba, render_frame, scene_dict
 CAM = sc.Camera(origin=(3.2, -2.6, 2.4), target=(0.0, 0.0, -0.2), fov=45)
 RES = (64, 48)
 SUN = {"type": "directional", "direction": [-0.2, 0.1, -1.0], "irradiance": {"type": "rgb", "value": [2.0, 2.0, 2.0]}}
+#: The view and the fresh renders it is checked against trace the same way (see _scene).
+INLINED = {"evaluator": "inlined"}
 SKY = {"type": "constant", "radiance": {"type": "rgb", "value": [0.2, 0.2, 0.25]}}
 
 
@@ -25,6 +27,10 @@ def _body():
 
 
 def _scene(body, lights=(SUN, SKY), aov=None, integrator=None, **film):
+    # The inlined kernels unless asked otherwise: the view and the fresh render it is checked
+    # against then trace the same way (by default, "auto", an edit loop's first frames use the
+    # tape: tests below).
+    integrator = INLINED if integrator is None else integrator
     mi = mitsuba()
     d = scene_dict(body, camera=CAM, resolution=RES, spp=1, aov=aov, lights=[dict(x) for x in lights],
                    integrator=integrator)
@@ -91,7 +97,7 @@ def test_a_moved_union_box_re_traces_the_shadows_it_ends(variant):
     body = sc.box((2.4, 2.4, 0.2), center=(0.0, 0.0, -0.6), name="table") | sc.sphere(
         0.3, center=(0.3, -0.3, 0.0), name="b") | sc.sphere(0.3, center=(-0.5, 0.5, 0.0), name="a")
     mi = mitsuba()
-    scene = mi.load_dict(scene_dict(body, camera=CAM, resolution=(128, 96), spp=1, lights=[sun]))
+    scene = mi.load_dict(scene_dict(body, camera=CAM, resolution=(128, 96), spp=1, lights=[sun], integrator=INLINED))
     view = EditView(scene)
     view.render()
     for z in (0.5, 1.0, 0.0):
@@ -105,7 +111,7 @@ def test_shadows_on_a_native_floor_and_two_bodies(variant):
     mi = mitsuba()
     ball = sc.sphere(0.35, center=(0.0, 0.0, 0.2), name="ball")
     post = sc.box((0.3, 0.3, 1.0), center=(0.9, 0.6, -0.5), name="post")
-    d = scene_dict(ball, camera=CAM, resolution=RES, spp=1, lights=[SUN, SKY])
+    d = scene_dict(ball, camera=CAM, resolution=RES, spp=1, lights=[SUN, SKY], integrator=INLINED)
     d["floor"] = {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 0, -1]).scale(3)}
     d["post"] = sc.csg_shape(post)
     d["integrator"]["bodies"] += f",post={d['post']['body']}"
@@ -135,7 +141,7 @@ def test_random_bodies_and_edits_match_fresh_renders(variant, seed):
     body = sc.union(sc.box((5.0, 5.0, 0.2), center=(0, 0, -1.4), name="slab"), *parts)
     cam = sc.Camera(origin=(4.5, -3.8, 3.2), target=(0.0, 0.0, -0.3), fov=50)
     mi = mitsuba()
-    scene = mi.load_dict(scene_dict(body, camera=cam, resolution=RES, spp=1, lights=[SUN, SKY]))
+    scene = mi.load_dict(scene_dict(body, camera=cam, resolution=RES, spp=1, lights=[SUN, SKY], integrator=INLINED))
     view = EditView(scene)
     view.render()
     keys = [k for k in body.params() if k.endswith(".center") and not k.startswith("slab")]
@@ -150,7 +156,8 @@ def test_random_bodies_and_edits_match_fresh_renders(variant, seed):
 def test_integrator_settings(variant, opts):
     body = _body()
     mi = mitsuba()
-    scene = mi.load_dict(scene_dict(body, camera=CAM, resolution=RES, spp=1, lights=[SUN, SKY], integrator=opts))
+    scene = mi.load_dict(scene_dict(body, camera=CAM, resolution=RES, spp=1, lights=[SUN, SKY],
+                                    integrator={**INLINED, **opts}))
     view = EditView(scene)
     view.render()
     for c in ([0.0, 0.0, 0.8], [-0.3, 0.2, 0.7]):
@@ -227,7 +234,7 @@ def test_unsupported_set_ups_render_full_frames(variant):
     area = {"type": "rectangle", "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [3.0, 3.0, 3.0]}}}
     mi = mitsuba()
     body = _body()
-    d = scene_dict(body, camera=CAM, resolution=RES, spp=1, lights=[SUN])
+    d = scene_dict(body, camera=CAM, resolution=RES, spp=1, lights=[SUN], integrator=INLINED)
     d["panel"] = {**area, "to_world": mi.ScalarTransform4f().translate([0, 0, 3]).scale(0.5)}
     scene = mi.load_dict(d)
     view = EditView(scene)
@@ -295,9 +302,10 @@ def test_a_structural_edit_shows_its_first_frame_without_a_new_kernel(variant):
     # that the previous structure's frames ran, and it is the fresh render of the new body.
     cam = sc.Camera(origin=(3.2, -2.6, 2.4), target=(0.0, 0.0, -0.2), fov=45, near_clip=0.01, far_clip=50.0)
 
-    def scene_of(body):
+    def scene_of(body, integrator=None):
         mi = mitsuba()
-        return mi.load_dict(scene_dict(body, camera=cam, resolution=RES, spp=1, lights=[dict(SUN), dict(SKY)]))
+        return mi.load_dict(scene_dict(body, camera=cam, resolution=RES, spp=1, lights=[dict(SUN), dict(SKY)],
+                                       integrator=integrator))
 
     body = _body()
     view = EditView(scene_of(body))
@@ -309,6 +317,7 @@ def test_a_structural_edit_shows_its_first_frame_without_a_new_kernel(variant):
     scene = scene_of(edited)
     got, new = _kernel_hashes(lambda: np.array(EditView(scene).render()))
     assert new and new <= seen, f"{len(new - seen)} new kernels"
-    want = np.array(render_frame(scene_of(edited), spp=1, seed=0))
+    tape = {"evaluator": "tape"}
+    want = np.array(render_frame(scene_of(edited, tape), spp=1, seed=0))
     np.testing.assert_allclose(got, want, rtol=1e-3, atol=1e-3)
-    assert np.abs(got - np.array(render_frame(scene_of(body), spp=1, seed=0))).max() > 0.05  # the bead shows
+    assert np.abs(got - np.array(render_frame(scene_of(body, tape), spp=1, seed=0))).max() > 0.05  # the bead shows

@@ -2,6 +2,8 @@
 
 # Monkeypatched: sdfcsg.integrators.mitsuba_fork.direct_block/direct_film (no public switch of the direct path).
 
+import contextlib
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -755,8 +757,8 @@ def test_a_recorded_tape_frame_replays_with_the_new_buffer():
     first = sc.sphere(0.7, center=(-0.3, 0.0, 0.0), name="ball") | sc.box(0.6, center=(0.3, 0.0, 0.2), name="cube")
     scene = _load(first, integrator={"evaluator": "tape", "aovs": "depth"})
     frozen.render_frame(scene, spp=1)
-    first.set_params({"ball.radius": 0.6})
-    a = np.asarray(frozen.render_frame(scene, spp=1))  # (a second call can record once more)
+    first.set_params({"ball.radius": 0.6, "cube.center": (0.3, 0.1, 0.2)})
+    a = np.asarray(frozen.render_frame(scene, spp=1))  # (new values' first call can record once more)
     n = frozen.recordings(scene)
     first.set_params({"ball.radius": 0.9, "cube.center": (0.5, 0.0, -0.1)})
     b = np.asarray(frozen.render_frame(scene, spp=1))
@@ -766,18 +768,23 @@ def test_a_recorded_tape_frame_replays_with_the_new_buffer():
     np.testing.assert_allclose(b, fresh, atol=1e-5)
 
 
-def test_auto_traces_a_new_structure_with_the_tape_then_inlines_it():
+def test_auto_traces_a_new_structure_with_the_tape_in_edit_loops():
     from sdfcsg.integrators.frame import EvaluatorPolicy
 
     body = _tape_test_body(41, 4)
     scene = _load(body)  # evaluator "auto", the default
     integ = scene.integrator()
-    kinds = []
-    for _ in range(EvaluatorPolicy.STABLE_FRAMES + 2):
-        frame = integ.prepare_frame(scene)
-        kinds.append(frame.bodies[0].tape)
+
+    def tape(interactive):
+        with integ.interactive_frames() if interactive else contextlib.nullcontext():
+            frame = integ.prepare_frame(scene)
         integ.end_frame()
+        return frame.bodies[0].tape
+
+    assert not tape(False)  # a plain render: the inlined kernels
+    kinds = [tape(True) for _ in range(EvaluatorPolicy.STABLE_FRAMES + 2)]
     assert kinds == [True] * EvaluatorPolicy.STABLE_FRAMES + [False] * 2
+    assert not tape(False)
 
 
 def test_tape_gradients_match_the_inlined_ones():
