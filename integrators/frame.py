@@ -19,6 +19,7 @@ from sdfcsg.backend import Array3f
 from sdfcsg.program import accel, atoms
 from sdfcsg.program.nodes import cached
 from sdfcsg.program.tape import TapeProgram
+from sdfcsg.program.tape_grid import GridTapeProgram
 from sdfcsg.tracer import trace
 
 from .csg_shape import BOUNDS_PAD, shape_index
@@ -35,9 +36,11 @@ PRECISION_CELLS = 256
 
 
 #: The structure-independent evaluator's class: the one place that names it, so that a variant
-#: with the same interface (``cls(body)``, ``rebuild``, ``refresh``, ``param_values``, ``sdf_albedo``,
-#: ``sdf_index``, called with points, cutoff ignored) can replace it.
-TAPE_PROGRAM = TapeProgram
+#: with the same interface (``cls(body, margin=...)``: exact below ``margin`` (its ``cutoff``),
+#: ``rebuild``, ``refresh``, ``param_values``, ``sdf_albedo``, ``sdf_index``, called with points,
+#: the per-call cutoff ignored) can replace it. The grid variant: each point runs the items of its
+#: cell only (:mod:`sdfcsg.program.tape_grid`).
+TAPE_PROGRAM = GridTapeProgram
 #: Values of the integrator's ``evaluator`` property.
 EVALUATORS = ("auto", "inlined", "tape")
 
@@ -89,14 +92,28 @@ def _atoms(body) -> int:
     return n
 
 
-def tape_sdf(body, values, key) -> "TapeSDF":
-    """The body's :data:`TAPE_PROGRAM` (as a :class:`TapeSDF`), kept with the node (built for its
-    structure: children are fixed at construction), its parameter buffer refreshed when a
-    parameter changed."""
+def tape_sdf(integ, body, values, key, grad=False) -> "TapeSDF":
+    """The body's :class:`TapeSDF` (:data:`TAPE_PROGRAM` s), kept with the node (built for its
+    structure: children are fixed at construction), its buffers refreshed when a parameter changed.
+    ``grad``: the plain tape (exact everywhere, no cells) of the body instead: with the grid's
+    march, image gradients came out wrong (albedo derivatives several times too small; not
+    understood yet), with the plain tape they are the inlined kernels'."""
+    if grad:
+        return tape_sdf(integ, body, values, key).exact_everywhere()
     sdf = body.__dict__.get("_tape_program")
     if sdf is None or sdf.prog.body is not body or type(sdf.prog) is not TAPE_PROGRAM:
-        sdf = body.__dict__["_tape_program"] = TapeSDF(TAPE_PROGRAM(body))
-    body.subtree_memo("tape_refresh", sdf.prog.refresh, values, key)
+        prog = TAPE_PROGRAM(body)
+        lo, hi = body.subtree_memo("bounds", body.bounds, values, key)
+        lo, hi = np.asarray(lo), np.asarray(hi)
+        # AO taps need f exactly below their height, soft shadows below t / k (t < the diagonal).
+        # Fixed when first computed (as the inlined kernels' reach): a larger margin keeps more
+        # items per cell, and edits only change the buffers.
+        reach = max(prog.cutoff or 0.0, integ.ao_samples * integ.ao_step,
+                    (diagonal(lo, hi) if np.all(lo <= hi) else 0.0) / max(integ.shadow_softness, 1.0))
+        exact = prog if prog.cutoff is None or reach <= prog.cutoff else TAPE_PROGRAM(body, margin=reach)
+        sdf = body.__dict__["_tape_program"] = TapeSDF(prog, exact)
+        return sdf
+    body.subtree_memo("tape_refresh", sdf.refresh, values, key)
     return sdf
 
 
@@ -107,41 +124,76 @@ def tape_buffers(prog, values) -> list:
 
 
 class TapeSDF:
-    """A tape program as the frame's evaluator: Mitsuba's points (``mi.Point3f``) taken as the
-    ``Array3f`` the tape evaluates; everything else is the program's."""
+    """Tape programs as the frame's evaluator: ``prog`` for the march (exact below its
+    ``cutoff``) and ``exact`` for calls with a cutoff (AO, soft shadows, near misses: exact below
+    ``exact.cutoff``, the reach of AO and shadows), Mitsuba's points (``mi.Point3f``) taken as the
+    ``Array3f`` they evaluate; everything else is ``prog``'s."""
 
-    cutoff = None
-    prunes = False
-
-    def __init__(self, prog):
+    def __init__(self, prog, exact=None):
         self.prog = prog
+        self.exact = prog if exact is None else exact
 
     def __getattr__(self, name):
         return getattr(self.prog, name)
 
+    @property
+    def cutoff(self):
+        return self.prog.cutoff
+
+    @property
+    def reach(self):
+        """Below this, calls with a cutoff are exact (None: everywhere)."""
+        return self.exact.cutoff
+
+    @property
+    def prunes(self) -> bool:
+        return self.prog.prunes
+
+    def exact_everywhere(self) -> "TapeSDF":
+        """A plain tape of the same body (no cells: exact everywhere), kept with this one."""
+        if type(self.prog) is TapeProgram:
+            return self
+        plain = self.__dict__.get("_plain")
+        if plain is None:
+            plain = self.__dict__["_plain"] = TapeSDF(TapeProgram(self.prog.body))
+        else:
+            plain.prog.refresh()
+        return plain
+
+    def programs(self) -> list:
+        return [self.prog] if self.exact is self.prog else [self.prog, self.exact]
+
+    def refresh(self) -> None:
+        for prog in self.programs():
+            prog.refresh()
+
+    def buffers(self, values) -> list:
+        """The variables its kernels read besides the body's parameters ``values``."""
+        return [v for prog in self.programs() for v in tape_buffers(prog, values)]
+
     def __call__(self, p, cutoff=None):
-        return self.prog(Array3f(p))
+        return (self.prog if cutoff is None else self.exact)(Array3f(p))
 
     def distance(self, p, cutoff=None):
-        return self.prog(Array3f(p))
+        return self(p, cutoff)
 
     def sdf_albedo(self, p, cutoff=None):
-        return self.prog.sdf_albedo(Array3f(p))
+        return (self.prog if cutoff is None else self.exact).sdf_albedo(Array3f(p))
 
     def sdf_index(self, p, cutoff=None, albedo=False):
-        return self.prog.sdf_index(Array3f(p), albedo=albedo)
+        return (self.prog if cutoff is None else self.exact).sdf_index(Array3f(p), albedo=albedo)
 
     def cast(self, *args, **kw):
         return None
 
 
-def tape_layout(prog) -> tuple:
-    """What a tape's kernels depend on besides the node types: its class, its buffers' sizes
+def tape_layout(sdf) -> tuple:
+    """What a tape's kernels depend on besides the node types: its classes, its buffers' sizes
     (capacities) and its stack sizes. Equal for a new structure within those capacities, whose
     recorded frames then replay with the new buffers."""
-    prog = getattr(prog, "prog", prog)
-    return (type(prog).__name__, tuple(dr.width(v) for v in tape_buffers(prog, prog.body.param_values())),
-            getattr(prog, "_stack", None), getattr(prog, "_points", None))
+    progs = sdf.programs() if isinstance(sdf, TapeSDF) else [sdf]
+    return tuple((type(prog).__name__, tuple(dr.width(v) for v in tape_buffers(prog, prog.body.param_values())),
+                  getattr(prog, "_stack", None), getattr(prog, "_points", None)) for prog in progs)
 
 
 @dataclass(eq=False)
@@ -334,10 +386,10 @@ def body_frame(integ, st, i, body, proxy) -> BodyFrame:
     box = body.subtree_memo("frame_box", lambda: trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD), values, key)
     nonempty, grad = bool(np.all(lo <= hi)), body.grad_enabled(values)
     if integ.evaluator_policy.use_tape(body, grad, st.interactive):
-        # Exact everywhere (no cutoff), and no structure- or bounds-derived literal in its kernels.
-        sdf = tape_sdf(body, values, key)
-        return BodyFrame(body, proxy, (lo, hi), box, nonempty, grad, sdf, sdf, None, sdf.sdf_albedo,
-                         tape_buffers(sdf.prog, values), attached=grad, tape=True)
+        # No structure- or bounds-derived literal in its kernels (margins are buffer entries).
+        sdf = tape_sdf(integ, body, values, key, grad)
+        return BodyFrame(body, proxy, (lo, hi), box, nonempty, grad, sdf, lambda p: sdf(p, cutoff=sdf.reach),
+                         sdf.reach, sdf.sdf_albedo, sdf.buffers(values), attached=grad, tape=True)
     if not integ.prune:
         return BodyFrame(body, proxy, (lo, hi), box, nonempty, grad, body.distance, body.distance, None,
                          body.sdf_albedo, [], attached=grad)
