@@ -2,7 +2,7 @@
 exact mesh, first frame from the body's construction on an empty kernel cache, and memory.
 
     python benchmarks/bench_large.py [--n 64 1024 10000] [--res 512] [--repeats 7]
-                                     [--config NAME=JSON ...] [--timeout 900] [--avx2]
+                                     [--config NAME=JSON ...] [--limit NAME=N] [--timeout 900] [--avx2]
                                      [--json PATH | --write-results]
 
 Each (N, configuration) runs in a subprocess of its own with an empty kernel cache
@@ -96,10 +96,16 @@ def one(n: int, res: int, repeats: int, integrator: dict, mesh: bool, avx2: bool
     return out
 
 
-def run(ns, res: int, repeats: int, configs: dict, timeout: float, avx2: bool = False, log=print) -> dict:
+def run(ns, res: int, repeats: int, configs: dict, timeout: float, avx2: bool = False, log=print,
+        limits=None) -> dict:
     rows = []
+    limits = limits or {}
     for n in ns:
         for i, (name, integ) in enumerate(configs.items()):
+            if name in limits and n > limits[name]:
+                rows.append({"n": n, "config": name, "skipped": f"N above --limit {name}={limits[name]}"})
+                log(_line(rows[-1]))
+                continue
             cache = tempfile.mkdtemp(prefix="sdfcsg-large-")
             env = dict(os.environ, DRJIT_CACHE_DIR=cache)
             cmd = [sys.executable, os.path.abspath(__file__), "--one", str(n), "--res", str(res), "--repeats",
@@ -123,6 +129,8 @@ def run(ns, res: int, repeats: int, configs: dict, timeout: float, avx2: bool = 
 
 
 def _line(r: dict) -> str:
+    if "skipped" in r:
+        return f"N={r['n']:>6} {r['config']:>10}: skipped ({r['skipped']})"
     if r.get("timed_out"):
         return f"N={r['n']:>6} {r['config']:>10}: first frame over {r['timeout_s']:.0f} s (killed)"
     if "error" in r:
@@ -153,6 +161,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--config", type=_config, action="append", default=None, help="NAME=JSON integrator properties")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per run before it is killed")
+    ap.add_argument("--limit", action="append", default=[], metavar="NAME=N",
+                    help="run configuration NAME only up to N primitives (e.g. inlined=1024)")
     ap.add_argument("--avx2", action="store_true", help="LLVM generates AVX2 code of width 8 (as on AVX2-only CPUs)")
     ap.add_argument("--one", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--mesh", action="store_true", help=argparse.SUPPRESS)
@@ -169,7 +179,13 @@ def main(argv=None) -> int:
     code = "AVX2, width 8" if a.avx2 else "the host CPU"
     print(f"CPU: {m['model']} ({m['cpus']} cores, {simd_name(m)}); code: {code}; {a.res}x{a.res} depth, "
           f"medians of {a.repeats}")
-    res = run(a.n, a.res, a.repeats, configs, a.timeout, a.avx2)
+    limits = {}
+    for text in a.limit:
+        name, _, n = text.partition("=")
+        if name not in configs or not n.isdigit():
+            ap.error(f"--limit: expected NAME=N with NAME one of {', '.join(configs)}, got {text!r}")
+        limits[name] = int(n)
+    res = run(a.n, a.res, a.repeats, configs, a.timeout, a.avx2, limits=limits)
     key = "large_avx2" if a.avx2 else "large"
     path = write_results({key: res}, results_path(a.json, a.write_results), keep_others=True, own=frozenset((key,)))
     print(f"wrote {path}")
