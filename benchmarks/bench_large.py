@@ -17,7 +17,8 @@ integrator's defaults); e.g. ``--config inlined='{"evaluator": "inlined"}'``. Pe
 * ``mesh_s``: the median of Mitsuba's ``aov`` depth frames of the exact mesh (manifold3d
   booleans, ``body.to_manifold``) of the same body, timed in turns with ``frame_s``, and
   ``mesh_build_s`` (once per N, in the first configuration's run);
-* ``peak_rss_mb``: the process's peak resident memory (``ru_maxrss``).
+* ``sdf_peak_rss_mb``: the process's peak resident memory (``ru_maxrss``) after the first frame,
+  before the mesh is built; ``peak_rss_mb``: at the end.
 
 A run past ``--timeout`` seconds is killed and recorded as such (``timed_out``: the first frame
 took longer). Results go to ``benchmarks/output/results.json`` under ``"large"`` (``--avx2``:
@@ -73,6 +74,7 @@ def one(n: int, res: int, repeats: int, integrator: dict, mesh: bool, avx2: bool
         seed[0] += 1
         _finish(render_frame(scene, spp=1, seed=seed[0]))
 
+    out["sdf_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # (before any mesh)
     if mesh:
         t3 = time.perf_counter()
         V, F = mesh_arrays(body)
@@ -138,7 +140,8 @@ def _line(r: dict) -> str:
     mesh = (f"; mesh {1e3 * r['mesh_s']:.1f} ms ({r['ratio_to_mesh']:.2f}x), mesh build {r['mesh_build_s']:.1f} s, "
             f"{r['triangles']:,} triangles") if "mesh_s" in r else ""
     return (f"N={r['n']:>6} {r['config']:>10}: build {r['build_s']:.2f} s, first frame {r['first_frame_s']:.2f} s, "
-            f"frame {1e3 * r['frame_s']:.1f} ms{mesh}, peak RSS {r['peak_rss_mb']:.0f} MB")
+            f"frame {1e3 * r['frame_s']:.1f} ms{mesh}, peak RSS {r['sdf_peak_rss_mb']:.0f} MB before the mesh, "
+            f"{r['peak_rss_mb']:.0f} MB at the end")
 
 
 def _config(text: str) -> tuple[str, dict]:

@@ -100,20 +100,24 @@ def tape_sdf(integ, body, values, key, grad=False) -> "TapeSDF":
     understood yet), with the plain tape they are the inlined kernels'."""
     if grad:
         return tape_sdf(integ, body, values, key).exact_everywhere()
+    # (Without shading and AO nothing evaluates with a cutoff: no second grid.)
+    needed = integ.shading or "ao" in integ.aovs
     sdf = body.__dict__.get("_tape_program")
     if sdf is None or sdf.prog.body is not body or type(sdf.prog) is not TAPE_PROGRAM:
-        prog = TAPE_PROGRAM(body)
+        sdf = body.__dict__["_tape_program"] = TapeSDF(TAPE_PROGRAM(body))
+    else:
+        body.subtree_memo("tape_refresh", sdf.refresh, values, key)
+    prog = sdf.prog
+    if needed and sdf.exact is prog and prog.cutoff is not None:
         lo, hi = body.subtree_memo("bounds", body.bounds, values, key)
         lo, hi = np.asarray(lo), np.asarray(hi)
         # AO taps need f exactly below their height, soft shadows below t / k (t < the diagonal).
         # Fixed when first computed (as the inlined kernels' reach): a larger margin keeps more
         # items per cell, and edits only change the buffers.
-        reach = max(prog.cutoff or 0.0, integ.ao_samples * integ.ao_step,
+        reach = max(prog.cutoff, integ.ao_samples * integ.ao_step,
                     (diagonal(lo, hi) if np.all(lo <= hi) else 0.0) / max(integ.shadow_softness, 1.0))
-        exact = prog if prog.cutoff is None or reach <= prog.cutoff else TAPE_PROGRAM(body, margin=reach)
-        sdf = body.__dict__["_tape_program"] = TapeSDF(prog, exact)
-        return sdf
-    body.subtree_memo("tape_refresh", sdf.refresh, values, key)
+        if reach > prog.cutoff:
+            sdf.exact = TAPE_PROGRAM(body, margin=reach)
     return sdf
 
 

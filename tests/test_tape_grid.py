@@ -79,6 +79,18 @@ def test_exact_below_the_margin_and_a_lower_bound_above(seed, hard_only):
     assert np.mean(g < f) > 0.05  # (many points see the bound: the checks above can fail)
 
 
+def test_a_large_margin_coarsens_the_grid_within_the_pair_budget():
+    # A margin of many cells would put every item in most cells (the buffers and the binning
+    # grow with the pairs): larger cells instead, the same contract.
+    rng = np.random.default_rng(7)
+    body = spread(rng, 20)
+    pts = sample_points(body, rng, 20_000)
+    free = GridTapeProgram(body, margin=1.5)
+    capped = GridTapeProgram(body, margin=1.5, max_pairs=200)
+    assert capped.cells < free.cells and capped.instructions < free.instructions
+    _check_contract(capped, body, pts)
+
+
 @pytest.mark.parametrize("seed", range(3))
 def test_other_roots_and_unboxed_items(seed):
     rng = np.random.default_rng(50 + seed)

@@ -63,6 +63,8 @@ MAX_CELLS = 1 << 18
 #: The default margin's most, in cell sizes (of the grid without it): a larger margin keeps more
 #: items per cell, a smaller one makes more, shorter, steps of the march in empty cells.
 CELL_MARGIN = 0.5
+#: Most (item, cell) pairs of a grid: above, its cells are made larger.
+MAX_PAIRS = 1 << 22
 #: Slack of the binning radii for float32 rounding, in cell sizes (and 8 ulps of the coordinates).
 RADIUS_PAD = 1e-4
 
@@ -74,7 +76,8 @@ class GridTapeProgram(TapeProgram):
     ``margin``: the distance below which values are exact, also the program's ``cutoff``
     (default: the smaller of :func:`sdfcsg.program.accel.tracing_cutoff` of the items' boxes and
     :data:`CELL_MARGIN` cells, computed again by :meth:`rebuild`, kept by :meth:`refresh`).
-    ``cells_per_item``, ``max_cells``: the grid's resolution.
+    ``cells_per_item``, ``max_cells``: the grid's resolution; ``max_pairs``: the most (item, cell)
+    pairs (coarser cells above it: a large margin would put each item in many cells).
 
     The :class:`sdfcsg.program.tape.TapeProgram` interface: call with points,
     :meth:`sdf_albedo`, :meth:`sdf_index`, :meth:`param_values`, :meth:`refresh` after
@@ -82,12 +85,13 @@ class GridTapeProgram(TapeProgram):
     structural edit; the values are detached (derivatives: :meth:`attached`)."""
 
     def __init__(self, body: Node, margin: float | None = None, cells_per_item: float = CELLS_PER_ITEM,
-                 max_cells: int = MAX_CELLS):
+                 max_cells: int = MAX_CELLS, max_pairs: int = MAX_PAIRS):
         if margin is not None and not (float(margin) > 0 and np.isfinite(margin)):
             raise ValueError(f"margin: expected a finite number > 0, got {margin!r}")
         self._margin_arg = None if margin is None else float(margin)
         self.cells_per_item = float(cells_per_item)
         self.max_cells = int(max_cells)
+        self.max_pairs = int(max_pairs)
         self._cell_capacity = MIN_CAPACITY
         super().__init__(body)
 
@@ -182,13 +186,20 @@ class GridTapeProgram(TapeProgram):
         while np.prod(dims) > self.max_cells:
             h *= 1.1
             dims = np.maximum(np.ceil(ext / h - 1e-9).astype(np.int64), 1)
-        ncells = int(np.prod(dims))
-        # (float32 rounding of the lanes' cells and face distances: relative to the coordinates)
-        slack = RADIUS_PAD * h + 8 * float(np.finfo(np.float32).eps) * float(np.max(np.abs([g_lo, g_hi])))
-        r = (m + ab[idx, 1]) / ab[idx, 0] + slack
-        i0 = np.clip(np.floor((lo[idx] - r[:, None] - g_lo) / h), 0, dims - 1).astype(np.int64)
-        i1 = np.clip(np.floor((hi[idx] + r[:, None] - g_lo) / h), 0, dims - 1).astype(np.int64)
-        span = i1 - i0 + 1
+        while True:
+            ncells = int(np.prod(dims))
+            # (float32 rounding of the lanes' cells and face distances: relative to the coordinates)
+            slack = RADIUS_PAD * h + 8 * float(np.finfo(np.float32).eps) * float(np.max(np.abs([g_lo, g_hi])))
+            r = (m + ab[idx, 1]) / ab[idx, 0] + slack
+            i0 = np.clip(np.floor((lo[idx] - r[:, None] - g_lo) / h), 0, dims - 1).astype(np.int64)
+            i1 = np.clip(np.floor((hi[idx] + r[:, None] - g_lo) / h), 0, dims - 1).astype(np.int64)
+            span = i1 - i0 + 1
+            # A margin of many cells puts each item in many cells: larger cells keep the pairs
+            # (item, cell), so the buffers and the binning time, bounded.
+            if int(np.prod(span, axis=1).sum()) <= self.max_pairs or ncells == 1:
+                break
+            h *= 1.25
+            dims = np.maximum(np.ceil(ext / h - 1e-9).astype(np.int64), 1)
         cnt = np.prod(span, axis=1)
         owner = np.repeat(np.arange(len(idx)), cnt)
         local = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
