@@ -23,7 +23,7 @@ ROOT = os.path.dirname(HERE)
 RESULTS = os.path.join(HERE, "results.json")
 #: The files whose tables this script writes, and the tables each holds.
 FILES = {os.path.join(ROOT, "README.md"): ("readme",),
-         os.path.join(HERE, "README.md"): ("perf", "targets", "editor", "mesh", "render_loop", "structural")}
+         os.path.join(HERE, "README.md"): ("perf", "targets", "editor", "mesh", "render_loop", "structural", "large")}
 #: Frames of the holes/extra comparison against the mesh (``bench_perf.MASK_FRAMES``).
 MASK_FRAMES = 4
 
@@ -240,8 +240,42 @@ def structural(res: dict) -> list[str]:
     return out[:-1] if out else ["(no `bench_structural.py` results)"]
 
 
+def large(res: dict) -> list[str]:
+    """``bench_large.py``: depth frames of large bodies against the exact mesh's, first frames,
+    memory (the runs on the host's code and with ``--avx2``, where present)."""
+    out = []
+    for key, code in (("large", "host code"), ("large_avx2", "AVX2 code (`--avx2`)")):
+        r = res.get(key)
+        if r is None:
+            continue
+        m = r["machine"]
+        cpu = f"{m['model']}, {m['cpus']} cores{', AVX-512' if m.get('avx512f') else ''}"
+        mesh = {row["n"]: row for row in r["rows"] if "mesh_s" in row}
+        rows = []
+        for row in r["rows"]:
+            name = f"{row['n']:,}"
+            if "skipped" in row:
+                continue
+            if row.get("timed_out"):
+                rows.append([name, row["config"], f"> {_ms(row['timeout_s'])}", "-", "-", "-", "-"])
+                continue
+            if "error" in row:
+                rows.append([name, row["config"], "failed", "-", "-", "-", "-"])
+                continue
+            ref = mesh.get(row["n"])
+            ratio = _x(row["frame_s"] / ref["mesh_s"]) + "x" if ref else "-"
+            rows.append([name, row["config"], _ms(row["first_from_construction_s"]), _ms(row["frame_s"]),
+                         _ms(ref["mesh_s"]) if ref else "-", ratio, f"{row['sdf_peak_rss_mb']:.0f} MB"])
+        out += ([f"`bench_large.py`, {r['res']}x{r['res']} depth, 1 spp, medians of {r['repeats']}, {code}, {cpu}; "
+                 "empty kernel cache; integrator settings: "
+                 + ", ".join(f"{k} `{json.dumps(v)}`" for k, v in r["configs"].items()) + ":", ""] +
+                _table(["N", "evaluator", "first frame from construction", "frame", "mesh frame (Mitsuba)",
+                        "frame / mesh", "peak memory (before the mesh)"], rows) + [""])
+    return out[:-1] if out else ["(no `bench_large.py` results)"]
+
+
 GENERATORS = {"readme": readme, "perf": perf, "targets": targets, "editor": editor, "mesh": mesh,
-              "render_loop": render_loop, "structural": structural}
+              "render_loop": render_loop, "structural": structural, "large": large}
 
 
 def generate(res: dict) -> dict[str, str]:
