@@ -888,6 +888,23 @@ OUTPUT = os.path.join(HERE, "output")
 OWN_KEYS = frozenset(("config", "machine", "render_compare", "targets", *SECTIONS))
 
 
+def kernels_of(f):
+    """``(f(), wall seconds, the JIT kernels it launched)``: Dr.Jit's kernel history around one
+    call (its entries carry ``backend_time`` in ms and ``cache_hit``)."""
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.kernel_history()
+    t0 = time.perf_counter()
+    v = f()
+    wall = time.perf_counter() - t0
+    ks = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+    dr.set_flag(dr.JitFlag.KernelHistory, False)
+    return v, wall, ks
+
+
+def llvm_seconds(kernels) -> float:
+    return sum(k.get("backend_time", 0.0) for k in kernels) / 1e3
+
+
 def cpu_info() -> dict:
     """The machine of a benchmark run: CPU model, architecture, cores, AVX-512 / AVX2, Python."""
     import platform

@@ -44,7 +44,6 @@ def one(n: int, evaluator: str, size: int, repeats: int, avx2: bool = False) -> 
     """The measurements of one N and evaluator (run in a process of its own, empty kernel cache)."""
     # isort: off
     import sdfcsg as sc  # (first: picks libLLVM before drjit loads)
-    import drjit as dr
     import mitsuba as mi
     import numpy as np
     # isort: on
@@ -72,14 +71,10 @@ def one(n: int, evaluator: str, size: int, repeats: int, avx2: bool = False) -> 
 
     def measured(f):
         """``(f(), wall s, LLVM s, kernels compiled)``."""
-        dr.set_flag(dr.JitFlag.KernelHistory, True)
-        dr.kernel_history()
-        t0 = time.perf_counter()
-        v = f()
-        wall = time.perf_counter() - t0
-        ks = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
-        dr.set_flag(dr.JitFlag.KernelHistory, False)
-        return v, wall, sum(k.get("backend_time", 0.0) for k in ks) / 1e3, sum(not k["cache_hit"] for k in ks)
+        from bench_perf import kernels_of, llvm_seconds
+
+        v, wall, ks = kernels_of(f)
+        return v, wall, llvm_seconds(ks), sum(not k["cache_hit"] for k in ks)
 
     _, wall, llvm, k = measured(lambda: frame(body))
     out = {"n": n, "evaluator": evaluator, "size": size, "warm": {"wall_s": wall, "llvm_s": llvm, "compiled": k}}

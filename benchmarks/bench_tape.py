@@ -78,17 +78,12 @@ def one(n: int, points: int, repeats: int, rays: int = 0, avx2: bool = False, ta
 def _measure(f):
     """``(f(), {wall_s, llvm_s, kernels})`` of a run of ``f`` that finishes its work."""
     import drjit as dr
+    from bench_perf import kernels_of, llvm_seconds
 
     dr.eval()
     dr.sync_thread()
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    dr.kernel_history()
-    t0 = time.perf_counter()
-    v = f()
-    wall = time.perf_counter() - t0
-    ks = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
-    dr.set_flag(dr.JitFlag.KernelHistory, False)
-    return v, {"wall_s": wall, "llvm_s": sum(k.get("backend_time", 0.0) for k in ks) / 1e3, "kernels": len(ks)}
+    v, wall, ks = kernels_of(f)
+    return v, {"wall_s": wall, "llvm_s": llvm_seconds(ks), "kernels": len(ks)}
 
 
 def _median_build(make, repeats: int = 5):

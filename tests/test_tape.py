@@ -70,6 +70,25 @@ def _examples():
     return out
 
 
+def _assert_gradients(prog, body, pts) -> tuple[dict, dict]:
+    """The gradients of ``sum(prog.attached()(pts))`` are those of the inlined evaluator's sum,
+    for every parameter, and not all zero; returns ``body.params()`` and the gradients."""
+    params = body.params()
+    for v in params.values():
+        dr.enable_grad(v)
+    dr.backward(dr.sum(prog.attached()(_p(pts))))
+    got = {k: np.array(dr.grad(v), dtype=np.float64).ravel() for k, v in params.items()}
+    for v in params.values():
+        dr.clear_grad(v)
+    dr.backward(dr.sum(body.distance(_p(pts))))
+    ref = {k: np.array(dr.grad(v), dtype=np.float64).ravel() for k, v in params.items()}
+    scale = max(1.0, max(float(np.max(np.abs(g))) for g in ref.values()))
+    for k in params:
+        np.testing.assert_allclose(got[k], ref[k], rtol=1e-5, atol=1e-5 * scale, err_msg=k)
+    assert any(np.any(g != 0) for g in got.values())
+    return params, got
+
+
 EXAMPLES = _examples()
 
 
@@ -179,19 +198,7 @@ def test_gradients_equal_the_inlined_ones_and_finite_differences(seed):
     body = random_tree(rng, int(rng.integers(3, 9)), hard_only=seed % 2 == 0)
     pts = _points(body, rng, 3000)
     prog = TapeProgram(body)
-    params = body.params()
-    for v in params.values():
-        dr.enable_grad(v)
-    dr.backward(dr.sum(prog.attached()(_p(pts))))
-    got = {k: np.array(dr.grad(v), dtype=np.float64).ravel() for k, v in params.items()}
-    for v in params.values():
-        dr.clear_grad(v)
-    dr.backward(dr.sum(body.distance(_p(pts))))
-    ref = {k: np.array(dr.grad(v), dtype=np.float64).ravel() for k, v in params.items()}
-    scale = max(1.0, max(float(np.max(np.abs(g))) for g in ref.values()))
-    for k in params:
-        np.testing.assert_allclose(got[k], ref[k], rtol=1e-5, atol=1e-5 * scale, err_msg=k)
-    assert any(np.any(g != 0) for g in got.values())
+    params, got = _assert_gradients(prog, body, pts)
     # Finite differences of the tape's own values (set_params + refresh), central, on the scalar
     # parameters: the sum over points is smooth but for the few points at a kink.
     base = {k: float(np.asarray(dr.detach(v)).ravel()[0]) for k, v in params.items() if dr.width(v) == 1

@@ -7,11 +7,10 @@ few of them and most points see dropped items. Values are compared with test_tap
 (ULPS float32 ulps of the scene's scale); the bounds to a float32 ulp of it.
 """
 
-import drjit as dr
 import numpy as np
 import pytest
 from csg_random import random_primitive, random_tree, sample_points
-from test_tape import _assert_albedo, _assert_close, _kernels, _p
+from test_tape import _assert_albedo, _assert_close, _assert_gradients, _kernels, _p
 
 import sdfcsg as sc
 from sdfcsg.backend import Array3f, Float
@@ -158,19 +157,7 @@ def test_gradients_equal_the_inlined_ones_near_the_surface(seed):
     pts = sample_points(body, rng, 6000)
     prog = GridTapeProgram(body, margin=0.3)
     pts = pts[body.sdf(pts) < 0.25]  # (below the margin: the atom and its value are exact there)
-    params = body.params()
-    for v in params.values():
-        dr.enable_grad(v)
-    dr.backward(dr.sum(prog.attached()(_p(pts))))
-    got = {k: np.array(dr.grad(v), dtype=np.float64).ravel() for k, v in params.items()}
-    for v in params.values():
-        dr.clear_grad(v)
-    dr.backward(dr.sum(body.distance(_p(pts))))
-    ref = {k: np.array(dr.grad(v), dtype=np.float64).ravel() for k, v in params.items()}
-    scale = max(1.0, max(float(np.max(np.abs(g))) for g in ref.values()))
-    for k in params:
-        np.testing.assert_allclose(got[k], ref[k], rtol=1e-5, atol=1e-5 * scale, err_msg=k)
-    assert any(np.any(g != 0) for g in got.values())
+    _assert_gradients(prog, body, pts)
 
 
 def test_the_tracer_takes_the_program():
