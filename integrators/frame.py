@@ -19,7 +19,7 @@ from sdfcsg.backend import Array3f
 from sdfcsg.program import accel, atoms
 from sdfcsg.program.nodes import cached
 from sdfcsg.program.tape import TapeProgram
-from sdfcsg.program.tape_grid import GridTapeProgram
+from sdfcsg.program.tape_grid import GridTapeProgram, LeveledTapeProgram
 from sdfcsg.tracer import trace
 
 from .csg_shape import BOUNDS_PAD, shape_index
@@ -41,6 +41,9 @@ PRECISION_CELLS = 256
 #: the per-call cutoff ignored) can replace it. The grid variant: each point runs the items of its
 #: cell only (:mod:`sdfcsg.program.tape_grid`).
 TAPE_PROGRAM = GridTapeProgram
+#: ... and the one for calls with a cutoff (AO, soft shadows, near misses): grids at several
+#: margins up to the reach of AO and shadows, chosen per point by the cutoff.
+REACH_PROGRAM = LeveledTapeProgram
 #: Values of the integrator's ``evaluator`` property.
 EVALUATORS = ("auto", "inlined", "tape")
 
@@ -117,7 +120,12 @@ def tape_sdf(integ, body, values, key, grad=False) -> "TapeSDF":
         reach = max(prog.cutoff, integ.ao_samples * integ.ao_step,
                     (diagonal(lo, hi) if np.all(lo <= hi) else 0.0) / max(integ.shadow_softness, 1.0))
         if reach > prog.cutoff:
-            sdf.exact = TAPE_PROGRAM(body, margin=reach)
+            # Margins from the march's to the reach, evenly in ratio: each call with a cutoff
+            # (an AO tap's height, a shadow step's t / k) runs the cells of the smallest margin
+            # that covers it.
+            r = reach / prog.cutoff
+            sdf.exact = REACH_PROGRAM(body, margins=[prog.cutoff * r ** ((k + 1) / REACH_PROGRAM.LEVELS)
+                                                     for k in range(REACH_PROGRAM.LEVELS)])
     return sdf
 
 
@@ -176,16 +184,18 @@ class TapeSDF:
         return [v for prog in self.programs() for v in tape_buffers(prog, values)]
 
     def __call__(self, p, cutoff=None):
-        return (self.prog if cutoff is None else self.exact)(Array3f(p))
+        return self.prog(Array3f(p)) if cutoff is None else self.exact(Array3f(p), cutoff)
 
     def distance(self, p, cutoff=None):
         return self(p, cutoff)
 
     def sdf_albedo(self, p, cutoff=None):
-        return (self.prog if cutoff is None else self.exact).sdf_albedo(Array3f(p))
+        return self.prog.sdf_albedo(Array3f(p)) if cutoff is None else self.exact.sdf_albedo(Array3f(p), cutoff)
 
     def sdf_index(self, p, cutoff=None, albedo=False):
-        return (self.prog if cutoff is None else self.exact).sdf_index(Array3f(p), albedo=albedo)
+        if cutoff is None:
+            return self.prog.sdf_index(Array3f(p), albedo=albedo)
+        return self.exact.sdf_index(Array3f(p), cutoff, albedo=albedo)
 
     def cast(self, *args, **kw):
         return None

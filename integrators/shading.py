@@ -182,8 +182,11 @@ def shade(integ, frame, scene, sampler, hit, active, lanes=None):
         ao = mi.Float(1.0)
         if sdf is not None and integ.ao_samples > 0:
             marched = valid if lanes is None else valid & lanes[0]
+            # (Taps with their height as the cutoff on the tape: its grids of smaller margins.)
+            tape = integ.prune and any(q.tape for q in frame.bodies)
             ao = dr.select(valid, trace.ambient_occlusion(sdf, p_d, n_d, integ.ao_samples, integ.ao_step,
-                                                          integ.ao_strength, loop=True, active=marched), 1.0)
+                                                          integ.ao_strength, loop=True, active=marched, cutoff=tape),
+                           1.0)
             store(frame, ao)
     if any(is_environment(em) for em in scene.emitters()):  # AO only scales the environment's light
         ao = ao + ao_derivative(integ, frame, sdf, hit, valid)

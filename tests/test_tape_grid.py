@@ -16,7 +16,7 @@ import sdfcsg as sc
 from sdfcsg.backend import Array3f, Float
 from sdfcsg.program import atoms
 from sdfcsg.program.program import PlainProgram, SDFProgram
-from sdfcsg.program.tape_grid import GridTapeProgram
+from sdfcsg.program.tape_grid import GridTapeProgram, LeveledTapeProgram
 
 EPS32 = float(np.finfo(np.float32).eps)
 
@@ -189,3 +189,52 @@ def test_bad_arguments_are_refused_by_name():
         GridTapeProgram("sphere")
     with pytest.raises(TypeError, match="Array3f"):
         GridTapeProgram(sc.sphere(1.0))(sc.backend.Array3f64(0, 0, 0))
+
+
+# ---------------------------------------------------------------------------------------------
+# Several margins in one program, chosen per point by the call's cutoff (LeveledTapeProgram)
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("seed", range(3))
+def test_leveled_values_are_exact_below_each_points_cutoff(seed):
+    rng = np.random.default_rng(300 + seed)
+    body = spread(rng, 16, hard_only=seed != 1)
+    pts = sample_points(body, rng, 20_000)
+    prog = LeveledTapeProgram(body, margins=(0.05, 0.15, 0.4))
+    p = _p(pts)
+    f = np.array(body.distance(p))
+    c = rng.uniform(0.0, 0.5, len(pts)).astype(np.float32)
+    m = np.minimum(c, 0.4)
+    tol = EPS32 * max(1.0, float(np.max(np.abs(pts))))
+    for g, idx, alb in (prog.sdf_index(p, Float(c), albedo=True), (prog(p), None, None)):
+        g = np.array(g)
+        cut = m if idx is not None else np.full_like(m, 0.4)  # (no cutoff: the largest margin)
+        below = f < cut
+        assert below.any() and (~below).any()
+        _assert_close(g[below], f[below], pts)
+        assert np.all(g[~below] >= cut[~below] - tol) and np.all(g[~below] <= f[~below] + tol)
+        if idx is not None:
+            g0, i0, _ = atoms.indexed_eval(body, p)
+            assert np.array_equal(np.array(idx)[below], np.array(i0)[below])
+            _assert_albedo(np.array(alb)[:, below], np.array(body.sdf_albedo(p)[1])[:, below])
+    # Small cutoffs run the cells of the small margin: fewer instructions than the largest's.
+    assert prog.levels[0].instructions < prog.levels[-1].instructions
+
+
+def test_leveled_programs_run_one_kernel_for_any_tree_and_margins():
+    rng = np.random.default_rng(12)
+    first = spread(rng, 20)
+    pts = sample_points(first, rng, 3000)[:3000]
+    prog = LeveledTapeProgram(first, margins=(0.05, 0.2, 0.5))
+    c = Float(rng.uniform(0.0, 0.6, len(pts)).astype(np.float32))
+    h1, _ = _kernels(lambda: prog(_p(pts), c))
+    other = LeveledTapeProgram(spread(rng, 7) - sc.sphere(1.0), margins=(0.1, 0.3))
+    h2, hits = _kernels(lambda: other(_p(pts), c))
+    assert h1 and h2 == h1 and all(hits)
+
+
+def test_leveled_margins_are_checked():
+    body = sc.sphere(1.0) | sc.box(0.5, center=(2.0, 0.0, 0.0))
+    for bad in ((), (0.1, 0.05), (0.1, -1.0), (0.1, 0.2, 0.3, 0.4)):
+        with pytest.raises(ValueError, match="margins"):
+            LeveledTapeProgram(body, margins=bad)

@@ -38,6 +38,10 @@ The per-call ``cutoff`` is ignored: a caller that needs ``f`` exactly below a la
 (ambient occlusion, soft shadows: ``integrators.frame.body_frame``'s ``reach``) builds the
 program with that ``margin``. A larger margin keeps more items per cell.
 
+:class:`LeveledTapeProgram` holds the grids of several margins in one set of buffers and picks,
+per point, the smallest margin that covers the call's cutoff (ambient-occlusion taps and
+soft-shadow steps need exact values only below their own height or ``t / k``).
+
 A structural edit (:meth:`GridTapeProgram.rebuild`) and a parameter change
 (:meth:`GridTapeProgram.refresh`: the boxes move, the cells are binned again) change only the
 buffers' contents: the kernel is the same while the capacities (powers of two, growing) hold.
@@ -224,19 +228,26 @@ class GridTapeProgram(TapeProgram):
         src = np.repeat(self._item_off[item] - out_off, lens) + np.arange(total)
         if total >= 1 << 32:
             raise ValueError(f"body: {total} instructions in the grid's cells, more than it addresses")
-        self._capacity = pow2(max(total, 1), self._capacity)
-        self._cell_capacity = pow2(ncells + 1, self._cell_capacity)
-        self.code = UInt32(padded(self._joined[src], self._capacity))
-        self.atom_ids = UInt32(padded(self._joined_atoms[src], self._capacity))
-        self.cell_start = UInt32(padded(starts.astype(np.uint32), self._cell_capacity))
-        self.cell_end = UInt32(padded(ends.astype(np.uint32), self._cell_capacity))
-        # origin, 1/h, h, dims (as floats), the boxes' union, m, alpha, beta, the outer cell
-        grid = np.concatenate([g_lo, [1.0 / h, h], dims, b_lo, b_hi, [m, alpha, beta, ncells]])
-        self.grid = Float(grid.astype(np.float32))
-        self.count = dr.opaque(UInt32, total)
+        # origin, 1/h, h, dims (as floats), the boxes' union, m, alpha, beta, the outer cell, and
+        # the first cell's index in the cell tables (0: one grid; see LeveledTapeProgram)
+        grid = np.concatenate([g_lo, [1.0 / h, h], dims, b_lo, b_hi, [m, alpha, beta, ncells, 0]])
+        #: numpy (instructions, atom ids, cell starts, cell ends, grid numbers): what the buffers hold.
+        self.tables = (self._joined[src], self._joined_atoms[src], starts.astype(np.uint32), ends.astype(np.uint32),
+                       grid.astype(np.float32))
         self.cells = ncells
         self.instructions = total
         self.dims = tuple(int(x) for x in dims)
+        self._upload(*self.tables)
+
+    def _upload(self, code, atom_ids, starts, ends, grid) -> None:
+        self._capacity = pow2(max(len(code), 1), self._capacity)
+        self._cell_capacity = pow2(len(starts), self._cell_capacity)
+        self.code = UInt32(padded(code, self._capacity))
+        self.atom_ids = UInt32(padded(atom_ids, self._capacity))
+        self.cell_start = UInt32(padded(starts, self._cell_capacity))
+        self.cell_end = UInt32(padded(ends, self._cell_capacity))
+        self.grid = Float(grid)
+        self.count = dr.opaque(UInt32, len(code))
 
     def param_values(self) -> list:
         """The variables the kernels read: the body's parameters and the buffers (after :meth:`refresh`)."""
@@ -260,10 +271,11 @@ class GridTapeProgram(TapeProgram):
             start, end, top = self._cell(p)
             return _evaluate(self, p, albedo, index, start, end, top)
 
-    def _cell(self, p):
-        """``(start, end, bound)`` per lane: its cell's instructions, the dropped items' lower bound."""
+    def _cell(self, p, base=0):
+        """``(start, end, bound)`` per lane: its cell's instructions, the dropped items' lower bound
+        (``base``: where the lane's grid starts in :attr:`grid`, per lane)."""
         def g(k):
-            return dr.gather(Float, self.grid, k)
+            return dr.gather(Float, self.grid, base + k)
 
         origin = Array3f(g(0), g(1), g(2))
         inv_h, h = g(3), g(4)
@@ -274,7 +286,7 @@ class GridTapeProgram(TapeProgram):
         inside = dr.all((q >= 0.0) & (q < dims))
         f = dr.clip(dr.floor(q), 0.0, dims - 1.0)
         ix, iy, iz = UInt32(f.x), UInt32(f.y), UInt32(f.z)
-        cell = dr.select(inside, (ix * UInt32(dims.y) + iy) * UInt32(dims.z) + iz, UInt32(outer))
+        cell = dr.select(inside, (ix * UInt32(dims.y) + iy) * UInt32(dims.z) + iz, UInt32(outer)) + UInt32(g(18))
         lo = dr.fma(f, h, origin)
         s = dr.min(dr.minimum(p - lo, lo + h - p))
         bound = dr.maximum(dr.fma(alpha, dr.maximum(s, 0.0), m), dr.fma(alpha, box_distance(p, b_lo, b_hi), -beta))
@@ -285,3 +297,109 @@ def _cell_size(ext: np.ndarray, cells: float) -> float:
     """The side of ``cells`` cubes of the volume of a box of sides ``ext`` (at least 1/1024 of the
     longest side)."""
     return max(float(np.prod(ext) / cells) ** (1 / 3), float(ext.max()) / 1024, 1e-6)
+
+
+#: Grid numbers per grid in :attr:`GridTapeProgram.grid`.
+GRID_FLOATS = 19
+
+
+class LeveledTapeProgram(TapeProgram):
+    """Grid tapes of one body at :data:`LEVELS` margins, in one set of buffers: a call with a
+    cutoff (a number or one per point) runs, per point, the grid of the smallest margin at least
+    the cutoff (the largest margin where none is), so that points that need exact values only
+    close to the surface run the few items of a small margin's cells.
+
+    Contract, for a call with cutoff ``c`` (``f`` the exact value, ``M`` the largest margin):
+    the value is ``f`` where ``f < min(c, M)`` (with the albedo and atom index), and at least
+    ``min(c, M)``, at most ``f``, elsewhere. Without a cutoff: ``c = M``. ``margins``: ascending,
+    at most :data:`LEVELS` (fewer: the last repeated). One kernel for every tree and margins."""
+
+    LEVELS = 3
+
+    def __init__(self, body: Node, margins, **grid):
+        ms = [float(m) for m in margins]
+        if not ms or len(ms) > self.LEVELS or any(not (m > 0 and np.isfinite(m)) for m in ms) or ms != sorted(ms):
+            raise ValueError(f"margins: expected 1 to {self.LEVELS} ascending finite numbers > 0, got {margins!r}")
+        self.margins = tuple(ms + [ms[-1]] * (self.LEVELS - len(ms)))
+        self._grid_args = grid
+        self._cell_capacity = MIN_CAPACITY
+        super().__init__(body)
+
+    @property
+    def cutoff(self) -> float:
+        return self.margins[-1]
+
+    def rebuild(self, body: Node) -> None:
+        """The grids of ``body`` (a new structure) at the margins, joined; capacities only grow."""
+        self.levels = [GridTapeProgram(body, margin=m, **self._grid_args) for m in dict.fromkeys(self.margins)]
+        first = self.levels[0]
+        self.body, self.tape, self.items = body, first.tape, first.items
+        self._stack = max(self._stack, *(g._stack for g in self.levels))
+        self._points = max(self._points, *(g._points for g in self.levels))
+        self._value_capacity = first._value_capacity
+        self._join()
+
+    def refresh(self) -> None:
+        """After ``set_params``: every grid's values and cells, joined again (no new kernel)."""
+        with PARAMS_LOCK:
+            for g in self.levels:
+                g.refresh()
+            self._join()
+
+    def _join(self) -> None:
+        code, ids, starts, ends, grids = [], [], [], [], []
+        at = cell = 0
+        by_margin = {g.margin: g for g in self.levels}
+        for m in self.margins:
+            c, a, s, e, grid = by_margin[m].tables
+            grid = grid.copy()
+            grid[18] = cell
+            code.append(c)
+            ids.append(a)
+            starts.append(s + np.uint32(at))
+            ends.append(e + np.uint32(at))
+            grids.append(grid)
+            at += len(c)
+            cell += len(s)
+        self.buffer = self.levels[0].buffer
+        GridTapeProgram._upload(self, np.concatenate(code), np.concatenate(ids), np.concatenate(starts),
+                                np.concatenate(ends), np.concatenate(grids))
+
+    def param_values(self) -> list:
+        return self.body.param_values() + [self.code, self.atom_ids, self.buffer, self.cell_start, self.cell_end,
+                                           self.grid]
+
+    def box_variables(self) -> list:
+        return [self.cell_start, self.cell_end, self.grid]
+
+    @property
+    def prunes(self) -> bool:
+        return True
+
+    # -- evaluation -------------------------------------------------------------------------------
+    def __call__(self, p, cutoff=None):
+        return self._run(p, False, False, cutoff)[0]
+
+    def distance(self, p, cutoff=None):
+        return self(p, cutoff)
+
+    def sdf_albedo(self, p, cutoff=None):
+        d, _, c = self._run(p, True, False, cutoff)
+        return d, c
+
+    def sdf_index(self, p, cutoff=None, albedo=False):
+        return self._run(p, albedo, True, cutoff)
+
+    def _run(self, p, albedo: bool, index: bool, cutoff=None):
+        if not isinstance(p, Array3f):
+            raise TypeError(f"p: the tape evaluates float32 points (Array3f), got {type(p).__name__}")
+        with dr.suspend_grad():
+            p = Array3f(dr.detach(p))
+            level = UInt32(self.LEVELS - 1)
+            if cutoff is not None:
+                c = Float(dr.detach(cutoff))
+                level = UInt32(0)
+                for k in range(self.LEVELS - 1):  # (margins read from the buffer: no literal)
+                    level += dr.select(c > dr.gather(Float, self.grid, k * GRID_FLOATS + 14), 1, 0)
+            start, end, top = GridTapeProgram._cell(self, p, level * GRID_FLOATS)
+            return _evaluate(self, p, albedo, index, start, end, top)

@@ -124,14 +124,16 @@ def surface_ahead(sdf, o, d, t, hit, eps=1e-4, h=1e-3):
         return ahead | rest, None, None
 
 
-def tap_loop(point, weight, count, sdf, acc, label, active=True):
+def tap_loop(point, weight, count, sdf, acc, label, active=True, cutoff=None):
     """``acc + sum_i weight(i, sdf(point(i)))`` for i < count in a symbolic loop (detached): the
     SDF is emitted once instead of once per tap, which keeps kernels of large trees small.
-    Inactive lanes keep ``acc`` (SIMD packets without active lanes skip the loop)."""
+    Inactive lanes keep ``acc`` (SIMD packets without active lanes skip the loop). ``cutoff``:
+    ``i -> c``, calls ``sdf(point(i), c)`` (the value only matters below ``c``)."""
     active = Bool(active)
     with dr.suspend_grad():
         def body(i, acc):
-            return i + 1, acc + weight(i, sdf(point(i)))
+            f = sdf(point(i)) if cutoff is None else sdf(point(i), cutoff(i))
+            return i + 1, acc + weight(i, f)
 
         _, acc = dr.while_loop((UInt32(0), acc), lambda i, acc: (i < count) & active, body, labels=("i", "acc"),
                                label=label)
@@ -188,13 +190,14 @@ def reattach(sdf, o, d, t, h=1e-3, min_cos=0.05):
     return t - (f - dr.detach(f)) / denom
 
 
-def ambient_occlusion(sdf, p, n, samples=5, step=0.05, strength=1.0, loop=False, active=True):
+def ambient_occlusion(sdf, p, n, samples=5, step=0.05, strength=1.0, loop=False, active=True, cutoff=False):
     """SDF ambient occlusion in [0, 1] from ``samples`` taps along the normal.
 
     Tap i at height h_i = i * step compares the free distance f(p + n h_i) with h_i: on an
     isolated convex surface they are equal (AO = 1), in creases f < h_i darkens.
     ``loop``: the taps run in a symbolic loop (one SDF copy in the kernel; detached; lanes
-    outside ``active`` get 1).
+    outside ``active`` get 1). ``cutoff`` (with ``loop``): call ``sdf(p, h_i)``: a tap only
+    needs f below its height (a lower bound at least h_i adds nothing either).
     """
     if loop:
         def weight(i, f):
@@ -202,7 +205,7 @@ def ambient_occlusion(sdf, p, n, samples=5, step=0.05, strength=1.0, loop=False,
             return fmax(h - f, 0.0) / h
 
         occ = tap_loop(lambda i: dr.fma(n, Float(i + 1) * step, p), weight, samples, sdf, Float(0.0), "sdfcsg.ao",
-                        active)
+                        active, cutoff=(lambda i: Float(i + 1) * step) if cutoff else None)
         return fclip(1.0 - strength * occ / samples, 0.0, 1.0)
     occ = Float(0.0)
     for i in range(1, samples + 1):
