@@ -30,14 +30,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import subprocess
 import sys
-import tempfile
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from bench_perf import cpu_info, results_path, simd_name, write_results  # noqa: E402  (imports sdfcsg first)
+from bench_perf import cpu_info, fresh_process, results_path, simd_name, write_results  # noqa: E402  (imports sdfcsg first)
 
 
 def one(n: int, res: int, repeats: int, integrator: dict, mesh: bool, avx2: bool) -> dict:
@@ -108,21 +106,14 @@ def run(ns, res: int, repeats: int, configs: dict, timeout: float, avx2: bool = 
                 rows.append({"n": n, "config": name, "skipped": f"N above --limit {name}={limits[name]}"})
                 log(_line(rows[-1]))
                 continue
-            cache = tempfile.mkdtemp(prefix="sdfcsg-large-")
-            env = dict(os.environ, DRJIT_CACHE_DIR=cache)
-            cmd = [sys.executable, os.path.abspath(__file__), "--one", str(n), "--res", str(res), "--repeats",
-                   str(repeats), "--config", f"{name}={json.dumps(integ)}"] + (["--mesh"] if i == 0 else []) + \
-                  (["--avx2"] if avx2 else [])
+            args = ["--one", n, "--res", res, "--repeats", repeats, "--config", f"{name}={json.dumps(integ)}"]
+            args += (["--mesh"] if i == 0 else []) + (["--avx2"] if avx2 else [])
             try:
-                r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, check=False)
-                if r.returncode != 0:
-                    row = {"n": n, "error": r.stderr.strip().splitlines()[-1:] or ["(no output)"]}
-                else:
-                    row = json.loads(r.stdout.strip().splitlines()[-1])
+                row = fresh_process(__file__, args, timeout)
+            except RuntimeError as e:
+                row = {"n": n, "error": str(e).splitlines()[-1:]}
             except subprocess.TimeoutExpired:
                 row = {"n": n, "timed_out": True, "timeout_s": timeout}
-            finally:
-                shutil.rmtree(cache, ignore_errors=True)
             row["config"] = name
             rows.append(row)
             log(_line(row))

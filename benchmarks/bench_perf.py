@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -886,6 +887,23 @@ RESULTS = os.path.join(HERE, "results.json")
 OUTPUT = os.path.join(HERE, "output")
 #: Top-level keys this benchmark writes; others in an existing file (other benchmarks') stay.
 OWN_KEYS = frozenset(("config", "machine", "render_compare", "targets", *SECTIONS))
+
+
+def fresh_process(script: str, args: list, timeout: float | None = None) -> dict:
+    """The JSON object that ``python script *args`` prints last, run in a process of its own on an
+    empty kernel cache (``DRJIT_CACHE_DIR`` a fresh folder, removed afterwards), so that its
+    timings include every compile. Raises ``subprocess.TimeoutExpired`` past ``timeout`` seconds,
+    RuntimeError (with the end of its stderr) when it fails."""
+    cache = tempfile.mkdtemp(prefix="sdfcsg_bench_")
+    try:
+        env = {**os.environ, "DRJIT_CACHE_DIR": cache}
+        r = subprocess.run([sys.executable, os.path.abspath(script), *map(str, args)], env=env, capture_output=True,
+                           text=True, check=False, timeout=timeout)
+        if r.returncode != 0:
+            raise RuntimeError(r.stderr.strip()[-3000:] or "(no output)")
+        return json.loads(r.stdout.strip().splitlines()[-1])
+    finally:
+        shutil.rmtree(cache, True)
 
 
 def kernels_of(f):

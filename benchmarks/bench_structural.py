@@ -27,15 +27,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import subprocess
 import sys
-import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from bench_perf import cpu_info, results_path, simd_name, write_results  # noqa: E402  (imports sdfcsg first)
+from bench_perf import cpu_info, fresh_process, results_path, simd_name, write_results  # noqa: E402  (imports sdfcsg first)
 
 EVALUATORS = ("tape", "inlined")
 
@@ -103,22 +101,15 @@ def run(ns, size: int, repeats: int, timeout: float, avx2: bool = False, log=pri
     rows = []
     for n in ns:
         for ev in EVALUATORS:
-            cache = tempfile.mkdtemp(prefix="sdfcsg_structural_")
+            args = ["--one", n, ev, "--size", size, "--repeats", repeats] + (["--avx2"] if avx2 else [])
             try:
-                env = {**os.environ, "DRJIT_CACHE_DIR": cache}
-                cmd = [sys.executable, os.path.abspath(__file__), "--one", str(n), ev, "--size", str(size),
-                       "--repeats", str(repeats)] + (["--avx2"] if avx2 else [])
-                try:
-                    r = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False, timeout=timeout)
-                except subprocess.TimeoutExpired:
-                    rows.append({"n": n, "evaluator": ev, "size": size, "timeout_s": timeout})
-                    log(f"{n:>5} {ev:>8} | ran past the timeout ({timeout:.0f} s)")
-                    continue
-                if r.returncode != 0:
-                    raise SystemExit(f"N={n}, {ev}: the measuring process failed:\n{r.stderr[-3000:]}")
-                rows.append(json.loads(r.stdout.strip().splitlines()[-1]))
-            finally:
-                shutil.rmtree(cache, True)
+                rows.append(fresh_process(__file__, args, timeout))
+            except subprocess.TimeoutExpired:
+                rows.append({"n": n, "evaluator": ev, "size": size, "timeout_s": timeout})
+                log(f"{n:>5} {ev:>8} | ran past the timeout ({timeout:.0f} s)")
+                continue
+            except RuntimeError as e:
+                raise SystemExit(f"N={n}, {ev}: the measuring process failed:\n{e}") from None
             log(_row(rows[-1]))
     return {"method": __doc__.split("\n\n")[1].strip(), "machine": cpu_info(),
             "code": "AVX2, width 8" if avx2 else "host", "size": size, "repeats": repeats, "rows": rows}

@@ -43,15 +43,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
-import subprocess
 import sys
-import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from bench_perf import cpu_info, results_path, simd_name, write_results  # noqa: E402  (imports sdfcsg first)
+from bench_perf import cpu_info, fresh_process, results_path, simd_name, write_results  # noqa: E402  (imports sdfcsg first)
 
 
 def one(n: int, points: int, repeats: int, rays: int = 0, avx2: bool = False, tape_max: int = 2000) -> dict:
@@ -212,18 +209,11 @@ def _trace(body, other, rays: int, repeats: int, full: bool = True) -> dict:
 def run(ns, points: int, repeats: int, rays: int = 0, log=print, avx2: bool = False, tape_max: int = 2000) -> dict:
     rows = []
     for n in ns:
-        cache = tempfile.mkdtemp(prefix="sdfcsg_tape_")
+        args = ["--one", n, "--points", points, "--repeats", repeats, "--rays", rays, "--tape-max", tape_max]
         try:
-            env = {**os.environ, "DRJIT_CACHE_DIR": cache}
-            cmd = [sys.executable, os.path.abspath(__file__), "--one", str(n), "--points", str(points),
-                   "--repeats", str(repeats), "--rays", str(rays), "--tape-max", str(tape_max)]
-            cmd += ["--avx2"] if avx2 else []
-            r = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
-            if r.returncode != 0:
-                raise SystemExit(f"N={n}: the measuring process failed:\n{r.stderr[-3000:]}")
-            rows.append(json.loads(r.stdout.strip().splitlines()[-1]))
-        finally:
-            shutil.rmtree(cache, True)
+            rows.append(fresh_process(__file__, args + (["--avx2"] if avx2 else [])))
+        except RuntimeError as e:
+            raise SystemExit(f"N={n}: the measuring process failed:\n{e}") from None
         log(_row(rows[-1]))
     return {"method": __doc__.split("\n\n")[3].strip(), "machine": cpu_info(),
             "code": "AVX2, width 8" if avx2 else "host", "points": 1 << points, "repeats": repeats,
