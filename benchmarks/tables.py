@@ -47,6 +47,10 @@ def _machine(res: dict) -> str:
     return res.get("machine", "machine not recorded")
 
 
+def _cpu(m: dict) -> str:
+    return f"{m['model']}, {m['cpus']} cores{', AVX-512' if m.get('avx512f') else ''}"
+
+
 def readme(res: dict) -> list[str]:
     """The README's summary: evaluation speed, frame ratios against the mesh path, the edit loop."""
     ns = list(res["eval"])
@@ -202,8 +206,7 @@ def mesh(res: dict, depth: int = 7) -> list[str]:
 def render_loop(res: dict) -> list[str]:
     """``bench_render_loop.py``: ``sc.render`` in a loop against ``render_frame`` of a loaded scene."""
     r = res["render_loop"]
-    m = r["machine"]
-    cpu = f"{m['model']}, {m['cpus']} cores{', AVX-512' if m.get('avx512f') else ''}, code: {r['code']}"
+    cpu = f"{_cpu(r['machine'])}, code: {r['code']}"
     names = {"render_frame": "`render_frame`, one loaded scene", "render_loaded": "the same, with the numpy image",
              "same": "`sc.render`, new bodies, equal values (kept scene)",
              "recolor": "`sc.render`, new bodies, new values (kept scene)",
@@ -215,16 +218,19 @@ def render_loop(res: dict) -> list[str]:
              f"{r['bit_identical']}:", ""] + _table(["path", "median", "ratio"], rows))
 
 
-def structural(res: dict) -> list[str]:
-    """``bench_structural.py``: a structural edit to its finished frame, tape against inlined
-    (the runs on the host's code and with ``--avx2``, where present)."""
+def _host_and_avx2(res: dict, key: str, script: str, table) -> list[str]:
+    """``table(run, code)`` of the runs ``res[key]`` (the host's code) and ``res[key + "_avx2"]``
+    (``--avx2``), where present, one after the other."""
     out = []
-    for key, code in (("structural", "host code"), ("structural_avx2", "AVX2 code (`--avx2`)")):
-        r = res.get(key)
-        if r is None:
-            continue
-        m = r["machine"]
-        cpu = f"{m['model']}, {m['cpus']} cores{', AVX-512' if m.get('avx512f') else ''}"
+    for k, code in ((key, "host code"), (f"{key}_avx2", "AVX2 code (`--avx2`)")):
+        if res.get(k) is not None:
+            out += table(res[k], code) + [""]
+    return out[:-1] if out else [f"(no `{script}` results)"]
+
+
+def structural(res: dict) -> list[str]:
+    """``bench_structural.py``: a structural edit to its finished frame, tape against inlined."""
+    def table(r, code):
         rows = []
         for row in r["rows"]:
             if "timeout_s" in row:
@@ -233,45 +239,35 @@ def structural(res: dict) -> list[str]:
             e = row["edit"]
             rows.append([str(row["n"]), row["evaluator"], _ms(e["wall_s"]), _ms(e["llvm_s"]), f"{e['compiled']:.0f}",
                          _ms(row["second_s"])])
-        out += ([f"`bench_structural.py`, {r['size']}x{r['size']}, 1 spp, EditView frames, {code}, {cpu}; "
-                 f"medians of {r['repeats']}, empty kernel cache:", ""] +
-                _table(["N", "evaluator", "edit to finished frame", "LLVM", "kernels compiled", "next frame"], rows)
-                + [""])
-    return out[:-1] if out else ["(no `bench_structural.py` results)"]
+        return ([f"`bench_structural.py`, {r['size']}x{r['size']}, 1 spp, EditView frames, {code}, "
+                 f"{_cpu(r['machine'])}; medians of {r['repeats']}, empty kernel cache:", ""] +
+                _table(["N", "evaluator", "edit to finished frame", "LLVM", "kernels compiled", "next frame"], rows))
+    return _host_and_avx2(res, "structural", "bench_structural.py", table)
 
 
 def large(res: dict) -> list[str]:
-    """``bench_large.py``: depth frames of large bodies against the exact mesh's, first frames,
-    memory (the runs on the host's code and with ``--avx2``, where present)."""
-    out = []
-    for key, code in (("large", "host code"), ("large_avx2", "AVX2 code (`--avx2`)")):
-        r = res.get(key)
-        if r is None:
-            continue
-        m = r["machine"]
-        cpu = f"{m['model']}, {m['cpus']} cores{', AVX-512' if m.get('avx512f') else ''}"
+    """``bench_large.py``: depth frames of large bodies against the exact mesh's, first frames, memory."""
+    def table(r, code):
         mesh = {row["n"]: row for row in r["rows"] if "mesh_s" in row}
         rows = []
         for row in r["rows"]:
             name = f"{row['n']:,}"
             if "skipped" in row:
                 continue
-            if row.get("timed_out"):
-                rows.append([name, row["config"], f"> {_ms(row['timeout_s'])}", "-", "-", "-", "-"])
-                continue
-            if "error" in row:
-                rows.append([name, row["config"], "failed", "-", "-", "-", "-"])
+            if row.get("timed_out") or "error" in row:
+                rows.append([name, row["config"], f"> {_ms(row['timeout_s'])}" if row.get("timed_out") else "failed",
+                             "-", "-", "-", "-"])
                 continue
             ref = mesh.get(row["n"])
             ratio = _x(row["frame_s"] / ref["mesh_s"]) + "x" if ref else "-"
             rows.append([name, row["config"], _ms(row["first_from_construction_s"]), _ms(row["frame_s"]),
                          _ms(ref["mesh_s"]) if ref else "-", ratio, f"{row['sdf_peak_rss_mb']:.0f} MB"])
-        out += ([f"`bench_large.py`, {r['res']}x{r['res']} depth, 1 spp, medians of {r['repeats']}, {code}, {cpu}; "
-                 "empty kernel cache; integrator settings: "
+        return ([f"`bench_large.py`, {r['res']}x{r['res']} depth, 1 spp, medians of {r['repeats']}, {code}, "
+                 f"{_cpu(r['machine'])}; empty kernel cache; integrator settings: "
                  + ", ".join(f"{k} `{json.dumps(v)}`" for k, v in r["configs"].items()) + ":", ""] +
                 _table(["N", "evaluator", "first frame from construction", "frame", "mesh frame (Mitsuba)",
-                        "frame / mesh", "peak memory (before the mesh)"], rows) + [""])
-    return out[:-1] if out else ["(no `bench_large.py` results)"]
+                        "frame / mesh", "peak memory (before the mesh)"], rows))
+    return _host_and_avx2(res, "large", "bench_large.py", table)
 
 
 GENERATORS = {"readme": readme, "perf": perf, "targets": targets, "editor": editor, "mesh": mesh,
