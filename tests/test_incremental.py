@@ -3,6 +3,7 @@
 import drjit as dr
 import numpy as np
 import pytest
+from kernel_history import jit_kernels
 
 import sdfcsg as sc
 from sdfcsg import frozen
@@ -286,14 +287,8 @@ def test_tape_edits_match_fresh_renders(variant, aov):
 
 
 def _kernel_hashes(f):
-    was = dr.flag(dr.JitFlag.KernelHistory)
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    try:
-        dr.kernel_history()
-        out = f()
-        return out, {k["hash"] for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT}
-    finally:
-        dr.set_flag(dr.JitFlag.KernelHistory, was)
+    out, h = jit_kernels(f)
+    return out, {k["hash"] for k in h}
 
 
 def test_a_structural_edit_shows_its_first_frame_without_a_new_kernel(variant):

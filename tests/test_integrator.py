@@ -8,6 +8,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
+from kernel_history import jit_kernels
 
 import sdfcsg as sc
 from sdfcsg.render import load_mitsuba_scene, mitsuba, param_key, render, render_loaded, save_image, scene_dict
@@ -678,15 +679,8 @@ def test_preparing_a_frame_launches_no_kernel():
 # ---------------------------------------------------------------------------------------------
 
 def _jit_kernels(f):
-    """``(f(), [(hash, cache hit)])`` of the JIT kernels that ``f`` launches (as tests/test_tape.py)."""
-    was = dr.flag(dr.JitFlag.KernelHistory)
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    try:
-        dr.kernel_history()
-        out = f()
-        h = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
-    finally:
-        dr.set_flag(dr.JitFlag.KernelHistory, was)
+    """``(f(), [(hash, cache hit)])`` of the JIT kernels that ``f`` launches."""
+    out, h = jit_kernels(f)
     return out, [(k["hash"], bool(k["cache_hit"])) for k in h]
 
 

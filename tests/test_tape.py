@@ -10,6 +10,7 @@ import drjit as dr
 import numpy as np
 import pytest
 from csg_random import random_tree, sample_points
+from kernel_history import jit_kernels
 
 import sdfcsg as sc
 from sdfcsg.backend import Array3f
@@ -140,14 +141,7 @@ def _kernels(f):
     """The hashes of the JIT kernels that running ``f`` launched (Dr.Jit's kernel history), and
     whether each was a kernel cache hit."""
     dr.eval()
-    was = dr.flag(dr.JitFlag.KernelHistory)
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    try:
-        dr.kernel_history()
-        dr.eval(f())
-        h = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
-    finally:
-        dr.set_flag(dr.JitFlag.KernelHistory, was)
+    _, h = jit_kernels(lambda: dr.eval(f()))
     return [k["hash"] for k in h], [bool(k["cache_hit"]) for k in h]
 
 
