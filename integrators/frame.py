@@ -102,7 +102,12 @@ def tape_sdf(integ, body, values, key, grad=False) -> "TapeSDF":
     march, image gradients came out wrong (albedo derivatives several times too small; not
     understood yet), with the plain tape they are the inlined kernels'."""
     if grad:
-        return tape_sdf(integ, body, values, key).exact_everywhere()
+        plain = body.__dict__.get("_tape_plain")
+        if plain is None or plain.prog.body is not body:
+            plain = body.__dict__["_tape_plain"] = TapeSDF(TapeProgram(body))
+        else:
+            body.subtree_memo("tape_plain_refresh", plain.refresh, values, key)
+        return plain
     # (Without shading and AO nothing evaluates with a cutoff: no second grid.)
     needed = integ.shading or "ao" in integ.aovs
     sdf = body.__dict__.get("_tape_program")
@@ -160,17 +165,6 @@ class TapeSDF:
     @property
     def prunes(self) -> bool:
         return self.prog.prunes
-
-    def exact_everywhere(self) -> "TapeSDF":
-        """A plain tape of the same body (no cells: exact everywhere), kept with this one."""
-        if type(self.prog) is TapeProgram:
-            return self
-        plain = self.__dict__.get("_plain")
-        if plain is None:
-            plain = self.__dict__["_plain"] = TapeSDF(TapeProgram(self.prog.body))
-        else:
-            plain.prog.refresh()
-        return plain
 
     def programs(self) -> list:
         return [self.prog] if self.exact is self.prog else [self.prog, self.exact]

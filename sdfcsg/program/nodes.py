@@ -453,7 +453,7 @@ class CompositeNode(Node):
 
 
 #: Values a node keeps of its tree or derives for a renderer, dropped by :meth:`Node.copy`.
-_DERIVED = ("_subtree_cache", "_keys_cache", "_parents", "_tracing_sdf", "_tape_program")
+_DERIVED = ("_subtree_cache", "_keys_cache", "_parents", "_tracing_sdf", "_tape_program", "_tape_plain")
 
 
 def _children_first(root: Node) -> list[Node]:
