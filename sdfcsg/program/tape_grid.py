@@ -299,6 +299,14 @@ def _cell_size(ext: np.ndarray, cells: float) -> float:
     return max(float(np.prod(ext) / cells) ** (1 / 3), float(ext.max()) / 1024, 1e-6)
 
 
+class _Level(GridTapeProgram):
+    """One grid of a :class:`LeveledTapeProgram`: its numpy tables only (the program joins and
+    uploads them), its parameter buffer the program's."""
+
+    def _upload(self, *tables) -> None:
+        pass
+
+
 #: Grid numbers per grid in :attr:`GridTapeProgram.grid`.
 GRID_FLOATS = 19
 
@@ -331,7 +339,7 @@ class LeveledTapeProgram(TapeProgram):
 
     def rebuild(self, body: Node) -> None:
         """The grids of ``body`` (a new structure) at the margins, joined; capacities only grow."""
-        self.levels = [GridTapeProgram(body, margin=m, **self._grid_args) for m in dict.fromkeys(self.margins)]
+        self.levels = [_Level(body, margin=m, **self._grid_args) for m in dict.fromkeys(self.margins)]
         first = self.levels[0]
         self.body, self.tape, self.items = body, first.tape, first.items
         self._stack = max(self._stack, *(g._stack for g in self.levels))
