@@ -161,6 +161,22 @@ def _background(value):
     return c
 
 
+def _settings(body_or_scene, camera, lights, background, shapes) -> tuple:
+    """``(scene, camera, lights, background, shapes)`` of a :func:`scene_dict` call: the explicit
+    arguments, else the Scene's fields, else the renderer's defaults (a TypeError naming the
+    camera when it is not an sdfcsg.Camera)."""
+    scene = _as_scene(body_or_scene)
+    camera = camera if camera is not None else (scene.camera or Camera())
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera: expected sdfcsg.Camera, got {type(camera).__name__}")
+    lights = lights if lights is not None else scene.lights
+    if lights is None:
+        lights = [dict(x) for x in DEFAULT_LIGHTS]
+    background = background if background is not None else scene.background
+    shapes = scene.extra_shapes if shapes is None else shapes
+    return scene, camera, lights, background, shapes
+
+
 def scene_dict(body_or_scene, camera: Camera | None = None, resolution=DEFAULT_RESOLUTION, spp: int = 4,
                lights: list[dict] | None = None, background=None, shapes: dict[str, dict] | None = None,
                aov: str | None = None, integrator: dict | None = None) -> dict:
@@ -171,15 +187,7 @@ def scene_dict(body_or_scene, camera: Camera | None = None, resolution=DEFAULT_R
     ``integrator``: extra sphere-tracer plugin parameters, e.g. ``{"max_steps": 128}``.
     """
     mi = mitsuba()
-    scene = _as_scene(body_or_scene)
-    camera = camera if camera is not None else (scene.camera or Camera())
-    if not isinstance(camera, Camera):
-        raise TypeError(f"camera: expected sdfcsg.Camera, got {type(camera).__name__}")
-    lights = lights if lights is not None else scene.lights
-    if lights is None:
-        lights = [dict(x) for x in DEFAULT_LIGHTS]
-    background = background if background is not None else scene.background
-    shapes = scene.extra_shapes if shapes is None else shapes
+    scene, camera, lights, background, shapes = _settings(body_or_scene, camera, lights, background, shapes)
     if not isinstance(shapes, dict):
         check_shapes(shapes, "shapes")  # raises, naming the argument
     if not isinstance(integrator or {}, dict):
@@ -310,18 +318,13 @@ def _cache_key(body_or_scene, camera, resolution, spp, lights, background, shape
     """The :data:`SCENE_CACHE` key of a :func:`render` call, or None where it cannot be cached (or
     the arguments are bad: :func:`scene_dict` then says why)."""
     try:
-        scene = _as_scene(body_or_scene)
+        scene, camera, lights, background, shapes = _settings(body_or_scene, camera, lights, background, shapes)
         body = scene.body
-        camera = camera if camera is not None else (scene.camera or Camera())
-        if not isinstance(camera, Camera) or not isinstance(integrator or {}, dict):
+        if not isinstance(integrator or {}, dict):
             return None
         resolution, spp = check_resolution(resolution), check_spp(spp)
         check_frame(resolution, spp)
         check_aov(aov)
-        lights = lights if lights is not None else scene.lights
-        lights = [dict(x) for x in DEFAULT_LIGHTS] if lights is None else lights
-        background = background if background is not None else scene.background
-        shapes = scene.extra_shapes if shapes is None else shapes
         if body.grad_enabled() or any(isinstance(s, BodyDict) for s in (shapes or {}).values()):
             return None
         cam = tuple(getattr(camera, f.name) for f in dataclasses.fields(camera))
