@@ -23,7 +23,8 @@ ROOT = os.path.dirname(HERE)
 RESULTS = os.path.join(HERE, "results.json")
 #: The files whose tables this script writes, and the tables each holds.
 FILES = {os.path.join(ROOT, "README.md"): ("readme",),
-         os.path.join(HERE, "README.md"): ("perf", "targets", "editor", "mesh", "render_loop", "structural", "large")}
+         os.path.join(HERE, "README.md"): ("perf", "targets", "editor", "mesh", "render_loop", "structural", "large",
+                                                  "warmup")}
 #: Frames of the holes/extra comparison against the mesh (``bench_perf.MASK_FRAMES``).
 MASK_FRAMES = 4
 
@@ -270,8 +271,30 @@ def large(res: dict) -> list[str]:
     return _host_and_avx2(res, "large", "bench_large.py", table)
 
 
+def warmup(res: dict) -> list[str]:
+    """``bench_warmup.py``: the editor's longest frames after a structural edit, with and without the helper."""
+    def ms(v):
+        return "-" if v is None else _ms(v / 1e3)
+
+    def table(r, code):
+        rows = []
+        for row in r["rows"]:
+            if "timeout_s" in row:
+                rows.append([str(row["n"]), row["mode"], f"> {_ms(row['timeout_s'])} (timed out)"] + ["-"] * 5)
+                continue
+            rows.append([str(row["n"]), row["mode"], ms(row["first_ms"]), ms(row["longest_ms"]), ms(row["gap_ms"]),
+                         _ms(row["final_s"]), ms(row["refine_ms"]),
+                         "-" if row["warm_s"] is None else _ms(row["warm_s"])])
+        return ([f"`bench_warmup.py`, {r['size'][0]}x{r['size'][1]}, refined to {r['max_spp']} spp, {code}, "
+                 f"{_cpu(r['machine'])}; medians of {r['repeats']} structural edits, each followed by a "
+                 f"{r['drag_s']:g} s drag; empty kernel cache:", ""] +
+                _table(["N", "mode", "edit's first frame", "longest frame", "longest gap in the drag",
+                        "edit to refined image", "refinement pass after", "helper's time"], rows))
+    return _host_and_avx2(res, "warmup", "bench_warmup.py", table)
+
+
 GENERATORS = {"readme": readme, "perf": perf, "targets": targets, "editor": editor, "mesh": mesh,
-              "render_loop": render_loop, "structural": structural, "large": large}
+              "render_loop": render_loop, "structural": structural, "large": large, "warmup": warmup}
 
 
 def generate(res: dict) -> dict[str, str]:

@@ -72,8 +72,11 @@ class EvaluatorPolicy:
             raise ValueError(f"evaluator: expected one of {', '.join(map(repr, EVALUATORS))}, got {mode!r}")
         self.mode = mode
 
-    def use_tape(self, body, grad: bool, interactive: bool) -> bool:
-        """Whether this frame of ``body`` uses the tape (counts an interactive frame under "auto")."""
+    def use_tape(self, body, grad: bool, interactive: bool, ready=None) -> bool:
+        """Whether this frame of ``body`` uses the tape (counts an interactive frame under "auto").
+        ``ready``: for interactive frames, a callable ``body -> bool`` that says whether the
+        inlined kernels of the frame are compiled (a warm-up elsewhere filled the kernel cache):
+        the tape until it says so, instead of :attr:`STABLE_FRAMES` frames."""
         if self.mode != "auto":
             return self.mode == "tape"
         if grad:
@@ -82,6 +85,8 @@ class EvaluatorPolicy:
             return True
         if not interactive:
             return False
+        if ready is not None:
+            return not ready(body)
         seen = body._memo.get(("interactive_frames", id(body)), 0)
         body._memo[("interactive_frames", id(body))] = seen + 1
         return seen < self.STABLE_FRAMES
@@ -267,6 +272,7 @@ class IntegratorState:
     frozen: dict = field(default_factory=dict)  #: kind -> dr.freeze function (sdfcsg.frozen)
     frozen_finalizer: bool = False  #: sdfcsg.frozen parks ``frozen`` when the integrator dies
     interactive: bool = False  #: frames of an edit loop (SphereTracer.interactive_frames)
+    ready: object = None  #: body -> whether its inlined kernels are compiled (interactive_frames' ``ready``)
     keys: dict = field(default_factory=dict)  #: frame key -> int (sdfcsg.frozen.frame_int)
     key_count: int = 0  #: the next int of ``keys``
 
@@ -393,7 +399,7 @@ def body_frame(integ, st, i, body, proxy) -> BodyFrame:
     lo, hi = np.asarray(bounds[0]), np.asarray(bounds[1])
     box = body.subtree_memo("frame_box", lambda: trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD), values, key)
     nonempty, grad = bool(np.all(lo <= hi)), body.grad_enabled(values)
-    if integ.evaluator_policy.use_tape(body, grad, st.interactive):
+    if integ.evaluator_policy.use_tape(body, grad, st.interactive, st.ready):
         # No structure- or bounds-derived literal in its kernels (margins are buffer entries).
         sdf = tape_sdf(integ, body, values, key, grad)
         return BodyFrame(body, proxy, (lo, hi), box, nonempty, grad, sdf, lambda p: sdf(p, cutoff=sdf.reach),
@@ -401,16 +407,24 @@ def body_frame(integ, st, i, body, proxy) -> BodyFrame:
     if not integ.prune:
         return BodyFrame(body, proxy, (lo, hi), box, nonempty, grad, body.distance, body.distance, None,
                          body.sdf_albedo, [], attached=grad)
-    pr = accel.tracing_sdf(body, bounds=bounds, values_key=key)
-    # AO taps need f exactly below their height, soft shadows below t / k (t < the diagonal).
-    # Fixed when first computed: it is a literal of the kernels, which edits should not change.
-    held = st.reach.get(i)
-    if held is None or held[0] is not pr:
-        held = st.reach[i] = (pr, max(pr.cutoff, integ.ao_samples * integ.ao_step,
-                                      (diagonal(lo, hi) if nonempty else 0.0) / max(integ.shadow_softness, 1.0)))
-    reach = held[1]
+    pr, reach = inlined_programs(integ, st, i, body, bounds, key)
     return BodyFrame(body, proxy, (lo, hi), box, nonempty, grad, pr, lambda p: pr(p, cutoff=reach), reach,
                      pr.sdf_albedo, pr.box_variables(), attached=grad)
+
+
+def inlined_programs(integ, st, i, body, bounds, key):
+    """``(PrunedSDF, reach)`` of body ``i`` for the inlined kernels. Both are fixed when first
+    computed, from the values then (the cutoff and the reach are literals of the kernels, which
+    edits should not change): kernels compiled elsewhere from the same values are these."""
+    pr = accel.tracing_sdf(body, bounds=bounds, values_key=key)
+    # AO taps need f exactly below their height, soft shadows below t / k (t < the diagonal).
+    held = st.reach.get(i)
+    if held is None or held[0] is not pr:
+        lo, hi = np.asarray(bounds[0]), np.asarray(bounds[1])
+        held = st.reach[i] = (pr, max(pr.cutoff, integ.ao_samples * integ.ao_step,
+                                      (diagonal(lo, hi) if np.all(lo <= hi) else 0.0)
+                                      / max(integ.shadow_softness, 1.0)))
+    return held
 
 
 def grad_boxes(st, i, q):

@@ -102,7 +102,7 @@ from sdfcsg.tracer import visibility
 from . import mitsuba_fork
 from .csg_shape import lookup_body, proxies_in, shape_index
 from .edits import EditInput, edit_margin
-from .frame import EVALUATORS, EvaluatorPolicy, Frame, frame_state, state_of, structure, tape_layout
+from .frame import EVALUATORS, EvaluatorPolicy, Frame, frame_state, inlined_programs, state_of, structure, tape_layout
 from .frame import prepare_frame as _prepare_frame
 from .shading import env_radiance, shade, shading_lanes
 from .silhouette import silhouette_apply, silhouette_bands
@@ -290,15 +290,32 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         return st.frame
 
     @contextlib.contextmanager
-    def interactive_frames(self):
+    def interactive_frames(self, ready=None):
         """Frames prepared inside are an edit loop's (``sdfcsg.incremental.EditView``): with
-        ``evaluator="auto"`` a new structure's first ones use the tape (``frame.EvaluatorPolicy``)."""
+        ``evaluator="auto"`` a new structure's first ones use the tape (``frame.EvaluatorPolicy``).
+        ``ready``: a callable ``body -> bool``, true once the inlined kernels of the frame are
+        compiled (by a warm-up in another process, into the shared kernel cache): the tape until
+        then, so that the switch compiles nothing here."""
+        if ready is not None and not callable(ready):
+            raise TypeError(f"ready: expected a callable body -> bool, got {type(ready).__name__}")
         st = state_of(self)
-        was, st.interactive = st.interactive, True
+        was = st.interactive, st.ready
+        st.interactive, st.ready = True, ready
         try:
             yield
         finally:
-            st.interactive = was
+            st.interactive, st.ready = was
+
+    def pin_inlined(self, scene) -> None:
+        """Fix the inlined kernels' literals of the scene's bodies (their pruning cutoffs and the
+        reach of AO and shadows) from the current values, as a first inlined frame would: a
+        warm-up that compiles those kernels elsewhere from these values then compiles the ones
+        this integrator's frames will run."""
+        st = state_of(self)
+        for i, (body, _) in enumerate(self._bind(scene)):
+            values = body.param_values()
+            key = body.values_key(values)
+            inlined_programs(self, st, i, body, body.subtree_memo("bounds", body.bounds, values, key), key)
 
     def end_frame(self) -> None:
         """Forget the prepared frame (the next render prepares its own)."""

@@ -176,11 +176,11 @@ def cmd_compare(args) -> int:
 
 
 def cmd_edit(args) -> int:
-    """``sdfcsg edit [scene.json] [--host H] [--port P] [--no-browser] [--res WxH]``: serve the editor."""
+    """``sdfcsg edit [scene.json] [--host H] [--port P] [--no-browser] [--res WxH] [--no-warmup]``: serve the editor."""
     from .editor.server import serve
 
     return serve(args.scene, host=args.host, port=args.port, open_browser=not args.no_browser,
-                 allow_paths=tuple(args.allow_paths), resolution=args.res or (512, 384))
+                 allow_paths=tuple(args.allow_paths), resolution=args.res or (512, 384), warmup=not args.no_warmup)
 
 
 def _scene_argument(parser) -> None:
@@ -245,6 +245,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--allow-path", action="append", default=[], dest="allow_paths", metavar="FOLDER",
                    help="a folder outside the scene file's own that its file names may point into (repeatable)")
     e.add_argument("--res", type=_resolution, default=None, help="viewport WIDTHxHEIGHT (default 512x384)")
+    e.add_argument("--no-warmup", action="store_true",
+                   help="compile a new structure's inlined kernels in this process (a pause), not in a helper process")
     e.set_defaults(func=cmd_edit)
     return p
 

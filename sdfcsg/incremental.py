@@ -65,9 +65,12 @@ class EditView:
     it was (the image is what :meth:`render` returns). Its frames are interactive: with the
     integrator's ``evaluator="auto"`` (the default) a new structure's first ones are traced by the
     structure-independent tape, which needs no new compile (``sdfcsg.integrators.frame.EvaluatorPolicy``).
+    ``ready``: a callable ``body -> bool`` that says when the inlined kernels of the scene are
+    compiled (``sdfcsg.editor.warmup`` compiles them in another process): the tape until then,
+    instead of a fixed number of frames, so the switch compiles nothing.
     """
 
-    def __init__(self, scene, seed: int = 0):
+    def __init__(self, scene, seed: int = 0, ready=None):
         from .render import mitsuba
 
         if not isinstance(scene, mitsuba().Scene):
@@ -78,8 +81,11 @@ class EditView:
             raise TypeError(f"scene: EditView needs the sdfcsg integrator, got {type(integ).__name__}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed: expected an integer >= 0, got {seed!r}")
+        if ready is not None and not callable(ready):
+            raise TypeError(f"ready: expected a callable body -> bool or None, got {type(ready).__name__}")
         self.scene = scene
         self.seed = int(seed)
+        self.ready = ready
         self._state = None
         self._mask = None
         #: Whether the last frame was incremental (False: a full frame), None before the first.
@@ -101,7 +107,7 @@ class EditView:
         with frozen.PARAMS_LOCK:  # against renders and set_params from other threads
             scene, integ = self.scene, self.scene.integrator()
             # (Edit-loop frames: "auto" shows a new structure's first ones without a new compile.)
-            with integ.interactive_frames():
+            with integ.interactive_frames(self.ready):
                 with frozen.prepared(integ, scene) as frame:
                     if self._supported(integ, frame):
                         return self._render(integ, frame)

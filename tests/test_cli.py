@@ -78,7 +78,9 @@ def test_edit_passes_its_arguments_to_the_editor_server(monkeypatch):
     monkeypatch.setattr(server, "serve", lambda path, **kw: seen.update(path=path, **kw) or 0)
     assert cli.main(["edit", "s.json", "--port", "8123", "--no-browser", "--res", "64x48", "--allow-path", "m"]) == 0
     assert seen == {"path": "s.json", "host": "127.0.0.1", "port": 8123, "open_browser": False,
-                    "allow_paths": ("m",), "resolution": (64, 48)}
+                    "allow_paths": ("m",), "resolution": (64, 48), "warmup": True}
+    assert cli.main(["edit", "s.json", "--no-warmup"]) == 0
+    assert seen["warmup"] is False
 
 
 def test_a_directory_as_scene_file(tmp_path, capsys):

@@ -258,6 +258,32 @@ def test_bad_arguments(variant):
     for seed in (-1, 1.5, True):
         with pytest.raises(ValueError, match="seed"):
             EditView(_scene(_body()), seed=seed)
+    with pytest.raises(TypeError, match="ready"):
+        EditView(_scene(_body()), ready=True)
+
+
+def test_ready_keeps_the_frames_on_the_tape_until_it_says_so(variant):
+    from sdfcsg.integrators.frame import EvaluatorPolicy
+
+    scene = _scene(_body(), integrator={})  # (evaluator "auto")
+    fresh = np.asarray(render_frame(scene, spp=1, seed=0))  # (not an edit loop's: the inlined kernels)
+    warm = {"ready": False}
+    view = EditView(scene, ready=lambda body: warm["ready"])
+    for _ in range(2):  # (the second call may record once more)
+        view.reset()
+        np.asarray(view.render())
+    n = frozen.recordings(scene, "edit")
+    # Without ready, the inlined kernels would come after STABLE_FRAMES: a new recording.
+    for _ in range(EvaluatorPolicy.STABLE_FRAMES + 2):
+        view.reset()
+        tape = np.asarray(view.render())
+    assert frozen.recordings(scene, "edit") == n
+    warm["ready"] = True
+    view.reset()
+    img = np.asarray(view.render())
+    assert frozen.recordings(scene, "edit") == n + 1  # the inlined frame's
+    np.testing.assert_allclose(img, fresh, atol=1e-4)
+    assert np.abs(tape - fresh).max() < 0.05  # (the tape's frame: the same image within its tolerance)
 
 
 def test_gradients_enabled_give_plain_frames(variant):

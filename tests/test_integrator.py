@@ -789,6 +789,68 @@ def test_auto_traces_a_new_structure_with_the_tape_in_edit_loops():
     assert not tape(False)
 
 
+def test_auto_keeps_the_tape_until_the_inlined_kernels_are_ready():
+    from sdfcsg.integrators.frame import EvaluatorPolicy
+
+    body = _tape_test_body(43, 4)
+    scene = _load(body)
+    integ = scene.integrator()
+    warm = {"ready": False}
+    seen = []
+
+    def ready(b):
+        seen.append(b)
+        return warm["ready"]
+
+    def tape():
+        with integ.interactive_frames(ready):
+            frame = integ.prepare_frame(scene)
+        integ.end_frame()
+        return frame.bodies[0].tape
+
+    # Past STABLE_FRAMES: the tape while the kernels are not ready, the inlined ones once they are.
+    assert [tape() for _ in range(EvaluatorPolicy.STABLE_FRAMES + 2)] == [True] * (EvaluatorPolicy.STABLE_FRAMES + 2)
+    assert seen and all(b is body for b in seen)
+    integ.pin_inlined(scene)  # (the literals a warm-up elsewhere compiles with)
+    warm["ready"] = True
+    assert not tape()
+    with pytest.raises(TypeError, match="ready"):
+        with integ.interactive_frames(ready=True):
+            pass
+    # "tape" and "inlined" do not ask.
+    for ev, want in (("tape", True), ("inlined", False)):
+        s2 = _load(_tape_test_body(43, 4), integrator={"evaluator": ev})
+        with s2.integrator().interactive_frames(lambda b, want=want: not want):
+            assert s2.integrator().prepare_frame(s2).bodies[0].tape is want
+        s2.integrator().end_frame()
+
+
+def test_pin_inlined_fixes_the_literals_from_the_values_then():
+    # pin_inlined fixes the cutoff and the reach from the current values: a later edit (a part
+    # moved far, a larger box) keeps them, so kernels that a warm-up compiled from the pinned
+    # values are this integrator's.
+    def first_frame(body, pin_then=None):
+        scene = _load(body, integrator={"evaluator": "inlined"})
+        integ = scene.integrator()
+        if pin_then is not None:
+            integ.pin_inlined(scene)
+            body.set_params(pin_then)
+        q = integ.prepare_frame(scene).bodies[0]
+        integ.end_frame()
+        return q.sdf.cutoff, q.reach_cutoff
+
+    body = _tape_test_body(47, 4)
+    key = next(k for k in body.params() if k.endswith("center"))
+    far = {key: [6.0, 0.0, 0.0]}
+    before = first_frame(_tape_test_body(47, 4))
+    moved = _tape_test_body(47, 4)
+    moved.set_params(far)
+    after = first_frame(moved)
+    assert after != before  # the literals depend on the values
+    assert first_frame(body, pin_then=far) == before
+
+
+
 def test_tape_gradients_match_the_inlined_ones():
     # With gradients the tape gives the values and the deciding atoms, the atoms' formulas the
     # derivatives: the same gradients as the inlined evaluator's (same seed, same samples).

@@ -4,6 +4,7 @@ sRGB display image and its JPEG, and the delivery of one frame at a time (a part
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import io
 import time
@@ -77,6 +78,8 @@ class FrameLoop:
             if changed:  # the refinement delay counts from the change's frame (a slow frame is no pause)
                 self._last_input = max(self._last_input, time.monotonic())
         self._emit(render_ms, compiled, None if error is None else str(error))
+        if self._warm_wanted is not None:  # (after the new structure's first frame is out)
+            self._request_warmup()
 
     def _render(self, changed: bool, error) -> None:
         """The image after a change at 1 spp, else the next refinement pass (into ``_acc``)."""
@@ -95,13 +98,21 @@ class FrameLoop:
                 n = 0  # replaced by the first pass: whole passes to max_spp
             k = min(self._pass_spp, self.max_spp - n)
             t1 = time.perf_counter()
-            img = self._image(render_frame(self._mi_scene, spp=k, seed=1 + n), aov)  # (seed 0: the 1-spp frame)
+            with self._pass_frames():
+                img = self._image(render_frame(self._mi_scene, spp=k, seed=1 + n), aov)  # (seed 0: the 1-spp frame)
             slow = 1e3 * (time.perf_counter() - t1) > PASS_BUDGET_MS
             if slow and k == self._pass_spp > 2 and k in self._passes:  # (a first pass records)
                 self._pass_spp //= 2
             self._passes.add(k)
             self._acc = img if n == 0 else (self._acc * n + img * k) / (n + k)
             self._acc_spp = n + k
+
+    def _pass_frames(self):
+        """With a warm-up: refinement passes are frames of the edit loop too (the tape until the
+        inlined kernels are compiled elsewhere), else the integrator's own choice."""
+        if self._view.ready is None:
+            return contextlib.nullcontext()
+        return self._mi_scene.integrator().interactive_frames(self._view.ready)
 
     def _image(self, tensor, aov) -> np.ndarray:
         from ..render import AOVS

@@ -111,7 +111,7 @@ class SceneLoading:
         return scene, True
 
     _STATE = ("_scene", "_structure", "_outside", "_lights", "_values", "_mi_scene", "_view", "_params",
-              "_loaded", "_pass_spp", "_passes")
+              "_loaded", "_pass_spp", "_passes", "_warm_key")
 
     @staticmethod
     def _shelf_key(structure, outside, lights, loaded):
@@ -152,6 +152,8 @@ class SceneLoading:
                 self._shelve(kept)
                 raise
             self._shelve(old)  # (the shown one)
+            if self._view.ready is not None:  # (a no-op for a key already warm)
+                self._warm_wanted = key
             if new_doc:
                 self._version = self._pending_scene[1]
             self._pending_scene = None
@@ -183,7 +185,7 @@ class SceneLoading:
             cam = Camera(**self._camera)
         self._set_status(compiling=True)  # (the kernels compile at the first frame)
         try:
-            integ = {"shading": False} if aov in ("depth", "mask") else None
+            integ = _integrator(aov)
             with self._deep(scene.body), PARAMS_LOCK:  # (loads change the registry that frozen calls check)
                 ms = load_dict(scene_dict(scene, camera=cam, resolution=res, spp=1, aov=aov, integrator=integ))
             view = EditView(ms)
@@ -202,6 +204,33 @@ class SceneLoading:
         self._pass_spp, self._passes = REFINE_SPP, set()
         with self._cond:
             self._loaded = want
+        if self.warmup is not None:
+            key = self._shelf_key(self._structure, self._outside, self._lights, want)
+            view.ready = lambda body, key=key: self.warmup.ready(key)
+            self._warm_wanted = self._warm_key = key
+
+    def _request_warmup(self) -> None:
+        """Send the shown scene, at its current values, to the warm-up helper (if it is the one
+        loaded last and its body is small enough for the inlined kernels)."""
+        from ..integrators.frame import EvaluatorPolicy
+        from ..program.atoms import atom_count
+        from ..program.nodes import PARAMS_LOCK
+        from .warmup import job
+
+        key, self._warm_wanted = self._warm_wanted, None
+        aov, res = self._loaded
+        if self._shelf_key(self._structure, self._outside, self._lights, self._loaded) != key:
+            return
+        body = self._scene.body
+        if atom_count(body) > EvaluatorPolicy.TAPE_ATOMS:  # (stays on the tape: nothing to warm up)
+            return
+        with self._cond:
+            cam = dict(self._camera)
+        with self._deep(body), PARAMS_LOCK:  # the values sent are those the literals are pinned from
+            self._mi_scene.integrator().pin_inlined(self._mi_scene)
+            j = job(self._scene, base=self.base, allow_paths=self.allow_paths, camera=cam, resolution=res, aov=aov,
+                    integrator=_integrator(aov), passes=(REFINE_SPP, REFINE_SPP // 2, 1))
+        self.warmup.submit(key, j)
 
     def _write_camera(self, cam: dict) -> None:
         """The camera through ``mi.traverse`` of the loaded sensor (no reload)."""
@@ -216,6 +245,11 @@ class SceneLoading:
         p["sensor.near_clip"] = near
         p["sensor.far_clip"] = far
         p.update()
+
+
+def _integrator(aov):
+    """The integrator properties of a scene loaded for ``aov``."""
+    return {"shading": False} if aov in ("depth", "mask") else None
 
 
 def _light_colour(v):

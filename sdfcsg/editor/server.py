@@ -89,13 +89,16 @@ class _FrameRelay:
 
 
 def serve(path=None, host="127.0.0.1", port=0, open_browser=True, allow_paths=(), resolution=(512, 384),
-          ready=None) -> int:
+          ready=None, warmup=True) -> int:
     """Run the editor on ``path`` (a scene file, a new file name, or None for a new scene) until Ctrl+C.
 
     Binds ``host:port`` (port 0: a free one), prints ``sdfcsg edit: http://HOST:PORT/?token=...``
     and opens that URL in the browser unless ``open_browser`` is false. ``allow_paths``: folders
     outside the scene's own that its file names may point into. ``ready(url)``, if given, is
-    called once the server listens. Returns 0."""
+    called once the server listens. ``warmup``: compile each new structure's faster inlined
+    kernels in a helper process (``sdfcsg.editor.warmup``) while the frames use the tape; without
+    it they compile in this process once the structure is stable, a pause of the compile's
+    length. Returns 0."""
     import uvicorn
 
     from .model import EditorModel
@@ -117,7 +120,7 @@ def serve(path=None, host="127.0.0.1", port=0, open_browser=True, allow_paths=()
     token = secrets.token_urlsafe(32)
     relay, status_relay = _FrameRelay(), _FrameRelay()
     viewer = Viewer(relay, resolution=tuple(resolution), base=model.folder, allow_paths=tuple(allow_paths),
-                    on_status=status_relay)
+                    on_status=status_relay, warmup=warmup)
     try:
         app = create_app(model, viewer, token, host=host, port=port)
         relay.target = app.state.editor.on_frame

@@ -75,7 +75,7 @@ class Viewer(SceneLoading, FrameLoop, Jobs):
     """
 
     def __init__(self, on_frame, resolution=(512, 384), max_spp: int = 64, base=None, allow_paths=(),
-                 on_status=None):
+                 on_status=None, warmup: bool = False):
         if not callable(on_frame):
             raise TypeError(f"on_frame: expected a function of the frame, got {type(on_frame).__name__}")
         if on_status is not None and not callable(on_status):
@@ -125,6 +125,16 @@ class Viewer(SceneLoading, FrameLoop, Jobs):
         self._frame_id = 0
         self._pass_spp = REFINE_SPP  # samples of the next refinement pass (see PASS_BUDGET_MS)
         self._passes: set = set()  # pass sample counts run (recorded) on the loaded scene
+        if not isinstance(warmup, bool):
+            raise TypeError(f"warmup: expected true or false, got {warmup!r}")
+        #: The helper process that compiles the shown structure's inlined kernels (sdfcsg.editor.warmup), or None.
+        self.warmup = None
+        if warmup:
+            from .warmup import Warmup
+
+            self.warmup = Warmup()
+        self._warm_wanted = None  # the loaded scene's key, to warm up after its first frame
+        self._warm_key = None  # the shown scene's warm-up key
         self._thread = threading.Thread(target=self._run, name="sdfcsg-viewer", daemon=True)
         self._thread.start()
 
@@ -203,6 +213,21 @@ class Viewer(SceneLoading, FrameLoop, Jobs):
             self._res = res
             self._last_input = time.monotonic()
             self._cond.notify_all()
+
+    def warm_ready(self, timeout: float | None = None) -> bool:
+        """With ``warmup``: block until the shown scene's inlined kernels are compiled by the
+        helper (its frames then use them), its job failed, or ``timeout`` seconds passed; returns
+        whether they are. False without a warm-up or a shown scene."""
+        end = None if timeout is None else time.monotonic() + timeout
+        while self.warmup is not None:
+            key = self._warm_key
+            if key is not None:
+                left = None if end is None else max(end - time.monotonic(), 0.0)
+                return self.warmup.wait(key, left)
+            if end is not None and time.monotonic() >= end:
+                break
+            time.sleep(0.01)
+        return False
 
     def ack(self, frame_id: int) -> None:
         """The frame ``frame_id`` (or a later one) was shown: the next may come."""
@@ -309,6 +334,8 @@ class Viewer(SceneLoading, FrameLoop, Jobs):
                 fut.set_exception(ViewerClosed("the viewer was closed before this ran"))
         if threading.current_thread() is not self._thread:
             self._thread.join(timeout)
+        if self.warmup is not None:
+            self.warmup.close()
 
     def __enter__(self):
         return self

@@ -1,0 +1,132 @@
+"""The editor's warm-up helper (sdfcsg.editor.warmup): a new structure's inlined kernels compiled
+in another process, so that the editor's switch to them compiles nothing."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from sdfcsg.editor.warmup import MAX_STARTS, Warmup
+
+# A viewer with the warm-up on an empty kernel cache (its own process: the cache folder is read
+# when Dr.Jit starts). After the helper reports, an edit and the refinement passes must compile
+# no kernel in the editor's process and load at least one from the disk cache, which only the
+# helper can have filled.
+END_TO_END = textwrap.dedent("""
+    import json, sys, threading
+    import numpy as np
+    import drjit as dr
+    import sdfcsg as sc
+    from sdfcsg.editor.viewer import Viewer
+
+    rng = np.random.default_rng(11)
+    parts = [sc.sphere(0.3, center=tuple(float(x) for x in rng.uniform(-1, 1, 3))) for _ in range(5)]
+    parts += [sc.box((0.4, 0.3, 0.2), center=tuple(float(x) for x in rng.uniform(-1, 1, 3))) for _ in range(4)]
+    body = sc.union(*parts) - sc.sphere(0.5)
+    doc = sc.scene_to_dict(sc.Scene(body))
+    frames, cond = [], threading.Condition()
+
+    def on_frame(f):
+        with cond:
+            frames.append(f)
+            cond.notify_all()
+        v.ack(f.id)
+
+    def wait(pred):
+        with cond:
+            assert cond.wait_for(lambda: any(pred(f) for f in frames), timeout=300), [f.version for f in frames]
+
+    def plain(x):
+        a = np.asarray(x, dtype=np.float64).ravel()
+        return float(a[0]) if a.size == 1 else a.tolist()
+
+    v = Viewer(on_frame, resolution=(64, 48), max_spp=8, warmup=True)
+    v.job(lambda: dr.set_flag(dr.JitFlag.KernelHistory, True)).result()
+    values = v.job(lambda: {k: plain(x) for k, x in sc.scene_from_dict(doc).body.params().items()}).result()
+    v.submit(doc, 1, 1, values)
+    wait(lambda f: f.version == 1)
+    ready = v.warm_ready(timeout=300)
+    failures = {str(k): e for k, e in v.warmup.failures.items()}
+    wait(lambda f: f.final)
+    v.job(lambda: dr.kernel_history()).result()  # (cleared: from here on, the inlined frames)
+    values = dict(values)
+    key = next(k for k in values if k.endswith("radius"))
+    values[key] = values[key] * 1.1
+    v.submit(doc, 2, 1, values)
+    wait(lambda f: f.version == 2 and f.final)
+    hist = v.job(lambda: [(bool(k["cache_hit"]), bool(k["cache_disk"])) for k in dr.kernel_history()
+                          if k["type"] == dr.KernelType.JIT]).result()
+    errors = [f.error for f in frames if f.error]
+    v.close()
+    print(json.dumps({"ready": ready, "failures": failures, "kernels": hist, "errors": errors}))
+""")
+
+
+def test_the_switch_to_the_inlined_kernels_compiles_nothing_in_the_editor(tmp_path):
+    env = {**os.environ, "DRJIT_CACHE_DIR": str(tmp_path / "kernels")}
+    out = subprocess.run([sys.executable, "-c", END_TO_END], env=env, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["ready"], res["failures"]
+    assert res["errors"] == []
+    kernels = res["kernels"]
+    assert kernels, "no kernel ran after the edit"
+    assert all(hit for hit, _ in kernels), kernels  # nothing compiled here
+    assert any(disk for _, disk in kernels), kernels  # the helper's compiles, from the disk cache
+
+
+def test_a_failed_job_is_reported_and_leaves_the_key_not_ready(tmp_path):
+    w = Warmup()
+    try:
+        scene = {"format": "sdfcsg-scene", "version": 1, "body": {"type": "no-such-primitive"}}
+        w.submit("bad", {"scene": scene, "base": str(tmp_path), "allow_paths": [], "camera": {}, "resolution": [64, 48],
+                         "aov": None, "integrator": None, "passes": [1]})
+        assert w.wait("bad", timeout=300) is False
+        assert "no-such-primitive" in w.failures["bad"]
+        assert not w.ready("bad") and not w.stopped
+    finally:
+        w.close()
+    assert w.stopped
+
+
+FAKE_HELPER = textwrap.dedent("""
+    import json, sys, time
+    for line in sys.stdin:
+        req = json.loads(line)
+        time.sleep(req.get("sleep", 0))
+        print(json.dumps({"id": req["id"], "ok": req.get("ok", True), "error": "refused", "seconds": 0.5}), flush=True)
+""")
+
+
+def test_the_latest_waiting_job_replaces_older_ones():
+    w = Warmup(command=[sys.executable, "-c", FAKE_HELPER])
+    try:
+        w.submit("a", {"sleep": 1.0})  # in the helper
+        w.submit("b", {})  # waits ...
+        w.submit("c", {})  # ... and is replaced
+        assert w.wait("c", timeout=60)
+        assert w.ready("a") and not w.ready("b") and "b" not in w.failures
+        assert w.seconds["c"] == pytest.approx(0.5)
+        w.submit("d", {"ok": False})
+        assert not w.wait("d", timeout=60) and w.failures["d"] == "refused"
+        w.submit("a", {"ok": False})  # a ready key: nothing to do
+        assert w.ready("a")
+    finally:
+        w.close()
+
+
+def test_a_helper_that_dies_fails_its_job_and_is_restarted_a_few_times():
+    w = Warmup(command=[sys.executable, "-c", "import sys; sys.stdin.readline(); sys.exit(3)"])
+    try:
+        for i in range(MAX_STARTS):
+            w.submit(i, {})
+            assert not w.wait(i, timeout=60)
+            assert "status 3" in w.failures[i]
+        assert w.stopped
+        w.submit("late", {})  # no helper is started any more: the key stays not ready
+        assert not w.wait("late", timeout=0.5)
+    finally:
+        w.close()
