@@ -1,12 +1,13 @@
 """Pauses after a structural edit in the editor's viewer, with and without the warm-up helper.
 
-    python benchmarks/bench_warmup.py [--n 64 256] [--repeats 2] [--avx2] [--timeout 900]
+    python benchmarks/bench_warmup.py [--n 64 192] [--repeats 2] [--avx2] [--timeout 900]
                                       [--write-results | --json PATH]
 
 For each N and each mode (``warmup``: ``sdfcsg.editor.warmup`` compiles a new structure's inlined
 kernels in a helper process; ``in_process``: without it, as ``sdfcsg edit --no-warmup``), one
 subprocess with an empty kernel cache drives ``sdfcsg.editor.viewer.Viewer`` (512x384, the
-default lights, refinement to 16 spp) on ``bench_perf.make_body(N)``. After the first
+default lights, refinement to 16 spp) on ``bench_perf.make_body(N)`` (N + 1 at most 256: larger
+bodies stay on the tape, nothing to warm up). After the first
 structure's frames (and, with the helper, its warm-up), each repeat:
 
 * adds a primitive (a new structure), then drags a parameter of it for ``--drag`` seconds (a new
@@ -189,7 +190,7 @@ def _row(r: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, nargs="+", default=[64, 256])
+    ap.add_argument("--n", type=int, nargs="+", default=[64, 192])
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--drag", type=float, default=3.0, help="seconds of parameter drag after each structural edit")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per measuring process")

@@ -7,8 +7,10 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 
+from sdfcsg.editor.frames import REFINE_SPP, pass_counts
 from sdfcsg.editor.warmup import MAX_STARTS, Warmup
 
 # A viewer with the warm-up on an empty kernel cache (its own process: the cache folder is read
@@ -130,3 +132,53 @@ def test_a_helper_that_dies_fails_its_job_and_is_restarted_a_few_times():
         assert not w.wait("late", timeout=0.5)
     finally:
         w.close()
+
+
+def test_skipped_keys_are_not_waited_for():
+    w = Warmup(command=[sys.executable, "-c", FAKE_HELPER])
+    try:
+        w.skip("big", "300 primitives: the frames stay on the tape")
+        assert not w.wait("big", timeout=60) and "tape" in w.failures["big"]
+        assert w._proc is None  # (no helper started for it)
+    finally:
+        w.close()
+
+
+def test_a_body_too_large_for_the_inlined_kernels_is_not_warmed_up():
+    import sdfcsg as sc
+    from sdfcsg.editor.viewer import Viewer
+    from sdfcsg.integrators.frame import EvaluatorPolicy
+
+    rng = np.random.default_rng(2)
+    body = sc.union(*[sc.sphere(0.05, center=tuple(float(x) for x in rng.uniform(-1, 1, 3)))
+                      for _ in range(EvaluatorPolicy.TAPE_ATOMS + 1)])
+    doc = sc.scene_to_dict(sc.Scene(body))
+    frames = []
+    v = Viewer(lambda f: (frames.append(f), v.ack(f.id)), resolution=(64, 48), max_spp=2, warmup=True)
+    try:
+        v.submit(doc, 1, 1, v.job(lambda: {}).result())
+        assert v.warm_ready(timeout=300) is False
+        assert "stay on the tape" in next(iter(v.warmup.failures.values()))
+        assert v.warmup._proc is None
+    finally:
+        v.close()
+
+
+@pytest.mark.parametrize("max_spp", [1, 2, 3, 7, 16, 64])
+def test_pass_counts_cover_every_refinement_pass(max_spp):
+    # Every pass count the viewer runs to max_spp: whole passes of REFINE_SPP or of half as many
+    # (from any pass on, once one was slow), after the 1-spp frame of a change.
+    counts = set(pass_counts(max_spp))
+    rng = np.random.default_rng(max_spp)
+    for _ in range(50):
+        n, p = 1, REFINE_SPP
+        while n < max_spp:
+            if n == 1 and max_spp >= p:
+                n = 0
+            k = min(p, max_spp - n)
+            assert k in counts
+            n += k
+            if rng.random() < 0.3:
+                p = REFINE_SPP // 2
+    if max_spp % REFINE_SPP == 0:
+        assert counts == {REFINE_SPP, REFINE_SPP // 2}  # (no odd remainder to compile)

@@ -20,6 +20,25 @@ PASS_BUDGET_MS = 40.0
 JPEG_QUALITY = 85
 
 
+def pass_counts(max_spp: int) -> tuple:
+    """The sample counts of the refinement passes to ``max_spp`` (each its own recording and
+    kernels): whole passes of :data:`REFINE_SPP`, or of half as many once a pass was slow, and
+    the remainder."""
+    counts, seen = set(), set()
+    todo = [(1, REFINE_SPP), (1, REFINE_SPP // 2)]  # (after a change: the 1-spp frame)
+    while todo:
+        n, p = todo.pop()
+        if (n, p) in seen or n >= max_spp:
+            continue
+        seen.add((n, p))
+        if n == 1 and max_spp >= p:
+            n = 0
+        k = min(p, max_spp - n)
+        counts.add(k)
+        todo += [(n + k, p), (n + k, max(p // 2, REFINE_SPP // 2))]
+    return tuple(sorted(counts, reverse=True))
+
+
 @dataclass
 class Frame:
     """One rendered frame. ``version``: the document version it shows; ``spp``: samples averaged
@@ -94,8 +113,8 @@ class FrameLoop:
         elif error is None:
             # Passes of _pass_spp samples, new seeds each, averaged with the image so far.
             n = self._acc_spp
-            if n == 1 and self._pass_spp == REFINE_SPP and self.max_spp >= REFINE_SPP:
-                n = 0  # replaced by the first pass: whole passes to max_spp
+            if n == 1 and self.max_spp >= self._pass_spp:
+                n = 0  # replaced by the first pass: whole passes to max_spp (few distinct counts)
             k = min(self._pass_spp, self.max_spp - n)
             t1 = time.perf_counter()
             with self._pass_frames():

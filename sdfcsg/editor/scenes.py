@@ -11,7 +11,7 @@ import json
 import numpy as np
 
 from .checks import _camera_dict
-from .frames import REFINE_SPP
+from .frames import REFINE_SPP, pass_counts
 
 #: Loaded scenes kept besides the shown one (by structure, lights, AOV and size): an undo of a
 #: structural edit or a switch back to an AOV shows a kept scene again without a new load.
@@ -222,14 +222,16 @@ class SceneLoading:
         if self._shelf_key(self._structure, self._outside, self._lights, self._loaded) != key:
             return
         body = self._scene.body
-        if atom_count(body) > EvaluatorPolicy.TAPE_ATOMS:  # (stays on the tape: nothing to warm up)
+        n, most = atom_count(body), EvaluatorPolicy.TAPE_ATOMS
+        if n > most:
+            self.warmup.skip(key, f"{n} primitives (more than {most}): the frames stay on the tape")
             return
         with self._cond:
             cam = dict(self._camera)
         with self._deep(body), PARAMS_LOCK:  # the values sent are those the literals are pinned from
             self._mi_scene.integrator().pin_inlined(self._mi_scene)
             j = job(self._scene, base=self.base, allow_paths=self.allow_paths, camera=cam, resolution=res, aov=aov,
-                    integrator=_integrator(aov), passes=(REFINE_SPP, REFINE_SPP // 2, 1))
+                    integrator=_integrator(aov), passes=pass_counts(self.max_spp))
         self.warmup.submit(key, j)
 
     def _write_camera(self, cam: dict) -> None:

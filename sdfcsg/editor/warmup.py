@@ -70,6 +70,13 @@ class Warmup:
             self.failures.pop(key, None)
             self._send()
 
+    def skip(self, key, why: str) -> None:
+        """Record that ``key`` is not warmed up (``why``: e.g. its body stays on the tape), so
+        that :meth:`wait` returns for it."""
+        with self._cond:
+            self.failures[key] = str(why)
+            self._cond.notify_all()
+
     def ready(self, key) -> bool:
         """Whether the helper has compiled the kernels of ``key``'s job."""
         with self._cond:
