@@ -125,9 +125,9 @@ def one(n: int, mode: str, repeats: int, drag: float, avx2: bool) -> dict:
         t_end = time.perf_counter()
         warm = v.warm_ready(timeout=1800) if mode == "warmup" else None
         wait(lambda f, ver=version: f.version == ver and f.final, start)
-        t_final = time.perf_counter()
         with cond:
             got = frames[start:]
+        t_final = next(t for t, f in got if f.version == version and f.final)
         times = [t for t, _ in got]
         during = [t for t in times if t_drag <= t <= t_end]
         gaps = np.diff([t_drag] + during + [t_end]) if during else [t_end - t_drag]

@@ -167,7 +167,8 @@ def test_a_body_too_large_for_the_inlined_kernels_is_not_warmed_up():
 @pytest.mark.parametrize("max_spp", [1, 2, 3, 7, 16, 64])
 def test_pass_counts_cover_every_refinement_pass(max_spp):
     # Every pass count the viewer runs to max_spp: whole passes of REFINE_SPP or of half as many
-    # (from any pass on, once one was slow), after the 1-spp frame of a change.
+    # (from any pass on: once one was slow, while the frames are on the tape), after the 1-spp
+    # frame of a change.
     counts = set(pass_counts(max_spp))
     rng = np.random.default_rng(max_spp)
     for _ in range(50):
@@ -178,7 +179,7 @@ def test_pass_counts_cover_every_refinement_pass(max_spp):
             k = min(p, max_spp - n)
             assert k in counts
             n += k
-            if rng.random() < 0.3:
-                p = REFINE_SPP // 2
+            if rng.random() < 0.3:  # (a slow pass; the tape, or no longer)
+                p = REFINE_SPP // 2 if p == REFINE_SPP else REFINE_SPP
     if max_spp % REFINE_SPP == 0:
         assert counts == {REFINE_SPP, REFINE_SPP // 2}  # (no odd remainder to compile)

@@ -22,8 +22,8 @@ JPEG_QUALITY = 85
 
 def pass_counts(max_spp: int) -> tuple:
     """The sample counts of the refinement passes to ``max_spp`` (each its own recording and
-    kernels): whole passes of :data:`REFINE_SPP`, or of half as many once a pass was slow, and
-    the remainder."""
+    kernels): whole passes of :data:`REFINE_SPP`, or of half as many (once a pass was slow, or
+    while the frames are on the tape), and the remainder."""
     counts, seen = set(), set()
     todo = [(1, REFINE_SPP), (1, REFINE_SPP // 2)]  # (after a change: the 1-spp frame)
     while todo:
@@ -35,7 +35,7 @@ def pass_counts(max_spp: int) -> tuple:
             n = 0
         k = min(p, max_spp - n)
         counts.add(k)
-        todo += [(n + k, p), (n + k, max(p // 2, REFINE_SPP // 2))]
+        todo += [(n + k, REFINE_SPP), (n + k, REFINE_SPP // 2)]
     return tuple(sorted(counts, reverse=True))
 
 
@@ -113,9 +113,13 @@ class FrameLoop:
         elif error is None:
             # Passes of _pass_spp samples, new seeds each, averaged with the image so far.
             n = self._acc_spp
-            if n == 1 and self.max_spp >= self._pass_spp:
+            # While the frames are on the tape (a warm-up under way: passes several times slower),
+            # passes of half as many samples: a change waits for the pass under way.
+            ready = self._view.ready
+            size = self._pass_spp if ready is None or ready(self._scene.body) else min(self._pass_spp, REFINE_SPP // 2)
+            if n == 1 and self.max_spp >= size:
                 n = 0  # replaced by the first pass: whole passes to max_spp (few distinct counts)
-            k = min(self._pass_spp, self.max_spp - n)
+            k = min(size, self.max_spp - n)
             t1 = time.perf_counter()
             with self._pass_frames():
                 img = self._image(render_frame(self._mi_scene, spp=k, seed=1 + n), aov)  # (seed 0: the 1-spp frame)
