@@ -906,6 +906,45 @@ def fresh_process(script: str, args: list, timeout: float | None = None) -> dict
         shutil.rmtree(cache, True)
 
 
+def fresh_options(ap, timeout: float) -> None:
+    """The options of a benchmark that measures each case in a process of its own
+    (:func:`fresh_cases`): ``--timeout``, ``--avx2``, the internal ``--one CASE ARG``, and where the
+    results go (``--json PATH`` or ``--write-results``)."""
+    ap.add_argument("--timeout", type=float, default=timeout, help="seconds per measuring process")
+    ap.add_argument("--avx2", action="store_true", help="LLVM generates AVX2 code of width 8 (as on AVX2-only CPUs)")
+    ap.add_argument("--one", nargs=2, default=None, help=argparse.SUPPRESS)
+    where = ap.add_mutually_exclusive_group()
+    where.add_argument("--json", default=None, help="results file (default: benchmarks/output/results.json)")
+    where.add_argument("--write-results", action="store_true", help="write the tracked benchmarks/results.json")
+
+
+def fresh_cases(script: str, cases, timeout: float, line, log=print) -> list:
+    """The rows of ``cases`` (``(label, args)``: a dict naming the case, the arguments of
+    ``script``), each measured in a fresh process (:func:`fresh_process`) and logged as
+    ``line(row)``. A case past ``timeout`` seconds is recorded as ``{**label, "timeout_s": timeout}``;
+    a failing one ends the benchmark (SystemExit naming the case and its error)."""
+    rows = []
+    for label, args in cases:
+        name = ", ".join(f"{k}={v}" for k, v in label.items())
+        try:
+            rows.append(fresh_process(script, args, timeout))
+        except subprocess.TimeoutExpired:
+            rows.append({**label, "timeout_s": timeout})
+            log(f"{name}: ran past the timeout ({timeout:.0f} s)")
+            continue
+        except RuntimeError as e:
+            raise SystemExit(f"{name}: the measuring process failed:\n{e}") from None
+        log(line(rows[-1]))
+    return rows
+
+
+def cpu_line(avx2: bool) -> str:
+    """This machine's CPU and the code generated (``--avx2``), as the benchmarks print them first."""
+    m = cpu_info()
+    return (f"CPU: {m['model']} ({m['cpus']} cores, {simd_name(m)})"
+            f"; code: {'AVX2, width 8 (--avx2)' if avx2 else 'the host CPU'}")
+
+
 def kernels_of(f):
     """``(f(), wall seconds, the JIT kernels it launched)``: Dr.Jit's kernel history around one
     call (its entries carry ``backend_time`` in ms and ``cache_hit``)."""

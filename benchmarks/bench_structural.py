@@ -27,13 +27,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from bench_perf import cpu_info, fresh_process, results_path, simd_name, write_results  # noqa: E402  (imports sdfcsg first)
+from bench_perf import cpu_info, cpu_line, fresh_cases, fresh_options, results_path, write_results  # noqa: E402  (imports sdfcsg first)
 
 EVALUATORS = ("tape", "inlined")
 
@@ -98,21 +97,12 @@ def one(n: int, evaluator: str, size: int, repeats: int, avx2: bool = False) -> 
 
 
 def run(ns, size: int, repeats: int, timeout: float, avx2: bool = False, log=print) -> dict:
-    rows = []
-    for n in ns:
-        for ev in EVALUATORS:
-            args = ["--one", n, ev, "--size", size, "--repeats", repeats] + (["--avx2"] if avx2 else [])
-            try:
-                rows.append(fresh_process(__file__, args, timeout))
-            except subprocess.TimeoutExpired:
-                rows.append({"n": n, "evaluator": ev, "size": size, "timeout_s": timeout})
-                log(f"{n:>5} {ev:>8} | ran past the timeout ({timeout:.0f} s)")
-                continue
-            except RuntimeError as e:
-                raise SystemExit(f"N={n}, {ev}: the measuring process failed:\n{e}") from None
-            log(_row(rows[-1]))
+    cases = [({"n": n, "evaluator": ev, "size": size},
+              ["--one", n, ev, "--size", size, "--repeats", repeats] + (["--avx2"] if avx2 else []))
+             for n in ns for ev in EVALUATORS]
     return {"method": __doc__.split("\n\n")[1].strip(), "machine": cpu_info(),
-            "code": "AVX2, width 8" if avx2 else "host", "size": size, "repeats": repeats, "rows": rows}
+            "code": "AVX2, width 8" if avx2 else "host", "size": size, "repeats": repeats,
+            "rows": fresh_cases(__file__, cases, timeout, _row, log)}
 
 
 HEAD = (f"{'N':>5} {'evaluator':>8} | {'warm s':>7} {'llvm s':>7} | {'edit->frame s':>13} {'llvm s':>7} "
@@ -130,20 +120,12 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, nargs="+", default=[64, 1024])
     ap.add_argument("--size", type=int, default=512, help="frame width and height")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--timeout", type=float, default=300.0, help="seconds per measuring process")
-    ap.add_argument("--avx2", action="store_true", help="LLVM generates AVX2 code of width 8 (as on AVX2-only CPUs)")
-    ap.add_argument("--one", nargs=2, default=None, help=argparse.SUPPRESS)
-    where = ap.add_mutually_exclusive_group()
-    where.add_argument("--json", default=None, help="results file (default: benchmarks/output/results.json)")
-    where.add_argument("--write-results", action="store_true", help="write the tracked benchmarks/results.json")
+    fresh_options(ap, timeout=300.0)
     a = ap.parse_args(argv)
     if a.one is not None:
         print(json.dumps(one(int(a.one[0]), a.one[1], a.size, a.repeats, a.avx2)))
         return 0
-    m = cpu_info()
-    print(f"CPU: {m['model']} ({m['cpus']} cores, {simd_name(m)})"
-          f"; code: {'AVX2, width 8 (--avx2)' if a.avx2 else 'the host CPU'}"
-          f"; {a.size}x{a.size}, 1 spp, EditView frames, medians of {a.repeats}")
+    print(f"{cpu_line(a.avx2)}; {a.size}x{a.size}, 1 spp, EditView frames, medians of {a.repeats}")
     print(HEAD)
     res = run(a.n, a.size, a.repeats, a.timeout, avx2=a.avx2)
     key = "structural_avx2" if a.avx2 else "structural"

@@ -31,12 +31,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from bench_perf import cpu_info, fresh_process, results_path, simd_name, write_results  # noqa: E402  (imports sdfcsg first)
+from bench_perf import cpu_info, cpu_line, fresh_cases, fresh_options, results_path, write_results  # noqa: E402  (imports sdfcsg first)
 
 MODES = ("warmup", "in_process")
 SIZE = (512, 384)
@@ -156,22 +155,11 @@ def one(n: int, mode: str, repeats: int, drag: float, avx2: bool) -> dict:
 
 
 def run(ns, repeats: int, drag: float, timeout: float, avx2: bool, log=print) -> dict:
-    rows = []
-    for n in ns:
-        for mode in MODES:
-            args = ["--one", n, mode, "--repeats", repeats, "--drag", drag] + (["--avx2"] if avx2 else [])
-            try:
-                rows.append(fresh_process(__file__, args, timeout))
-            except subprocess.TimeoutExpired:
-                rows.append({"n": n, "mode": mode, "timeout_s": timeout})
-                log(f"{n:>5} {mode:>10} | ran past the timeout ({timeout:.0f} s)")
-                continue
-            except RuntimeError as e:
-                raise SystemExit(f"N={n}, {mode}: the measuring process failed:\n{e}") from None
-            log(_row(rows[-1]))
+    cases = [({"n": n, "mode": mode}, ["--one", n, mode, "--repeats", repeats, "--drag", drag] + (["--avx2"] * avx2))
+             for n in ns for mode in MODES]
     return {"method": __doc__.split("\n\n")[1].strip(), "machine": cpu_info(),
             "code": "AVX2, width 8" if avx2 else "host", "size": list(SIZE), "max_spp": MAX_SPP,
-            "repeats": repeats, "drag_s": drag, "rows": rows}
+            "repeats": repeats, "drag_s": drag, "rows": fresh_cases(__file__, cases, timeout, _row, log)}
 
 
 HEAD = (f"{'N':>5} {'mode':>10} | {'first ms':>8} {'longest ms':>10} {'drag gap ms':>11} {'final s':>7} "
@@ -193,20 +181,12 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, nargs="+", default=[64, 192])
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--drag", type=float, default=3.0, help="seconds of parameter drag after each structural edit")
-    ap.add_argument("--timeout", type=float, default=900.0, help="seconds per measuring process")
-    ap.add_argument("--avx2", action="store_true", help="LLVM generates AVX2 code of width 8 (as on AVX2-only CPUs)")
-    ap.add_argument("--one", nargs=2, default=None, help=argparse.SUPPRESS)
-    where = ap.add_mutually_exclusive_group()
-    where.add_argument("--json", default=None, help="results file (default: benchmarks/output/results.json)")
-    where.add_argument("--write-results", action="store_true", help="write the tracked benchmarks/results.json")
+    fresh_options(ap, timeout=900.0)
     a = ap.parse_args(argv)
     if a.one is not None:
         print(json.dumps(one(int(a.one[0]), a.one[1], a.repeats, a.drag, a.avx2)))
         return 0
-    m = cpu_info()
-    print(f"CPU: {m['model']} ({m['cpus']} cores, {simd_name(m)})"
-          f"; code: {'AVX2, width 8 (--avx2)' if a.avx2 else 'the host CPU'}"
-          f"; {SIZE[0]}x{SIZE[1]}, refined to {MAX_SPP} spp, medians of {a.repeats}")
+    print(f"{cpu_line(a.avx2)}; {SIZE[0]}x{SIZE[1]}, refined to {MAX_SPP} spp, medians of {a.repeats}")
     print(HEAD)
     res = run(a.n, a.repeats, a.drag, a.timeout, a.avx2)
     key = "warmup_avx2" if a.avx2 else "warmup"
