@@ -183,3 +183,55 @@ def test_pass_counts_cover_every_refinement_pass(max_spp):
                 p = REFINE_SPP // 2 if p == REFINE_SPP else REFINE_SPP
     if max_spp % REFINE_SPP == 0:
         assert counts == {REFINE_SPP, REFINE_SPP // 2}  # (no odd remainder to compile)
+
+
+def test_watch_parent_calls_back_once_the_parent_is_gone():
+    import threading
+
+    from sdfcsg.editor.warmup import watch_parent
+
+    gone, stays = threading.Event(), threading.Event()
+    watch_parent(os.getppid(), stays.set, poll=0.01)
+    watch_parent(-1, gone.set, poll=0.01)  # (no process has that id: a parent that is gone)
+    assert gone.wait(10)
+    assert not stays.wait(0.2)
+
+
+ORPHAN = textwrap.dedent("""
+    import os, subprocess, sys
+    from sdfcsg.editor.warmup import PARENT_ENV
+    r, w = os.pipe()
+    quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    helper = subprocess.Popen([sys.executable, "-m", "sdfcsg.editor.warmup"], stdin=r,
+                              env={**os.environ, PARENT_ENV: str(os.getpid())}, **quiet)
+    # As Warmup starts it (PARENT_ENV: this process), but another process keeps its stdin open:
+    # only the loss of its parent can end it.
+    holder = subprocess.Popen(["sleep", "120"], pass_fds=(w,), start_new_session=True, **quiet)
+    print(helper.pid, holder.pid, flush=True)
+    os._exit(0)  # (the editor killed: no close, no end of input)
+""")
+
+
+def test_the_helper_exits_when_its_editor_dies():
+    import time
+
+    out = subprocess.run([sys.executable, "-c", ORPHAN], capture_output=True, text=True, timeout=60)
+    helper, holder = (int(x) for x in out.stdout.split())
+    try:
+        end = time.monotonic() + 60
+        while time.monotonic() < end:
+            try:
+                with open(f"/proc/{helper}/stat") as f:
+                    if f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X"):  # (exited, not reaped yet)
+                        break
+            except FileNotFoundError:
+                break
+            time.sleep(0.1)
+        else:
+            pytest.fail("the helper outlived its editor by a minute")
+    finally:
+        for pid in (holder, helper):
+            try:
+                os.kill(pid, 9)
+            except ProcessLookupError:
+                pass

@@ -329,13 +329,13 @@ class Viewer(SceneLoading, FrameLoop, Jobs):
             jobs, self._jobs = list(self._jobs), deque()
             self._cond.notify_all()
         self._fit_stop.set()
+        if self.warmup is not None:  # (first: its helper is of no use now, and the join may time out)
+            self.warmup.close()
         for _, _, fut, _ in jobs:
             if fut.set_running_or_notify_cancel():
                 fut.set_exception(ViewerClosed("the viewer was closed before this ran"))
         if threading.current_thread() is not self._thread:
             self._thread.join(timeout)
-        if self.warmup is not None:
-            self.warmup.close()
 
     def __enter__(self):
         return self

@@ -135,7 +135,8 @@ class Warmup:
         self._starts += 1
         try:
             proc = subprocess.Popen(self.command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                                    bufsize=1, start_new_session=True)
+                                    bufsize=1, start_new_session=True,
+                                    env={**os.environ, PARENT_ENV: str(os.getpid())})
         except OSError as e:
             self.failures[None] = f"the warm-up helper did not start: {e}"
             return False
@@ -219,8 +220,34 @@ def run_job(req: dict) -> None:
         np.asarray(render_frame(ms, spp=int(spp), seed=1 + i))
 
 
+#: Seconds between the helper's checks that the editor that started it is still there.
+PARENT_POLL_S = 0.5
+#: The environment variable that gives the helper the editor's process id (its parent's, unless
+#: the editor died before the helper looked).
+PARENT_ENV = "SDFCSG_WARMUP_PARENT"
+
+
+def watch_parent(parent: int, on_gone, poll: float = PARENT_POLL_S) -> threading.Thread:
+    """A daemon thread that calls ``on_gone()`` once this process's parent is no longer ``parent``
+    (the editor died or was killed: the helper is reparented). Between jobs the helper also sees
+    its stdin close; during a job (a compile can take minutes) only this notices."""
+    def run():
+        while os.getppid() == parent:
+            time.sleep(poll)
+        on_gone()
+
+    t = threading.Thread(target=run, name="sdfcsg-warmup-parent", daemon=True)
+    t.start()
+    return t
+
+
 def main() -> int:
     """The helper: requests on stdin, replies on stdout (see the module doc)."""
+    try:
+        parent = int(os.environ.get(PARENT_ENV, ""))
+    except ValueError:
+        parent = os.getppid()
+    watch_parent(parent, lambda: os._exit(0))
     out = os.fdopen(os.dup(sys.stdout.fileno()), "w", buffering=1)
     os.dup2(sys.stderr.fileno(), sys.stdout.fileno())  # (anything else printed goes to stderr)
     from .. import render  # noqa: F401  (picks libLLVM and the variant)
