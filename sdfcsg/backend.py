@@ -51,11 +51,10 @@ __all__ = ["ENV", "DEFAULT", "VARIANTS", "VARIANT", "BACKEND", "JIT_BACKEND", "V
            "set_default_variant", "mitsuba", "Array3f", "Array3f64", "ArrayXf", "Bool", "Float", "Float64",
            "Int32", "UInt32", "ALIGN", "aligned"]
 
-#: Alignment, in bytes, of the numpy arrays handed to Dr.Jit as buffers. An array made from numpy
-#: memory keeps its alignment (numpy's is 16 bytes), and a frozen function refuses to replay a
-#: recording for inputs whose alignment differs from the recorded ones (``LayoutFlag::Unaligned``
-#: in Dr.Jit's freeze): refreshed buffers that numpy placed at random made frozen frames record
-#: again after most value edits.
+#: Alignment, in bytes, of the numpy arrays handed to Dr.Jit as buffers. Dr.Jit takes an array's
+#: memory as it is and flags one not aligned to its vector width as unaligned. The flag is part of
+#: a frozen function's key: buffers that numpy happened to place unaligned made frozen frames
+#: record again at random after each refresh.
 ALIGN = 64
 
 
