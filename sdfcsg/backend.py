@@ -11,7 +11,6 @@ import importlib
 import os
 
 import drjit as dr
-import numpy as np
 
 ENV = "SDFCSG_VARIANT"
 DEFAULT = "llvm_ad_rgb"
@@ -49,23 +48,7 @@ else:
 
 __all__ = ["ENV", "DEFAULT", "VARIANTS", "VARIANT", "BACKEND", "JIT_BACKEND", "VariantError", "variant",
            "set_default_variant", "mitsuba", "Array3f", "Array3f64", "ArrayXf", "Bool", "Float", "Float64",
-           "Int32", "UInt32", "ALIGN", "aligned"]
-
-#: Alignment, in bytes, of the numpy arrays handed to Dr.Jit as buffers. Dr.Jit takes an array's
-#: memory as it is and flags one not aligned to its vector width as unaligned. The flag is part of
-#: a frozen function's key: buffers that numpy happened to place unaligned made frozen frames
-#: record again at random after each refresh.
-ALIGN = 64
-
-
-def aligned(a) -> np.ndarray:
-    """A copy of the 1-D array ``a`` whose memory starts at a multiple of :data:`ALIGN` bytes."""
-    a = np.asarray(a)
-    raw = np.empty(a.nbytes + ALIGN, dtype=np.uint8)
-    start = -raw.ctypes.data % ALIGN
-    out = raw[start:start + a.nbytes].view(a.dtype)
-    out[:] = a
-    return out
+           "Int32", "UInt32"]
 
 
 def variant() -> str:

@@ -5,7 +5,6 @@ import subprocess
 import sys
 
 import drjit as dr
-import numpy as np
 import pytest
 
 import sdfcsg
@@ -77,15 +76,3 @@ def test_info_prints_the_variant_and_backend(variant):
 
 def test_variant_error_is_exported():
     assert sdfcsg.VariantError is backend.VariantError and issubclass(backend.VariantError, ImportError)
-
-
-@pytest.mark.parametrize("dtype", [np.float32, np.uint32])
-def test_aligned_copies_start_at_the_alignment(dtype):
-    from sdfcsg.backend import ALIGN, aligned
-
-    for offset in range(5):  # numpy views that start anywhere
-        a = np.arange(40, dtype=dtype)[offset:]
-        out = aligned(a)
-        assert out.ctypes.data % ALIGN == 0 and out.dtype == a.dtype
-        np.testing.assert_array_equal(out, a)
-        assert not np.shares_memory(out, a)

@@ -30,7 +30,7 @@ import math
 import drjit as dr
 import numpy as np
 
-from ..backend import Array3f, Float, UInt32, aligned
+from ..backend import Array3f, Float, UInt32
 from . import cast
 from .atoms import NO_ATOM, atom_count, takes_second
 from .bounds import BIG, atom_bounds, bound_box  # noqa: F401  (atom_bounds, bound_box: re-exported)
@@ -147,7 +147,7 @@ class _UnionPlan:
         _refit(self.root, boxes)
         self._make_vars(self.root)
         self._make_anchors()
-        self.item_buf = Float(aligned(cast.item_boxes(boxes)))  # one upload per refresh (sdfcsg.program.cast)
+        self.item_buf = Float(cast.item_boxes(boxes))  # one upload per refresh (sdfcsg.program.cast)
 
     def _make_anchors(self):
         """One interior point per subtree of the hierarchy's widest level of at most MAX_ANCHORS."""

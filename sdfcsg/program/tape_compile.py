@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..backend import aligned
 from .nodes import REGISTRY, Node
 from .primitives import Primitive
 from .walk import BOOLEAN, LEAF, MAP
@@ -279,8 +278,6 @@ def _components(v, scalar: bool) -> list:
 
 
 def padded(a: np.ndarray, capacity: int) -> np.ndarray:
-    """``a`` followed by zeros up to ``capacity`` entries (:func:`sdfcsg.backend.aligned`: a
-    buffer for Dr.Jit)."""
     out = np.zeros(capacity, dtype=a.dtype)
     out[:len(a)] = a
-    return aligned(out)
+    return out

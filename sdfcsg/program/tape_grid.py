@@ -52,7 +52,7 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
-from ..backend import Array3f, Float, UInt32, aligned
+from ..backend import Array3f, Float, UInt32
 from .accel import box_distance, tracing_cutoff, union_items
 from .bounds import BIG, bound_box
 from .nodes import PARAMS_LOCK, Node
@@ -246,7 +246,7 @@ class GridTapeProgram(TapeProgram):
         self.atom_ids = UInt32(padded(atom_ids, self._capacity))
         self.cell_start = UInt32(padded(starts, self._cell_capacity))
         self.cell_end = UInt32(padded(ends, self._cell_capacity))
-        self.grid = Float(aligned(grid))
+        self.grid = Float(grid)
         self.count = dr.opaque(UInt32, len(code))
 
     def param_values(self) -> list:
