@@ -190,11 +190,14 @@ def test_watch_parent_calls_back_once_the_parent_is_gone():
 
     from sdfcsg.editor.warmup import watch_parent
 
-    gone, stays = threading.Event(), threading.Event()
-    watch_parent(os.getppid(), stays.set, poll=0.01)
+    gone, stays, stop = threading.Event(), threading.Event(), threading.Event()
+    watching = watch_parent(os.getppid(), stays.set, poll=0.01, stop=stop)
     watch_parent(-1, gone.set, poll=0.01)  # (no process has that id: a parent that is gone)
     assert gone.wait(10)
     assert not stays.wait(0.2)
+    stop.set()  # (no thread of the test run polls on)
+    watching.join(5)
+    assert not watching.is_alive() and not stays.is_set()
 
 
 ORPHAN = textwrap.dedent("""

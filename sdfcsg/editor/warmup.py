@@ -227,13 +227,17 @@ PARENT_POLL_S = 0.5
 PARENT_ENV = "SDFCSG_WARMUP_PARENT"
 
 
-def watch_parent(parent: int, on_gone, poll: float = PARENT_POLL_S) -> threading.Thread:
+def watch_parent(parent: int, on_gone, poll: float = PARENT_POLL_S, stop=None) -> threading.Thread:
     """A daemon thread that calls ``on_gone()`` once this process's parent is no longer ``parent``
     (the editor died or was killed: the helper is reparented). Between jobs the helper also sees
-    its stdin close; during a job (a compile can take minutes) only this notices."""
+    its stdin close; during a job (a compile can take minutes) only this notices. ``stop``: a
+    ``threading.Event`` that ends the watch without the call."""
     def run():
         while os.getppid() == parent:
-            time.sleep(poll)
+            if stop is not None and stop.wait(poll):
+                return
+            if stop is None:
+                time.sleep(poll)
         on_gone()
 
     t = threading.Thread(target=run, name="sdfcsg-warmup-parent", daemon=True)
