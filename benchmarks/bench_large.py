@@ -35,7 +35,7 @@ import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from bench_perf import cpu_info, fresh_process, results_path, simd_name, write_results  # noqa: E402  (imports sdfcsg first)
+from bench_perf import cpu_info, fresh_process, simd_name, write_section  # noqa: E402  (imports sdfcsg first)
 
 
 def one(n: int, res: int, repeats: int, integrator: dict, mesh: bool, avx2: bool) -> dict:
@@ -180,8 +180,7 @@ def main(argv=None) -> int:
             ap.error(f"--limit: expected NAME=N with NAME one of {', '.join(configs)}, got {text!r}")
         limits[name] = int(n)
     res = run(a.n, a.res, a.repeats, configs, a.timeout, a.avx2, limits=limits)
-    key = "large_avx2" if a.avx2 else "large"
-    path = write_results({key: res}, results_path(a.json, a.write_results), keep_others=True, own=frozenset((key,)))
+    path = write_section("large", res, a)
     print(f"wrote {path}")
     return 0
 

@@ -995,6 +995,14 @@ def results_path(json_path=None, tracked: bool = False) -> str:
     return os.path.join(OUTPUT, "results.json")
 
 
+def write_section(name: str, res: dict, args) -> str:
+    """Write ``res`` under the key ``name`` (``name + "_avx2"`` for ``--avx2`` runs) of the results
+    file that ``args`` names (``--json`` / ``--write-results``), other keys kept; returns its path."""
+    key = f"{name}_avx2" if getattr(args, "avx2", False) else name
+    return write_results({key: res}, results_path(args.json, args.write_results), keep_others=True,
+                         own=frozenset((key,)))
+
+
 def write_results(res: dict, path: str, keep_others: bool = True, own=OWN_KEYS) -> str:
     """Write ``res`` to ``path`` atomically; with ``keep_others``, top-level keys of an existing
     file that are not in ``own`` (written by other benchmarks) are kept."""

@@ -52,7 +52,7 @@ import sdfcsg as sc  # noqa: E402  (first: picks libLLVM before drjit/mitsuba lo
 import drjit as dr  # noqa: E402
 # isort: on
 
-from bench_perf import CAMERA, LIGHT, cpu_info, make_body, results_path, simd_name, write_results  # noqa: E402
+from bench_perf import CAMERA, LIGHT, cpu_info, make_body, simd_name, write_section  # noqa: E402
 
 from sdfcsg.frozen import render_frame  # noqa: E402
 from sdfcsg.render import SCENE_CACHE, load_dict, scene_dict  # noqa: E402
@@ -188,8 +188,7 @@ def main(argv=None) -> int:
         force_avx2()
     skip = tuple(x for x in a.skip.split(",") if x)
     res = run(8, 128, 5, skip=skip, avx2=a.avx2) if a.quick else run(a.n, a.res, a.repeats, skip=skip, avx2=a.avx2)
-    key = "render_loop_avx2" if a.avx2 else "render_loop"
-    path = write_results({key: res}, results_path(a.json, a.write_results), keep_others=True, own=frozenset((key,)))
+    path = write_section("render_loop", res, a)
     print(f"wrote {path}")
     return 0 if res["bit_identical"] else 1
 

@@ -32,7 +32,7 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from bench_perf import cpu_info, cpu_line, fresh_cases, fresh_options, results_path, write_results  # noqa: E402  (imports sdfcsg first)
+from bench_perf import cpu_info, cpu_line, fresh_cases, fresh_options, write_section  # noqa: E402  (imports sdfcsg first)
 
 EVALUATORS = ("tape", "inlined")
 
@@ -128,8 +128,7 @@ def main(argv=None) -> int:
     print(f"{cpu_line(a.avx2)}; {a.size}x{a.size}, 1 spp, EditView frames, medians of {a.repeats}")
     print(HEAD)
     res = run(a.n, a.size, a.repeats, a.timeout, avx2=a.avx2)
-    key = "structural_avx2" if a.avx2 else "structural"
-    path = write_results({key: res}, results_path(a.json, a.write_results), keep_others=True, own=frozenset((key,)))
+    path = write_section("structural", res, a)
     print(f"\nwrote {path}")
     return 0
 

@@ -48,7 +48,7 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from bench_perf import cpu_info, fresh_process, results_path, simd_name, write_results  # noqa: E402  (imports sdfcsg first)
+from bench_perf import cpu_info, fresh_process, simd_name, write_section  # noqa: E402  (imports sdfcsg first)
 
 
 def one(n: int, points: int, repeats: int, rays: int = 0, avx2: bool = False, tape_max: int = 2000) -> dict:
@@ -292,8 +292,7 @@ def main(argv=None) -> int:
         print(TRACE_HEAD)
         for r in res["rows"]:
             print(_trace_row(r))
-    key = "tape_avx2" if a.avx2 else "tape"
-    path = write_results({key: res}, results_path(a.json, a.write_results), keep_others=True, own=frozenset((key,)))
+    path = write_section("tape", res, a)
     print(f"\nwrote {path}")
     bad = [r["n"] for r in res["rows"] if (r.get("max_abs_diff") or 0) > 1e-5
            or (r.get("grid_max_abs_diff_below_margin") or 0) > 1e-5 or r.get("grid_above_exact")

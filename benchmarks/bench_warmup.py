@@ -35,7 +35,7 @@ import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from bench_perf import cpu_info, cpu_line, fresh_cases, fresh_options, results_path, write_results  # noqa: E402  (imports sdfcsg first)
+from bench_perf import cpu_info, cpu_line, fresh_cases, fresh_options, write_section  # noqa: E402  (imports sdfcsg first)
 
 MODES = ("warmup", "in_process")
 SIZE = (512, 384)
@@ -189,8 +189,7 @@ def main(argv=None) -> int:
     print(f"{cpu_line(a.avx2)}; {SIZE[0]}x{SIZE[1]}, refined to {MAX_SPP} spp, medians of {a.repeats}")
     print(HEAD)
     res = run(a.n, a.repeats, a.drag, a.timeout, a.avx2)
-    key = "warmup_avx2" if a.avx2 else "warmup"
-    path = write_results({key: res}, results_path(a.json, a.write_results), keep_others=True, own=frozenset((key,)))
+    path = write_section("warmup", res, a)
     print(f"\nwrote {path}")
     return 0
 
