@@ -390,12 +390,17 @@ def prepare_frame(integ, scene, bodies) -> Frame:
     return Frame(fast, union_box, union_bounds, only_proxies, wavefront_size(scene))
 
 
-def body_frame(integ, st, i, body, proxy) -> BodyFrame:
-    # Bounds and their box are kept with the body while its parameters are the same variables
-    # (camera moves, new seeds, re-renders skip the tree walk; edits recompute them).
+def body_state(body) -> tuple:
+    """``(parameter variables, their values key, bounds)`` of ``body``: the bounds are kept with
+    the body while its parameters are the same variables (camera moves, new seeds, re-renders
+    skip the tree walk; edits recompute them)."""
     values = body.param_values()
     key = body.values_key(values)
-    bounds = body.subtree_memo("bounds", body.bounds, values, key)
+    return values, key, body.subtree_memo("bounds", body.bounds, values, key)
+
+
+def body_frame(integ, st, i, body, proxy) -> BodyFrame:
+    values, key, bounds = body_state(body)
     lo, hi = np.asarray(bounds[0]), np.asarray(bounds[1])
     box = body.subtree_memo("frame_box", lambda: trace.box_param(lo - BOUNDS_PAD, hi + BOUNDS_PAD), values, key)
     nonempty, grad = bool(np.all(lo <= hi)), body.grad_enabled(values)

@@ -102,7 +102,17 @@ from sdfcsg.tracer import visibility
 from . import mitsuba_fork
 from .csg_shape import lookup_body, proxies_in, shape_index
 from .edits import EditInput, edit_margin
-from .frame import EVALUATORS, EvaluatorPolicy, Frame, frame_state, inlined_programs, state_of, structure, tape_layout
+from .frame import (
+    EVALUATORS,
+    EvaluatorPolicy,
+    Frame,
+    body_state,
+    frame_state,
+    inlined_programs,
+    state_of,
+    structure,
+    tape_layout,
+)
 from .frame import prepare_frame as _prepare_frame
 from .shading import env_radiance, shade, shading_lanes
 from .silhouette import silhouette_apply, silhouette_bands
@@ -313,9 +323,8 @@ class SphereTracer(mi.ad.integrators.common.ADIntegrator):
         this integrator's frames will run."""
         st = state_of(self)
         for i, (body, _) in enumerate(self._bind(scene)):
-            values = body.param_values()
-            key = body.values_key(values)
-            inlined_programs(self, st, i, body, body.subtree_memo("bounds", body.bounds, values, key), key)
+            _, key, bounds = body_state(body)
+            inlined_programs(self, st, i, body, bounds, key)
 
     def end_frame(self) -> None:
         """Forget the prepared frame (the next render prepares its own)."""
