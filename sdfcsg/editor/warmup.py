@@ -146,11 +146,10 @@ class Warmup:
 
     def _read(self, proc) -> None:
         for line in proc.stdout:
-            try:
-                reply = json.loads(line)
-                rid = reply["id"]
-            except (ValueError, KeyError, TypeError):
+            reply = _message(line)
+            if reply is None:
                 continue
+            rid = reply["id"]
             with self._cond:
                 if self._busy is None or self._busy[0] != rid:
                     continue
@@ -176,6 +175,16 @@ class Warmup:
                     self._busy = None
                 self._cond.notify_all()
                 self._send()
+
+
+def _message(line: str) -> dict | None:
+    """One line of the protocol as a dict with an ``"id"``, or None for anything else (a line a
+    library printed, a broken one): skipped by either side."""
+    try:
+        msg = json.loads(line)
+    except ValueError:
+        return None
+    return msg if isinstance(msg, dict) and "id" in msg else None
 
 
 def job(scene, *, base, allow_paths, camera: dict, resolution, aov, integrator, passes) -> dict:
@@ -205,13 +214,13 @@ def run_job(req: dict) -> None:
     view = EditView(ms)
     np.asarray(view.render())
     # An incremental frame: one part's parameter nudged (a slider's drag), then put back.
+    def plain(x):
+        return float(x[0]) if x.size == 1 else x.tolist()
+
     body = scene.body
-    params = body.params()
-    for k, v in params.items():
+    for k, v in body.params().items():
         a = np.asarray(v, dtype=np.float64).ravel()
         if a.size and np.all(np.isfinite(a)):
-            def plain(x):
-                return float(x[0]) if x.size == 1 else x.tolist()
             body.set_params({k: plain(a * (1 + 1e-6) + 1e-6)})
             np.asarray(view.render())
             body.set_params({k: plain(a)})
@@ -232,12 +241,12 @@ def watch_parent(parent: int, on_gone, poll: float = PARENT_POLL_S, stop=None) -
     (the editor died or was killed: the helper is reparented). Between jobs the helper also sees
     its stdin close; during a job (a compile can take minutes) only this notices. ``stop``: a
     ``threading.Event`` that ends the watch without the call."""
+    stop = threading.Event() if stop is None else stop
+
     def run():
         while os.getppid() == parent:
-            if stop is not None and stop.wait(poll):
+            if stop.wait(poll):
                 return
-            if stop is None:
-                time.sleep(poll)
         on_gone()
 
     t = threading.Thread(target=run, name="sdfcsg-warmup-parent", daemon=True)
@@ -263,11 +272,10 @@ def main() -> int:
     except OSError:
         pass
     for line in sys.stdin:
-        try:
-            req = json.loads(line)
-            rid = req["id"]
-        except (ValueError, KeyError, TypeError):
+        req = _message(line)
+        if req is None:
             continue
+        rid = req["id"]
         t0 = time.perf_counter()
         try:
             run_job(req)
