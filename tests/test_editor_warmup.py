@@ -238,3 +238,11 @@ def test_the_helper_exits_when_its_editor_dies():
                 os.kill(pid, 9)
             except ProcessLookupError:
                 pass
+
+
+def test_viewer_warmup_must_be_true_or_false():
+    from sdfcsg.editor.viewer import Viewer
+
+    for bad in ("yes", 1, None):
+        with pytest.raises(TypeError, match="warmup"):
+            Viewer(lambda f: None, warmup=bad)
